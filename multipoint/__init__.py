@@ -1,0 +1,1 @@
+"""multipoint: Multipoint-BAX core."""

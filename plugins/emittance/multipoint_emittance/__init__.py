@@ -1,0 +1,1 @@
+"""Quad-scan emittance plugin for multipoint."""

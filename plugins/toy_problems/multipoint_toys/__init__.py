@@ -1,0 +1,1 @@
+"""Toy multipoint problems with closed-form optima."""
