@@ -1,0 +1,308 @@
+"""Virtual objectives: the multipoint procedure run on posterior function samples.
+
+A *function batch* ``f`` is any callable mapping joint points ``X (S, n, d)`` (physical units) to observables
+``(S, n, m)``; batch member ``s`` is one fixed function (a pathwise posterior sample, the posterior mean, or
+the real system behind :func:`measured_function`). A :class:`VirtualObjective` runs the full objective
+procedure on every member at once:
+
+- :meth:`VirtualObjective.evaluate` gives the objective of given controls on every member, ``(S, C)``;
+- :meth:`VirtualObjective.execute` minimises it over the controls per member and returns the minimiser, the
+  minimum and the *execution path* (the joint points the procedure looked at, with the member's values).
+
+:class:`ScanObjective` is the generic case: scan the measurement variables at each control setting (a fixed
+grid, or an adaptive procedure in a subclass), reduce the scan to a scalar, and minimise over the controls
+with shared candidates then batched gradient refinement.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Callable, Protocol, Sequence
+
+import torch
+from torch import Tensor
+
+from .domain import JointDomain
+
+
+class FunctionBatch(Protocol):
+    """``S`` functions evaluated together: ``f(X (S, n, d)) -> (S, n, m)``, physical units both sides."""
+
+    n_samples: int
+
+    def __call__(self, X: Tensor) -> Tensor: ...
+
+
+class ExecutionShapeError(ValueError):
+    """A virtual objective returned arrays whose shapes do not match the contract."""
+
+
+@dataclass
+class Execution:
+    """What a virtual objective found on each of ``S`` function samples.
+
+    Attributes:
+        best_controls: ``(S, dc)`` minimiser per sample (physical units).
+        best_values: ``(S,)`` objective there (NaN: no valid setting found on that sample).
+        path_x: ``(S, N, d)`` joint points of the execution path of each sample.
+        path_y: ``(S, N, m)`` the sample's values at those points.
+    """
+
+    best_controls: Tensor
+    best_values: Tensor
+    path_x: Tensor
+    path_y: Tensor
+
+    def validate(self, n_samples: int, domain: JointDomain, m: int) -> "Execution":
+        """Raise :class:`ExecutionShapeError` unless every array matches the contract."""
+        S, dc, d = n_samples, domain.dc, domain.d
+        checks = [
+            ("best_controls", self.best_controls, (S, dc)),
+            ("best_values", self.best_values, (S,)),
+        ]
+        for name, t, shape in checks:
+            if tuple(t.shape) != shape:
+                raise ExecutionShapeError(f"Execution.{name}: shape {tuple(t.shape)}, expected {shape}")
+        if self.path_x.ndim != 3 or self.path_x.shape[0] != S or self.path_x.shape[2] != d:
+            raise ExecutionShapeError(f"Execution.path_x: shape {tuple(self.path_x.shape)}, expected ({S}, N, {d})")
+        N = self.path_x.shape[1]
+        if tuple(self.path_y.shape) != (S, N, m):
+            raise ExecutionShapeError(
+                f"Execution.path_y: shape {tuple(self.path_y.shape)}, expected ({S}, {N}, {m}) to match "
+                f"path_x {tuple(self.path_x.shape)}"
+            )
+        return self
+
+
+class VirtualObjective(ABC):
+    """The objective of a multipoint problem, computed from observables on a batch of functions."""
+
+    @abstractmethod
+    def evaluate(self, f: FunctionBatch, controls: Tensor) -> Tensor:
+        """Objective of controls ``(C, dc)`` (shared) or ``(S, C, dc)`` (per sample) on each member: ``(S, C)``.
+
+        NaN where the procedure fails on a member (e.g. a non-physical fit).
+        """
+
+    @abstractmethod
+    def execute(self, f: FunctionBatch, domain: JointDomain, seed: int = 0) -> Execution:
+        """Minimise over the controls on every member; return a validated :class:`Execution`."""
+
+
+# ------------------------------------------------------------------------------------------------------
+# batched minimisation over the controls
+
+
+@dataclass
+class MinimiserConfig:
+    """Settings of :func:`minimise_batched`.
+
+    n_candidates: shared Sobol candidates in the control box; n_starts: best candidates refined per sample;
+    steps, lr: Adam iterations and step size in the unit cube (0 steps: candidates only).
+    """
+
+    n_candidates: int = 256
+    n_starts: int = 4
+    steps: int = 30
+    lr: float = 0.03
+
+
+def minimise_batched(
+    objective: Callable[[Tensor], Tensor],
+    n_samples: int,
+    domain: JointDomain,
+    config: MinimiserConfig | None = None,
+    seed: int = 0,
+    differentiable: bool = True,
+) -> tuple[Tensor, Tensor]:
+    """Minimise ``objective`` over the control box independently for ``S`` samples, all at once.
+
+    Args:
+        objective: maps controls ``(S, C, dc)`` (physical) to values ``(S, C)``; NaN counts as failure.
+        n_samples: ``S``.
+        differentiable: whether autograd through ``objective`` is meaningful (else candidates only).
+
+    Returns:
+        best controls ``(S, dc)`` and best values ``(S,)`` (NaN where no candidate was valid).
+    """
+    cfg = config or MinimiserConfig()
+    S, dc = n_samples, domain.dc
+    cand = domain.sobol_controls(cfg.n_candidates, seed=seed)  # (C, dc)
+    with torch.no_grad():
+        vals = objective(cand.expand(S, -1, -1))  # (S, C)
+    _check_values(vals, (S, cfg.n_candidates), "objective(candidates)")
+    safe = torch.where(torch.isfinite(vals), vals, torch.full_like(vals, float("inf")))
+    k = min(cfg.n_starts, cfg.n_candidates)
+    top_vals, top_idx = safe.topk(k, dim=1, largest=False)  # (S, k)
+    starts = cand[top_idx]  # (S, k, dc)
+    best_x, best_v = starts[:, 0].clone(), top_vals[:, 0].clone()
+    if differentiable and cfg.steps > 0:
+        u = domain.controls_to_unit(starts).clone().requires_grad_(True)
+        opt = torch.optim.Adam([u], lr=cfg.lr)
+        cur_x, cur_v = starts, top_vals
+        for _ in range(cfg.steps):
+            opt.zero_grad()
+            x = domain.controls_from_unit(u)
+            v = objective(x)  # (S, k)
+            finite = torch.isfinite(v)
+            # failed settings contribute no gradient; their starts stay where they are
+            torch.where(finite, v, torch.zeros_like(v)).sum().backward()
+            with torch.no_grad():
+                vv = torch.where(finite, v, torch.full_like(v, float("inf")))
+                better = vv < cur_v
+                cur_v = torch.where(better, vv, cur_v)
+                cur_x = torch.where(better.unsqueeze(-1), x.detach(), cur_x)
+            opt.step()
+            with torch.no_grad():
+                u.clamp_(0.0, 1.0)
+        # the last step's update is evaluated too
+        with torch.no_grad():
+            x = domain.controls_from_unit(u)
+            vv = objective(x)
+            vv = torch.where(torch.isfinite(vv), vv, torch.full_like(vv, float("inf")))
+            better = vv < cur_v
+            cur_v = torch.where(better, vv, cur_v)
+            cur_x = torch.where(better.unsqueeze(-1), x, cur_x)
+        j = cur_v.argmin(dim=1)
+        rows = torch.arange(S)
+        best_x, best_v = cur_x[rows, j], cur_v[rows, j]
+    best_v = torch.where(torch.isfinite(best_v), best_v, torch.full_like(best_v, float("nan")))
+    return best_x.detach(), best_v.detach()
+
+
+def _check_values(vals: Tensor, shape: tuple[int, ...], where: str) -> None:
+    if tuple(vals.shape) != shape:
+        raise ExecutionShapeError(f"{where}: shape {tuple(vals.shape)}, expected {shape}")
+
+
+# ------------------------------------------------------------------------------------------------------
+# the generic scan objective
+
+Reducer = Callable[[Tensor, Tensor], Tensor]
+"""``reduce(settings (..., M, dm), observables (..., M, m)) -> (...)``: one objective value per scan."""
+
+
+@dataclass
+class ScanResult:
+    """One scan per (sample, control setting).
+
+    values: ``(S, C)`` objective; points: ``(S, C, M, d)`` joint points scanned; observations:
+    ``(S, C, M, m)`` the function's values there.
+    """
+
+    values: Tensor
+    points: Tensor
+    observations: Tensor
+
+
+class ScanObjective(VirtualObjective):
+    """Scan the measurement variables at each control setting, reduce each scan to a scalar, minimise.
+
+    The default scan is a fixed grid ``grid (M, dm)`` over the measurement variables. Subclasses with an
+    adaptive procedure override :meth:`scan` (it may call ``f`` several times; each member of ``f`` is one
+    consistent function, so later requests may depend on earlier answers).
+
+    Args:
+        domain: the joint domain.
+        reduce: see :data:`Reducer`; must be written in torch (differentiable for refinement).
+        grid: ``(M, dm)`` measurement settings; default ``points_per_dim`` evenly spaced per dimension.
+        minimiser: candidate and refinement settings.
+    """
+
+    def __init__(
+        self,
+        domain: JointDomain,
+        reduce: Reducer,
+        grid: Tensor | None = None,
+        points_per_dim: int = 15,
+        minimiser: MinimiserConfig | None = None,
+    ):
+        self.domain = domain
+        self.reduce = reduce
+        self.grid = grid_over(domain.measurement_bounds, points_per_dim) if grid is None else torch.as_tensor(
+            grid, dtype=torch.float64)
+        if self.grid.ndim != 2 or self.grid.shape[1] != domain.dm:
+            raise ValueError(f"grid: shape {tuple(self.grid.shape)}, expected (M, {domain.dm})")
+        self.minimiser = minimiser or MinimiserConfig()
+
+    def scan(self, f: FunctionBatch, controls: Tensor) -> ScanResult:
+        """Run the scan at controls ``(S, C, dc)`` on every member of ``f``."""
+        S, C, _ = controls.shape
+        M = self.grid.shape[0]
+        pts = self.domain.join(controls.unsqueeze(2), self.grid.to(controls))  # (S, C, M, d)
+        obs = f(pts.reshape(S, C * M, self.domain.d)).reshape(S, C, M, -1)
+        values = self.reduce(self.grid.to(controls).expand(S, C, M, -1), obs)
+        return ScanResult(values, pts, obs)
+
+    def evaluate(self, f: FunctionBatch, controls: Tensor) -> Tensor:
+        controls = _batched_controls(controls, f.n_samples, self.domain.dc)
+        return self.scan(f, controls).values
+
+    def execute(self, f: FunctionBatch, domain: JointDomain | None = None, seed: int = 0) -> Execution:
+        domain = domain or self.domain
+        S = f.n_samples
+        best_x, best_v = minimise_batched(lambda c: self.scan(f, c).values, S, domain, self.minimiser, seed)
+        with torch.no_grad():
+            res = self.scan(f, best_x.unsqueeze(1))
+        m = res.observations.shape[-1]
+        ex = Execution(best_x, best_v, res.points[:, 0], res.observations[:, 0])
+        return ex.validate(S, domain, m)
+
+
+def _batched_controls(controls: Tensor, S: int, dc: int) -> Tensor:
+    controls = torch.as_tensor(controls, dtype=torch.float64)
+    if controls.ndim == 1:
+        controls = controls.unsqueeze(0)
+    if controls.ndim == 2:
+        controls = controls.expand(S, -1, -1)
+    if controls.ndim != 3 or controls.shape[0] != S or controls.shape[2] != dc:
+        raise ValueError(f"controls: shape {tuple(controls.shape)}, expected (C, {dc}) or ({S}, C, {dc})")
+    return controls
+
+
+def grid_over(bounds: Tensor, points_per_dim: int) -> Tensor:
+    """A full factorial grid ``(points_per_dim ** k, k)`` over ``bounds (2, k)``."""
+    axes = [torch.linspace(float(lo), float(hi), points_per_dim, dtype=torch.float64) for lo, hi in bounds.T]
+    return torch.cartesian_prod(*axes).reshape(-1, bounds.shape[1])
+
+
+# ------------------------------------------------------------------------------------------------------
+# the real system as a one-member function batch
+
+
+class MeasurementLog:
+    """Every point a :func:`measured_function` was asked for, with what came back."""
+
+    def __init__(self) -> None:
+        self.points: list[Tensor] = []
+        self.values: list[Tensor] = []
+        self.reasons: list[str | None] = []
+
+    def concatenated(self) -> tuple[Tensor, Tensor, list[str | None]]:
+        if not self.points:
+            return torch.empty(0), torch.empty(0), []
+        return torch.cat(self.points), torch.cat(self.values), list(self.reasons)
+
+
+def measured_function(problem) -> tuple[FunctionBatch, MeasurementLog]:
+    """Wrap ``problem.measure`` as a one-member function batch, logging every measurement it makes.
+
+    Lets a black-box optimiser run the same scan procedure on the real system that Multipoint-BAX runs on
+    posterior samples, and count what it costs.
+    """
+    log = MeasurementLog()
+
+    class _Measured:
+        n_samples = 1
+
+        def __call__(self, X: Tensor) -> Tensor:
+            if X.ndim != 3 or X.shape[0] != 1:
+                raise ValueError(f"measured function: X shape {tuple(X.shape)}, expected (1, n, d)")
+            res = problem.measure(X[0].detach())
+            log.points.append(X[0].detach().clone())
+            log.values.append(res.values)
+            log.reasons.extend(res.reasons)
+            return res.values.unsqueeze(0)
+
+    return _Measured(), log

@@ -1,0 +1,44 @@
+"""Where beam sizes come from: the contract shared by simulators and machine adapters.
+
+An emittance problem (``multipoint_emittance.problem``) binds a beamline configuration, the control
+variables and one :class:`BeamSizeSource`: an injector simulator, the NN surrogate, or a live machine over
+EPICS. All three answer the same question: "set the controls and the scan quad to these values, what are
+the rms beam sizes at the screen?"
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+from torch import Tensor
+
+
+@dataclass
+class BeamSizes:
+    """Beam sizes measured at ``n`` settings.
+
+    Attributes:
+        sigma: ``(n, 2)`` rms sizes (sigma_x, sigma_y) at the screen in metres; NaN where a measurement failed.
+        reasons: ``n`` entries: ``None`` for a good measurement, else why it failed.
+        sigma_err: ``(n, 2)`` one-standard-deviation errors of ``sigma`` in metres, or ``None`` if unknown.
+    """
+
+    sigma: Tensor
+    reasons: list[str | None] = field(default_factory=list)
+    sigma_err: Tensor | None = None
+
+
+@runtime_checkable
+class BeamSizeSource(Protocol):
+    """A simulator or machine that measures beam sizes.
+
+    ``control_names`` are the names of the control columns, in order (e.g. ``("SOL1", "CQ1", "SQ1")``),
+    in machine units (SOL1 in kG m, CQ1 and SQ1 in kG). ``quad_kg`` is the scan-quad setting in kG.
+    """
+
+    control_names: tuple[str, ...]
+
+    def beam_sizes(self, controls: Tensor, quad_kg: Tensor) -> BeamSizes:
+        """Measure at controls ``(n, dc)`` and scan-quad settings ``(n,)``; never raise for a failed shot."""
+        ...
