@@ -13,6 +13,7 @@ They are differentiable and keep the input dtype (float64 recommended).
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 from typing import Literal
 
 import torch
@@ -118,3 +119,57 @@ def scan_matrices(
     kl = plane_sign(plane) * integrated_strength(q_kg, energy_ev)
     quad = thin_quad(kl) if thin else thick_quad(kl / quad_length, quad_length)
     return downstream.to(quad.dtype) @ quad
+
+
+@dataclass(frozen=True)
+class ScanOptics:
+    """Everything the fit needs to know about a scan beamline (one scan quad, then fixed optics to a screen).
+
+    Attributes:
+        energy_ev: total beam energy (eV).
+        quad_length: scan-quad effective length (m).
+        downstream: per plane ``{"x": 2x2, "y": 2x2}`` matrix from the quad exit to the screen (nested tuples).
+        quad_bounds_kg: ``(lower, upper)`` setting range of the scan quad (kG).
+        polarity: +1 or -1; multiplies the machine setting before the optics (the sign of a quad's BCTRL
+            differs between machines; keep it here, never in code).
+        thin: use the thin-lens quad instead of the thick one.
+        design_twiss: per plane ``(beta0 (m), alpha0)`` at the screen, for bmag; ``None``: no bmag.
+        design_quad_kg: scan-quad setting at which the design Twiss hold; ``None``: bmag is the best match
+            reachable over ``quad_bounds_kg`` (minimum over a dense grid).
+    """
+
+    energy_ev: float
+    quad_length: float
+    downstream: dict = field(
+        default_factory=lambda: {"x": ((1.0, 0.0), (0.0, 1.0)), "y": ((1.0, 0.0), (0.0, 1.0))}
+    )
+    quad_bounds_kg: tuple[float, float] = (-10.0, 10.0)
+    polarity: float = 1.0
+    thin: bool = False
+    design_twiss: dict | None = None
+    design_quad_kg: float | None = None
+
+    def __post_init__(self) -> None:
+        relativistic_beta_gamma(self.energy_ev)
+        if not (math.isfinite(self.quad_length) and self.quad_length > 0):
+            raise ValueError(f"quad_length={self.quad_length!r}: expected a positive length in metres")
+        lo, hi = self.quad_bounds_kg
+        if not lo < hi:
+            raise ValueError(f"quad_bounds_kg={self.quad_bounds_kg!r}: expected (lower, upper) with lower < upper")
+        if self.polarity not in (1.0, -1.0):
+            raise ValueError(f"polarity={self.polarity!r}: expected +1 or -1")
+        for plane in ("x", "y"):
+            if plane not in self.downstream:
+                raise ValueError(f"downstream: no matrix for plane {plane!r}; expected keys 'x' and 'y'")
+
+    @property
+    def beta_gamma(self) -> float:
+        """beta_rel * gamma_rel, the factor from geometric to normalised emittance."""
+        beta, gamma = relativistic_beta_gamma(self.energy_ev)
+        return beta * gamma
+
+    def matrices(self, q_kg: Tensor, plane: str) -> Tensor:
+        """Quad-entrance-to-screen matrices ``(..., 2, 2)`` for settings ``q_kg (...)`` in kG."""
+        q = torch.as_tensor(q_kg, dtype=torch.float64)
+        down = torch.tensor(self.downstream[plane], dtype=torch.float64)
+        return scan_matrices(self.polarity * q, plane, self.energy_ev, self.quad_length, down, self.thin)
