@@ -37,6 +37,11 @@ class BunchConfig(_Strict):
     with relative momentum offset ``delta_s = p1 zeta + p2 zeta^2`` (RF phase and curvature) and normalised
     slice emittance ``e0 (1 + e2 zeta^2)``.
 
+    Response to SOL1: besides the momentum scaling, slice ``s`` feels the solenoid strength times
+    ``1 + r1 zeta + r2 zeta^2`` (``solenoid_response``). This is the linear stand-in for space charge: a
+    slice's own defocusing depends on its current, so slices of different current respond differently to
+    the same solenoid, which is what makes emittance compensation work on a real gun.
+
     Orientation (space charge gives each slice its own): the centre slice diverges as ``x' = c0 x``; every
     other slice has the correlation that SOL1 at ``compensating_sol1_kgm`` lines up with the centre slice at
     the linac exit (same ``x'/x`` there, coupling cancelled), plus ``residual_per_m * zeta^2`` that no
@@ -49,6 +54,7 @@ class BunchConfig(_Strict):
     slice_emittance_m: float = Field(gt=0.0, lt=1e-4)
     emittance_curvature: float = Field(0.0, ge=-0.9)
     momentum_offset: tuple[float, float] = (0.0, 0.0)
+    solenoid_response: tuple[float, float] = (0.0, 0.0)
     centre_correlation_per_m: float
     compensating_sol1_kgm: float = Field(gt=0.0)
     residual_per_m: float = 0.0
@@ -88,13 +94,15 @@ class MatchConfig(_Strict):
 
     The section from the linac exit to the scan quad (the matching quads) is a fixed uncoupled map, built
     once so that the beam at ``design_sol1_kgm`` with the quad error cancelled arrives with these Twiss
-    parameters; other control settings arrive mismatched, which moves the waist along the scan.
+    parameters, with phase advances ``phase_x_deg`` / ``phase_y_deg``; other control settings arrive mismatched, which moves the waist along the scan.
     """
 
     beta_x: float = Field(gt=0.0)
     alpha_x: float
     beta_y: float = Field(gt=0.0)
     alpha_y: float
+    phase_x_deg: float = 0.0
+    phase_y_deg: float = 0.0
     design_sol1_kgm: float
 
 

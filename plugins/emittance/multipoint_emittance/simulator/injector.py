@@ -45,11 +45,16 @@ def _beta_gamma(energy_ev: float) -> float:
     return beta * gamma
 
 
-def _twiss_map(beta1: Tensor, alpha1: Tensor, beta2: float, alpha2: float) -> Tensor:
-    """2x2 map with zero phase advance taking Twiss (beta1, alpha1) to (beta2, alpha2)."""
+def _twiss_map(beta1: Tensor, alpha1: Tensor, beta2: float, alpha2: float, phase: float) -> Tensor:
+    """2x2 map taking Twiss (beta1, alpha1) to (beta2, alpha2) with phase advance ``phase`` (rad)."""
+    c, s = math.cos(phase), math.sin(phase)
+    sq = torch.sqrt(beta1 * beta2)
     r = torch.sqrt(beta2 / beta1)
     return torch.stack(
-        [torch.stack([r, torch.zeros_like(r)]), torch.stack([(alpha1 - alpha2) / torch.sqrt(beta1 * beta2), 1 / r])]
+        [
+            torch.stack([r * (c + alpha1 * s), sq * s]),
+            torch.stack([((alpha1 - alpha2) * c - (1 + alpha1 * alpha2) * s) / sq, (c - alpha2 * s) / r]),
+        ]
     )
 
 
@@ -80,6 +85,10 @@ class InjectorOptics:
         if bool((delta <= -0.5).any()):
             raise ValueError(f"bunch.momentum_offset={b.momentum_offset!r}: slice momenta drop below half the reference")
         self.bg_gun = _beta_gamma(config.gun_energy_ev) * (1.0 + delta)  # (S,) beta*gamma per slice
+        r1, r2 = b.solenoid_response
+        self.response = 1.0 + r1 * zeta + r2 * zeta**2  # (S,) space-charge stand-in, multiplies k_sol
+        if bool((self.response <= 0).any()):
+            raise ValueError(f"bunch.solenoid_response={b.solenoid_response!r}: a slice's response is not positive")
         self.bg_quad = _beta_gamma(config.quad_energy_ev)
         self.slice_emittance = b.slice_emittance_m * (1.0 + b.emittance_curvature * zeta**2)  # (S,) normalised
         # B rho per slice in T m: p / e with p = beta gamma m c.
@@ -108,7 +117,7 @@ class InjectorOptics:
         """
         b = self.config.bunch
         L = self.config.solenoid_length_m
-        k = 0.1 * b.compensating_sol1_kgm / L / (2.0 * self._brho)
+        k = self._k_solenoid(torch.tensor(b.compensating_sol1_kgm, dtype=torch.float64))
         C, S = torch.cos(k * L), torch.sin(k * L)
         sol = torch.stack([torch.stack([C, S / k], -1), torch.stack([-k * S, C], -1)], -2)
         a = self._linac[:, :2, :2] @ sol  # (S, 2, 2)
@@ -141,25 +150,33 @@ class InjectorOptics:
         design = torch.tensor([[m.design_sol1_kgm, *(-e for e in self.config.quad_error_kg)]], dtype=torch.float64)
         sig = (self.weights[:, None, None] * self._slices_at_linac_exit(design)[0]).sum(0)
         maps = []
-        for i, (beta2, alpha2) in enumerate(((m.beta_x, m.alpha_x), (m.beta_y, m.alpha_y))):
+        planes = ((m.beta_x, m.alpha_x, m.phase_x_deg), (m.beta_y, m.alpha_y, m.phase_y_deg))
+        for i, (beta2, alpha2, phase) in enumerate(planes):
             blk = sig[2 * i : 2 * i + 2, 2 * i : 2 * i + 2]
             eps = torch.sqrt(torch.linalg.det(blk))
-            maps.append(_twiss_map(blk[0, 0] / eps, -blk[0, 1] / eps, beta2, alpha2))
+            maps.append(_twiss_map(blk[0, 0] / eps, -blk[0, 1] / eps, beta2, alpha2, math.radians(phase)))
         return block_diag2(maps[0], maps[1])
 
     # ----- transport ----------------------------------------------------------------------------------
     def _slices_at_linac_exit(self, controls: Tensor) -> Tensor:
         """Slice moments ``(C, S, 4, 4)`` at the linac exit."""
         cfg = self.config
-        sol1, cq1, sq1 = controls[:, 0:1], controls[:, 1:2], controls[:, 2:3]  # (C, 1) each
-        # Integrated gradients (T) of error + correctors, then kL = G L / B rho per slice.
+        cq1, sq1 = controls[:, 1:2], controls[:, 2:3]  # (C, 1) each
+        # Integrated gradients (T) of error + correctors, then kL = G L / B rho per slice; (C, S).
         scale = 0.1 * cfg.corrector_transfer
         kn = scale * (cq1 + cfg.quad_error_kg[0]) / self._brho
         ks = scale * (sq1 + cfg.quad_error_kg[1]) / self._brho
         # SOL1 (kG m) -> integrated field (T m) -> average field over the hard-edge length.
-        k_sol = 0.1 * sol1 / cfg.solenoid_length_m / (2.0 * self._brho)  # (C, S)
-        m = self._linac @ solenoid(k_sol, cfg.solenoid_length_m) @ thin_quad4(kn, ks)  # (C, S, 4, 4)
+        m = self._linac @ solenoid(self._k_solenoid(controls[:, 0]), cfg.solenoid_length_m) @ thin_quad4(kn, ks)
         return transport(self._sigma_gun, m)
+
+    def _k_solenoid(self, sol1_kgm: Tensor) -> Tensor:
+        """Solenoid strength ``k = B / (2 B rho)`` (1/m) per slice, ``(...,) -> (..., S)``.
+
+        SOL1 (kG m) is the integrated field; over the hard-edge length it gives ``B = 0.1 SOL1 / L`` (T).
+        """
+        b_field = 0.1 * sol1_kgm / self.config.solenoid_length_m
+        return b_field[..., None] / (2.0 * self._brho) * self.response
 
     def slice_moments(self, controls: Tensor) -> Tensor:
         """Slice second moments ``(C, S, 4, 4)`` at the scan-quad entrance (geometric, at the quad energy)."""

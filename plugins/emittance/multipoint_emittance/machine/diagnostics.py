@@ -1,0 +1,145 @@
+"""Beam-state checks and the two beam-size diagnostics (wire scanner, OTR screen) over EPICS.
+
+Each ``measure_*`` returns ``(sigma, sigma_err)``: two arrays of shape ``(2,)`` with the rms sizes
+(x, y) at the diagnostic and their one-standard-deviation errors, in metres. A failure raises
+:class:`MeasurementFailed` with the reason; retries for bad beam are bounded by the configuration.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from . import otr
+from .config import SIZE_UNITS, BeamStateConfig, OtrConfig, WireConfig
+from .epics_io import EpicsIO
+from .errors import MeasurementFailed, PVDisconnected
+
+Sizes = tuple[np.ndarray, np.ndarray]
+
+
+def beam_problem(io: EpicsIO, cfg: BeamStateConfig) -> str | None:
+    """Why there is no usable beam right now (rate below minimum, permit not given), or ``None``."""
+    rate = io.get_float(cfg.rate_pv)
+    if not rate >= cfg.min_rate_hz:
+        return f"no beam: {cfg.rate_pv}={rate:g} Hz below {cfg.min_rate_hz:g} Hz"
+    if cfg.permit_pv is not None:
+        permit = io.get_float(cfg.permit_pv)
+        if permit not in cfg.permit_ok_values:
+            return f"no beam permit: {cfg.permit_pv}={permit:g}, expected one of {list(cfg.permit_ok_values)}"
+    return None
+
+
+def wait_for_beam(io: EpicsIO, cfg: BeamStateConfig) -> None:
+    """Return once beam is on; poll up to ``cfg.wait_s``.
+
+    Raises:
+        MeasurementFailed: still no beam, or the beam-state PVs did not answer.
+    """
+    deadline = time.monotonic() + cfg.wait_s
+    while True:
+        try:
+            problem = beam_problem(io, cfg)
+        except PVDisconnected as err:
+            raise MeasurementFailed(f"beam state unknown: {err}") from None
+        if problem is None:
+            return
+        if time.monotonic() >= deadline:
+            raise MeasurementFailed(f"{problem} (waited {cfg.wait_s:g} s)")
+        time.sleep(cfg.poll_s)
+
+
+def _wire_once(io: EpicsIO, cfg: WireConfig) -> Sizes:
+    count0 = io.get_float(cfg.count_pv)
+    io.put(cfg.trigger_pv, 1)
+    deadline = time.monotonic() + cfg.scan_timeout_s
+    while True:
+        # A scan is ours only once the counter has moved past its value before the trigger.
+        if io.get_float(cfg.count_pv) > count0:
+            status = int(io.get_float(cfg.status_pv))
+            if status == cfg.done_value:
+                break
+            if status == cfg.failed_value:
+                raise otr.BadImage(f"wire scan failed ({cfg.status_pv}={status})")
+        if time.monotonic() >= deadline:
+            if cfg.abort_pv is not None:
+                io.put(cfg.abort_pv, 1)
+            raise MeasurementFailed(f"wire scan did not finish within {cfg.scan_timeout_s:g} s (aborted)")
+        time.sleep(cfg.poll_s)
+    scale = SIZE_UNITS[cfg.size_unit]
+    sigma = np.array([io.get_float(cfg.x_rms_pv), io.get_float(cfg.y_rms_pv)]) * scale
+    err = np.full(2, np.nan)
+    if cfg.x_rms_err_pv and cfg.y_rms_err_pv:
+        err = np.array([io.get_float(cfg.x_rms_err_pv), io.get_float(cfg.y_rms_err_pv)]) * scale
+    if not (np.all(np.isfinite(sigma)) and np.all(sigma >= cfg.min_size_m) and np.all(sigma <= cfg.max_size_m)):
+        raise otr.BadImage(
+            f"bad beam: wire sizes {sigma.tolist()} m outside [{cfg.min_size_m:g}, {cfg.max_size_m:g}] m"
+        )
+    return sigma, err
+
+
+def measure_wire(io: EpicsIO, cfg: WireConfig) -> Sizes:
+    """Trigger a wire scan, wait for it (with timeout), read the rms sizes; retry bad scans ``cfg.retries`` times."""
+    return _with_retries(lambda: _wire_once(io, cfg), cfg.retries)
+
+
+def _next_frame(io: EpicsIO, cfg: OtrConfig, after: float) -> float:
+    """Wait until the frame counter moves past ``after``; return the new count."""
+    deadline = time.monotonic() + cfg.frame_timeout_s
+    while True:
+        count = io.get_float(cfg.counter_pv)
+        if count != after:
+            return count
+        if time.monotonic() >= deadline:
+            raise MeasurementFailed(f"no new frame on {cfg.counter_pv} within {cfg.frame_timeout_s:g} s")
+        time.sleep(cfg.poll_s)
+
+
+def _otr_once(io: EpicsIO, cfg: OtrConfig) -> Sizes:
+    width, height = int(io.get_float(cfg.width_pv)), int(io.get_float(cfg.height_pv))
+    resolution_m = io.get_float(cfg.resolution_pv) * 1e-6
+    background = None
+    if cfg.background_pv is not None:
+        background = otr.image_from_array(io.get(cfg.background_pv, as_array=True), width, height, cfg.order)
+    images = []
+    count = io.get_float(cfg.counter_pv)
+    for _ in range(cfg.n_images):
+        # Wait for a fresh frame each time, so that N images are N different shots.
+        count = _next_frame(io, cfg, count)
+        images.append(otr.image_from_array(io.get(cfg.image_pv, as_array=True), width, height, cfg.order))
+    image = otr.average_subtracted(images, background, cfg.border_px)
+    fx, fy = otr.beam_size_px(image, cfg.min_snr, cfg.min_sigma_px, cfg.max_sigma_fraction)
+    sigma = np.array([fx.sigma, fy.sigma]) * resolution_m
+    err = np.array([fx.sigma_err, fy.sigma_err]) * resolution_m
+    return sigma, err
+
+
+def measure_otr(io: EpicsIO, cfg: OtrConfig) -> Sizes:
+    """Average ``cfg.n_images`` background-subtracted frames and fit both projections; retry bad beam."""
+    return _with_retries(lambda: _otr_once(io, cfg), cfg.retries)
+
+
+def _with_retries(attempt, retries: int) -> Sizes:
+    reasons = []
+    for _ in range(retries + 1):
+        try:
+            return attempt()
+        except otr.BadImage as err:
+            reasons.append(str(err))
+        except PVDisconnected as err:
+            raise MeasurementFailed(f"diagnostic PV lost: {err}") from None
+    raise MeasurementFailed(f"{reasons[-1]} (after {len(reasons)} attempts)")
+
+
+def read_all(io: EpicsIO, cfg: WireConfig | OtrConfig) -> None:
+    """Read every PV of the diagnostic once (dry-run: exercise the reads without triggering anything)."""
+    for pv in cfg.read_pvs():
+        io.get(pv, as_array=isinstance(cfg, OtrConfig) and pv in (cfg.image_pv, cfg.background_pv))
+
+
+def measure(io: EpicsIO, cfg: WireConfig | OtrConfig) -> Sizes:
+    """Measure with whichever diagnostic ``cfg`` describes."""
+    if isinstance(cfg, WireConfig):
+        return measure_wire(io, cfg)
+    return measure_otr(io, cfg)
