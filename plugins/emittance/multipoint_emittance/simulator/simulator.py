@@ -1,0 +1,70 @@
+"""The simulated injectors as beam-size sources: physics, diagnostic noise and range, the known optimum."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from ..source import BeamSizes
+from .config import InjectorConfig
+from .diagnostic import observe
+from .injector import CONTROL_NAMES, InjectorOptics, as_controls
+from .machines import PRESETS
+from .optimum import InjectorOptimum, stored_optimum
+
+
+class InjectorSimulator:
+    """A :class:`~multipoint_emittance.source.BeamSizeSource` backed by the linear-optics injector.
+
+    Args:
+        machine: a preset name (``"lcls"``, ``"facet2"``) or a full :class:`InjectorConfig`.
+        relative_noise: overrides the diagnostic's relative beam-size noise (0.1 = 10 %).
+        seed: seeds the simulator's own noise generator (used when ``beam_sizes`` gets none).
+
+    ``optimum`` is the stored optimum of a preset (``None`` for a custom configuration; call
+    :func:`.optimum.search_optimum` on ``self.optics``).
+    """
+
+    control_names = CONTROL_NAMES
+
+    def __init__(self, machine: str | InjectorConfig = "lcls", relative_noise: float | None = None, seed: int = 0):
+        if isinstance(machine, str):
+            if machine not in PRESETS:
+                raise ValueError(f"machine={machine!r}: expected one of {sorted(PRESETS)} or an InjectorConfig")
+            config, self.optimum = PRESETS[machine], stored_optimum(machine)
+        elif isinstance(machine, InjectorConfig):
+            config, self.optimum = machine, None
+        else:
+            raise TypeError(f"machine: got {type(machine).__name__}, expected a preset name or InjectorConfig")
+        if relative_noise is not None:
+            diag = config.diagnostic.model_validate({**config.diagnostic.model_dump(), "relative_noise": relative_noise})
+            config = config.model_copy(update={"diagnostic": diag})
+        self.config = config
+        self.optics = InjectorOptics(config)
+        self.generator = torch.Generator().manual_seed(int(seed))
+
+    @property
+    def lower_bound(self) -> float:
+        """Exact lower bound of the objective (m rad); see :attr:`InjectorOptics.lower_bound`."""
+        return self.optics.lower_bound
+
+    def beam_sizes(self, controls: Tensor, quad_kg: Tensor, generator: torch.Generator | None = None) -> BeamSizes:
+        """Measure at controls ``(n, 3)`` and scan-quad settings ``(n,)`` kG; NaN rows for failed shots."""
+        controls = as_controls(controls)
+        true = self.optics.sizes(controls, quad_kg)
+        return observe(true, self.config.diagnostic, generator if generator is not None else self.generator)
+
+    def true_sizes(self, controls: Tensor, quad_kg: Tensor) -> Tensor:
+        """Noise-free rms sizes ``(n, 2)`` (m), not limited by the diagnostic's range."""
+        return self.optics.sizes(controls, quad_kg)
+
+    def true_emittance(self, controls: Tensor) -> Tensor:
+        """Normalised emittances ``(C, 2)`` (m rad) from the projected moments at the scan-quad entrance."""
+        return self.optics.true_emittance(controls)
+
+    def true_objective(self, controls: Tensor) -> Tensor:
+        """``sqrt(eps_nx eps_ny)`` ``(C,)`` (m rad)."""
+        return self.optics.true_objective(controls)
+
+
+__all__ = ["InjectorSimulator", "InjectorOptimum"]
