@@ -162,7 +162,7 @@ class OtrConfig(_Strict):
     border_px: int = Field(default=4, ge=1)
     min_snr: float = Field(default=5.0, gt=0, description="fitted amplitude over background noise")
     min_sigma_px: float = Field(default=1.0, gt=0)
-    max_sigma_fraction: float = Field(default=0.25, gt=0, le=1, description="sigma over projection length")
+    max_sigma_fraction: float = Field(default=0.35, gt=0, le=1, description="sigma over projection length")
     retries: int = Field(default=2, ge=0, description="extra attempts after bad beam")
     design_beta_m: float | None = None
     design_alpha: float | None = None
@@ -210,9 +210,9 @@ class SimulationConfig(_Strict):
     wire_scan_s: float = Field(default=18.0, ge=0)
     wire_noise: float = Field(default=0.03, ge=0, description="relative rms size error")
     frame_period_s: float = Field(default=0.1, gt=0)
-    image_width: int = Field(default=80, ge=16)
-    image_height: int = Field(default=64, ge=16)
-    resolution_um: float = Field(default=20.0, gt=0)
+    image_width: int = Field(default=128, ge=16)
+    image_height: int = Field(default=96, ge=16)
+    resolution_um: float = Field(default=12.0, gt=0)
     image_amplitude: float = Field(default=1500.0, gt=0, description="counts at the beam centre")
     image_noise: float = Field(default=8.0, ge=0, description="counts rms")
     image_background: float = Field(default=100.0, ge=0, description="counts")

@@ -181,7 +181,7 @@ def check_fit(fit: ProjectionFit, n_pixels: int, plane: str, min_snr: float, min
 
 
 def beam_size_px(image: np.ndarray, min_snr: float = 5.0, min_sigma_px: float = 1.0,
-                 max_sigma_fraction: float = 0.25) -> tuple[ProjectionFit, ProjectionFit]:
+                 max_sigma_fraction: float = 0.35) -> tuple[ProjectionFit, ProjectionFit]:
     """Fit the x (column sums) and y (row sums) projections of a background-subtracted image ``(h, w)``.
 
     Returns ``(fit_x, fit_y)`` in pixels. Raises :class:`BadImage` for bad beam.

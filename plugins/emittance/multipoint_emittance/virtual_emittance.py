@@ -1,0 +1,198 @@
+"""The virtual emittance: the adaptive quad scan and fit run on a batch of beam-size functions at once.
+
+For every (sample s, candidate control c) the scan is, as in the paper's simulation (all counts
+configurable):
+
+1. ``n_initial`` settings evenly over the scan quad's bounds, both planes;
+2. per plane, a parabola in sigma^2 fitted to them; the window is re-centred on its vertex, between the
+   settings where it reaches ``level`` x its minimum (at most ``max_half_width_kg`` each side, at least
+   ``min_width_kg`` wide, shifted into the bounds); a concave or flat rough scan gets the widest window
+   around the smallest size;
+3. ``n_final`` settings evenly over each plane's window (both observables are evaluated there);
+4. each plane fitted (:func:`~multipoint_emittance.batched_fit.fit_batched`) on its own final points
+   (``fit_on="window"``) or on all points (``fit_on="all"``).
+
+``mode="dense"`` replaces all of this by one fixed scan of ``n_dense`` settings. Everything is batched in
+torch over ``(S, C)`` and differentiable in the controls (the window moves smoothly with them).
+
+The objective is sqrt(eps_nx eps_ny) (normalised, m rad), or with ``objective="emittance_bmag"``
+sqrt(eps_nx bmag_x eps_ny bmag_y), the geometric mean of the effective emittances (the paper's future work).
+A setting whose fit fails on a sample (non-physical, waist outside the bounds, ...) gets NaN, which the
+core minimiser treats as +inf (excluded from the argmin); with ``failure_penalty`` set it gets that finite
+value instead.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+from torch import Tensor
+
+from multipoint.domain import JointDomain
+from multipoint.virtual import FunctionBatch, MinimiserConfig, ScanObjective, ScanResult
+
+from .batched_fit import BatchedFit, fit_batched
+from .optics import ScanOptics
+
+Observable = Literal["sigma", "sigma2"]
+Objective = Literal["emittance", "emittance_bmag"]
+
+
+class VirtualScanConfig(BaseModel):
+    """Settings of the virtual scan (see the module docstring)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    mode: Literal["adaptive", "dense"] = "adaptive"
+    n_initial: int = Field(default=10, ge=3)
+    n_final: int = Field(default=10, ge=3)
+    n_dense: int = Field(default=30, ge=3)
+    level: float = Field(default=2.0, gt=1.0)
+    max_half_width_kg: float = Field(default=2.5, gt=0)
+    min_width_kg: float = Field(default=1.0, gt=0)
+    fit_on: Literal["window", "all"] = "window"
+    weighting: Literal["relative", "uniform"] = "relative"
+    require_waist: bool = True
+
+
+class VirtualEmittance(ScanObjective):
+    """Virtual emittance objective of an emittance problem.
+
+    Args:
+        domain: joint domain; its single measurement variable is the scan quad (kG).
+        optics: the scan beamline; the scan always covers ``optics.quad_bounds_kg`` (never a shrunk domain).
+        observable: whether the functions return sigma (m) or sigma^2 (m^2), columns (x, y).
+        objective: ``"emittance"`` or ``"emittance_bmag"``.
+        scan: :class:`VirtualScanConfig`; minimiser: settings of the core's batched minimiser.
+        failure_penalty: value for failed fits (``None``: NaN, i.e. excluded from the argmin).
+    """
+
+    def __init__(
+        self,
+        domain: JointDomain,
+        optics: ScanOptics,
+        observable: Observable = "sigma",
+        objective: Objective = "emittance",
+        scan: VirtualScanConfig | None = None,
+        minimiser: MinimiserConfig | None = None,
+        failure_penalty: float | None = None,
+    ):
+        if domain.dm != 1:
+            raise ValueError(f"domain: {domain.dm} measurement variables, expected 1 (the scan quad)")
+        if observable not in ("sigma", "sigma2"):
+            raise ValueError(f"observable={observable!r}: expected 'sigma' or 'sigma2'")
+        if objective not in ("emittance", "emittance_bmag"):
+            raise ValueError(f"objective={objective!r}: expected 'emittance' or 'emittance_bmag'")
+        self.optics, self.observable, self.objective = optics, observable, objective
+        self.config = scan or VirtualScanConfig()
+        self.failure_penalty = failure_penalty
+        lo, hi = optics.quad_bounds_kg
+        grid = torch.linspace(lo, hi, self.config.n_dense, dtype=torch.float64).unsqueeze(-1)
+        super().__init__(domain, reduce=self._unused_reduce, grid=grid, minimiser=minimiser)
+
+    @staticmethod
+    def _unused_reduce(settings: Tensor, observations: Tensor) -> Tensor:  # pragma: no cover
+        raise RuntimeError("VirtualEmittance overrides scan(); reduce is not used")
+
+    # -- the scan ----------------------------------------------------------------------------------------
+    def _query(self, f: FunctionBatch, controls: Tensor, q: Tensor) -> tuple[Tensor, Tensor]:
+        """Evaluate ``f`` at controls ``(S or 1, C, dc)`` and settings ``q (S or 1, C, M)``.
+
+        Returns points ``(S, C, M, d)`` and observations ``(S, C, M, m)``; a leading 1 (shared by every
+        member) is passed to ``f`` as such, which broadcasts it over its members.
+        """
+        S = f.n_samples
+        S1 = max(controls.shape[0], q.shape[0])
+        _, C, M = q.shape
+        pts = self.domain.join(controls.unsqueeze(2).expand(S1, C, M, -1), q.unsqueeze(-1).expand(S1, C, M, 1))
+        obs = f(pts.reshape(S1, C * M, self.domain.d)).reshape(S, C, M, -1)
+        return pts.expand(S, C, M, -1), obs
+
+    def _sig2(self, obs: Tensor) -> Tensor:
+        return obs**2 if self.observable == "sigma" else obs
+
+    def _windows(self, q: Tensor, sig2: Tensor) -> tuple[Tensor, Tensor]:
+        """Per-plane windows ``lo, hi (S, C, 2)`` (kG) from rough settings ``q (M,)`` and ``sig2 (S, C, M, 2)``."""
+        cfg = self.config
+        lo_b, hi_b = self.optics.quad_bounds_kg
+        mid, span = 0.5 * (lo_b + hi_b), 0.5 * (hi_b - lo_b)
+        u = (q - mid) / span
+        V = torch.stack([u * u, u, torch.ones_like(u)], -1)  # (M, 3)
+        coef = torch.einsum("km,scmp->scpk", torch.linalg.pinv(V), sig2)  # (S, C, 2, 3) = a, b, c
+        a, b, c = coef.unbind(-1)
+        y = sig2.transpose(-1, -2)  # (S, C, 2, M)
+        ymin, imin = y.min(-1)
+        convex = a > 1e-12 * y.abs().amax(-1)
+        a_safe = torch.where(convex, a, torch.ones_like(a))
+        vertex = -b / (2 * a_safe)
+        m = c - b * b / (4 * a_safe)
+        base = torch.where(m > 0, m, ymin)
+        hw = torch.sqrt(torch.clamp((cfg.level * base - m) / a_safe, min=1e-12))
+        centre = torch.where(convex, mid + span * vertex, q[imin])
+        half = torch.where(convex, torch.clamp(span * hw, max=cfg.max_half_width_kg),
+                           torch.full_like(hw, cfg.max_half_width_kg))
+        width = torch.clamp(2 * half, min=cfg.min_width_kg, max=hi_b - lo_b)
+        lo = torch.minimum(torch.clamp(centre - width / 2, min=lo_b), hi_b - width)
+        return lo, lo + width
+
+    def scan(self, f: FunctionBatch, controls: Tensor) -> ScanResult:
+        """Run the virtual scan at controls ``(S, C, dc)`` or shared ``(1, C, dc)``.
+
+        Returns ``values (S, C)``, ``points (S, C, M, d)``, ``observations (S, C, M, m)``.
+        """
+        values, _, res = self.scan_with_fit(f, controls)
+        return ScanResult(values, res.points, res.observations)
+
+    def scan_with_fit(self, f: FunctionBatch, controls: Tensor, with_errors: bool = False
+                      ) -> tuple[Tensor, BatchedFit, ScanResult]:
+        """As :meth:`scan`, also returning the :class:`BatchedFit` (errors assume 1/std weights if asked)."""
+        cfg = self.config
+        S, (S1, C, _) = f.n_samples, controls.shape
+        if S1 not in (1, S):
+            raise ValueError(f"controls: shape {tuple(controls.shape)}, expected (1 or {S}, C, {self.domain.dc})")
+        lo_b, hi_b = self.optics.quad_bounds_kg
+        if cfg.mode == "dense":
+            q = self.grid[:, 0].to(controls).expand(1, C, -1)
+            pts, obs = self._query(f, controls, q)
+            q_fit, sig2_fit = q.expand(S, C, -1), self._sig2(obs)
+        else:
+            q0 = torch.linspace(lo_b, hi_b, cfg.n_initial, dtype=torch.float64)
+            pts0, obs0 = self._query(f, controls, q0.expand(1, C, -1))
+            lo, hi = self._windows(q0, self._sig2(obs0))
+            t = torch.linspace(0.0, 1.0, cfg.n_final, dtype=torch.float64)
+            qw = lo.unsqueeze(-1) + (hi - lo).unsqueeze(-1) * t  # (S, C, 2, n_final)
+            pts1, obs1 = self._query(f, controls, qw.reshape(S, C, 2 * cfg.n_final))
+            pts, obs = torch.cat([pts0, pts1], 2), torch.cat([obs0, obs1], 2)
+            if cfg.fit_on == "all":
+                q_fit = torch.cat([q0.expand(S, C, -1), qw.reshape(S, C, -1)], -1)
+                sig2_fit = self._sig2(obs)
+            else:
+                s2 = self._sig2(obs1).reshape(S, C, 2, cfg.n_final, 2)  # window plane, point, observable
+                q_fit = qw.transpose(-1, -2)  # (S, C, n_final, 2)
+                sig2_fit = torch.stack([s2[:, :, 0, :, 0], s2[:, :, 1, :, 1]], -1)
+        inv_std = None
+        if cfg.weighting == "relative":
+            # constant relative noise in sigma: std(sigma^2) is proportional to sigma^2
+            mag = sig2_fit.detach().abs()
+            inv_std = 1.0 / (mag + 1e-3 * mag.mean(-2, keepdim=True) + 1e-300)
+        fit = fit_batched(q_fit, sig2_fit, self.optics, inv_std=inv_std, require_waist=cfg.require_waist,
+                          with_bmag=self.objective == "emittance_bmag", with_errors=with_errors)
+        values = self.values_from_fit(fit)
+        return values, fit, ScanResult(values, pts, obs)
+
+    def values_from_fit(self, fit: BatchedFit) -> Tensor:
+        """The objective ``(S, C)`` from a fit, with the failure policy applied."""
+        if self.objective == "emittance":
+            values = fit.geometric_mean
+        else:
+            # safe substitutes before the product keep gradients finite where a plane failed
+            ok = fit.ok & torch.isfinite(fit.bmag)
+            one = torch.ones_like(fit.bmag)
+            eff = torch.where(ok, fit.norm_emittance, one) * torch.where(ok, fit.bmag, one)
+            both = ok.all(-1)
+            values = torch.where(both, torch.sqrt(eff[..., 0] * eff[..., 1]), torch.full_like(eff[..., 0], float("nan")))
+        if self.failure_penalty is not None:
+            values = torch.where(torch.isfinite(values), values, torch.full_like(values, self.failure_penalty))
+        return values
