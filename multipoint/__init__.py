@@ -1,1 +1,25 @@
-"""multipoint: Multipoint-BAX core."""
+"""multipoint: Multipoint-BAX for experiments whose objective is computed from a series of measurements.
+
+The public API, layered like botorch (each layer imports only the ones above it):
+
+- :mod:`multipoint.domain`: :class:`JointDomain`, :class:`Variable`, :func:`control`, :func:`measurement`
+- :mod:`multipoint.problem`: :class:`MultipointProblem`, :class:`Measurements`, :class:`KnownOptimum`
+- :mod:`multipoint.virtual`: :class:`VirtualObjective`, :class:`ScanObjective`, :class:`Execution`
+- :mod:`multipoint.model`: :class:`ObservableModel`, :class:`ModelConfig`
+- :mod:`multipoint.samples`: :class:`PathwiseSamples`, :class:`PosteriorMean`
+- :mod:`multipoint.acquisition`: :class:`PathEIG`, :func:`optimize_acquisition`
+- :mod:`multipoint.bax`: :class:`MultipointBAX`, :class:`BAXConfig`
+"""
+
+from .domain import DomainError, JointDomain, Variable, control, measurement
+from .problem import KnownOptimum, Measurements, MultipointProblem, ObjectiveQuery
+from .virtual import (Execution, ExecutionShapeError, FunctionBatch, MinimiserConfig, ScanObjective, ScanResult,
+                      VirtualObjective, minimise_batched)
+
+__all__ = [
+    "DomainError", "JointDomain", "Variable", "control", "measurement",
+    "KnownOptimum", "Measurements", "MultipointProblem", "ObjectiveQuery",
+    "Execution", "ExecutionShapeError", "FunctionBatch", "MinimiserConfig", "ScanObjective", "ScanResult",
+    "VirtualObjective", "minimise_batched",
+]
+__version__ = "0.1.0"

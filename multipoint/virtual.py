@@ -119,7 +119,8 @@ def minimise_batched(
     """Minimise ``objective`` over the control box independently for ``S`` samples, all at once.
 
     Args:
-        objective: maps controls ``(S, C, dc)`` (physical) to values ``(S, C)``; NaN counts as failure.
+        objective: maps controls ``(S, C, dc)`` or shared ``(1, C, dc)`` (physical) to values ``(S, C)``;
+            NaN counts as failure.
         n_samples: ``S``.
         differentiable: whether autograd through ``objective`` is meaningful (else candidates only).
 
@@ -130,7 +131,7 @@ def minimise_batched(
     S, dc = n_samples, domain.dc
     cand = domain.sobol_controls(cfg.n_candidates, seed=seed)  # (C, dc)
     with torch.no_grad():
-        vals = objective(cand.expand(S, -1, -1))  # (S, C)
+        vals = objective(cand.unsqueeze(0))  # shared candidates, (S, C)
     _check_values(vals, (S, cfg.n_candidates), "objective(candidates)")
     safe = torch.where(torch.isfinite(vals), vals, torch.full_like(vals, float("inf")))
     k = min(cfg.n_starts, cfg.n_candidates)
@@ -228,12 +229,16 @@ class ScanObjective(VirtualObjective):
 
     def scan(self, f: FunctionBatch, controls: Tensor) -> ScanResult:
         """Run the scan at controls ``(S, C, dc)`` on every member of ``f``."""
-        S, C, _ = controls.shape
-        M = self.grid.shape[0]
-        pts = self.domain.join(controls.unsqueeze(2), self.grid.to(controls))  # (S, C, M, d)
-        obs = f(pts.reshape(S, C * M, self.domain.d)).reshape(S, C, M, -1)
-        values = self.reduce(self.grid.to(controls).expand(S, C, M, -1), obs)
-        return ScanResult(values, pts, obs)
+        S1, C, _ = controls.shape
+        S, M = f.n_samples, self.grid.shape[0]
+        grid = self.grid.to(controls)
+        pts = self.domain.join(controls.unsqueeze(2), grid)  # (S or 1, C, M, d)
+        if hasattr(f, "scan_grid"):  # product structure known to the function batch: much faster
+            obs = f.scan_grid(controls, grid)
+        else:
+            obs = f(pts.reshape(S1, C * M, self.domain.d)).reshape(S, C, M, -1)
+        values = self.reduce(grid.expand(S, C, M, -1), obs)
+        return ScanResult(values, pts.expand(S, C, M, -1), obs)
 
     def evaluate(self, f: FunctionBatch, controls: Tensor) -> Tensor:
         controls = _batched_controls(controls, f.n_samples, self.domain.dc)
@@ -255,8 +260,8 @@ def _batched_controls(controls: Tensor, S: int, dc: int) -> Tensor:
     if controls.ndim == 1:
         controls = controls.unsqueeze(0)
     if controls.ndim == 2:
-        controls = controls.expand(S, -1, -1)
-    if controls.ndim != 3 or controls.shape[0] != S or controls.shape[2] != dc:
+        controls = controls.unsqueeze(0)  # shared by every member
+    if controls.ndim != 3 or controls.shape[0] not in (1, S) or controls.shape[2] != dc:
         raise ValueError(f"controls: shape {tuple(controls.shape)}, expected (C, {dc}) or ({S}, C, {dc})")
     return controls
 

@@ -1,0 +1,162 @@
+"""The InfoBAX expected information gain over execution paths, and its optimiser over the joint domain.
+
+For observable ``j`` with noise variance ``s_j^2``, latent posterior variance ``v_j(x)`` given the data and
+``v_j^k(x)`` given the data plus the execution path of sample ``k`` (noise-free values, a small jitter):
+
+    EIG(x) = sum_j [ 1/2 log(v_j(x) + s_j^2) - 1/K sum_k 1/2 log(v_j^k(x) + s_j^2) ]
+
+With fixed hyperparameters ``v_j^k`` depends only on where path ``k`` lies, not on its values, so all K
+path-conditioned variances come from one batched Schur complement:
+
+    v^k(x) = v(x) - c_k(x)^T C_k^-1 c_k(x),
+    C_k  = K(P_k, P_k) - V_k^T V_k + jitter I,      V_k = L^-1 K(U, P_k)
+    c_k(x) = K(P_k, x) - V_k^T L^-1 K(U, x)
+
+where ``L`` is the Cholesky factor of the data kernel matrix, reused from the model. ``C_k`` and its
+Cholesky factor are computed once per step (:class:`PathEIG` construction); each evaluation costs two
+triangular solves batched over samples and candidates.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+from torch import Tensor
+
+from .domain import JointDomain
+from .model import ExactGPState, ObservableModel
+
+
+class AcquisitionConfig(BaseModel):
+    """Settings of the EIG optimiser.
+
+    n_candidates: Sobol points over the joint domain; path points of every sample are added as candidates
+    too. n_starts: best candidates refined by Adam in the unit cube for ``steps`` steps of size ``lr``.
+    jitter: added to the path covariance (standardised units) for the noise-free conditioning.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    n_candidates: int = Field(512, ge=1)
+    n_starts: int = Field(8, ge=1)
+    steps: int = Field(30, ge=0)
+    lr: float = Field(0.02, gt=0)
+    include_path_points: bool = True
+    jitter: float = Field(1e-6, gt=0)
+
+
+class _ObservableEIG:
+    """Precomputed path factorisations of one observable."""
+
+    def __init__(self, st: ExactGPState, P: Tensor, jitter: float):
+        self.st = st
+        K, N, _ = P.shape
+        self.P = P  # (K, N, d) unit cube
+        self.VP = st.whiten(P)  # (K, n, N)
+        C = st.k(P, P) - self.VP.transpose(-1, -2) @ self.VP
+        C = C + jitter * st.outputscale * torch.eye(N, dtype=P.dtype)
+        self.LC = torch.linalg.cholesky(C)  # (K, N, N)
+
+    def variances(self, Ux: Tensor) -> tuple[Tensor, Tensor]:
+        """Latent variance ``(q,)`` given the data and ``(K, q)`` given data plus each path, at ``Ux (q, d)``."""
+        st = self.st
+        Vx = st.whiten(Ux)  # (n, q)
+        v = (st.outputscale - (Vx * Vx).sum(0)).clamp_min(1e-12 * st.outputscale)  # (q,)
+        c = st.k(self.P, Ux) - self.VP.transpose(-1, -2) @ Vx  # (K, N, q)
+        W = torch.linalg.solve_triangular(self.LC, c, upper=False)  # (K, N, q)
+        vk = (v - (W * W).sum(-2)).clamp_min(1e-12 * st.outputscale)  # (K, q)
+        return v, vk
+
+
+class PathEIG:
+    """EIG of a single measurement at joint points, given execution paths ``path_x (K, N, d)``.
+
+    Args:
+        model: the fitted observable model (its factorisation is reused).
+        path_x: execution paths in physical units; paths of samples whose execution failed should be left out
+            by the caller.
+        jitter: see :class:`AcquisitionConfig`.
+    """
+
+    def __init__(self, model: ObservableModel, path_x: Tensor, jitter: float = 1e-6):
+        if path_x.ndim != 3 or path_x.shape[-1] != model.domain.d or path_x.shape[0] < 1:
+            raise ValueError(f"path_x: shape {tuple(path_x.shape)}, expected (K >= 1, N, {model.domain.d})")
+        self.model = model
+        P = model.domain.to_unit(path_x)
+        self._parts = [_ObservableEIG(st, P, jitter) for st in model.states]
+
+    def __call__(self, X: Tensor) -> Tensor:
+        """EIG ``(q,)`` (nats) at joint points ``X (q, d)`` in physical units; differentiable in ``X``."""
+        U = self.model.domain.to_unit(X)
+        total = torch.zeros(X.shape[0], dtype=X.dtype)
+        for part in self._parts:
+            v, vk = part.variances(U)
+            s2 = part.st.noise
+            total = total + 0.5 * torch.log(v + s2) - 0.5 * torch.log(vk + s2).mean(0)
+        return total
+
+
+class PredictiveEntropy:
+    """Fallback acquisition when no execution path is usable: the entropy gain of the measurement itself."""
+
+    def __init__(self, model: ObservableModel):
+        self.model = model
+
+    def __call__(self, X: Tensor) -> Tensor:
+        U = self.model.domain.to_unit(X)
+        total = torch.zeros(X.shape[0], dtype=X.dtype)
+        for st in self.model.states:
+            _, var = st.posterior(U)
+            total = total + 0.5 * torch.log1p(var / st.noise)
+        return total
+
+
+@dataclass
+class AcquisitionResult:
+    """The chosen joint point ``(1, d)`` and its acquisition value."""
+
+    point: Tensor
+    value: float
+
+
+def optimize_acquisition(acq, domain: JointDomain, config: AcquisitionConfig | None = None,
+                         extra_candidates: Tensor | None = None, seed: int = 0) -> AcquisitionResult:
+    """Maximise ``acq`` (maps ``(q, d)`` physical points to ``(q,)``) over the joint domain.
+
+    Sobol candidates (plus ``extra_candidates (r, d)``, e.g. the path points), then batched Adam refinement of
+    the best ``n_starts`` in the unit cube, clamped to the bounds.
+    """
+    cfg = config or AcquisitionConfig()
+    cand = domain.sobol(cfg.n_candidates, seed=seed)
+    if extra_candidates is not None and extra_candidates.numel():
+        cand = torch.cat([cand, extra_candidates.reshape(-1, domain.d).clamp(domain.bounds[0], domain.bounds[1])])
+    with torch.no_grad():
+        vals = acq(cand)
+    vals = torch.where(torch.isfinite(vals), vals, torch.full_like(vals, -float("inf")))
+    k = min(cfg.n_starts, cand.shape[0])
+    top_v, top_i = vals.topk(k)
+    best_x, best_v = cand[top_i], top_v
+    if cfg.steps > 0:
+        u = domain.to_unit(best_x).clone().requires_grad_(True)
+        opt = torch.optim.Adam([u], lr=cfg.lr)
+        for _ in range(cfg.steps):
+            opt.zero_grad()
+            v = acq(domain.from_unit(u))
+            (-v[torch.isfinite(v)].sum()).backward()
+            with torch.no_grad():
+                better = torch.isfinite(v) & (v > best_v)
+                best_v = torch.where(better, v, best_v)
+                best_x = torch.where(better.unsqueeze(-1), domain.from_unit(u), best_x)
+            opt.step()
+            with torch.no_grad():
+                u.clamp_(0.0, 1.0)
+        with torch.no_grad():
+            x = domain.from_unit(u)
+            v = acq(x)
+            better = torch.isfinite(v) & (v > best_v)
+            best_v = torch.where(better, v, best_v)
+            best_x = torch.where(better.unsqueeze(-1), x, best_x)
+    i = int(best_v.argmax())
+    return AcquisitionResult(best_x[i:i + 1].detach(), float(best_v[i]))

@@ -1,0 +1,240 @@
+"""Multipoint-BAX: the ask/tell optimiser and its run loop.
+
+Each step (:meth:`MultipointBAX.suggest`):
+
+1. fit the observable GPs to every valid measurement so far (:mod:`multipoint.model`);
+2. draw ``K`` pathwise posterior samples (:mod:`multipoint.samples`);
+3. run the virtual objective on all samples at once: per-sample minimiser and execution path
+   (:mod:`multipoint.virtual`);
+4. maximise the expected information gain about the minimiser over the joint domain
+   (:mod:`multipoint.acquisition`) and return that single joint point.
+
+The first ``n_initial`` points are uniform random over the joint domain (the paper: 10). Every random
+choice of step ``t`` is seeded from ``(seed, t)``, so the same seed and the same measurements replay the
+same run, also after a restart from the record.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+from torch import Tensor
+
+from .acquisition import AcquisitionConfig, PathEIG, PredictiveEntropy, optimize_acquisition
+from .domain import JointDomain
+from .model import ModelConfig, ObservableModel
+from .problem import MultipointProblem, as_points, validate_values
+from .samples import PathwiseSamples, PosteriorMean
+from .virtual import Execution, VirtualObjective
+
+
+class BAXConfig(BaseModel):
+    """Settings of :class:`MultipointBAX` (validated; unknown keys are refused).
+
+    n_initial: random joint points before the first model-based step. n_samples: posterior function samples
+    ``K`` per step. n_features: random Fourier features per sample. seed: fixes every random choice.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    n_initial: int = Field(10, ge=2)
+    n_samples: int = Field(32, ge=1)
+    n_features: int = Field(1024, ge=16)
+    seed: int = 0
+    model: ModelConfig = Field(default_factory=ModelConfig)
+    acquisition: AcquisitionConfig = Field(default_factory=AcquisitionConfig)
+
+
+@dataclass
+class Estimate:
+    """The current estimate of the optimum.
+
+    Attributes:
+        controls: ``(dc,)`` best controls (minimiser of the virtual objective on the posterior mean).
+        objective_mean, objective_std: the virtual objective at ``controls`` over the posterior samples
+            (failed samples left out; ``n_valid`` of ``n_samples`` succeeded).
+        objective_at_mean: the virtual objective at ``controls`` on the posterior mean function.
+        samples: ``(S,)`` the objective at ``controls`` on each posterior sample (NaN where it failed).
+    """
+
+    controls: Tensor
+    objective_mean: float
+    objective_std: float
+    objective_at_mean: float
+    samples: Tensor
+    n_valid: int
+
+    def as_dict(self, control_names: Sequence[str]) -> dict:
+        return dict(controls=dict(zip(control_names, self.controls.tolist())),
+                    objective_mean=self.objective_mean, objective_std=self.objective_std,
+                    objective_at_mean=self.objective_at_mean, n_valid=self.n_valid)
+
+
+@dataclass
+class StepInfo:
+    """What one :meth:`MultipointBAX.suggest` did: the point, why, and how long each part took (s)."""
+
+    step: int
+    point: Tensor
+    kind: str  # "initial" or "eig" or "entropy"
+    acquisition_value: float = float("nan")
+    timings: dict[str, float] = field(default_factory=dict)
+    execution: Execution | None = None
+    predicted_mean: Tensor | None = None  # (m,) model prediction at the point, before measuring
+    predicted_std: Tensor | None = None  # (m,) predictive std (latent + noise)
+
+
+class MultipointBAX:
+    """Ask/tell Multipoint-BAX over a joint domain.
+
+    Args:
+        domain: the joint domain.
+        observable_names: names of the ``m`` observables.
+        virtual_objective: the objective procedure run on posterior samples.
+        config: see :class:`BAXConfig`.
+        noise_std: known noise per observable (physical units), used if the model's noise is fixed.
+    """
+
+    def __init__(self, domain: JointDomain, observable_names: Sequence[str], virtual_objective: VirtualObjective,
+                 config: BAXConfig | None = None, noise_std: Sequence[float] | Tensor | None = None):
+        self.domain = domain
+        self.observable_names = tuple(observable_names)
+        self.virtual_objective = virtual_objective
+        self.config = config or BAXConfig()
+        self.model = ObservableModel(domain, len(self.observable_names), self.config.model, noise_std)
+        self.X = torch.empty(0, domain.d, dtype=torch.float64)
+        self.Y = torch.empty(0, len(self.observable_names), dtype=torch.float64)
+        self.reasons: list[str | None] = []
+        self.last_step: StepInfo | None = None
+        self._fitted_n = -1
+        self._samples: PathwiseSamples | None = None
+
+    @classmethod
+    def for_problem(cls, problem: MultipointProblem, config: BAXConfig | None = None) -> "MultipointBAX":
+        """An optimiser for ``problem`` (its domain, observables, virtual objective and known noise)."""
+        return cls(problem.domain, problem.observable_names, problem.virtual_objective, config, problem.noise_std)
+
+    # -- data ----------------------------------------------------------------------------------------
+    @property
+    def n_observations(self) -> int:
+        """All measurements so far, failed ones included."""
+        return self.X.shape[0]
+
+    @property
+    def n_valid(self) -> int:
+        """Measurements where every observable is finite."""
+        return int(torch.isfinite(self.Y).all(-1).sum())
+
+    def observe(self, points: Tensor, values: Tensor, reasons: Sequence[str | None] | None = None) -> None:
+        """Add measurements: joint points ``(n, d)`` and observables ``(n, m)`` (NaN for a failure)."""
+        X = as_points(points, self.domain.d)
+        Y = validate_values(values, X.shape[0], len(self.observable_names))
+        self.domain.check_points(X)
+        reasons = list(reasons) if reasons is not None else [
+            None if torch.isfinite(r).all() else "non-finite value" for r in Y]
+        if len(reasons) != X.shape[0]:
+            raise ValueError(f"reasons: {len(reasons)} entries for {X.shape[0]} points")
+        self.X = torch.cat([self.X, X])
+        self.Y = torch.cat([self.Y, Y])
+        self.reasons.extend(reasons)
+
+    def _step_seed(self, salt: int = 0) -> int:
+        return (self.config.seed * 1_000_003 + self.n_observations * 7_919 + salt) % (2**62)
+
+    # -- model ---------------------------------------------------------------------------------------
+    def fit(self) -> ObservableModel:
+        """Fit the model to the current data (a no-op if nothing changed) and redraw the samples."""
+        if self._fitted_n != self.n_observations:
+            self.model.fit(self.X, self.Y, seed=self._step_seed(1))
+            self._samples = PathwiseSamples(self.model, self.config.n_samples, self.config.n_features,
+                                            seed=self._step_seed(2))
+            self._fitted_n = self.n_observations
+        return self.model
+
+    @property
+    def samples(self) -> PathwiseSamples:
+        """The posterior samples of the current fit."""
+        self.fit()
+        assert self._samples is not None
+        return self._samples
+
+    def _model_ready(self) -> bool:
+        finite = torch.isfinite(self.Y)
+        return int(finite.all(-1).sum()) >= self.config.n_initial and bool((finite.sum(0) >= 2).all())
+
+    # -- ask -----------------------------------------------------------------------------------------
+    def suggest(self) -> Tensor:
+        """The next joint point to measure, ``(1, d)`` in physical units."""
+        step = self.n_observations
+        if not self._model_ready():
+            gen = torch.Generator().manual_seed(self._step_seed(3))
+            x = self.domain.random(1, generator=gen)
+            self.last_step = StepInfo(step, x, "initial")
+            return x
+        t = {}
+        t0 = time.perf_counter()
+        self.fit()
+        t["fit"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        samples = self.samples
+        t["sampling"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        ex = self.virtual_objective.execute(samples, self.domain, seed=self._step_seed(4))
+        ex.validate(samples.n_samples, self.domain, len(self.observable_names))
+        t["virtual_objective"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        ok = torch.isfinite(ex.best_values) & torch.isfinite(ex.path_x).all(-1).all(-1)
+        if ok.any():
+            acq = PathEIG(self.model, ex.path_x[ok], self.config.acquisition.jitter)
+            extra = ex.path_x[ok] if self.config.acquisition.include_path_points else None
+            kind = "eig"
+        else:  # no sample produced a usable path: learn about the observables themselves
+            acq, extra, kind = PredictiveEntropy(self.model), None, "entropy"
+        res = optimize_acquisition(acq, self.domain, self.config.acquisition, extra, seed=self._step_seed(5))
+        t["acquisition"] = time.perf_counter() - t0
+        t["total"] = sum(t.values())
+        with torch.no_grad():
+            mu, var = self.model.posterior(res.point)
+        pred_std = (var[0] + self.model.noise_variance()).sqrt()
+        self.last_step = StepInfo(step, res.point, kind, res.value, t, ex, mu[0], pred_std)
+        return res.point
+
+    # -- estimate ------------------------------------------------------------------------------------
+    def estimate(self) -> Estimate | None:
+        """The best controls on the posterior mean, with the objective's spread over posterior samples.
+
+        ``None`` before the model can be fitted (during the initial design).
+        """
+        if not self._model_ready():
+            return None
+        self.fit()
+        mean_f = PosteriorMean(self.model)
+        with torch.enable_grad():
+            ex = self.virtual_objective.execute(mean_f, self.domain, seed=self._step_seed(6))
+        controls = ex.best_controls[0]
+        with torch.no_grad():
+            vals = self.virtual_objective.evaluate(self.samples, controls.reshape(1, -1))[:, 0]
+        ok = torch.isfinite(vals)
+        n_ok = int(ok.sum())
+        mean = float(vals[ok].mean()) if n_ok else float("nan")
+        std = float(vals[ok].std()) if n_ok > 1 else float("nan")
+        return Estimate(controls, mean, std, float(ex.best_values[0]), vals, n_ok)
+
+    # -- run loop ------------------------------------------------------------------------------------
+    def run(self, problem: MultipointProblem, n_measurements: int, sinks: Sequence = (),
+            estimate_every: int = 1) -> "RunResult":
+        """Measure ``problem`` until ``n_measurements`` measurements exist (earlier ones count).
+
+        After each step the sinks' ``on_step(report)`` is called with a :class:`StepReport` (record,
+        monitor, progress bar). The estimate is refreshed every ``estimate_every`` steps and at the end.
+        """
+        from .loop import run_loop
+
+        return run_loop(self, problem, n_measurements, sinks, estimate_every)
+
+
+from .loop import RunResult, StepReport  # noqa: E402  (re-exported for users of bax)

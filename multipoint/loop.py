@@ -1,0 +1,91 @@
+"""The run loop: suggest, measure, observe, report; sinks watch it.
+
+A *sink* is any object with optional methods ``on_start(info: dict)``, ``on_step(report: StepReport)`` and
+``on_end(result: RunResult)``: the durable record (:mod:`multipoint.store`), a progress printer
+(:mod:`multipoint.progress`), a live monitor. The core calls them; it depends on none of them.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Sequence
+
+import torch
+from torch import Tensor
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .bax import Estimate, MultipointBAX, StepInfo
+    from .problem import MultipointProblem
+
+
+@dataclass
+class StepReport:
+    """One measurement of the run loop.
+
+    Attributes:
+        step: index of this measurement (0-based); point ``(d,)``; values ``(m,)`` (NaN on failure); reason.
+        info: what the optimiser did to choose the point (timings, execution paths, prediction).
+        estimate: the estimate of the optimum with the data before this measurement (None early on).
+        measure_time: seconds spent measuring.
+    """
+
+    step: int
+    point: Tensor
+    values: Tensor
+    reason: str | None
+    info: "StepInfo"
+    estimate: "Estimate | None"
+    measure_time: float
+    wall_time: float = field(default_factory=time.time)
+
+
+@dataclass
+class RunResult:
+    """Everything a run produced: the data (failures included) and the final estimate."""
+
+    X: Tensor
+    Y: Tensor
+    reasons: list[str | None]
+    estimate: "Estimate | None"
+    estimates: list[tuple[int, "Estimate"]]
+
+
+def _call(sinks: Sequence, method: str, arg) -> None:
+    for s in sinks:
+        fn = getattr(s, method, None)
+        if fn is not None:
+            fn(arg)
+
+
+def run_loop(bax: "MultipointBAX", problem: "MultipointProblem", n_measurements: int, sinks: Sequence = (),
+             estimate_every: int = 1) -> RunResult:
+    """See :meth:`multipoint.bax.MultipointBAX.run`."""
+    if n_measurements < 1:
+        raise ValueError(f"n_measurements={n_measurements}: expected at least 1")
+    if estimate_every < 1:
+        raise ValueError(f"estimate_every={estimate_every}: expected at least 1")
+    _call(sinks, "on_start", dict(problem=problem.describe(), config=bax.config.model_dump(),
+                                  n_measurements=n_measurements, resumed_from=bax.n_observations))
+    estimates: list[tuple[int, Estimate]] = []
+    est = None
+    while bax.n_observations < n_measurements:
+        point = bax.suggest()
+        info = bax.last_step
+        step = bax.n_observations
+        if info.kind != "initial" and (step % estimate_every == 0):
+            est = bax.estimate()
+            if est is not None:
+                estimates.append((step, est))
+        t0 = time.perf_counter()
+        res = problem.measure(point)
+        dt = time.perf_counter() - t0
+        bax.observe(point, res.values, res.reasons)
+        report = StepReport(step, point[0], res.values[0], res.reasons[0], info, est, dt)
+        _call(sinks, "on_step", report)
+    final = bax.estimate()
+    if final is not None:
+        estimates.append((bax.n_observations, final))
+    result = RunResult(bax.X, bax.Y, list(bax.reasons), final, estimates)
+    _call(sinks, "on_end", result)
+    return result

@@ -1,0 +1,181 @@
+"""Posterior function samples of the observable model.
+
+:class:`PathwiseSamples` draws ``S`` functions from the GP posterior by Matheron's rule (pathwise
+conditioning): a prior function built from random Fourier features plus a data-dependent update,
+
+    f_s(x) = mean + phi(x)^T w_s + k(x, U) (K + noise I)^-1 (y - mean - phi(U)^T w_s - eps_s),
+
+so sample ``s`` is one fixed function: the same at a point whatever batch it is evaluated in, and
+whenever. That is what lets an adaptive procedure choose later points from earlier answers.
+
+:class:`PosteriorMean` has the same interface and evaluates the posterior mean.
+
+Both are function batches in the sense of :mod:`multipoint.virtual`: ``f(X)`` with ``X (S, n, d)`` or
+``X (1, n, d)`` (the same points for every sample, computed once) returns ``(S, n, m)``, physical units.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from .kernels import kernel_matrix, spectral_frequencies
+from .model import ExactGPState, ObservableModel
+
+# bound on doubles materialised at once by one feature block (S x chunk x F): ~128 MB
+_MAX_BLOCK = 1 << 24
+
+
+class PathwiseSamples:
+    """``n_samples`` pathwise posterior samples of every observable of a fitted :class:`ObservableModel`.
+
+    Args:
+        model: fitted observable model.
+        n_samples: ``S``.
+        n_features: random Fourier features of the prior part (its approximation error falls as
+            ``1/sqrt(n_features)``; the data update is exact).
+        seed: fixes the frequencies, the weights and the noise draws.
+    """
+
+    def __init__(self, model: ObservableModel, n_samples: int, n_features: int = 1024, seed: int = 0):
+        if n_samples < 1:
+            raise ValueError(f"n_samples={n_samples}: expected at least 1")
+        if n_features < 1:
+            raise ValueError(f"n_features={n_features}: expected at least 1")
+        if not model.fitted:
+            raise RuntimeError("PathwiseSamples: the model is not fitted")
+        self.model = model
+        self.domain = model.domain
+        self.n_samples = n_samples
+        self.n_features = n_features
+        gen = torch.Generator().manual_seed(int(seed))
+        self._parts = [_PathwiseObservable(s, n_samples, n_features, gen) for s in model.states]
+
+    def __call__(self, X: Tensor) -> Tensor:
+        """Values ``(S, n, m)`` at joint points ``X (S, n, d)`` or ``(1, n, d)``, physical units."""
+        if X.ndim != 3 or X.shape[0] not in (1, self.n_samples) or X.shape[-1] != self.domain.d:
+            raise ValueError(
+                f"X: shape {tuple(X.shape)}, expected ({self.n_samples}, n, {self.domain.d}) or (1, n, {self.domain.d})")
+        U = self.domain.to_unit(X)
+        return torch.stack([p(U) for p in self._parts], -1)
+
+    def scan_grid(self, controls: Tensor, settings: Tensor) -> Tensor:
+        """Values ``(S, C, M, m)`` on the product of controls ``(S or 1, C, dc)`` and settings ``(M, dm)``.
+
+        Equal to calling the samples on every joint point (control, setting), but exploits the product
+        structure: with phases ``a(c) + b(z)``, ``cos(a + b) = cos a cos b - sin a sin b`` turns the feature
+        sum into two batched matmuls, and the RBF kernel of the data update factorises over the two groups of
+        variables. The trigonometric work drops from ``S C M F`` to ``(S C + M) F``.
+        """
+        dom = self.domain
+        if controls.ndim != 3 or controls.shape[0] not in (1, self.n_samples) or controls.shape[-1] != dom.dc:
+            raise ValueError(f"controls: shape {tuple(controls.shape)}, expected ({self.n_samples} or 1, C, {dom.dc})")
+        if settings.ndim != 2 or settings.shape[-1] != dom.dm:
+            raise ValueError(f"settings: shape {tuple(settings.shape)}, expected (M, {dom.dm})")
+        Uc = dom.controls_to_unit(controls)
+        lo, hi = dom.measurement_bounds.to(settings)
+        Uz = (settings - lo) / (hi - lo)
+        ci, mi = list(dom.control_index), list(dom.measurement_index)
+        return torch.stack([p.scan_grid(Uc, Uz, ci, mi) for p in self._parts], -1)
+
+
+class _PathwiseObservable:
+    """Pathwise samples of one observable, in physical units."""
+
+    def __init__(self, state: ExactGPState, S: int, F: int, gen: torch.Generator):
+        self.state = state
+        d = state.U.shape[1]
+        self.W = spectral_frequencies(state.kernel, F, d, state.lengthscale, gen)  # (F, d)
+        self.b = 2 * math.pi * torch.rand(F, generator=gen, dtype=torch.float64)  # (F,)
+        self.w = torch.randn(S, F, generator=gen, dtype=torch.float64)  # (S, F)
+        self.scale = math.sqrt(2.0 * state.outputscale / F)
+        eps = math.sqrt(state.noise) * torch.randn(S, state.n, generator=gen, dtype=torch.float64)
+        prior_at_data = self._prior_shared(state.U)  # (S, n)
+        resid = (state.y - state.mean).unsqueeze(0) - prior_at_data - eps  # (S, n)
+        self.v = torch.cholesky_solve(resid.T, state.chol).T  # (S, n): update weights, one solve for all S
+
+    def _features(self, U: Tensor) -> Tensor:
+        return self.scale * torch.cos(U @ self.W.T + self.b)
+
+    def _prior_shared(self, U: Tensor) -> Tensor:
+        """Prior part at points ``U (n, d)`` shared by all samples: ``(S, n)``."""
+        out = []
+        chunk = max(1, _MAX_BLOCK // self.W.shape[0])
+        for i in range(0, U.shape[0], chunk):
+            out.append(self._features(U[i:i + chunk]) @ self.w.T)  # (c, S)
+        return torch.cat(out, 0).T
+
+    def __call__(self, U: Tensor) -> Tensor:
+        """Physical values ``(S, n)`` at unit-cube points ``U (S or 1, n, d)``."""
+        st = self.state
+        S, F = self.w.shape
+        if U.shape[0] == 1:  # shared points: features once, then one matmul for all samples
+            prior = self._prior_shared(U[0])  # (S, n)
+            update = self.v @ st.k(st.U, U[0])  # (S, n_data) @ (n_data, n)
+        else:
+            chunk = max(1, _MAX_BLOCK // (S * F))
+            parts = []
+            for i in range(0, U.shape[1], chunk):
+                Ui = U[:, i:i + chunk]
+                parts.append((self._features(Ui) * self.w.unsqueeze(1)).sum(-1))  # (S, c)
+            prior = torch.cat(parts, 1)
+            update = torch.einsum("snk,sk->sn", st.k(U, st.U), self.v)  # (S, n, n_data) . (S, n_data)
+        f = st.mean + prior + update
+        return st.y_mean + st.y_std * f
+
+
+    def scan_grid(self, Uc: Tensor, Uz: Tensor, ci: list[int], mi: list[int]) -> Tensor:
+        """Physical values ``(S, C, M)`` on unit-cube controls ``Uc (S or 1, C, dc)`` x settings ``Uz (M, dm)``."""
+        st = self.state
+        a = Uc @ self.W[:, ci].T + self.b  # (S', C, F)
+        bz = Uz @ self.W[:, mi].T  # (M, F)
+        w = self.w.unsqueeze(1)  # (S, 1, F)
+        prior = (torch.cos(a) * w) @ torch.cos(bz).T - (torch.sin(a) * w) @ torch.sin(bz).T  # (S, C, M)
+        prior = self.scale * prior
+        update = _data_update_on_grid(st, Uc, Uz, ci, mi, self.v)
+        return st.y_mean + st.y_std * (st.mean + prior + update)
+
+
+def _data_update_on_grid(st: ExactGPState, Uc: Tensor, Uz: Tensor, ci: list[int], mi: list[int],
+                         v: Tensor) -> Tensor:
+    """``sum_n k((c, z), U_n) v[s, n]`` on a control x setting grid: ``(S, C, M)``; ``v`` is ``(S, n)``."""
+    if st.kernel == "rbf":  # separable: exp(-r_c^2/2) exp(-r_z^2/2)
+        Kc = kernel_matrix("rbf", Uc, st.U[:, ci], st.lengthscale[ci], st.outputscale)  # (S', C, n)
+        Kz = kernel_matrix("rbf", Uz, st.U[:, mi], st.lengthscale[mi], 1.0)  # (M, n)
+        return (Kc * v.unsqueeze(1)) @ Kz.T
+    S1, C, _ = Uc.shape
+    M = Uz.shape[0]
+    U = torch.empty(S1, C, M, st.U.shape[1], dtype=Uc.dtype)
+    U[..., ci] = Uc.unsqueeze(2).expand(S1, C, M, len(ci))
+    U[..., mi] = Uz.expand(S1, C, M, len(mi))
+    K = st.k(U.reshape(S1, C * M, -1), st.U)  # (S', C M, n)
+    if S1 == v.shape[0]:
+        out = (K @ v.unsqueeze(-1)).squeeze(-1)  # (S, C M)
+    else:
+        out = (K[0] @ v.T).T  # shared points: (S, C M)
+    return out.reshape(-1, C, M)
+
+
+class PosteriorMean:
+    """The posterior mean of a fitted :class:`ObservableModel` as a function batch of any size."""
+
+    def __init__(self, model: ObservableModel, n_samples: int = 1):
+        if not model.fitted:
+            raise RuntimeError("PosteriorMean: the model is not fitted")
+        self.model = model
+        self.n_samples = n_samples
+
+    def __call__(self, X: Tensor) -> Tensor:
+        if X.ndim != 3 or X.shape[-1] != self.model.domain.d:
+            raise ValueError(f"X: shape {tuple(X.shape)}, expected (S, n, {self.model.domain.d})")
+        U = self.model.domain.to_unit(X)
+        outs = []
+        for st in self.model.states:
+            mu = st.mean + st.k(U, st.U) @ st.alpha
+            outs.append(st.y_mean + st.y_std * mu)
+        out = torch.stack(outs, -1)
+        if out.shape[0] == 1 and self.n_samples > 1:
+            out = out.expand(self.n_samples, -1, -1)
+        return out

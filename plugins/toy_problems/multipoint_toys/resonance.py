@@ -1,0 +1,79 @@
+"""``toy-resonance``: narrow a resonance (an optical cavity or RF resonator) by tuning two controls.
+
+Controls ``x1, x2`` in [-1, 1]; the measurement variable is the drive frequency detuning ``z`` in [-4, 4].
+With ``u = x - x*``, ``x* = (-0.3, 0.4)``, the observable is the transmitted power of a Lorentzian line
+
+    power(x, z) = P(x) / (1 + ((z - z0(x)) / g(x))^2),
+    g(x)  = 0.6 + 0.6 u1^2 + 0.5 u2^2 + 0.4 u1 u2      (half width at half maximum, > 0.6 away from x*),
+    z0(x) = 1.5 x1 - x2,        P(x) = 1 + 0.3 x2.
+
+The objective is the half width obtained by fitting the sweep: ``p(z) = a z^2 + b z + c`` with
+``power * p = 1`` is fitted by least squares weighted by ``power^2`` (rows ``power^2 [z^2, z, 1]``, target
+``power``: exact for a Lorentzian, and the weights keep the noisy tails from dominating), and the half width is
+``sqrt(4ac - b^2) / (2a)``. Its minimum is at ``x*`` with value 0.6.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from multipoint import JointDomain, KnownOptimum, Measurements, MultipointProblem, ScanObjective, control, measurement
+
+from .common import NoisyMeasurements, weighted_quadratic_fit
+
+X_STAR = (-0.3, 0.4)
+G_STAR = 0.6
+
+
+def lorentzian_half_width(z: Tensor, power: Tensor) -> Tensor:
+    """The scan reducer: half width of a Lorentzian fitted to ``power (..., M, 1)`` over ``z (..., M, 1)``.
+
+    NaN where the fitted reciprocal is not a convex parabola (no resonance in the window).
+    """
+    z, y = z[..., 0], power[..., 0]
+    a, b, c = weighted_quadratic_fit(z, y * y, y).unbind(-1)
+    disc = 4 * a * c - b * b
+    ok = (a > 0) & (disc > 0)
+    safe = torch.where(ok, disc, torch.ones_like(disc))
+    return torch.where(ok, torch.sqrt(safe) / (2 * torch.where(ok, a, torch.ones_like(a))),
+                       torch.full_like(disc, float("nan")))
+
+
+class ToyResonance(MultipointProblem):
+    """See the module docstring. ``noise_std`` is additive Gaussian noise on the power."""
+
+    def __init__(self, noise_std: float = 0.02, seed: int = 0, scan_points: int = 33):
+        self.name = "toy-resonance"
+        self.domain = JointDomain([control("x1", -1.0, 1.0), control("x2", -1.0, 1.0),
+                                   measurement("detuning", -4.0, 4.0)])
+        self.observable_names = ("power",)
+        self.noise_std = torch.tensor([noise_std], dtype=torch.float64)
+        self._noise = NoisyMeasurements(noise_std, seed)
+        self.x_star = torch.tensor(X_STAR, dtype=torch.float64)
+        self.optimum = KnownOptimum(self.x_star.clone(), G_STAR)
+        self.virtual_objective = ScanObjective(self.domain, lorentzian_half_width, points_per_dim=scan_points)
+
+    def half_width(self, x: Tensor) -> Tensor:
+        u = x - self.x_star
+        return G_STAR + 0.6 * u[..., 0] ** 2 + 0.5 * u[..., 1] ** 2 + 0.4 * u[..., 0] * u[..., 1]
+
+    def exact_power(self, points: Tensor) -> Tensor:
+        """Noise-free observable ``(n, 1)`` at joint points ``(n, d)``."""
+        x, z = self.domain.split(points)
+        g = self.half_width(x)
+        z0 = 1.5 * x[..., 0] - x[..., 1]
+        P = 1 + 0.3 * x[..., 1]
+        return (P / (1 + ((z[..., 0] - z0) / g) ** 2)).unsqueeze(-1)
+
+    def measure(self, points: Tensor) -> Measurements:
+        points = self.domain.check_points(torch.as_tensor(points, dtype=torch.float64))
+        return self._noise(self.exact_power(points))
+
+    def true_objective(self, controls: Tensor) -> Tensor:
+        return self.half_width(torch.as_tensor(controls, dtype=torch.float64))
+
+
+def make_problem(**options) -> ToyResonance:
+    """Entry-point factory; options: ``noise_std``, ``seed``, ``scan_points``."""
+    return ToyResonance(**options)
