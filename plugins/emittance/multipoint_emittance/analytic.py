@@ -19,6 +19,8 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
+from multipoint.problem import KnownOptimum
+
 from .source import BeamSizes
 from .optics import ScanOptics
 from .fit import PLANES
@@ -101,4 +103,10 @@ class AnalyticBeam:
 
     @property
     def optimum_value(self) -> float:
+        """The minimum of sqrt(eps_nx eps_ny) (m rad), reached at ``centre``."""
         return float(self.optics.beta_gamma * torch.sqrt(self.eps0[0] * self.eps0[1]))
+
+    @property
+    def optimum(self) -> KnownOptimum:
+        """The known optimum of the emittance objective."""
+        return KnownOptimum(self.centre.clone(), self.optimum_value)

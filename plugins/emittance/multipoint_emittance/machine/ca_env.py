@@ -37,6 +37,7 @@ def server_env(port: int, repeater_port: int, address: str = "127.0.0.1") -> dic
         "EPICS_CAS_INTF_ADDR_LIST": address,
         "EPICS_CAS_AUTO_BEACON_ADDR_LIST": "NO",
         "EPICS_CAS_BEACON_ADDR_LIST": address,
+        "EPICS_CAS_BEACON_PORT": str(repeater_port),  # beacons go to the client's repeater port
         # caproto: no PVAccess, no broadcast beacons elsewhere
         "EPICS_CA_AUTO_ADDR_LIST": "NO",
         "EPICS_CA_ADDR_LIST": address,

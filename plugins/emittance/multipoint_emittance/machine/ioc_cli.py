@@ -1,0 +1,133 @@
+"""Command line of the simulated injector IOC: ``multipoint emittance ioc --machine lcls [--port P]``.
+
+Also runs as ``python -m multipoint_emittance.machine.ioc_cli``. Serves on 127.0.0.1 unless ``--bind``
+names another address together with ``--allow-remote``. Prints ``READY <port>`` on stdout once listening.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import sys
+
+from . import ca_env
+from .config import ConfigError, available_machines, load_machine_config
+from .faults import Faults
+
+
+class CliError(ValueError):
+    """A bad command-line value; the message names the option, the value and what was expected."""
+
+
+def _positive(name: str, cast=float):
+    def parse(text: str):
+        try:
+            value = cast(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}={text!r}: expected a {cast.__name__}") from None
+        if value < 0:
+            raise argparse.ArgumentTypeError(f"{name}={text!r}: expected a value >= 0")
+        return value
+
+    return parse
+
+
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--port={text!r}: expected an integer port") from None
+    if not 1024 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"--port={text!r}: expected 1024..65535 (a non-default CA port)")
+    return value
+
+
+def configure_parser(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the IOC's options to ``p``."""
+    p.add_argument("--machine", default="lcls",
+                   help=f"machine name ({', '.join(available_machines())}) or path to a machine YAML")
+    p.add_argument("--port", type=_port, default=6064, help="CA server port (default 6064, not the standard 5064)")
+    p.add_argument("--repeater-port", type=_port, default=None, help="CA repeater port (default port + 1)")
+    p.add_argument("--bind", default="127.0.0.1", help="address to serve on (default 127.0.0.1)")
+    p.add_argument("--allow-remote", action="store_true", help="allow a non-loopback --bind address")
+    p.add_argument("--put-log", default=None, help="append every put received as a JSON line to this file")
+    p.add_argument("--seed", type=int, default=0, help="seed of the simulated noise")
+    p.add_argument("--backend", choices=("auto", "analytic", "simulator"), default="auto",
+                   help="beam physics: the injector simulator if available (auto), or the analytic beam")
+    t = p.add_argument_group("timing (override the machine's simulation section)")
+    t.add_argument("--ramp-delay", type=_positive("--ramp-delay"), default=None, help="s before a readback moves")
+    t.add_argument("--ramp-rate", type=_positive("--ramp-rate"), default=None, help="machine units per s")
+    t.add_argument("--wire-scan-time", type=_positive("--wire-scan-time"), default=None, help="s per wire scan")
+    t.add_argument("--frame-period", type=_positive("--frame-period"), default=None, help="s between camera frames")
+    f = p.add_argument_group("faults (also switchable at run time: <fault_prefix>FAULT:<NAME> PVs)")
+    f.add_argument("--fault-disconnect", metavar="PV", default="", help="this PV is not served")
+    f.add_argument("--fault-stuck", metavar="MAGNET", default="", help="this magnet's readback never moves")
+    f.add_argument("--fault-no-beam", action="store_true", help="no beam (rate and permit 0)")
+    f.add_argument("--fault-corrupt-images", metavar="N", type=int, default=0,
+                   help="the next N camera frames are garbage (-1: all)")
+    f.add_argument("--fault-wire-delay", metavar="S", type=_positive("--fault-wire-delay"), default=0.0,
+                   help="extra seconds per wire scan")
+    return p
+
+
+def build(args: argparse.Namespace):
+    """Validate ``args`` and build the :class:`~.ioc.SimulatedInjector` (raises ConfigError / CliError)."""
+    if not ca_env.is_loopback(args.bind) and not args.allow_remote:
+        raise CliError(f"--bind={args.bind!r}: expected a loopback address (127.0.0.1); "
+                       f"pass --allow-remote to serve on another interface")
+    overrides = {}
+    for opt, key in (("ramp_delay", "ramp_delay_s"), ("ramp_rate", "ramp_rate"), ("wire_scan_time", "wire_scan_s"),
+                     ("frame_period", "frame_period_s")):
+        if getattr(args, opt) is not None:
+            overrides[key] = getattr(args, opt)
+    config = load_machine_config(args.machine, {"simulation": overrides} if overrides else None)
+    if config.simulation is None:
+        raise CliError(f"--machine={args.machine!r}: the configuration has no 'simulation' section")
+    if args.fault_stuck and args.fault_stuck not in [m.name for m in config.magnets]:
+        raise CliError(f"--fault-stuck={args.fault_stuck!r}: expected one of {[m.name for m in config.magnets]}")
+    if args.fault_corrupt_images < -1:
+        raise CliError(f"--fault-corrupt-images={args.fault_corrupt_images}: expected -1 (all) or a count >= 0")
+    from .backend import make_backend  # deferred: imports torch
+    from .ioc import SimulatedInjector
+
+    faults = Faults(disconnect=args.fault_disconnect, stuck=args.fault_stuck, no_beam=int(args.fault_no_beam),
+                    corrupt_images=args.fault_corrupt_images, wire_delay=args.fault_wire_delay)
+    backends = {name: make_backend(config, name, args.backend) for name in config.diagnostics}
+    return SimulatedInjector(config, backends, faults, put_log=args.put_log, seed=args.seed)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Entry point of the ``ioc`` command; returns the exit status."""
+    try:
+        injector = build(args)
+    except (ConfigError, CliError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    repeater = args.repeater_port or args.port + 1
+    ca_env.apply(ca_env.server_env(args.port, repeater, args.bind))
+
+    def ready(port: int) -> None:
+        print(f"READY {port}", flush=True)
+
+    try:
+        asyncio.run(injector.serve([args.bind], on_ready=ready))
+    except KeyboardInterrupt:
+        pass
+    return 0
+
+
+def add_ioc_command(subparsers) -> None:
+    """Add the ``ioc`` command to an argparse ``subparsers`` object (the ``emittance`` group's)."""
+    p = subparsers.add_parser("ioc", help="serve a simulated injector over Channel Access (loopback)",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    configure_parser(p)
+    p.set_defaults(func=run)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = configure_parser(argparse.ArgumentParser(prog="multipoint-emittance-ioc", description=__doc__))
+    return run(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,166 @@
+"""The emittance problem: a beamline, the control variables and a source of beam sizes, as a MultipointProblem.
+
+The joint domain is the controls (machine units) plus one measurement variable, the scan quad (kG, its
+bounds from the beamline). Observables are ``("sigma_x", "sigma_y")`` in metres, or their squares in m^2
+with ``observable="sigma2"`` (the model then learns sigma^2). ``measure`` asks the source; ``query_objective``
+runs the machine-side adaptive scan on the source (what a black-box baseline pays, about 18 beam sizes);
+the virtual objective is :class:`~multipoint_emittance.virtual_emittance.VirtualEmittance`.
+
+Ground truth (``true_objective``) needs a source with ``true_beam_matrices(controls (C, dc)) -> (C, 2, 3)``
+(the beam-matrix elements per plane at the quad entrance), such as
+:class:`~multipoint_emittance.analytic.AnalyticBeam`; ``optimum`` is taken from the argument or the source.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from multipoint.domain import JointDomain, Variable, control, measurement
+from multipoint.problem import KnownOptimum, Measurements, MultipointProblem, ObjectiveQuery
+from multipoint.virtual import MinimiserConfig
+
+from .adaptive_scan import AdaptiveScanConfig, adaptive_scan
+from .batched_fit import _bmag
+from .beamline import Beamline, load_beamline
+from .source import BeamSizeSource
+from .virtual_emittance import Objective, Observable, VirtualEmittance, VirtualScanConfig
+
+OBSERVABLES = {"sigma": ("sigma_x", "sigma_y"), "sigma2": ("sigma_x^2", "sigma_y^2")}
+
+
+class EmittanceProblem(MultipointProblem):
+    """Minimise the emittance (or emittance x bmag) over the controls of a beamline.
+
+    Args:
+        beamline: a :class:`~multipoint_emittance.beamline.Beamline` or the name/path of one.
+        source: the beam sizes (simulator or machine); its ``control_names`` must equal the controls'.
+        controls: names of beamline controls, or :class:`multipoint.Variable` objects (for controls the
+            beamline does not list, e.g. an analytic source); default: the source's control names.
+        observable, objective: see :class:`VirtualEmittance`.
+        virtual, adaptive, minimiser: settings of the virtual scan, the machine-side scan, the minimiser.
+        failure_penalty: objective value of a failed virtual fit (``None``: excluded from the argmin).
+        max_relative_error: machine-side fits with a larger relative error of the emittance are NaN (the
+            paper ignored emittances above 70% uncertainty).
+        noise_std: ``(2,)`` measurement noise per observable, if known; optimum: the known optimum.
+    """
+
+    def __init__(
+        self,
+        beamline: Beamline | str,
+        source: BeamSizeSource,
+        controls: Sequence[str | Variable] | None = None,
+        observable: Observable = "sigma",
+        objective: Objective = "emittance",
+        virtual: VirtualScanConfig | None = None,
+        adaptive: AdaptiveScanConfig | None = None,
+        minimiser: MinimiserConfig | None = None,
+        failure_penalty: float | None = None,
+        max_relative_error: float | None = 0.7,
+        noise_std: Tensor | None = None,
+        optimum: KnownOptimum | None = None,
+        thin: bool = False,
+    ):
+        self.beamline = load_beamline(beamline) if not isinstance(beamline, Beamline) else beamline
+        if observable not in OBSERVABLES:
+            raise ValueError(f"observable={observable!r}: expected one of {sorted(OBSERVABLES)}")
+        self.source = source
+        self.optics = self.beamline.optics(thin=thin)
+        variables = [self._variable(c) for c in (controls if controls is not None else source.control_names)]
+        names = tuple(v.name for v in variables)
+        if tuple(source.control_names) != names:
+            raise ValueError(
+                f"source.control_names={tuple(source.control_names)!r}: expected {names!r}, the problem's "
+                "controls in the same order"
+            )
+        quad = self.beamline.scan_quad
+        self.domain = JointDomain([*variables, measurement(quad.name, *quad.bounds_kg, "kG")])
+        self.name = f"emittance-{self.beamline.name}"
+        self.observable = observable
+        self.observable_names = OBSERVABLES[observable]
+        self.virtual_objective = VirtualEmittance(
+            self.domain, self.optics, observable, objective, virtual, minimiser, failure_penalty
+        )
+        self.adaptive = (adaptive or AdaptiveScanConfig()).model_copy(
+            update={"max_relative_error": max_relative_error} if max_relative_error is not None else {}
+        )
+        self.noise_std = None if noise_std is None else torch.as_tensor(noise_std, dtype=torch.float64)
+        # a source's optimum is that of the emittance objective
+        self.optimum = optimum if optimum is not None else (
+            getattr(source, "optimum", None) if objective == "emittance" else None)
+
+    def _variable(self, c: str | Variable) -> Variable:
+        if isinstance(c, Variable):
+            return c
+        for cv in self.beamline.controls:
+            if cv.name == c:
+                return control(cv.name, cv.lower, cv.upper, cv.unit)
+        known = [cv.name for cv in self.beamline.controls]
+        raise ValueError(f"controls: {c!r} is not a control of beamline {self.beamline.name!r}; expected one of {known}")
+
+    # -- measuring -----------------------------------------------------------------------------------------
+    def _to_observable(self, sigma: Tensor) -> Tensor:
+        return sigma if self.observable == "sigma" else sigma**2
+
+    def measure(self, points: Tensor) -> Measurements:
+        """Beam sizes at joint points ``(n, d)``: values ``(n, 2)`` in m (or m^2), NaN with a reason on failure."""
+        X = self.domain.check_points(torch.as_tensor(points, dtype=torch.float64))
+        controls, q = self.domain.split(X)
+        res = self.source.beam_sizes(controls, q[:, 0])
+        sigma = torch.as_tensor(res.sigma, dtype=torch.float64).reshape(X.shape[0], 2)
+        reasons = list(res.reasons) if res.reasons else [None] * X.shape[0]
+        bad = ~torch.isfinite(sigma).all(-1)
+        reasons = [r if r is not None or not b else "non-finite beam size" for r, b in zip(reasons, bad.tolist())]
+        return Measurements(self._to_observable(sigma), reasons)
+
+    def adaptive_scan_at(self, controls: Tensor):
+        """The machine-side adaptive scan at controls ``(dc,)``: an :class:`AdaptiveScan` (points and fit)."""
+        c = torch.as_tensor(controls, dtype=torch.float64).reshape(self.domain.dc)
+
+        def measure(q: np.ndarray):
+            return self.source.beam_sizes(c.expand(len(q), -1), torch.as_tensor(q, dtype=torch.float64))
+
+        return adaptive_scan(measure, self.optics, self.adaptive)
+
+    def query_objective(self, controls: Tensor) -> ObjectiveQuery:
+        """One full emittance measurement at controls ``(dc,)`` by the adaptive scan on the source."""
+        c = torch.as_tensor(controls, dtype=torch.float64).reshape(self.domain.dc)
+        scan = self.adaptive_scan_at(c)
+        fit = scan.fit
+        if self.virtual_objective.objective == "emittance":
+            value = fit.geometric_mean
+        else:
+            value = float(np.sqrt(fit.x.norm_emittance * fit.x.bmag * fit.y.norm_emittance * fit.y.bmag))
+        n = scan.n_measurements
+        q = torch.as_tensor(scan.q, dtype=torch.float64).reshape(n, 1)
+        points = self.domain.join(c.expand(n, -1), q)
+        values = self._to_observable(torch.as_tensor(scan.sigma, dtype=torch.float64))
+        return ObjectiveQuery(value, n, points, values, fit.reason)
+
+    # -- ground truth --------------------------------------------------------------------------------------
+    def true_objective(self, controls: Tensor) -> Tensor:
+        """Exact objective ``(C,)`` from the source's ``true_beam_matrices`` (no scan, no fit)."""
+        if not hasattr(self.source, "true_beam_matrices"):
+            raise NotImplementedError(f"problem {self.name!r}: the source has no true_beam_matrices()")
+        C = torch.as_tensor(controls, dtype=torch.float64).reshape(-1, self.domain.dc)
+        s = self.source.true_beam_matrices(C)  # (C, 2, 3)
+        eps = torch.sqrt(s[..., 0] * s[..., 2] - s[..., 1] ** 2) * self.optics.beta_gamma
+        if self.virtual_objective.objective == "emittance_bmag":
+            eps = eps * _bmag(s, self.optics)
+        return torch.sqrt(eps[..., 0] * eps[..., 1])
+
+    def describe(self) -> dict:
+        out = super().describe()
+        out.update(beamline=self.beamline.name, objective=self.virtual_objective.objective,
+                   observable=self.observable)
+        return out
+
+
+def make_emittance_problem(beamline: Beamline | str, source: BeamSizeSource, **kwargs) -> EmittanceProblem:
+    """Factory: an :class:`EmittanceProblem` (see its arguments)."""
+    return EmittanceProblem(beamline, source, **kwargs)
+
+
