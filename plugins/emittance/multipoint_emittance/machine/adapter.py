@@ -112,6 +112,7 @@ class MachineAdapter:
         try:
             return self.restore()
         finally:
+            self._io.disconnect()
             sink = self._sink
             if isinstance(sink, JsonlEventLog):
                 sink.close()
