@@ -1,0 +1,49 @@
+"""A beam-size source backed by a neural network: prediction, then the diagnostic's noise and range."""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+from torch import Tensor
+
+from ..source import BeamSizes
+from .config import DiagnosticConfig
+from .diagnostic import observe
+from .injector import CONTROL_NAMES, as_controls
+
+Predictor = Callable[[Tensor, Tensor], Tensor]  # (controls (n, 3), quad_kg (n,)) -> sigma (n, 2) in m
+
+
+class NNInjectorSource:
+    """:class:`~multipoint_emittance.source.BeamSizeSource` over a network that predicts (sigma_x, sigma_y).
+
+    Args:
+        predict: maps controls ``(n, 3)`` (SOL1 kG m, CQ1 kG, SQ1 kG) and scan-quad settings ``(n,)`` (kG)
+            to noise-free sizes ``(n, 2)`` in metres.
+        diagnostic: noise level and measurable range of the screen the network predicts at.
+        seed: seeds the source's own noise generator.
+    """
+
+    control_names = CONTROL_NAMES
+
+    def __init__(self, predict: Predictor, diagnostic: DiagnosticConfig, seed: int = 0):
+        self.predict = predict
+        self.diagnostic = diagnostic
+        self.generator = torch.Generator().manual_seed(int(seed))
+
+    def true_sizes(self, controls: Tensor, quad_kg: Tensor) -> Tensor:
+        """The network's noise-free sizes ``(n, 2)`` (m)."""
+        controls = as_controls(controls)
+        quad_kg = torch.as_tensor(quad_kg, dtype=torch.float64).reshape(-1)
+        if quad_kg.shape[0] != controls.shape[0]:
+            raise ValueError(
+                f"quad_kg: {quad_kg.shape[0]} settings for {controls.shape[0]} control rows, expected one per row"
+            )
+        with torch.no_grad():
+            return self.predict(controls, quad_kg)
+
+    def beam_sizes(self, controls: Tensor, quad_kg: Tensor, generator: torch.Generator | None = None) -> BeamSizes:
+        """Measure at controls ``(n, 3)`` and scan-quad settings ``(n,)``; NaN rows for failed shots."""
+        true = self.true_sizes(controls, quad_kg)
+        return observe(true, self.diagnostic, generator if generator is not None else self.generator)
