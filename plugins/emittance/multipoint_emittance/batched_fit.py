@@ -51,15 +51,17 @@ class BatchedFit:
 
 
 def _plane_q(q_kg: Tensor, sig2: Tensor) -> Tensor:
-    """Settings per plane ``(*B, 2, N)`` from ``(*B, N)`` (shared) or ``(*B, N, 2)`` (per plane)."""
+    """Settings per plane ``(*B, 2, N)`` from ``(*B, N, 2)`` (per plane) or anything broadcastable to ``(*B, N)``."""
     if q_kg.shape == sig2.shape:
         return q_kg.transpose(-1, -2)
-    if q_kg.shape == sig2.shape[:-1]:
-        return q_kg.unsqueeze(-2).expand(*q_kg.shape[:-1], 2, q_kg.shape[-1])
-    raise ValueError(
-        f"q_kg: shape {tuple(q_kg.shape)}, expected {tuple(sig2.shape[:-1])} (shared by both planes) or "
-        f"{tuple(sig2.shape)} (per plane) to match sigma^2 {tuple(sig2.shape)}"
-    )
+    try:
+        q = q_kg.expand(sig2.shape[:-1])
+    except RuntimeError:
+        raise ValueError(
+            f"q_kg: shape {tuple(q_kg.shape)}, expected {tuple(sig2.shape)} (per plane) or a shape broadcastable "
+            f"to {tuple(sig2.shape[:-1])} (shared by both planes) to match sigma^2 {tuple(sig2.shape)}"
+        ) from None
+    return q.unsqueeze(-2).expand(*q.shape[:-1], 2, q.shape[-1])
 
 
 def _rows(q: Tensor, optics: ScanOptics) -> Tensor:

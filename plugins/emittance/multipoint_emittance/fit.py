@@ -145,6 +145,10 @@ def fit_plane_arrays(
         # weights 1/std(sigma^2); invalid points get weight 0 (and no division by their NaN errors)
         w = np.where(valid, 1.0 / (2.0 * np.where(valid, sig * err, 1.0)), 0.0)
     Aw, yw = A * w[..., None], y * w
+    if Aw.shape[-2] < 3:  # zero-weight rows keep the reduced QR square; the rank test then fails cleanly
+        pad = 3 - Aw.shape[-2]
+        Aw = np.concatenate([Aw, np.zeros(Aw.shape[:-2] + (pad, 3))], -2)
+        yw = np.concatenate([yw, np.zeros(yw.shape[:-1] + (pad,))], -1)
     scale = np.sqrt((Aw**2).sum(-2))  # (..., 3) column norms
     scale = np.where(scale > 0, scale, 1.0)
     Q, R = np.linalg.qr(Aw / scale[..., None, :])
@@ -252,10 +256,10 @@ def _check_args(q_kg, sigma, sigma_err, use) -> tuple[np.ndarray, np.ndarray, np
         raise ValueError(f"sigma: shape {sig.shape}, expected ({q.shape[0]}, 2) = (len(q_kg), [sigma_x, sigma_y])")
     if not np.isfinite(q).all():
         i = int(np.flatnonzero(~np.isfinite(q))[0])
-        raise ValueError(f"q_kg[{i}]={q[i]!r}: expected a finite setting in kG")
+        raise ValueError(f"q_kg[{i}]={float(q[i])!r}: expected a finite setting in kG")
     if (sig < 0).any():
         i, j = np.argwhere(sig < 0)[0]
-        raise ValueError(f"sigma[{i}, {j}]={sig[i, j]!r}: expected a non-negative beam size in metres (or NaN)")
+        raise ValueError(f"sigma[{i}, {j}]={float(sig[i, j])!r}: expected a non-negative beam size in metres (or NaN)")
     err = None
     if sigma_err is not None:
         err = np.asarray(sigma_err, dtype=np.float64)
@@ -263,7 +267,7 @@ def _check_args(q_kg, sigma, sigma_err, use) -> tuple[np.ndarray, np.ndarray, np
             raise ValueError(f"sigma_err: shape {err.shape}, expected {sig.shape} to match sigma")
         if (err <= 0).any():
             i, j = np.argwhere(err <= 0)[0]
-            raise ValueError(f"sigma_err[{i}, {j}]={err[i, j]!r}: expected a positive error in metres (or NaN)")
+            raise ValueError(f"sigma_err[{i}, {j}]={float(err[i, j])!r}: expected a positive error in metres (or NaN)")
     mask = np.ones(sig.shape, bool) if use is None else np.asarray(use, dtype=bool)
     if mask.shape != sig.shape:
         raise ValueError(f"use: shape {mask.shape}, expected {sig.shape} to match sigma")
