@@ -136,6 +136,8 @@ def convex_region(q: np.ndarray, sig2: np.ndarray) -> tuple[float, float]:
     mid, span = 0.5 * (q.max() + q.min()), 0.5 * (q.max() - q.min())
     p = np.polynomial.Polynomial.fit((q - mid) / span, y, 4, domain=[-1, 1], window=[-1, 1])
     d2 = p.deriv(2)
+    # a negligible leading coefficient would put a spurious huge root in and spoil the small one
+    d2 = d2.trim(tol=1e-9 * np.abs(d2.coef).max())
     u_min = (q[np.argmin(y)] - mid) / span
     if d2(u_min) <= 0:
         return -np.inf, np.inf

@@ -108,7 +108,8 @@ def _otr_once(io: EpicsIO, cfg: OtrConfig) -> Sizes:
         # Wait for a fresh frame each time, so that N images are N different shots.
         count = _next_frame(io, cfg, count)
         images.append(otr.image_from_array(io.get(cfg.image_pv, as_array=True), width, height, cfg.order))
-    image = otr.average_subtracted(images, background, cfg.border_px)
+    image = otr.average_of_good_frames(images, background, cfg.border_px, cfg.min_snr, cfg.min_sigma_px,
+                                       cfg.max_sigma_fraction)
     fx, fy = otr.beam_size_px(image, cfg.min_snr, cfg.min_sigma_px, cfg.max_sigma_fraction)
     sigma = np.array([fx.sigma, fy.sigma]) * resolution_m
     err = np.array([fx.sigma_err, fy.sigma_err]) * resolution_m

@@ -5,7 +5,7 @@ Each switch is the PV ``<simulation.fault_prefix>FAULT:<NAME>``:
 - ``DISCONNECT`` (string): the PV of that name stops being served (its channels are disconnected).
 - ``STUCK`` (string): the magnet of that name (or setpoint PV) accepts puts but its readback never moves.
 - ``NO_BEAM`` (0/1): rate and permit go to 0; screens show no beam; wire scans fail.
-- ``CORRUPT_IMAGES`` (int): the next N camera frames are garbage (-1: all of them).
+- ``CORRUPT_IMAGES`` (int): the next N image reads by a client get garbage (-1: all of them).
 - ``WIRE_DELAY`` (s): extra duration of every wire scan.
 """
 

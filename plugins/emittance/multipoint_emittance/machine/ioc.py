@@ -39,17 +39,24 @@ OnWrite = Callable[[Any], Any]
 
 
 class _Hooks:
-    """Mixin for caproto channels: record CA puts, then let ``on_write`` transform the value."""
+    """Mixin for caproto channels: record CA puts, let ``on_write`` transform the value, ``on_read`` act on a read."""
 
     pvname: str = ""
     recorder: Callable[[str, Any], None] | None = None
     on_write: OnWrite | None = None
+    on_read: Callable[[Any], Any] | None = None
 
     async def write_from_dbr(self, data, data_type, metadata, *, flags=0):
         # Only puts from clients arrive here (the IOC's own updates call write()), before any check.
         if self.recorder is not None:
             self.recorder(self.pvname, data)
         return await super().write_from_dbr(data, data_type, metadata, flags=flags)
+
+    async def auth_read(self, hostname, username, data_type, **kwargs):
+        # Client reads only (the IOC's own bookkeeping does not come through here).
+        if self.on_read is not None:
+            await self.on_read(self)
+        return await super().auth_read(hostname, username, data_type, **kwargs)
 
     async def verify_value(self, data):
         data = await super().verify_value(data)
@@ -183,7 +190,8 @@ class SimulatedInjector:
         self._backgrounds = getattr(self, "_backgrounds", {})
         self._backgrounds[name] = background
         flat = self._flatten(background, o.order)
-        self._add(o.image_pv, HInteger(value=np.rint(flat).astype(np.int32), max_length=h * w))
+        image = self._add(o.image_pv, HInteger(value=np.rint(flat).astype(np.int32), max_length=h * w))
+        image.on_read = lambda ch, o=o: self._maybe_corrupt(ch, o)
         if o.background_pv:
             self._add(o.background_pv, HInteger(value=np.rint(flat).astype(np.int32), max_length=h * w))
         self._add(o.width_pv, HInteger(value=w))
@@ -305,15 +313,20 @@ class SimulatedInjector:
 
     # -- OTR screens -----------------------------------------------------------------------------------------
 
+    async def _maybe_corrupt(self, channel: Any, o: OtrConfig) -> None:
+        """Fault: the next ``corrupt_images`` client reads of an image get garbage (deterministic per read)."""
+        if not self.faults.corrupt_images:
+            return
+        if self.faults.corrupt_images > 0:
+            self.faults.corrupt_images -= 1
+        # A readout glitch: uniform garbage over the full range of a 12-bit camera.
+        garbage = self.rng.uniform(0, 4095, size=self.sim.image_height * self.sim.image_width)
+        await channel.write(np.rint(garbage).astype(np.int32))
+
     def frame(self, diagnostic: str) -> np.ndarray:
         """One camera frame ``(height, width)`` in counts for ``diagnostic`` at the current readbacks."""
         sim = self.sim
         h, w = sim.image_height, sim.image_width
-        if self.faults.corrupt_images:
-            if self.faults.corrupt_images > 0:
-                self.faults.corrupt_images -= 1
-            # A readout glitch: uniform garbage over the full range of a 12-bit camera.
-            return self.rng.uniform(0, 4095, size=(h, w))
         image = self._backgrounds[diagnostic] + self.rng.normal(0.0, sim.image_noise, size=(h, w))
         if self.beam_on():
             sx, sy = (s / (sim.resolution_um * 1e-6) for s in self.sizes(diagnostic))

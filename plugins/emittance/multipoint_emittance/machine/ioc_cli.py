@@ -64,7 +64,7 @@ def configure_parser(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     f.add_argument("--fault-stuck", metavar="MAGNET", default="", help="this magnet's readback never moves")
     f.add_argument("--fault-no-beam", action="store_true", help="no beam (rate and permit 0)")
     f.add_argument("--fault-corrupt-images", metavar="N", type=int, default=0,
-                   help="the next N camera frames are garbage (-1: all)")
+                   help="the next N image reads get garbage (-1: all)")
     f.add_argument("--fault-wire-delay", metavar="S", type=_positive("--fault-wire-delay"), default=0.0,
                    help="extra seconds per wire scan")
     return p

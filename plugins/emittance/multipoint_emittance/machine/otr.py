@@ -191,3 +191,24 @@ def beam_size_px(image: np.ndarray, min_snr: float = 5.0, min_sigma_px: float = 
     fy = fit_gaussian_linear(image.sum(axis=1))
     check_fit(fy, image.shape[0], "y", min_snr, min_sigma_px, max_sigma_fraction)
     return fx, fy
+
+
+def average_of_good_frames(images: list[np.ndarray], background: np.ndarray | None, border_px: int = 4,
+                           min_snr: float = 5.0, min_sigma_px: float = 1.0,
+                           max_sigma_fraction: float = 0.35) -> np.ndarray:
+    """Background-subtract each frame, check that each shows a good beam, and return their mean ``(h, w)``.
+
+    Checking frame by frame catches one corrupted frame that the average would dilute.
+
+    Raises:
+        BadImage: naming the first bad frame and why.
+    """
+    out = []
+    for i, img in enumerate(images):
+        sub = average_subtracted([img], background, border_px)
+        try:
+            beam_size_px(sub, min_snr, min_sigma_px, max_sigma_fraction)
+        except BadImage as err:
+            raise BadImage(f"{err} (frame {i + 1} of {len(images)})") from None
+        out.append(sub)
+    return np.mean(out, axis=0)
