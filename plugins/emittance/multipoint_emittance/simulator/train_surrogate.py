@@ -3,9 +3,8 @@
     python -m multipoint_emittance.simulator.train_surrogate            # train, print errors, no write
     python -m multipoint_emittance.simulator.train_surrogate --write    # also overwrite the bundled file
 
-Deterministic for a given seed and thread count (the bundled file was written with OMP_NUM_THREADS=1;
-torch's CPU kernels may differ in the last bits across
-thread counts). Inputs are drawn uniformly over the control box widened by 10 % and Q5 over the scan range
+Deterministic for a given seed and thread count (the bundled file was written with OMP_NUM_THREADS=1, in
+about 30 s; torch's CPU kernels may differ in the last bits across thread counts). Inputs are drawn uniformly over the control box widened by 10 % and Q5 over the scan range
 widened by 1 kG, so that a scan's edges are not extrapolation; targets are the noise-free sizes.
 """
 
