@@ -1,0 +1,52 @@
+"""The emittance problem: domain, measure, machine-side query, ground truth, bad bindings."""
+
+import pytest
+import torch
+
+from multipoint.domain import control
+from multipoint_emittance.analytic import AnalyticBeam
+from multipoint_emittance.problem import make_emittance_problem
+
+
+def _problem(ws02, **kw):
+    src = AnalyticBeam(ws02.optics(), noise=kw.pop("noise", 0.0), seed=1)
+    return make_emittance_problem(ws02, src, controls=[control("u1", -2, 2), control("u2", -2, 2)], **kw), src
+
+
+def test_domain_and_measure(ws02):
+    p, src = _problem(ws02)
+    assert p.domain.names == ("u1", "u2", "Q525") and p.domain.measurement_bounds.tolist() == [[-8.0], [2.0]]
+    X = p.domain.sobol(5)
+    m = p.measure(X)
+    assert torch.allclose(m.values, src.true_sizes(X[:, :2], X[:, 2]))
+    p2, _ = _problem(ws02, observable="sigma2")
+    assert p2.observable_names == ("sigma_x^2", "sigma_y^2")
+    assert torch.allclose(p2.measure(X).values, m.values**2)
+
+
+def test_query_objective_runs_the_adaptive_scan(ws02):
+    p, src = _problem(ws02)
+    c = torch.tensor([0.5, -0.5], dtype=torch.float64)
+    q = p.query_objective(c)
+    assert q.reason is None and 15 <= q.n_measurements <= 22
+    assert q.value == pytest.approx(float(src.true_emittance(c)), rel=1e-9)
+    assert q.points.shape == (q.n_measurements, 3) and torch.all(q.points[:, :2] == c)
+
+
+def test_true_objective_and_optimum(ws02):
+    p, src = _problem(ws02)
+    C = p.domain.sobol_controls(16)
+    assert torch.allclose(p.true_objective(C), src.true_emittance(C))
+    assert p.optimum.value == pytest.approx(float(p.true_objective(p.optimum.controls.unsqueeze(0))))
+    pb, _ = _problem(ws02, objective="emittance_bmag")
+    assert pb.optimum is None and (pb.true_objective(C) >= p.true_objective(C) - 1e-18).all()  # bmag >= 1
+
+
+def test_beamline_controls_and_mismatch(ws02):
+    src = AnalyticBeam(ws02.optics(), control_names=("SOL1", "CQ1"), centre=(0.47, 0.0), width=(0.01, 0.01))
+    p = make_emittance_problem("lcls-ws02", src)
+    assert p.domain.control_bounds.tolist() == [[0.46, -0.015], [0.485, 0.015]]
+    with pytest.raises(ValueError, match=r"source.control_names=\('SOL1', 'CQ1'\): expected \('CQ1', 'SOL1'\)"):
+        make_emittance_problem("lcls-ws02", src, controls=["CQ1", "SOL1"])
+    with pytest.raises(ValueError, match="'XQ9' is not a control of beamline 'lcls-ws02'"):
+        make_emittance_problem("lcls-ws02", src, controls=["XQ9", "SOL1"])
