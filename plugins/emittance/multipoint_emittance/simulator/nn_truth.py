@@ -43,8 +43,8 @@ def scan_optics() -> ScanOptics:
                       quad_bounds_kg=(LCLS.scan_bounds.lower, LCLS.scan_bounds.upper))
 
 
-def procedural_objective(sizes_fn, controls: Tensor, chunk: int = 2048) -> Tensor:
-    """Steps 1-3 for controls ``(C, 3)``: geometric-mean normalised emittance ``(C,)`` (m rad), NaN if invalid.
+def procedural_beam_matrices(sizes_fn, controls: Tensor, chunk: int = 2048) -> Tensor:
+    """Steps 1-3 for controls ``(C, 3)``: fitted (s11, s12, s22) per plane ``(C, 2, 3)``, NaN rows if invalid.
 
     ``sizes_fn(controls (n, 3), quad_kg (n,)) -> (n, 2)`` metres is the network (noise-free).
     """
@@ -56,9 +56,16 @@ def procedural_objective(sizes_fn, controls: Tensor, chunk: int = 2048) -> Tenso
         with torch.no_grad():
             s = sizes_fn(part.repeat_interleave(N_SCAN, 0), q.repeat(n)).reshape(n, N_SCAN, 2)
         fit = fit_batched(q.expand(n, N_SCAN), s**2, optics, require_waist=True)
-        in_range = ((s >= diag.min_sigma_m) & (s <= diag.max_sigma_m)).all(-1).all(-1)
-        out.append(torch.where(in_range, fit.geometric_mean, torch.full_like(fit.geometric_mean, float("nan"))))
+        ok = ((s >= diag.min_sigma_m) & (s <= diag.max_sigma_m)).all(-1).all(-1) & fit.ok.all(-1)
+        out.append(torch.where(ok[:, None, None], fit.beam_matrix, torch.full_like(fit.beam_matrix, float("nan"))))
     return torch.cat(out)
+
+
+def procedural_objective(sizes_fn, controls: Tensor) -> Tensor:
+    """Steps 1-3: geometric-mean normalised emittance ``(C,)`` (m rad), NaN where invalid."""
+    s = procedural_beam_matrices(sizes_fn, controls)
+    eps = torch.sqrt(s[..., 0] * s[..., 2] - s[..., 1] ** 2) * scan_optics().beta_gamma
+    return torch.sqrt(eps[..., 0] * eps[..., 1])
 
 
 def brute_force_minimum(sizes_fn) -> dict:

@@ -66,5 +66,11 @@ class InjectorSimulator:
         """``sqrt(eps_nx eps_ny)`` ``(C,)`` (m rad)."""
         return self.optics.true_objective(controls)
 
+    def true_beam_matrices(self, controls: Tensor) -> Tensor:
+        """Projected beam-matrix elements ``(C, 2, 3)`` = (s11, s12, s22) per plane at the quad entrance."""
+        sig = self.optics.moments(controls)
+        planes = [sig[:, i : i + 2, i : i + 2] for i in (0, 2)]
+        return torch.stack([torch.stack([b[:, 0, 0], b[:, 0, 1], b[:, 1, 1]], -1) for b in planes], -2)
+
 
 __all__ = ["InjectorSimulator", "InjectorOptimum"]
