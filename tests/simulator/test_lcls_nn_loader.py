@@ -95,3 +95,13 @@ def test_wrong_architecture_is_reported(tmp_path):
     torch.save(nn.Sequential(nn.Linear(15, 5)).double(), tmp_path / "model.pt")
     with pytest.raises(ValueError, match=r"model.pt: \(inputs, outputs\)=\(15, 5\), expected \(16, 5\)"):
         LCLSInjectorNN(tmp_path)
+
+
+def test_files_problem_factory(tmp_path):
+    from multipoint_emittance.simulator.problems import make_lcls_nn_files
+
+    write_files(tmp_path)
+    problem = make_lcls_nn_files(directory=tmp_path, relative_noise=0.0)
+    assert problem.name == "emittance-lcls-nn-files" and problem.optimum is None
+    m = problem.measure(torch.tensor([[0.47, 0.0, 0.0, -3.0]], dtype=torch.float64))
+    assert m.values.shape == (1, 2) and len(m.reasons) == 1
