@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 from multipoint_emittance.machine import ca_env
-from multipoint_emittance.machine.config import MachineConfig, load_machine_config
+from multipoint_emittance.machine.config import MachineConfig, _merge, load_machine_config
 
 # Tiny waits so that the suite is fast; the logic is the same as with the real machine's seconds.
 FAST_IOC_ARGS = ["--ramp-delay", "0.01", "--ramp-rate", "200", "--wire-scan-time", "0.05", "--frame-period", "0.02"]
@@ -51,9 +51,11 @@ class Ioc:
 def fast_config(machine: str, **extra) -> MachineConfig:
     """The bundled configuration with the test timings (``extra`` merged on top)."""
     over = {k: dict(v) for k, v in FAST_OVERRIDES.items()}
-    for key, value in extra.items():
-        over.setdefault(key, {}).update(value) if isinstance(value, dict) else over.__setitem__(key, value)
-    return load_machine_config(machine, over)
+    over["diagnostics"] = {
+        name: {"scan_timeout_s": 2.0, "poll_s": 0.01} if d.type == "wire" else {"frame_timeout_s": 1.0, "poll_s": 0.01}
+        for name, d in load_machine_config(machine).diagnostics.items()
+    }
+    return load_machine_config(machine, _merge(over, extra))
 
 
 def _reset_pyepics() -> None:
@@ -99,17 +101,25 @@ def lcls_ioc(tmp_path_factory):
     stop_ioc(ioc)
 
 
-def caput(pv: str, value) -> None:
-    """A test-side put (e.g. a fault switch), waited for and checked."""
+def _with_pv(name: str, action):
+    # A PV of our own, disconnected at once: pyepics must not hold subscriptions across its context resets.
     import epics
 
-    assert epics.caput(pv, value, wait=True, timeout=2.0) == 1, pv
+    pv = epics.PV(name, auto_monitor=False)
+    try:
+        assert pv.wait_for_connection(timeout=2.0), name
+        return action(pv)
+    finally:
+        pv.disconnect()
+
+
+def caput(pv: str, value) -> None:
+    """A test-side put (e.g. a fault switch), waited for and checked."""
+    assert _with_pv(pv, lambda p: p.put(value, wait=True, timeout=2.0)) == 1, pv
 
 
 def caget(pv: str):
     """A fresh read (no monitor cache)."""
-    import epics
-
-    value = epics.get_pv(pv, connect=True, timeout=2.0, auto_monitor=False).get(timeout=2.0, use_monitor=False)
+    value = _with_pv(pv, lambda p: p.get(timeout=2.0, use_monitor=False))
     assert value is not None, pv
     return value

@@ -60,3 +60,16 @@ def test_row_and_column_order():
     img = np.arange(12.0).reshape(3, 4)
     assert np.array_equal(image_from_array(img.ravel(), 4, 3, "C"), img)
     assert np.array_equal(image_from_array(img.T.ravel(), 4, 3, "F"), img)
+
+
+def test_one_corrupted_frame_among_good_ones_is_caught():
+    from multipoint_emittance.machine.otr import average_of_good_frames
+
+    rng = np.random.default_rng(2)
+    frames, backgrounds = zip(*[_image(rng, 6.0, 4.0) for _ in range(4)])
+    good = average_of_good_frames(list(frames), backgrounds[0])
+    assert abs(beam_size_px(good)[0].sigma - 6.0) < 0.1
+    bad = list(frames)
+    bad[2] = rng.uniform(0, 4095, bad[2].shape)
+    with pytest.raises(BadImage, match=r"bad beam .*\(frame 3 of 4\)"):
+        average_of_good_frames(bad, backgrounds[0])

@@ -216,6 +216,10 @@ class SimulatedInjector:
 
         return setter
 
+    def _ch(self, name: str) -> Any:
+        """A channel by PV name, served or disconnected: the simulated hardware goes on either way."""
+        return self.pvdb[name] if name in self.pvdb else self._hidden[name]
+
     # -- put record ----------------------------------------------------------------------------------------
 
     def _record(self, pvname: str, data: Any) -> None:
@@ -239,7 +243,7 @@ class SimulatedInjector:
         await asyncio.sleep(sim.ramp_delay_s)
         if self._is_stuck(m):
             return
-        readback = self.pvdb.get(m.readback_pv) or self._hidden.get(m.readback_pv)
+        readback = self._ch(m.readback_pv)
         value = float(readback.value)
         target = self.setpoint[m.name]
         step = sim.ramp_rate * RAMP_STEP_S
@@ -252,11 +256,8 @@ class SimulatedInjector:
 
     def readbacks(self) -> tuple[list[float], float]:
         """Control readbacks (in ``config.controls`` order) and the scan-quad readback, machine units."""
-        def rb(m: MagnetConfig) -> float:
-            ch = self.pvdb.get(m.readback_pv) or self._hidden[m.readback_pv]
-            return float(ch.value)
-
-        return [rb(m) for m in self.config.controls], rb(self.config.scan_quad)
+        return ([float(self._ch(m.readback_pv).value) for m in self.config.controls],
+                float(self._ch(self.config.scan_quad.readback_pv).value))
 
     def beam_on(self) -> bool:
         return not self.faults.no_beam
@@ -269,9 +270,9 @@ class SimulatedInjector:
     async def _apply_beam_state_async(self) -> None:
         b = self.config.beam_state
         on = self.beam_on()
-        await self.pvdb[b.rate_pv].write(self.sim.rate_hz if on else 0.0)
+        await self._ch(b.rate_pv).write(self.sim.rate_hz if on else 0.0)
         if b.permit_pv:
-            await self.pvdb[b.permit_pv].write(float(b.permit_ok_values[0]) if on else 0.0)
+            await self._ch(b.permit_pv).write(float(b.permit_ok_values[0]) if on else 0.0)
 
     def _apply_beam_state(self) -> None:
         asyncio.get_running_loop().create_task(self._apply_beam_state_async())
@@ -290,14 +291,14 @@ class SimulatedInjector:
         task = self._wire_tasks.get(name)
         if _scalar(data) and task is not None and not task.done():
             task.cancel()
-            asyncio.get_running_loop().create_task(self.pvdb[w.status_pv].write(0))
+            asyncio.get_running_loop().create_task(self._ch(w.status_pv).write(0))
 
     async def _wire_scan(self, name: str, w: WireConfig) -> None:
-        await self.pvdb[w.status_pv].write(1)
+        await self._ch(w.status_pv).write(1)
         await asyncio.sleep(self.sim.wire_scan_s + self.faults.wire_delay)
-        count = self.pvdb[w.count_pv]
+        count = self._ch(w.count_pv)
         if not self.beam_on():
-            await self.pvdb[w.status_pv].write(w.failed_value)
+            await self._ch(w.status_pv).write(w.failed_value)
             await count.write(count.value + 1)
             return
         scale = SIZE_UNITS[w.size_unit]
@@ -307,8 +308,8 @@ class SimulatedInjector:
         for pv, v in ((w.x_rms_pv, measured[0]), (w.y_rms_pv, measured[1]),
                       (w.x_rms_err_pv, err[0]), (w.y_rms_err_pv, err[1])):
             if pv:
-                await self.pvdb[pv].write(float(v / scale))
-        await self.pvdb[w.status_pv].write(w.done_value)
+                await self._ch(pv).write(float(v / scale))
+        await self._ch(w.status_pv).write(w.done_value)
         await count.write(count.value + 1)
 
     # -- OTR screens -----------------------------------------------------------------------------------------
@@ -339,11 +340,9 @@ class SimulatedInjector:
     async def _camera_loop(self, name: str, o: OtrConfig) -> None:
         while True:
             await asyncio.sleep(self.sim.frame_period_s)
-            if o.image_pv in self._hidden:
-                continue
             flat = self._flatten(self.frame(name), o.order)
-            await self.pvdb[o.image_pv].write(np.rint(flat).astype(np.int32))
-            counter = self.pvdb[o.counter_pv]
+            await self._ch(o.image_pv).write(np.rint(flat).astype(np.int32))
+            counter = self._ch(o.counter_pv)
             await counter.write(counter.value + 1)
 
     # -- disconnecting a PV --------------------------------------------------------------------------------

@@ -1,0 +1,229 @@
+"""The adapter against the real simulated IOC over Channel Access on loopback (LCLS: wire WS02, screen OTR2).
+
+Oracles: the IOC's own record of every put it received, the analytic beam's noise-free sizes, and the
+starting setpoints read from the IOC.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from conftest import caget, caput, fast_config
+from multipoint_emittance.machine.adapter import MachineAdapter
+from multipoint_emittance.machine.backend import analytic_backend, true_sizes
+from multipoint_emittance.machine.errors import MachineUnsafe
+from multipoint_emittance.machine.events import MemoryEventLog
+
+CONTROLS = [0.47, 0.004, -0.003]
+FAULT = "SIM:LCLS:FAULT:"
+
+
+def _rows(*qs, controls=CONTROLS):
+    return torch.tensor([controls] * len(qs), dtype=torch.float64), torch.tensor(qs, dtype=torch.float64)
+
+
+def _magnet_puts(ioc, cfg):
+    names = {m.setpoint_pv: m for m in cfg.magnets}
+    return [(names[p["pv"]], p["value"]) for p in ioc.puts() if p["pv"] in names]
+
+
+def _assert_no_put_outside_limits(ioc, cfg):
+    sim = cfg.simulation
+    for magnet, value in _magnet_puts(ioc, cfg):
+        lo, hi = magnet.bounds
+        dlo, dhi = sim.drive_limits[magnet.name]
+        start = sim.initial[magnet.name]
+        assert (lo <= value <= hi or value == start) and dlo <= value <= dhi, (magnet.name, value)
+
+
+def _assert_restored(ioc, cfg):
+    """The last put to every magnet is its starting setpoint, and the IOC's setpoints read it back."""
+    last = {}
+    for magnet, value in _magnet_puts(ioc, cfg):
+        last[magnet.name] = value
+    for m in cfg.magnets:
+        start = cfg.simulation.initial[m.name]
+        assert last.get(m.name, start) == start, m.name
+        assert caget(m.setpoint_pv) == start, m.name
+
+
+@pytest.fixture
+def cfg():
+    return fast_config("lcls")
+
+
+def test_wire_sizes_match_the_beam_and_every_access_is_logged(lcls_ioc, cfg):
+    events = MemoryEventLog()
+    n_puts = len(lcls_ioc.puts())
+    with MachineAdapter(cfg, event_log=events) as machine:
+        assert machine.start_setpoints == cfg.simulation.initial
+        out = machine.beam_sizes(*_rows(-3.0, -5.0, -1.0))
+    assert out.reasons == [None, None, None]
+    truth = analytic_backend(cfg, "WS02")
+    for i, q in enumerate([-3.0, -5.0, -1.0]):
+        sx, sy = true_sizes(truth, CONTROLS, q)
+        # 3% wire noise: 5 sigma bounds; the reported errors are the noise level.
+        assert abs(out.sigma[i, 0] - sx) < 0.15 * sx and abs(out.sigma[i, 1] - sy) < 0.15 * sy
+        assert torch.allclose(out.sigma_err[i], 0.03 * torch.tensor([sx, sy], dtype=torch.float64), rtol=1e-6)
+    puts = [e for e in events.events if e["op"] == "put"]
+    ioc_puts = lcls_ioc.puts()[n_puts:]
+    assert [(e["pv"], e["value"]) for e in puts] == [(p["pv"], p["value"]) for p in ioc_puts]
+    assert all({"t", "op", "pv", "value", "ok"} <= set(e) for e in events.events)
+    assert [e["t"] for e in events.events] == sorted(e["t"] for e in events.events)
+    gets = {e["pv"] for e in events.events if e["op"] == "get"}
+    assert {m.readback_pv for m in cfg.magnets} <= gets and cfg.beam_state.rate_pv in gets
+    _assert_restored(lcls_ioc, cfg)
+
+
+def test_out_of_bounds_and_out_of_drive_limit_setpoints_are_refused_before_any_write(lcls_ioc, cfg):
+    n_puts = len(lcls_ioc.puts())
+    caput("QUAD:IN20:525:BCTRL.DRVL", -6.0)  # the record's limit is now tighter than the configured bounds
+    try:
+        with MachineAdapter(cfg) as machine:
+            out = machine.beam_sizes(*_rows(-3.0, -8.0, -2.0, controls=[0.47, 0.05, 0.0]))
+            assert all("CQ1=0.05" in r and "configured bounds [-0.015, 0.015]" in r for r in out.reasons)
+            out = machine.beam_sizes(*_rows(-8.0, -3.0))
+    finally:
+        caput("QUAD:IN20:525:BCTRL.DRVL", cfg.simulation.drive_limits["Q5"][0])
+    assert "Q5=-8 kG outside the drive limits [-6, 20]" in out.reasons[0] and out.reasons[1] is None
+    assert torch.isnan(out.sigma[0]).all() and torch.isfinite(out.sigma[1]).all()
+    new = [p for p in lcls_ioc.puts()[n_puts:] if p["pv"].endswith(":BCTRL")]
+    assert new and all(p["value"] not in (0.05, -8.0) for p in new)
+    _assert_no_put_outside_limits(lcls_ioc, cfg)
+    _assert_restored(lcls_ioc, cfg)
+
+
+def test_dry_run_reads_everything_and_makes_no_put(lcls_ioc, cfg):
+    events = MemoryEventLog()
+    n_puts = len(lcls_ioc.puts())
+    with MachineAdapter(cfg, dry_run=True, event_log=events) as machine:
+        out = machine.beam_sizes(*_rows(-3.0, -4.0))
+    assert lcls_ioc.puts()[n_puts:] == []
+    assert all(r.startswith("dry-run: nothing written (would set SOL1=0.47") for r in out.reasons)
+    skipped = [e for e in events.events if e["op"] == "put"]
+    assert skipped and all(e["skipped"] == "dry-run" for e in skipped)
+    gets = {e["pv"] for e in events.events if e["op"] == "get"}
+    assert set(cfg.selected_diagnostic.read_pvs()) <= gets and cfg.beam_state.permit_pv in gets
+
+
+def test_no_beam_fails_each_measurement_with_its_reason_and_the_run_goes_on(lcls_ioc, cfg):
+    with MachineAdapter(cfg) as machine:
+        caput(FAULT + "NO_BEAM", 1)
+        try:
+            out = machine.beam_sizes(*_rows(-3.0, -4.0))
+        finally:
+            caput(FAULT + "NO_BEAM", 0)
+        after = machine.beam_sizes(*_rows(-3.0))
+    assert all(r.startswith("no beam: IOC:BSY0:MP01:PC_RATE=0 Hz below 1 Hz") for r in out.reasons)
+    assert torch.isnan(out.sigma).all() and after.reasons == [None]
+    _assert_restored(lcls_ioc, cfg)
+
+
+def test_too_many_failures_in_a_row_stop_cleanly_with_magnets_restored(lcls_ioc):
+    cfg = fast_config("lcls", safety={"max_consecutive_failures": 2})
+    caput(FAULT + "NO_BEAM", 1)
+    try:
+        with pytest.raises(MachineUnsafe, match="2 measurements failed in a row; last: no beam") as err:
+            with MachineAdapter(cfg) as machine:
+                machine.beam_sizes(*_rows(-3.0, -4.0, -5.0))
+    finally:
+        caput(FAULT + "NO_BEAM", 0)
+    assert err.value.restored is True
+    _assert_restored(lcls_ioc, cfg)
+
+
+def test_stuck_magnet_fails_then_stops_cleanly_with_magnets_restored(lcls_ioc, cfg):
+    caput(FAULT + "STUCK", "CQ1")
+    try:
+        with pytest.raises(MachineUnsafe, match="magnets did not follow 2 times") as err:
+            with MachineAdapter(cfg) as machine:
+                out = machine.beam_sizes(*_rows(-3.0, controls=[0.47, 0.01, 0.0]))
+                assert "CQ1 readback QUAD:IN20:121:BACT=0 did not reach 0.01 kG" in out.reasons[0]
+                machine.beam_sizes(*_rows(-3.0, controls=[0.47, -0.01, 0.0]))
+    finally:
+        caput(FAULT + "STUCK", "")
+    # CQ1's readback never moved, so the restore verified at once; all setpoints are back.
+    assert err.value.restored is True
+    _assert_restored(lcls_ioc, cfg)
+    _assert_no_put_outside_limits(lcls_ioc, cfg)
+
+
+def test_slow_wire_scan_times_out_is_aborted_and_the_next_scan_works(lcls_ioc):
+    cfg = fast_config("lcls", diagnostics={"WS02": {"scan_timeout_s": 0.3, "poll_s": 0.02}})
+    with MachineAdapter(cfg) as machine:
+        caput(FAULT + "WIRE_DELAY", 5.0)
+        try:
+            out = machine.beam_sizes(*_rows(-3.0))
+        finally:
+            caput(FAULT + "WIRE_DELAY", 0.0)
+        after = machine.beam_sizes(*_rows(-3.0))
+    assert out.reasons == ["wire scan did not finish within 0.3 s (aborted)"]
+    assert any(p["pv"] == "WIRE:IN20:561:MEAS_ABORT" for p in lcls_ioc.puts())
+    assert after.reasons == [None]
+
+
+def test_otr_sizes_match_the_beam(lcls_ioc, cfg):
+    with MachineAdapter(cfg, diagnostic="OTR2") as machine:
+        out = machine.beam_sizes(*_rows(-3.0, -6.0))
+    truth = analytic_backend(cfg, "OTR2")
+    assert out.reasons == [None, None]
+    for i, q in enumerate([-3.0, -6.0]):
+        for j, s in enumerate(true_sizes(truth, CONTROLS, q)):
+            # pixelisation and noise: a few percent
+            assert abs(out.sigma[i, j] - s) < 0.05 * s
+            assert 0 < out.sigma_err[i, j] < 0.05 * s
+
+
+def test_corrupted_images_are_retried_then_fail_with_their_reason(lcls_ioc, cfg):
+    events = MemoryEventLog()
+    image_pv = cfg.diagnostics["OTR2"].image_pv
+    with MachineAdapter(cfg, diagnostic="OTR2", event_log=events) as machine:
+        caput(FAULT + "CORRUPT_IMAGES", 1)
+        retried = machine.beam_sizes(*_rows(-3.0))
+        reads_one = sum(e["pv"] == image_pv for e in events.events)
+        caput(FAULT + "CORRUPT_IMAGES", -1)
+        try:
+            failed = machine.beam_sizes(*_rows(-3.0))
+        finally:
+            caput(FAULT + "CORRUPT_IMAGES", 0)
+    n, retries = cfg.diagnostics["OTR2"].n_images, cfg.diagnostics["OTR2"].retries
+    assert retried.reasons == [None] and reads_one == 2 * n  # an attempt with one bad frame, then a good one
+    assert failed.reasons[0].startswith("bad beam") and failed.reasons[0].endswith(f"(after {retries + 1} attempts)")
+    _assert_restored(lcls_ioc, cfg)
+
+
+def test_ctrl_c_mid_measurement_restores_the_starting_setpoints(lcls_ioc, cfg):
+    def interrupt_on_q5(event):
+        if event["op"] == "put" and event["pv"] == cfg.scan_quad.setpoint_pv and event["value"] == -7.0:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        with MachineAdapter(cfg, event_log=interrupt_on_q5) as machine:
+            machine.beam_sizes(*_rows(-2.0, -7.0, -1.0))
+    _assert_restored(lcls_ioc, cfg)
+
+
+def test_a_lost_diagnostic_pv_fails_the_measurement(lcls_ioc, cfg):
+    with MachineAdapter(cfg) as machine:
+        caput(FAULT + "DISCONNECT", "WIRE:IN20:561:XRMS")
+        try:
+            out = machine.beam_sizes(*_rows(-3.0))
+        finally:
+            caput(FAULT + "DISCONNECT", "")
+    assert out.reasons == ["diagnostic PV lost: PV WIRE:IN20:561:XRMS did not answer"]
+    _assert_restored(lcls_ioc, cfg)
+
+
+def test_a_lost_magnet_pv_stops_cleanly_and_restores_the_others(lcls_ioc, cfg):
+    lost = cfg.controls[2].readback_pv  # SQ1's BACT
+    with pytest.raises(MachineUnsafe, match=f"magnet PV lost: PV {lost} did not answer") as err:
+        with MachineAdapter(cfg) as machine:
+            caput(FAULT + "DISCONNECT", lost)
+            machine.beam_sizes(*_rows(-4.0, controls=[0.475, 0.002, 0.002]))
+    caput(FAULT + "DISCONNECT", "")
+    # SQ1 could not be verified without its readback, so the restore is reported as incomplete,
+    # but every setpoint, SQ1's included, was written back.
+    assert err.value.restored is False
+    _assert_restored(lcls_ioc, cfg)
+    _assert_no_put_outside_limits(lcls_ioc, cfg)
