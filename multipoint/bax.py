@@ -29,7 +29,7 @@ from .domain import JointDomain
 from .model import ModelConfig, ObservableModel
 from .problem import MultipointProblem, as_points, validate_values
 from .samples import PathwiseSamples, PosteriorMean
-from .virtual import Execution, VirtualObjective
+from .virtual import Execution, MinimiserConfig, VirtualObjective, minimise_batched
 
 
 class BAXConfig(BaseModel):
@@ -205,24 +205,36 @@ class MultipointBAX:
 
     # -- estimate ------------------------------------------------------------------------------------
     def estimate(self) -> Estimate | None:
-        """The best controls on the posterior mean, with the objective's spread over posterior samples.
+        """The controls that minimise the posterior expectation of the objective, with its spread.
 
-        ``None`` before the model can be fitted (during the initial design).
+        The expectation is the mean of the virtual objective over the posterior samples (samples where the
+        procedure fails are left out; a setting that fails on more than half of them is not eligible). This
+        is more robust than minimising the objective of the posterior-mean function, which is smoother than
+        any sample and so biased for curvature-like objectives; that value is reported too
+        (``objective_at_mean``). ``None`` before the model can be fitted (during the initial design).
         """
         if not self._model_ready():
             return None
         self.fit()
-        mean_f = PosteriorMean(self.model)
+        samples, vo = self.samples, self.virtual_objective
+
+        def expected(controls: Tensor) -> Tensor:  # (1 or S', C, dc) -> (1, C)
+            vals = vo.evaluate(samples, controls if controls.shape[0] == 1 else controls[:1])
+            ok = torch.isfinite(vals)
+            mean = torch.where(ok, vals, torch.zeros_like(vals)).sum(0) / ok.sum(0).clamp_min(1)
+            return torch.where(ok.float().mean(0) > 0.5, mean, torch.full_like(mean, float("nan"))).unsqueeze(0)
+
         with torch.enable_grad():
-            ex = self.virtual_objective.execute(mean_f, self.domain, seed=self._step_seed(6))
-        controls = ex.best_controls[0]
+            best, _ = minimise_batched(expected, 1, self.domain, _estimate_minimiser(vo), seed=self._step_seed(6))
+        controls = best[0]
         with torch.no_grad():
-            vals = self.virtual_objective.evaluate(self.samples, controls.reshape(1, -1))[:, 0]
+            vals = vo.evaluate(samples, controls.reshape(1, -1))[:, 0]
+            at_mean = float(vo.evaluate(PosteriorMean(self.model), controls.reshape(1, -1))[0, 0])
         ok = torch.isfinite(vals)
         n_ok = int(ok.sum())
         mean = float(vals[ok].mean()) if n_ok else float("nan")
         std = float(vals[ok].std()) if n_ok > 1 else float("nan")
-        return Estimate(controls, mean, std, float(ex.best_values[0]), vals, n_ok)
+        return Estimate(controls, mean, std, at_mean, vals, n_ok)
 
     # -- run loop ------------------------------------------------------------------------------------
     def run(self, problem: MultipointProblem, n_measurements: int, sinks: Sequence = (),
@@ -235,6 +247,11 @@ class MultipointBAX:
         from .loop import run_loop
 
         return run_loop(self, problem, n_measurements, sinks, estimate_every)
+
+
+def _estimate_minimiser(vo: VirtualObjective) -> MinimiserConfig:
+    """The objective's own minimiser settings if it has them (a scan objective does), else the defaults."""
+    return getattr(vo, "minimiser", None) or MinimiserConfig()
 
 
 from .loop import RunResult, StepReport  # noqa: E402  (re-exported for users of bax)
