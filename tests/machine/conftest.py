@@ -94,7 +94,7 @@ def stop_ioc(ioc: Ioc) -> None:
     _reset_pyepics()
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def lcls_ioc(tmp_path_factory):
     ioc = start_ioc("lcls", tmp_path_factory.mktemp("ioc"))
     yield ioc

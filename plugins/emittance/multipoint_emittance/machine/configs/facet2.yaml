@@ -33,7 +33,7 @@ scan_quad:
   setpoint_pv: QUAD:IN10:525:BCTRL
   readback_pv: QUAD:IN10:525:BACT
   units: kG
-  bounds: [-10.0, 0.0]         # sign convention to be checked on the machine
+  bounds: [-8.0, 2.0]          # as the physics beamline facet-ii; sign convention to be checked on the machine
   atol: 0.01
   rtol: 0.0
   length_m: 0.108

@@ -32,7 +32,7 @@ scan_quad:
   setpoint_pv: QUAD:IN20:525:BCTRL
   readback_pv: QUAD:IN20:525:BACT
   units: kG
-  bounds: [-10.0, 0.0]         # LCLS scans Q525 over negative values
+  bounds: [-8.0, 2.0]          # as the physics beamline lcls-ws02; LCLS scans Q525 over negative values
   atol: 1.0e-3
   rtol: 1.0e-3
   length_m: 0.108

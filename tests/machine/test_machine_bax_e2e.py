@@ -1,0 +1,35 @@
+"""End to end: a short Multipoint-BAX emittance run whose every beam size comes through the adapter and the IOC."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from conftest import caget, fast_config
+
+bax_mod = pytest.importorskip("multipoint.bax")
+problem_mod = pytest.importorskip("multipoint_emittance.problem")
+
+from multipoint_emittance.machine.adapter import MachineAdapter  # noqa: E402
+from multipoint_emittance.machine.events import MemoryEventLog  # noqa: E402
+
+
+def test_short_bax_run_measures_through_the_machine_and_restores_it(lcls_ioc):
+    cfg = fast_config("lcls")
+    events = MemoryEventLog()
+    n_before = len(lcls_ioc.puts())
+    with MachineAdapter(cfg, event_log=events) as machine:
+        problem = problem_mod.make_emittance_problem("lcls-ws02", machine)
+        bax = bax_mod.MultipointBAX.for_problem(
+            problem, bax_mod.BAXConfig(n_initial=6, n_samples=4, n_features=128, seed=3))
+        result = bax.run(problem, n_measurements=8)
+    assert result.X.shape == (8, 4) and result.reasons == [None] * 8
+    assert torch.isfinite(result.Y).all() and (result.Y > 0).all()
+    # Every suggested point was set on the machine: the IOC received each Q5 value, in order.
+    q5 = [p["value"] for p in lcls_ioc.puts()[n_before:] if p["pv"] == cfg.scan_quad.setpoint_pv]
+    assert q5[:-1] == pytest.approx(result.X[:, 3].tolist())  # the last put is the restore
+    assert q5[-1] == cfg.simulation.initial["Q5"]
+    triggers = [p for p in lcls_ioc.puts()[n_before:] if p["pv"] == cfg.selected_diagnostic.trigger_pv]
+    assert len(triggers) == 8
+    for m in cfg.magnets:
+        assert caget(m.setpoint_pv) == cfg.simulation.initial[m.name]
