@@ -1,0 +1,32 @@
+"""End to end: a seeded Multipoint-BAX run on an emittance problem with a known optimum."""
+
+import pytest
+import torch
+
+bax_mod = pytest.importorskip("multipoint.bax")
+
+from multipoint.acquisition import AcquisitionConfig  # noqa: E402
+from multipoint.domain import control  # noqa: E402
+from multipoint.model import ModelConfig  # noqa: E402
+from multipoint.virtual import MinimiserConfig  # noqa: E402
+from multipoint_emittance.analytic import AnalyticBeam  # noqa: E402
+from multipoint_emittance.problem import make_emittance_problem  # noqa: E402
+from multipoint_emittance.virtual_emittance import VirtualScanConfig  # noqa: E402
+
+
+def test_bax_finds_the_emittance_optimum_within_5_percent(ws02):
+    # analytic beam: the emittance is minimal at u = 0.6 and the waists move with u (3% size noise)
+    src = AnalyticBeam(ws02.optics(), control_names=("u",), centre=(0.6,), width=(1.0,), growth=((1.0,), (1.0,)),
+                       beta_slope=((0.1,), (0.1,)), alpha_slope=((0.5,), (0.5,)), noise=0.03, seed=0)
+    problem = make_emittance_problem(ws02, src, controls=[control("u", -2, 2)],
+                                     virtual=VirtualScanConfig(n_initial=8, n_final=8),
+                                     minimiser=MinimiserConfig(n_candidates=32, n_starts=2, steps=5))
+    config = bax_mod.BAXConfig(n_initial=8, n_samples=8, n_features=256, seed=0, model=ModelConfig(fit_maxiter=50),
+                               acquisition=AcquisitionConfig(n_candidates=128, n_starts=2, steps=5))
+    bax = bax_mod.MultipointBAX.for_problem(problem, config)
+    bax.run(problem, 24, estimate_every=100)
+    est = bax.estimate()
+    true = float(problem.true_objective(est.controls.reshape(1, -1)))
+    assert true <= 1.05 * problem.optimum.value, (est.controls, true / problem.optimum.value)
+    # 24 single beam sizes: fewer than two adaptive scans of a black-box optimiser
+    assert bax.n_observations == 24
