@@ -27,7 +27,22 @@ Measure = Callable[[np.ndarray], BeamSizes]
 """``measure(q_kg (k,)) -> BeamSizes`` at the fixed controls of the scan."""
 
 
-class AdaptiveScanConfig(BaseModel):
+class WindowConfig(BaseModel):
+    """How a fine window is chosen and a fit accepted; shared by the machine-side and the virtual scan.
+
+    level: the window is where the rough parabola is below ``level`` x its minimum; max_half_width_kg,
+    min_width_kg: limits of the window; require_waist: a fit whose waist is not inside its data fails.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    level: float = Field(default=2.0, gt=1.0)
+    max_half_width_kg: float = Field(default=2.5, gt=0)
+    min_width_kg: float = Field(default=1.0, gt=0)
+    require_waist: bool = True
+
+
+class AdaptiveScanConfig(WindowConfig):
     """Counts and tolerances of each step (defaults follow the paper and PyEmittance's description).
 
     rough_kg: rough-scan settings; ``None``: ``n_rough`` evenly over the quad bounds.
@@ -38,20 +53,14 @@ class AdaptiveScanConfig(BaseModel):
     require_waist, max_relative_error: passed to the fit.
     """
 
-    model_config = ConfigDict(extra="forbid")
-
     rough_kg: tuple[float, ...] | None = None
     n_rough: int = Field(default=4, ge=3)
     n_fine: int = Field(default=7, ge=3)
-    level: float = Field(default=2.0, gt=1.0)
-    max_half_width_kg: float = Field(default=2.5, gt=0)
-    min_width_kg: float = Field(default=1.0, gt=0)
     reuse_tol_kg: float = Field(default=0.05, ge=0)
     symmetry: bool = True
     max_symmetry_points: int = Field(default=3, ge=0)
     convex: bool = True
     n_target: int = Field(default=7, ge=3)
-    require_waist: bool = True
     max_relative_error: float | None = Field(default=None, gt=0)
 
     @model_validator(mode="after")

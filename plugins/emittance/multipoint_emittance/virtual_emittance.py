@@ -27,12 +27,13 @@ from __future__ import annotations
 from typing import Literal
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 from torch import Tensor
 
 from multipoint.domain import JointDomain
 from multipoint.virtual import FunctionBatch, MinimiserConfig, ScanObjective, ScanResult
 
+from .adaptive_scan import WindowConfig
 from .batched_fit import BatchedFit, fit_batched
 from .optics import ScanOptics
 
@@ -40,21 +41,15 @@ Observable = Literal["sigma", "sigma2"]
 Objective = Literal["emittance", "emittance_bmag"]
 
 
-class VirtualScanConfig(BaseModel):
-    """Settings of the virtual scan (see the module docstring)."""
-
-    model_config = ConfigDict(extra="forbid")
+class VirtualScanConfig(WindowConfig):
+    """Settings of the virtual scan (see the module docstring; window settings: :class:`WindowConfig`)."""
 
     mode: Literal["adaptive", "dense"] = "adaptive"
     n_initial: int = Field(default=10, ge=3)
     n_final: int = Field(default=10, ge=3)
     n_dense: int = Field(default=30, ge=3)
-    level: float = Field(default=2.0, gt=1.0)
-    max_half_width_kg: float = Field(default=2.5, gt=0)
-    min_width_kg: float = Field(default=1.0, gt=0)
     fit_on: Literal["window", "all"] = "window"
     weighting: Literal["relative", "uniform"] = "relative"
-    require_waist: bool = True
 
 
 class VirtualEmittance(ScanObjective):
