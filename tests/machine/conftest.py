@@ -23,7 +23,7 @@ from multipoint_emittance.machine.config import MachineConfig, _merge, load_mach
 # Tiny waits so that the suite is fast; the logic is the same as with the real machine's seconds.
 FAST_IOC_ARGS = ["--ramp-delay", "0.01", "--ramp-rate", "200", "--wire-scan-time", "0.05", "--frame-period", "0.02"]
 FAST_OVERRIDES = {
-    "timing": {"settle_s": 0.0, "magnet_timeout_s": 1.0, "poll_s": 0.01, "connection_timeout_s": 2.0,
+    "timing": {"settle_s": 0.0, "magnet_timeout_s": 1.0, "poll_s": 0.01, "connection_timeout_s": 1.0,
                "put_timeout_s": 2.0},
     "beam_state": {"wait_s": 0.1, "poll_s": 0.02},
 }
@@ -38,6 +38,7 @@ class Ioc:
 
     machine: str
     port: int
+    repeater_port: int
     proc: subprocess.Popen
     put_log: Path
 
@@ -77,13 +78,15 @@ def start_ioc(machine: str, tmp: Path, *args: str) -> Ioc:
         proc.kill()
         proc.wait()
         raise RuntimeError(f"IOC did not start: {line!r} (exit {proc.poll()})")
+    ioc = Ioc(machine, port, repeater, proc, put_log)
+    _active.append(ioc)
     ca_env.apply(ca_env.client_env(port, repeater))
     _reset_pyepics()
-    return Ioc(machine, port, proc, put_log)
+    return ioc
 
 
 def stop_ioc(ioc: Ioc) -> None:
-    """Stop the IOC by its pid and reset the pyepics context."""
+    """Stop the IOC by its pid; point the client back at the IOC started before it (fresh pyepics context)."""
     ioc.proc.terminate()
     try:
         ioc.proc.wait(timeout=5)
@@ -91,12 +94,27 @@ def stop_ioc(ioc: Ioc) -> None:
         ioc.proc.kill()
         ioc.proc.wait()
     ioc.proc.stdout.close()
+    _active.remove(ioc)
+    if _active:
+        ca_env.apply(ca_env.client_env(_active[-1].port, _active[-1].repeater_port))
     _reset_pyepics()
+
+
+_active: list[Ioc] = []  # running IOCs, most recent last; the client talks to the last one
 
 
 @pytest.fixture(scope="session")
 def lcls_ioc(tmp_path_factory):
+    """The LCLS IOC shared by the tests that leave it as they found it."""
     ioc = start_ioc("lcls", tmp_path_factory.mktemp("ioc"))
+    yield ioc
+    stop_ioc(ioc)
+
+
+@pytest.fixture
+def own_lcls_ioc(tmp_path):
+    """An LCLS IOC for one test (a disconnected channel would otherwise wait out pyepics' search back-off)."""
+    ioc = start_ioc("lcls", tmp_path)
     yield ioc
     stop_ioc(ioc)
 

@@ -204,26 +204,26 @@ def test_ctrl_c_mid_measurement_restores_the_starting_setpoints(lcls_ioc, cfg):
     _assert_restored(lcls_ioc, cfg)
 
 
-def test_a_lost_diagnostic_pv_fails_the_measurement(lcls_ioc, cfg):
-    with MachineAdapter(cfg) as machine:
-        caput(FAULT + "DISCONNECT", "WIRE:IN20:561:XRMS")
-        try:
-            out = machine.beam_sizes(*_rows(-3.0))
-        finally:
-            caput(FAULT + "DISCONNECT", "")
-    assert out.reasons == ["diagnostic PV lost: PV WIRE:IN20:561:XRMS did not answer"]
-    _assert_restored(lcls_ioc, cfg)
-
-
-def test_a_lost_magnet_pv_stops_cleanly_and_restores_the_others(lcls_ioc, cfg):
-    lost = cfg.controls[2].readback_pv  # SQ1's BACT
-    with pytest.raises(MachineUnsafe, match=f"magnet PV lost: PV {lost} did not answer") as err:
+def test_a_put_the_server_clips_is_caught_by_reading_the_setpoint_back(lcls_ioc):
+    # Without the drive-limit check the adapter relies on the read-back: pyepics reports the clipped put as done.
+    cfg = fast_config("lcls", scan_quad={"read_drive_limits": False})
+    caput("QUAD:IN20:525:BCTRL.DRVL", -6.0)
+    try:
         with MachineAdapter(cfg) as machine:
-            caput(FAULT + "DISCONNECT", lost)
-            machine.beam_sizes(*_rows(-4.0, controls=[0.475, 0.002, 0.002]))
-    caput(FAULT + "DISCONNECT", "")
-    # SQ1 could not be verified without its readback, so the restore is reported as incomplete,
-    # but every setpoint, SQ1's included, was written back.
-    assert err.value.restored is False
+            out = machine.beam_sizes(*_rows(-7.0))
+    finally:
+        caput("QUAD:IN20:525:BCTRL.DRVL", cfg.simulation.drive_limits["Q5"][0])
+    assert out.reasons == ["Q5: wrote -7 to QUAD:IN20:525:BCTRL but it reads back -6 (refused or clipped by the server)"]
     _assert_restored(lcls_ioc, cfg)
-    _assert_no_put_outside_limits(lcls_ioc, cfg)
+
+
+def test_events_go_to_a_json_lines_file(lcls_ioc, cfg, tmp_path):
+    import json
+
+    path = tmp_path / "events.jsonl"
+    with MachineAdapter(cfg, event_log=path) as machine:
+        machine.beam_sizes(*_rows(-2.5))
+    events = [json.loads(line) for line in path.read_text().splitlines()]
+    ops = {e["op"] for e in events}
+    assert ops == {"get", "put"} and all(isinstance(e["t"], float) and e["ok"] for e in events)
+    assert any(e["op"] == "put" and e["pv"] == "QUAD:IN20:525:BCTRL" and e["value"] == -2.5 for e in events)
