@@ -162,6 +162,16 @@ class MultipointBAX:
         assert self._samples is not None
         return self._samples
 
+    @property
+    def fitted_samples(self) -> PathwiseSamples | None:
+        """The samples of the last fit, without refitting (``None`` before the first fit).
+
+        Between a measurement and the next :meth:`suggest` these are the samples that chose that measurement
+        and gave the step's estimate; a sink that draws them must not trigger a refit (it would move the fit's
+        cost into the sink and out of the next step's timings).
+        """
+        return self._samples
+
     def _model_ready(self) -> bool:
         finite = torch.isfinite(self.Y)
         return int(finite.all(-1).sum()) >= self.config.n_initial and bool((finite.sum(0) >= 2).all())

@@ -2,7 +2,13 @@
 
     multipoint problems                              list installed problems
     multipoint run PROBLEM [--measurements N] [--seed S] [--out DIR] [--config FILE] [--option KEY=VALUE]
-    multipoint resume RUN_DIR [--measurements N]     continue a run from its durable record
+                           [--rerun FILE.rrd] [--rerun-serve PORT [--rerun-bind ADDR]]
+    multipoint resume RUN_DIR [--measurements N] [--rerun FILE.rrd] [--rerun-serve PORT]
+                                                     continue a run from its durable record
+    multipoint report RUN_DIR [--out DIR]            figures and a summary from a run record
+
+``--rerun`` writes a rerun recording of the run, ``--rerun-serve`` serves it live to a viewer (on 127.0.0.1
+unless ``--rerun-bind`` says otherwise); see :mod:`multipoint.monitor`.
 
 Plugins add subcommands through the entry-point group ``multipoint.commands`` (a function that receives the
 argparse subparsers, e.g. ``multipoint emittance fit``).
@@ -11,7 +17,9 @@ argparse subparsers, e.g. ``multipoint emittance fit``).
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import json
+import socket
 import sys
 import time
 from pathlib import Path
@@ -70,6 +78,74 @@ def _positive(name: str):
     return parse
 
 
+def _integer(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer")
+
+
+def _rrd_path(text: str) -> Path:
+    p = Path(text)
+    if p.suffix != ".rrd":
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a file name ending in .rrd")
+    if p.exists():
+        raise argparse.ArgumentTypeError(f"{text!r}: the file exists; expected a new recording path")
+    return p
+
+
+def _port(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        v = -1
+    if not 1 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a TCP port number from 1 to 65535")
+    return v
+
+
+def _address(text: str) -> str:
+    try:
+        return str(ipaddress.ip_address(text))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected an IP address such as 127.0.0.1")
+
+
+def _check_port_free(bind: str, port: int) -> str | None:
+    """An error message if ``bind:port`` cannot be listened on, else None (checked before the run starts)."""
+    family = socket.AF_INET6 if ":" in bind else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((bind, port))
+        except OSError as exc:
+            return f"--rerun-serve {port}: cannot listen on {bind}:{port} ({exc.strerror}); expected a free port"
+    return None
+
+
+def _monitor_sinks(args, bax, diagnostics) -> list:
+    """The rerun monitor if ``--rerun`` or ``--rerun-serve`` was given (rerun is imported only then)."""
+    if args.rerun is None and args.rerun_serve is None:
+        return []
+    from .monitor import RerunMonitor
+
+    mon = RerunMonitor(bax, path=args.rerun, serve_port=args.rerun_serve, bind=args.rerun_bind,
+                       diagnostics=diagnostics)
+    if args.rerun is not None:
+        print(f"rerun recording: {args.rerun}", file=sys.stderr)
+    if mon.url is not None:
+        print(f"rerun: serving on {args.rerun_bind}:{args.rerun_serve}; view it with: rerun {mon.url}", file=sys.stderr)
+    return [mon]
+
+
+def _check_monitor_args(args) -> str | None:
+    if args.rerun_bind is not None and args.rerun_serve is None:
+        return f"--rerun-bind {args.rerun_bind}: only used with --rerun-serve PORT, which was not given"
+    args.rerun_bind = args.rerun_bind or "127.0.0.1"
+    if args.rerun_serve is not None:
+        return _check_port_free(args.rerun_bind, args.rerun_serve)
+    return None
+
+
 def cmd_problems(args) -> int:
     problems = registry.available_problems()
     if not problems:
@@ -82,18 +158,23 @@ def cmd_problems(args) -> int:
     return 0
 
 
-def _execute(problem, bax, n_measurements: int, out: Path, metadata: dict, quiet: bool) -> int:
+def _execute(problem, bax, n_measurements: int, out: Path, metadata: dict, args) -> int:
+    from .diagnostics import Diagnostics
     from .progress import ProgressPrinter
     from .store import RunRecord
 
-    sinks = [RunRecord(out, metadata)]
-    if not quiet:
+    diagnostics = Diagnostics(bax, problem, run_dir=out)
+    sinks = [RunRecord(out, metadata), diagnostics]
+    monitors = _monitor_sinks(args, bax, diagnostics)
+    sinks.extend(monitors)
+    if not args.quiet:
         sinks.append(ProgressPrinter(n_measurements, problem.domain.control_names))
-    sinks.extend(metadata.pop("_extra_sinks", []))
     try:
         result = bax.run(problem, n_measurements, sinks=sinks)
     finally:
         problem.close()
+        for m in monitors:  # also on error or Ctrl-C: flush what was recorded, stop serving
+            m.close()
     est = result.estimate
     print(f"record: {out}")
     if est is None:
@@ -113,6 +194,10 @@ def _execute(problem, bax, n_measurements: int, out: Path, metadata: dict, quiet
 def cmd_run(args) -> int:
     from .bax import BAXConfig, MultipointBAX
 
+    problem_msg = _check_monitor_args(args)
+    if problem_msg:
+        print(f"error: {problem_msg}", file=sys.stderr)
+        return 2
     cfg = _load_config(args.config)
     options = {**(cfg.get("problem") or {}), **_parse_options(args.option)}
     try:
@@ -137,13 +222,19 @@ def cmd_run(args) -> int:
         return 2
     bax = MultipointBAX.for_problem(problem, config)
     meta = dict(problem_name=args.problem, problem_options=options, n_measurements=args.measurements)
-    return _execute(problem, bax, args.measurements, out, meta, args.quiet)
+    if problem.optimum is not None:  # benchmarks: lets the report compare with the truth from the record alone
+        meta["known_optimum"] = dict(controls=problem.optimum.controls.tolist(), value=problem.optimum.value)
+    return _execute(problem, bax, args.measurements, out, meta, args)
 
 
 def cmd_resume(args) -> int:
     from .bax import BAXConfig, MultipointBAX
     from .store import load_measurements, read_jsonl
 
+    problem_msg = _check_monitor_args(args)
+    if problem_msg:
+        print(f"error: {problem_msg}", file=sys.stderr)
+        return 2
     run_dir = Path(args.run_dir)
     meta_path = run_dir / "run.json"
     if not meta_path.exists():
@@ -160,7 +251,27 @@ def cmd_resume(args) -> int:
     n = args.measurements or meta["n_measurements"]
     keep = dict(problem_name=meta["problem_name"], problem_options=meta.get("problem_options", {}),
                 n_measurements=n)
-    return _execute(problem, bax, n, run_dir, keep, args.quiet)
+    return _execute(problem, bax, n, run_dir, keep, args)
+
+
+def cmd_report(args) -> int:
+    from .report import ReportError, write_report
+
+    try:
+        files = write_report(args.run_dir, args.out)
+    except ReportError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    for f in files:
+        print(f)
+    return 0
+
+
+def _add_monitor_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--rerun", type=_rrd_path, metavar="FILE.rrd", help="write a rerun recording of the run")
+    p.add_argument("--rerun-serve", type=_port, metavar="PORT", help="serve the recording live on this port")
+    p.add_argument("--rerun-bind", type=_address, metavar="ADDR",
+                   help="address to serve on (default 127.0.0.1: this machine only)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -171,17 +282,23 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="run Multipoint-BAX on a problem")
     p.add_argument("problem")
     p.add_argument("--measurements", "-n", type=_positive("--measurements"), default=60)
-    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--seed", type=_integer, default=None)
     p.add_argument("--out", help="run directory (default runs/PROBLEM-TIMESTAMP)")
     p.add_argument("--config", help="YAML/JSON with 'bax' and 'problem' sections")
     p.add_argument("--option", "-o", action="append", default=[], metavar="KEY=VALUE", help="problem option")
     p.add_argument("--quiet", "-q", action="store_true")
+    _add_monitor_args(p)
     p.set_defaults(func=cmd_run)
     p = sub.add_parser("resume", help="continue a run from its record")
     p.add_argument("run_dir")
     p.add_argument("--measurements", "-n", type=_positive("--measurements"), default=None)
     p.add_argument("--quiet", "-q", action="store_true")
+    _add_monitor_args(p)
     p.set_defaults(func=cmd_resume)
+    p = sub.add_parser("report", help="figures and a markdown summary from a run record")
+    p.add_argument("run_dir")
+    p.add_argument("--out", help="output directory (default RUN_DIR/report)")
+    p.set_defaults(func=cmd_report)
     for ep in registry.plugin_commands():
         try:
             ep.load()(sub)

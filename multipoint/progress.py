@@ -1,11 +1,15 @@
-"""A plain-text progress sink for the console: one line per measurement.
+"""Console progress of a run: a live bar on a terminal, one line per measurement otherwise.
 
 Shows the measurement count, how the point was chosen, the current estimate with its spread over posterior
-samples, any failure reason, and the step time, so an operator can follow a run without a viewer.
+samples, any failure reason, the step time and the time left, so an operator can follow a run without a
+viewer. On a terminal the bar is redrawn in place (failures and the initial design still get their own
+lines, so nothing is lost from the scrollback); when the stream is a file or a pipe (a log, CI) every
+measurement is one line.
 """
 
 from __future__ import annotations
 
+import shutil
 import sys
 import time
 from typing import TextIO
@@ -15,23 +19,55 @@ def _fmt(v: float) -> str:
     return "nan" if v != v else f"{v:.4g}"
 
 
-class ProgressPrinter:
-    """Prints ``[ step/total] kind  estimate ± spread  controls  step time`` lines to ``stream``."""
+def _duration(seconds: float) -> str:
+    s = int(round(seconds))
+    if s < 60:
+        return f"{s}s"
+    if s < 3600:
+        return f"{s // 60}m{s % 60:02d}s"
+    return f"{s // 3600}h{(s % 3600) // 60:02d}m"
 
-    def __init__(self, total: int, control_names: tuple[str, ...], stream: TextIO | None = None):
+
+class ProgressPrinter:
+    """Sink of the run loop printing progress to ``stream`` (default stderr).
+
+    Args:
+        total: the measurement budget of the run.
+        control_names: names of the controls, to print the estimated optimum.
+        stream: where to print.
+        live: redraw a bar in place; default: whether ``stream`` is a terminal.
+    """
+
+    def __init__(self, total: int, control_names: tuple[str, ...], stream: TextIO | None = None,
+                 live: bool | None = None):
         self.total = total
-        self.control_names = control_names
+        self.control_names = tuple(control_names)
         self.stream = stream or sys.stderr
+        if live is None:
+            isatty = getattr(self.stream, "isatty", None)
+            live = bool(isatty and isatty())
+        self.live = live
         self._t = time.perf_counter()
+        self._start_step = 0
+        self._model_seconds = 0.0
+        self._model_steps = 0
+        self._bar_shown = False
+
+    def _print(self, text: str) -> None:
+        if self._bar_shown:  # wipe the bar before a normal line
+            self.stream.write("\r\033[K")
+            self._bar_shown = False
+        print(text, file=self.stream, flush=True)
 
     def on_start(self, info: dict) -> None:
         done = info.get("resumed_from", 0)
+        self._start_step = done
         where = f", resuming after {done} measurements" if done else ""
-        print(f"multipoint: {info['problem']['name']}: {self.total} measurements{where}", file=self.stream, flush=True)
+        self._print(f"multipoint: {info['problem']['name']}: {self.total} measurements{where}")
+        self._t = time.perf_counter()
 
-    def on_step(self, report) -> None:
-        now = time.perf_counter()
-        dt, self._t = now - self._t, now
+    def describe(self, report, dt: float) -> str:
+        """The status of one step as one line (without the bar)."""
         width = len(str(self.total))
         line = f"[{report.step + 1:>{width}}/{self.total}] {report.info.kind:<7}"
         est = report.estimate
@@ -41,4 +77,38 @@ class ProgressPrinter:
         if report.reason:
             line += f"  FAILED: {report.reason}"
         line += f"  ({dt:.2f} s)"
-        print(line, file=self.stream, flush=True)
+        return line
+
+    def _eta(self, report) -> str:
+        left = self.total - report.step - 1
+        if left <= 0 or not self._model_steps:
+            return ""
+        # model-based steps dominate; the initial design costs next to nothing
+        return f"  ~{_duration(left * self._model_seconds / self._model_steps)} left"
+
+    def on_step(self, report) -> None:
+        now = time.perf_counter()
+        dt, self._t = now - self._t, now
+        if report.info.kind != "initial":
+            self._model_seconds += dt
+            self._model_steps += 1
+        line = self.describe(report, dt)
+        if not self.live:
+            self._print(line)
+            return
+        if report.reason:
+            self._print(line)
+        done = report.step + 1
+        cols = shutil.get_terminal_size((100, 20)).columns
+        n = max(10, min(30, cols // 5))
+        filled = int(n * done / max(self.total, 1))
+        bar = f"{'#' * filled}{'.' * (n - filled)} {line}{self._eta(report)}"
+        self.stream.write("\r\033[K" + bar[: cols - 1])
+        self.stream.flush()
+        self._bar_shown = True
+
+    def on_end(self, result) -> None:
+        if self._bar_shown:
+            self.stream.write("\n")
+            self.stream.flush()
+            self._bar_shown = False

@@ -1,0 +1,282 @@
+"""``multipoint report RUN_DIR``: figures and a short markdown summary from a run record alone.
+
+Reads the files of :mod:`multipoint.store` (``run.json``, ``measurements.jsonl``, ``estimates.jsonl``,
+``steps.jsonl``) and, when present, ``diagnostics.jsonl`` (:mod:`multipoint.diagnostics`); it needs neither the
+problem nor the optimiser. Writes into ``RUN_DIR/report`` (or ``out``):
+
+- ``convergence.png``: the estimated objective with its spread over posterior samples (and the true objective
+  for benchmarks), and the model's prediction error on each new measurement, the paper's convergence monitor;
+- ``posterior_scans.png``: the posterior along the measurement variable at the estimated optimum, early in
+  the run and at the end (sample curves, posterior mean, nearby measurements; the paper's figures 9 and 10);
+- ``controls.png``: the control trajectory (measured controls and the estimate, per control);
+- ``summary.md``: the final estimate, convergence, timings and failures, linking the figures.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import statistics
+from collections import Counter
+from pathlib import Path
+
+from .store import read_jsonl
+
+FIGURES = ("convergence.png", "posterior_scans.png", "controls.png")
+
+
+class ReportError(ValueError):
+    """The directory is not a usable run record."""
+
+
+def _num(v) -> float:
+    return float("nan") if v is None else float(v)
+
+
+class RunData:
+    """The run record of ``run_dir`` as plain Python lists (NaN for missing values)."""
+
+    def __init__(self, run_dir: str | Path):
+        self.dir = Path(run_dir)
+        meta = self.dir / "run.json"
+        if not meta.exists():
+            raise ReportError(f"{str(self.dir)!r} is not a run directory: no run.json")
+        self.meta = json.loads(meta.read_text())
+        self.problem = self.meta["problem"]
+        self.variables = self.problem["domain"]
+        self.controls = [v["name"] for v in self.variables if v["role"] == "control"]
+        self.settings = [v["name"] for v in self.variables if v["role"] == "measurement"]
+        self.observables = list(self.problem["observables"])
+        self.measurements = read_jsonl(self.dir / "measurements.jsonl")
+        if not self.measurements:
+            raise ReportError(f"{str(self.dir)!r}: no measurements recorded yet")
+        self.steps = {r["step"]: r for r in read_jsonl(self.dir / "steps.jsonl")}
+        est = read_jsonl(self.dir / "estimates.jsonl")
+        self.estimates = [r for r in est if not r.get("final")]
+        finals = [r for r in est if r.get("final")]
+        self.final = finals[-1] if finals else (est[-1] if est else None)
+        # an estimate at step s is based on s measurements: plot it at s, with the final one at the end
+        self.trajectory = self.estimates + ([finals[-1]] if finals else [])
+        self.diagnostics = read_jsonl(self.dir / "diagnostics.jsonl")
+        self.unit = {v["name"]: v.get("unit", "") for v in self.variables}
+        self.optimum = self.meta.get("known_optimum")
+
+    def label(self, name: str) -> str:
+        u = self.unit.get(name, "")
+        return f"{name} [{u}]" if u else name
+
+    def prediction_errors(self) -> dict[str, list[tuple[int, float, float]]]:
+        """Per observable: (measurement count, measured - predicted, predictive std) per model-based step."""
+        out: dict[str, list] = {o: [] for o in self.observables}
+        for m in self.measurements:
+            s = self.steps.get(m["step"])
+            if not s or s.get("predicted_mean") is None:
+                continue
+            for k, o in enumerate(self.observables):
+                y = _num(m["values"].get(o))
+                mu, sd = _num(s["predicted_mean"][k]), _num(s["predicted_std"][k])
+                if math.isfinite(y) and math.isfinite(mu):
+                    out[o].append((m["step"] + 1, y - mu, sd))
+        return out
+
+    def true_objectives(self) -> list[tuple[int, float]]:
+        return [(d["step"], d["true_objective"]) for d in self.diagnostics
+                if d.get("true_objective") is not None]
+
+    def scans(self) -> list[dict]:
+        """Diagnostics rows that carry a posterior scan, in step order (the final one last)."""
+        return [d for d in self.diagnostics if d.get("scan")]
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only; never a window
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_convergence(data: RunData, path: Path) -> None:
+    """Estimated objective ± spread (top) and prediction error with ±2 predictive std (bottom) per step."""
+    plt = _pyplot()
+    n_obs = len(data.observables)
+    fig, axes = plt.subplots(1 + n_obs, 1, figsize=(8, 3 + 2.2 * n_obs), sharex=True, squeeze=False)
+    ax = axes[0, 0]
+    if data.trajectory:
+        st = [r["step"] for r in data.trajectory]
+        mean = [_num(r["objective_mean"]) for r in data.trajectory]
+        sd = [_num(r["objective_std"]) for r in data.trajectory]
+        ax.plot(st, mean, color="C0", label="estimate: mean over posterior samples")
+        ax.fill_between(st, [m - s for m, s in zip(mean, sd)], [m + s for m, s in zip(mean, sd)], color="C0",
+                        alpha=0.25, label="± 1 std over samples")
+        ax.plot(st, [_num(r.get("objective_at_mean")) for r in data.trajectory], color="C0", ls="--", lw=1,
+                label="on the posterior mean")
+    true = data.true_objectives()
+    if true:
+        ax.plot(*zip(*true), color="C2", marker=".", label="true objective at the estimate")
+    if data.optimum:
+        ax.axhline(data.optimum["value"], color="k", ls=":", lw=1, label="known optimum")
+    ax.set_ylabel("objective")
+    ax.set_title(f"{data.meta.get('problem_name', data.problem['name'])}: estimated optimum")
+    ax.legend(fontsize=7, loc="best")
+    errors = data.prediction_errors()
+    for k, o in enumerate(data.observables):
+        ax = axes[1 + k, 0]
+        rows = errors[o]
+        if rows:
+            st, err, sd = zip(*rows)
+            ax.fill_between(st, [-2 * s for s in sd], [2 * s for s in sd], color="C4", alpha=0.2,
+                            label="± 2 predictive std")
+            ax.plot(st, err, color="C4", marker=".", label="measured − predicted")
+        ax.axhline(0.0, color="k", lw=0.5)
+        ax.set_ylabel(f"{o} error")
+        ax.legend(fontsize=7, loc="best")
+    axes[-1, 0].set_xlabel("measurements so far")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_scans(data: RunData, path: Path) -> None:
+    """Posterior scans at the estimate: one row per observable, columns early and final."""
+    plt = _pyplot()
+    scans = data.scans()
+    picks = [scans[0], scans[-1]] if len(scans) > 1 else scans
+    n_obs = len(data.observables)
+    fig, axes = plt.subplots(n_obs, max(1, len(picks)), figsize=(5 * max(1, len(picks)), 3.2 * n_obs),
+                             squeeze=False)
+    if not picks:
+        for k in range(n_obs):
+            axes[k, 0].text(0.5, 0.5, "no posterior scan recorded\n(the model never became ready)",
+                            ha="center", va="center", transform=axes[k, 0].transAxes)
+    for j, d in enumerate(picks):
+        sc = d["scan"]
+        z = sc["settings"]
+        title = ("final estimate" if d["kind"] == "final" else "estimate") + f" after {d['step']} measurements"
+        ctl = ", ".join(f"{c}={v:.4g}" for c, v in (d.get("controls") or {}).items())
+        for k, o in enumerate(data.observables):
+            ax = axes[k, j]
+            for i, curve in enumerate(sc["samples"][o]):
+                ax.plot(z, [_num(v) for v in curve], color="0.6", lw=0.8, alpha=0.6,
+                        label="posterior samples" if i == 0 else None)
+            ax.plot(z, [_num(v) for v in sc["mean"][o]], color="red", lw=2, label="posterior mean")
+            mz = sc["measured"]["settings"]
+            mv = [_num(v) for v in sc["measured"]["values"][o]]
+            if mz:
+                ax.plot(mz, mv, "o", color="C0", ms=4,
+                        label=f"measured within {sc['radius']:g} of these controls")
+            ax.set_xlabel(data.label(sc["variable"]))
+            ax.set_ylabel(o)
+            ax.set_title(f"{title}\n{ctl}", fontsize=8)
+            ax.legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_controls(data: RunData, path: Path) -> None:
+    """Per control: the measured controls (initial design and model-chosen) and the estimate per step."""
+    plt = _pyplot()
+    nc = len(data.controls)
+    fig, axes = plt.subplots(nc, 1, figsize=(8, 2.2 * nc + 0.6), sharex=True, squeeze=False)
+    bounds = {v["name"]: (v["lower"], v["upper"]) for v in data.variables}
+    kinds = {s: r["kind"] for s, r in data.steps.items()}
+    for k, c in enumerate(data.controls):
+        ax = axes[k, 0]
+        for kind, color, label in (("initial", "0.5", "measured (initial design)"), (None, "C1", "measured (chosen)")):
+            rows = [(m["step"] + 1, m["point"][c]) for m in data.measurements
+                    if (kinds.get(m["step"]) == "initial") == (kind == "initial")]
+            if rows:
+                ax.plot(*zip(*rows), "o", color=color, ms=3, label=label)
+        if data.trajectory:
+            ax.plot([r["step"] for r in data.trajectory], [r["controls"][c] for r in data.trajectory], color="C0",
+                    lw=2, marker=".", label="estimate")
+        if data.optimum:
+            ax.axhline(data.optimum["controls"][k], color="k", ls=":", lw=1, label="known optimum")
+        ax.set_ylim(*bounds[c])
+        ax.set_ylabel(data.label(c))
+    axes[0, 0].legend(fontsize=7, loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=4, frameon=False)
+    axes[-1, 0].set_xlabel("measurements so far")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def summary_markdown(data: RunData) -> str:
+    """The short markdown summary of the run."""
+    n = len(data.measurements)
+    reasons = Counter(m["reason"] for m in data.measurements if m.get("reason"))
+    cfg = data.meta.get("config", {})
+    name = data.meta.get("problem_name", data.problem["name"])
+    lines = [f"# Run report: {name}", "",
+             f"- record: `{data.dir}`",
+             f"- measurements: {n} of {data.meta.get('n_measurements', n)} ({sum(reasons.values())} failed)",
+             f"- optimiser: {cfg.get('n_initial', '?')} initial points, {cfg.get('n_samples', '?')} posterior "
+             f"samples, seed {cfg.get('seed', '?')}", ""]
+    fin = data.final
+    lines += ["## Estimated optimum", ""]
+    if fin is None:
+        lines += ["No estimate: too few valid measurements to fit the model.", ""]
+    else:
+        head = "| control | estimate |" + (" known optimum |" if data.optimum else "")
+        lines += [head, "|---|---|" + ("---|" if data.optimum else "")]
+        for k, c in enumerate(data.controls):
+            row = f"| {data.label(c)} | {fin['controls'][c]:.6g} |"
+            if data.optimum:
+                row += f" {data.optimum['controls'][k]:.6g} |"
+            lines.append(row)
+        lines += ["", f"Objective at the estimate: {_num(fin['objective_mean']):.6g} ± "
+                      f"{_num(fin['objective_std']):.3g} over {fin['n_valid']} posterior samples (on the posterior "
+                      f"mean: {_num(fin.get('objective_at_mean')):.6g}) after {fin['step']} measurements."]
+        true = data.true_objectives()
+        if true:
+            t = true[-1][1]
+            line = f"True objective there: {t:.6g}"
+            if data.optimum:
+                line += f", {t / data.optimum['value']:.4f} × the known optimum {data.optimum['value']:.6g}"
+            lines += ["", line + "."]
+        lines.append("")
+    errors = data.prediction_errors()
+    if any(errors.values()):
+        lines += ["## Convergence", "",
+                  "Prediction error of the model on each new measurement, last 10 model-based steps:", "",
+                  "| observable | median abs. error | median abs. error / predictive std |", "|---|---|---|"]
+        for o in data.observables:
+            rows = errors[o][-10:]
+            if rows:
+                ae = statistics.median(abs(e) for _, e, _ in rows)
+                z = statistics.median(abs(e) / s for _, e, s in rows if s > 0) if any(s > 0 for *_, s in rows) \
+                    else float("nan")
+                lines.append(f"| {o} | {ae:.4g} | {z:.3g} |")
+        lines.append("")
+    timed = [r["timings"] for r in data.steps.values() if r.get("timings")]
+    if timed:
+        parts = sorted({k for t in timed for k in t})
+        meas = [m.get("measure_seconds") or 0.0 for m in data.measurements]
+        lines += ["## Time", "", f"Mean seconds per model-based step ({len(timed)} steps):", "",
+                  "| part | seconds |", "|---|---|"]
+        lines += [f"| {p} | {statistics.fmean(t.get(p, 0.0) for t in timed):.3g} |" for p in parts]
+        lines += [f"| measure (all steps) | {statistics.fmean(meas):.3g} |", ""]
+    if reasons:
+        lines += ["## Failed measurements", "", "| reason | count |", "|---|---|"]
+        lines += [f"| {r} | {c} |" for r, c in reasons.most_common()]
+        lines.append("")
+    lines += ["## Figures", ""] + [f"![{f[:-4]}]({f})" for f in FIGURES] + [""]
+    return "\n".join(lines)
+
+
+def write_report(run_dir: str | Path, out: str | Path | None = None) -> list[Path]:
+    """Write the figures and ``summary.md`` of ``run_dir`` into ``out`` (default ``RUN_DIR/report``).
+
+    Returns the paths written. Raises :class:`ReportError` if ``run_dir`` is not a run record.
+    """
+    data = RunData(run_dir)
+    out = Path(out) if out is not None else data.dir / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    plot_convergence(data, out / FIGURES[0])
+    plot_scans(data, out / FIGURES[1])
+    plot_controls(data, out / FIGURES[2])
+    summary = out / "summary.md"
+    summary.write_text(summary_markdown(data), encoding="utf-8")
+    return [out / f for f in FIGURES] + [summary]
