@@ -148,7 +148,10 @@ def minimise_batched(
             v = objective(x)  # (S, k)
             finite = torch.isfinite(v)
             # failed settings contribute no gradient; their starts stay where they are
-            torch.where(finite, v, torch.zeros_like(v)).sum().backward()
+            loss = torch.where(finite, v, torch.zeros_like(v)).sum()
+            if not loss.requires_grad:  # nothing differentiable came back (e.g. every setting failed)
+                break
+            loss.backward()
             with torch.no_grad():
                 vv = torch.where(finite, v, torch.full_like(v, float("inf")))
                 better = vv < cur_v

@@ -1,0 +1,87 @@
+"""Pathwise samples: each sample is one fixed function; their statistics match the exact posterior."""
+
+import pytest
+import torch
+
+from multipoint import JointDomain, control, measurement
+from multipoint.model import ModelConfig, ObservableModel
+from multipoint.samples import PathwiseSamples, PosteriorMean
+
+
+def fitted(kernel="rbf", n=20):
+    dom = JointDomain([control("a", -1.0, 1.0), control("c", 0.0, 1.0), measurement("z", -2.0, 2.0)])
+    X = dom.sobol(n, seed=0)
+    Y = torch.stack([torch.sin(3 * X[:, 0]) * X[:, 2] + X[:, 1], X[:, 2] ** 2 - X[:, 0]], -1)
+    return dom, ObservableModel(dom, 2, ModelConfig(kernel=kernel)).fit(X, Y)
+
+
+def test_same_sample_same_function_in_any_batch():
+    dom, model = fitted()
+    f = PathwiseSamples(model, n_samples=6, n_features=256, seed=1)
+    X = dom.sobol(30, seed=2)
+    whole = f(X.expand(6, -1, -1))
+    # evaluate again in a different batch: reversed order, split in two calls, with other points mixed in
+    other = dom.sobol(7, seed=5)
+    part1 = f(torch.cat([other, X[15:].flip(0)]).expand(6, -1, -1))[:, 7:].flip(1)
+    part2 = f(X[:15].unsqueeze(0))  # shared-points path
+    torch.testing.assert_close(torch.cat([part2, part1], 1), whole, rtol=1e-10, atol=1e-10)
+    # and a different sample is a different function
+    assert (whole[0] - whole[1]).abs().max() > 1e-3
+
+
+@pytest.mark.parametrize("kernel", ["rbf", "matern52"])
+def test_scan_grid_equals_pointwise_evaluation(kernel):
+    dom, model = fitted(kernel)
+    f = PathwiseSamples(model, n_samples=4, n_features=128, seed=3)
+    controls = dom.sobol_controls(5, seed=1).expand(4, -1, -1).clone()
+    controls[2] += 0.01  # per-sample controls differ
+    settings = torch.linspace(-2, 2, 7, dtype=torch.float64).unsqueeze(-1)
+    grid = f.scan_grid(controls, settings)  # (4, 5, 7, 2)
+    pts = dom.join(controls.unsqueeze(2), settings)  # (4, 5, 7, 3)
+    direct = f(pts.reshape(4, 35, 3)).reshape(4, 5, 7, 2)
+    torch.testing.assert_close(grid, direct, rtol=1e-9, atol=1e-9)
+    shared = f.scan_grid(controls[:1], settings)
+    torch.testing.assert_close(shared[0], grid[0], rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("kernel", ["rbf", "matern52"])
+def test_sample_mean_and_covariance_match_the_exact_posterior(kernel):
+    dom, model = fitted(kernel, n=12)
+    S = 4000
+    f = PathwiseSamples(model, n_samples=S, n_features=4096, seed=7)
+    X = dom.sobol(5, seed=11)
+    vals = f(X.unsqueeze(0))[..., 0]  # (S, 5) first observable
+    st = model.states[0]
+    U = dom.to_unit(X)
+    mu, var = model.posterior(X)
+    # exact posterior covariance (physical units) as the oracle
+    Kxx = st.k(U, U)
+    V = st.whiten(U)
+    cov = (Kxx - V.T @ V) * st.y_std**2
+    emp_mean = vals.mean(0)
+    emp_cov = torch.cov(vals.T)
+    sd = cov.diagonal().sqrt()
+    # Monte-Carlo error of a mean is sd/sqrt(S); allow 5 of those plus the feature approximation (~2%)
+    assert ((emp_mean - mu[:, 0]).abs() <= 5 * sd / S**0.5 + 0.02 * sd).all()
+    # covariance errors relative to sd_i sd_j: MC error ~ sqrt(2/S) ~ 2%, plus the random-feature prior error
+    # (shared by all samples, ~ 1/sqrt(n_features) of the prior variance, amplified where the posterior is tight)
+    err = (emp_cov - cov).abs() / (sd[:, None] * sd[None, :])
+    assert err.max() < 0.15, err.max()
+    torch.testing.assert_close(emp_cov.diagonal(), cov.diagonal(), rtol=0.12, atol=0)
+
+
+def test_posterior_mean_function():
+    dom, model = fitted()
+    X = dom.sobol(9, seed=4)
+    m = PosteriorMean(model, n_samples=3)(X.unsqueeze(0))
+    assert m.shape == (3, 9, 2)
+    torch.testing.assert_close(m[1], model.posterior(X)[0])
+
+
+def test_bad_inputs():
+    dom, model = fitted()
+    f = PathwiseSamples(model, n_samples=3, n_features=64)
+    with pytest.raises(ValueError, match=r"X: shape \(2, 4, 3\), expected \(3, n, 3\) or \(1, n, 3\)"):
+        f(torch.zeros(2, 4, 3, dtype=torch.float64))
+    with pytest.raises(ValueError, match="n_samples=0"):
+        PathwiseSamples(model, n_samples=0)
