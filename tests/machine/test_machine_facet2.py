@@ -1,4 +1,7 @@
-"""FACET-II: its own IOC (IN10 PVs, OTR screen PROF:IN10:571); OTR sizes, and dry-run makes no put."""
+"""FACET-II: its own IOC (IN10 PVs, OTR screen PROF:IN10:571) on the injector simulator's physics.
+
+OTR sizes match the simulator's noise-free sizes; dry-run makes no put.
+"""
 
 from __future__ import annotations
 
@@ -7,12 +10,12 @@ import torch
 
 from conftest import fast_config, start_ioc, stop_ioc
 from multipoint_emittance.machine.adapter import MachineAdapter
-from multipoint_emittance.machine.backend import analytic_backend, true_sizes
+from multipoint_emittance.machine.backend import make_backend, true_sizes
 
 
 @pytest.fixture(scope="module")
 def facet_ioc(tmp_path_factory):
-    ioc = start_ioc("facet2", tmp_path_factory.mktemp("facet"))
+    ioc = start_ioc("facet2", tmp_path_factory.mktemp("facet"), "--backend", "simulator")
     yield ioc
     stop_ioc(ioc)
 
@@ -25,7 +28,8 @@ def test_otr_sizes_match_the_beam_and_dry_run_writes_nothing(facet_ioc):
     with MachineAdapter(cfg) as machine:
         out = machine.beam_sizes(*x)
     assert out.reasons == [None, None]
-    truth = analytic_backend(cfg, "OTR")
+    truth = make_backend(cfg, "OTR", "simulator")
+    assert type(truth).__name__ == "InjectorSimulator"
     for i, q in enumerate(qs):
         for j, s in enumerate(true_sizes(truth, controls, q)):
             assert abs(out.sigma[i, j] - s) < 0.05 * s

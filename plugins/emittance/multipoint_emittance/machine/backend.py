@@ -65,20 +65,22 @@ def analytic_backend(config: MachineConfig, diagnostic: str) -> AnalyticBeam:
 
 
 def _simulator_backend(config: MachineConfig, diagnostic: str) -> BeamSizeSource | None:
-    """The physics simulator for this machine, if :mod:`multipoint_emittance.simulator` provides one."""
+    """The physics simulator's injector for this machine, noise-free, with the diagnostic's drift.
+
+    ``None`` when :mod:`multipoint_emittance.simulator` is missing or has no preset of this machine's name.
+    """
     try:
         sim: Any = importlib.import_module("multipoint_emittance.simulator")
     except ImportError:
         return None
-    factory = getattr(sim, "make_injector", None)
-    if factory is None:
+    presets, simulator = getattr(sim, "PRESETS", {}), getattr(sim, "InjectorSimulator", None)
+    if simulator is None or config.name not in presets:
         return None
-    try:
-        backend = factory(config.name, diagnostic_drift_m=config.diagnostics[diagnostic].drift_m)
-    except Exception as err:  # a simulator that cannot model this machine: fall back, but say why
-        log.warning("injector simulator unavailable for %s/%s (%s); using the analytic beam", config.name,
-                    diagnostic, err)
-        return None
+    preset = presets[config.name]
+    drift = config.diagnostics[diagnostic].drift_m
+    if preset.screen_drift_m != drift:  # e.g. LCLS OTR2 sits 2.26 m after Q5, the preset's wire 2.11 m
+        preset = preset.model_copy(update={"screen_drift_m": drift})
+    backend = simulator(preset, relative_noise=0.0)
     if tuple(backend.control_names) != config.control_names:
         log.warning("simulator controls %s differ from %s; using the analytic beam", backend.control_names,
                     config.control_names)

@@ -121,6 +121,8 @@ class SimulatedInjector:
         self._ramps: dict[str, asyncio.Task] = {}
         self._wire_tasks: dict[str, asyncio.Task] = {}
         self.context: Any = None
+        self._sizes_key: tuple | None = None
+        self._sizes = (math.nan, math.nan)
         self._build()
 
     # -- PV database -------------------------------------------------------------------------------------
@@ -265,7 +267,11 @@ class SimulatedInjector:
     def sizes(self, diagnostic: str) -> tuple[float, float]:
         """Noise-free rms sizes (m) at ``diagnostic`` for the current readbacks."""
         controls, q = self.readbacks()
-        return true_sizes(self.backends[diagnostic], controls, q)
+        key = (diagnostic, *controls, q)
+        # Every camera frame asks; the answer changes only when a readback does.
+        if self._sizes_key != key:
+            self._sizes_key, self._sizes = key, true_sizes(self.backends[diagnostic], controls, q)
+        return self._sizes
 
     async def _apply_beam_state_async(self) -> None:
         b = self.config.beam_state

@@ -87,8 +87,12 @@ def build(args: argparse.Namespace):
         raise CliError(f"--fault-stuck={args.fault_stuck!r}: expected one of {[m.name for m in config.magnets]}")
     if args.fault_corrupt_images < -1:
         raise CliError(f"--fault-corrupt-images={args.fault_corrupt_images}: expected -1 (all) or a count >= 0")
+    import torch
+
     from .backend import make_backend  # deferred: imports torch
     from .ioc import SimulatedInjector
+
+    torch.set_num_threads(1)  # one small evaluation per readback change: threads only contend
 
     faults = Faults(disconnect=args.fault_disconnect, stuck=args.fault_stuck, no_beam=int(args.fault_no_beam),
                     corrupt_images=args.fault_corrupt_images, wire_delay=args.fault_wire_delay)

@@ -82,4 +82,7 @@ simulation:
   ramp_delay_s: 0.2
   ramp_rate: 5.0
   frame_period_s: 0.1
+  image_width: 160
+  image_height: 128
+  resolution_um: 40.0          # FACET-II beams reach mm sizes over the scan
   rate_hz: 30.0
