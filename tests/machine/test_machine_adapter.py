@@ -227,3 +227,29 @@ def test_events_go_to_a_json_lines_file(lcls_ioc, cfg, tmp_path):
     ops = {e["op"] for e in events}
     assert ops == {"get", "put"} and all(isinstance(e["t"], float) and e["ok"] for e in events)
     assert any(e["op"] == "put" and e["pv"] == "QUAD:IN20:525:BCTRL" and e["value"] == -2.5 for e in events)
+
+
+def test_ctrl_c_during_the_restore_is_held_until_every_magnet_is_back(lcls_ioc, cfg):
+    import os
+    import signal
+
+    sol1 = cfg.controls[0]
+    sent = []
+
+    def interrupt_at_first_restore_put(event):
+        # The first put of SOL1's starting value is the restore's first write.
+        if (event["op"] == "put" and event["pv"] == sol1.setpoint_pv
+                and event["value"] == cfg.simulation.initial["SOL1"] and not sent):
+            sent.append(True)
+            os.kill(os.getpid(), signal.SIGINT)
+
+    with pytest.raises(KeyboardInterrupt):
+        with MachineAdapter(cfg, event_log=interrupt_at_first_restore_put) as machine:
+            machine.beam_sizes(*_rows(-2.0))
+    assert sent
+    _assert_restored(lcls_ioc, cfg)
+
+
+def test_measuring_without_opening_is_a_clear_error(cfg):
+    with pytest.raises(RuntimeError, match="not open: use `with adapter:`"):
+        MachineAdapter(cfg).beam_sizes(*_rows(-2.0))

@@ -11,5 +11,14 @@ Submodules that need pyepics, caproto or torch are imported on use, not here.
 from .config import ConfigError, MachineConfig, available_machines, load_machine_config
 from .errors import MachineUnsafe, MeasurementFailed
 
-__all__ = ["ConfigError", "MachineConfig", "MachineUnsafe", "MeasurementFailed", "available_machines",
-           "load_machine_config"]
+__all__ = ["ConfigError", "MachineAdapter", "MachineConfig", "MachineUnsafe", "MeasurementFailed",
+           "available_machines", "load_machine_config"]
+
+
+def __getattr__(name: str):
+    # MachineAdapter pulls in torch; import it only when asked for.
+    if name == "MachineAdapter":
+        from .adapter import MachineAdapter
+
+        return MachineAdapter
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
