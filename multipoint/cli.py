@@ -28,6 +28,10 @@ from typing import Sequence
 from . import registry
 
 
+class UsageError(Exception):
+    """Bad command-line input found after parsing; ``main`` prints it as ``error: ...`` and exits with 2."""
+
+
 def _parse_value(text: str):
     """``KEY=VALUE`` values: JSON if it parses (numbers, booleans, lists), else the plain string."""
     try:
@@ -40,7 +44,7 @@ def _parse_options(pairs: Sequence[str]) -> dict:
     out = {}
     for p in pairs:
         if "=" not in p:
-            raise SystemExit(f"--option {p!r}: expected KEY=VALUE")
+            raise UsageError(f"--option {p!r}: expected KEY=VALUE")
         k, v = p.split("=", 1)
         out[k.strip()] = _parse_value(v)
     return out
@@ -52,16 +56,16 @@ def _load_config(path: str | None) -> dict:
         return {}
     p = Path(path)
     if not p.exists():
-        raise SystemExit(f"--config {path!r}: no such file")
+        raise UsageError(f"--config {path!r}: no such file")
     text = p.read_text()
     try:
         import yaml
 
         data = yaml.safe_load(text) or {}
     except Exception as exc:  # noqa: BLE001
-        raise SystemExit(f"--config {path!r}: not valid YAML/JSON ({exc})")
+        raise UsageError(f"--config {path!r}: not valid YAML/JSON ({exc})")
     if not isinstance(data, dict) or set(data) - {"bax", "problem"}:
-        raise SystemExit(f"--config {path!r}: expected a mapping with keys 'bax' and/or 'problem', got "
+        raise UsageError(f"--config {path!r}: expected a mapping with keys 'bax' and/or 'problem', got "
                          f"{sorted(data) if isinstance(data, dict) else type(data).__name__}")
     return data
 
@@ -310,7 +314,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except UsageError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -84,7 +84,7 @@ class ProgressPrinter:
         if left <= 0 or not self._model_steps:
             return ""
         # model-based steps dominate; the initial design costs next to nothing
-        return f"  ~{_duration(left * self._model_seconds / self._model_steps)} left"
+        return f" ~{_duration(left * self._model_seconds / self._model_steps)} left"
 
     def on_step(self, report) -> None:
         now = time.perf_counter()
@@ -102,7 +102,7 @@ class ProgressPrinter:
         cols = shutil.get_terminal_size((100, 20)).columns
         n = max(10, min(30, cols // 5))
         filled = int(n * done / max(self.total, 1))
-        bar = f"{'#' * filled}{'.' * (n - filled)} {line}{self._eta(report)}"
+        bar = f"{'#' * filled}{'.' * (n - filled)}{self._eta(report)}  {line}"
         self.stream.write("\r\033[K" + bar[: cols - 1])
         self.stream.flush()
         self._bar_shown = True

@@ -1,0 +1,57 @@
+"""The progress display: a redrawn bar on a terminal, one line per measurement in a file or pipe."""
+
+from __future__ import annotations
+
+import io
+
+import torch
+
+from multipoint.bax import Estimate, StepInfo
+from multipoint.loop import StepReport
+from multipoint.progress import ProgressPrinter
+
+INFO = dict(problem=dict(name="toy-parabola", domain=[], observables=["size"]), n_measurements=3, resumed_from=0)
+
+
+def _reports():
+    est = Estimate(torch.tensor([0.25, -0.5]), 0.4, 0.05, 0.39, torch.tensor([0.35, 0.45]), 2)
+    out = []
+    for step, (kind, reason, e) in enumerate([("initial", None, None), ("eig", "beam lost", est), ("eig", None, est)]):
+        info = StepInfo(step, torch.zeros(1, 3), kind)
+        v = torch.tensor([float("nan") if reason else 1.0])
+        out.append(StepReport(step, torch.zeros(3), v, reason, info, e, 0.01))
+    return out
+
+
+def _run(live: bool) -> str:
+    buf = io.StringIO()
+    p = ProgressPrinter(3, ("x1", "x2"), stream=buf, live=live)
+    p.on_start(INFO)
+    for r in _reports():
+        p.on_step(r)
+    p.on_end(None)
+    return buf.getvalue()
+
+
+def test_not_a_terminal_gives_one_line_per_measurement():
+    text = _run(live=False)
+    lines = text.splitlines()
+    assert lines[0] == "multipoint: toy-parabola: 3 measurements"
+    assert [ln[:5] for ln in lines[1:]] == ["[1/3]", "[2/3]", "[3/3]"]
+    assert "FAILED: beam lost" in lines[2]
+    assert "objective 0.4 ± 0.05  at x1=0.25 x2=-0.5" in lines[3]
+    assert "\r" not in text and "\033" not in text
+
+
+def test_a_stringio_is_not_a_terminal():
+    assert ProgressPrinter(3, ("x1",), stream=io.StringIO()).live is False
+
+
+def test_terminal_redraws_one_bar_and_keeps_failures():
+    text = _run(live=True)
+    assert text.count("\r\033[K") >= 3  # the bar is redrawn in place
+    frames = text.split("\r\033[K")
+    assert frames[-1].startswith("#" * 10) and "[3/3]" in frames[-1] and frames[-1].endswith("\n")
+    # a failure is printed as its own line so it stays in the scrollback
+    assert any(f.startswith("[2/3]") and "FAILED: beam lost" in f and f.endswith("\n") for f in frames)
+    assert "left" in frames[-2]  # time left, from the model-based steps so far

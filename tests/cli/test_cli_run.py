@@ -1,0 +1,85 @@
+"""The command line end to end on a toy problem: a run without the monitor, then its report."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+FAST = {"bax": {"n_initial": 3, "n_samples": 4, "n_features": 128, "seed": 1, "model": {"fit_maxiter": 40},
+                "acquisition": {"n_candidates": 64, "n_starts": 2, "steps": 2}},
+        "problem": {"scan_points": 7}}
+
+# the run in a fresh interpreter, so that sys.modules shows what a run without the monitor really imports
+SCRIPT = """
+import sys
+from multipoint.cli import main
+rc = main(sys.argv[1:])
+loaded = sorted(m for m in sys.modules if m == "rerun" or m.startswith("rerun.") or m.startswith("rerun_"))
+print("LOADED=" + ",".join(loaded))
+sys.exit(rc)
+"""
+
+
+@pytest.fixture(scope="module")
+def cli_run(tmp_path_factory):
+    base = tmp_path_factory.mktemp("cli")
+    cfg = base / "fast.json"
+    cfg.write_text(json.dumps(FAST))
+    out = base / "run"
+    proc = subprocess.run([sys.executable, "-c", SCRIPT, "run", "toy-parabola", "--measurements", "4",
+                           "--config", str(cfg), "--out", str(out)],
+                          capture_output=True, text=True, timeout=300, env={**os.environ, "COLUMNS": "100"})
+    return out, proc
+
+
+def test_run_without_monitor_never_imports_rerun(cli_run):
+    out, proc = cli_run
+    assert proc.returncode == 0, proc.stderr
+    assert "LOADED=\n" in proc.stdout  # not rerun, nor any of its modules
+    assert not list(out.glob("*.rrd"))
+
+
+def test_run_prints_progress_and_estimate(cli_run):
+    out, proc = cli_run
+    lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("[")]
+    # stderr is a pipe here: one line per measurement, no bar redrawing
+    assert [ln.split("]")[0] for ln in lines] == ["[1/4", "[2/4", "[3/4", "[4/4"]
+    assert "\r" not in proc.stderr
+    assert "objective" in lines[-1] and "±" in lines[-1]
+    final = [json.loads(x) for x in (out / "estimates.jsonl").read_text().splitlines()][-1]
+    assert final["final"] and f"x1={final['controls']['x1']:.6g}" in proc.stdout
+
+
+def test_record_files(cli_run):
+    out, _ = cli_run
+    for name in ("run.json", "measurements.jsonl", "estimates.jsonl", "steps.jsonl", "diagnostics.jsonl"):
+        assert (out / name).exists(), name
+    meta = json.loads((out / "run.json").read_text())
+    assert meta["known_optimum"]["value"] == pytest.approx(0.1 ** 0.5)
+    assert len((out / "measurements.jsonl").read_text().splitlines()) == 4
+
+
+def test_report_writes_its_files_from_the_record(cli_run, tmp_path):
+    out, _ = cli_run
+    dest = tmp_path / "rep"
+    proc = subprocess.run([sys.executable, "-m", "multipoint.cli", "report", str(out), "--out", str(dest)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    names = {"convergence.png", "posterior_scans.png", "controls.png", "summary.md"}
+    assert {Path(p).name for p in proc.stdout.split()} == names
+    for png in names - {"summary.md"}:
+        data = (dest / png).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
+    summary = (dest / "summary.md").read_text()
+    final = [json.loads(x) for x in (out / "estimates.jsonl").read_text().splitlines()][-1]
+    assert "# Run report: toy-parabola" in summary
+    assert f"| x1 | {final['controls']['x1']:.6g} |" in summary
+    assert "measurements: 4 of 4 (0 failed)" in summary
+    assert "× the known optimum 0.316228" in summary
+    for png in names - {"summary.md"}:
+        assert f"]({png})" in summary
