@@ -14,7 +14,7 @@ import numpy as np
 from . import otr
 from .config import SIZE_UNITS, BeamStateConfig, OtrConfig, WireConfig
 from .epics_io import EpicsIO
-from .errors import MeasurementFailed, PVDisconnected
+from .errors import BadBeam, MeasurementFailed, PVDisconnected
 
 Sizes = tuple[np.ndarray, np.ndarray]
 
@@ -61,7 +61,7 @@ def _wire_once(io: EpicsIO, cfg: WireConfig) -> Sizes:
             if status == cfg.done_value:
                 break
             if status == cfg.failed_value:
-                raise otr.BadImage(f"wire scan failed ({cfg.status_pv}={status})")
+                raise BadBeam(f"wire scan failed ({cfg.status_pv}={status})")
         if time.monotonic() >= deadline:
             if cfg.abort_pv is not None:
                 io.put(cfg.abort_pv, 1)
@@ -73,7 +73,7 @@ def _wire_once(io: EpicsIO, cfg: WireConfig) -> Sizes:
     if cfg.x_rms_err_pv and cfg.y_rms_err_pv:
         err = np.array([io.get_float(cfg.x_rms_err_pv), io.get_float(cfg.y_rms_err_pv)]) * scale
     if not (np.all(np.isfinite(sigma)) and np.all(sigma >= cfg.min_size_m) and np.all(sigma <= cfg.max_size_m)):
-        raise otr.BadImage(
+        raise BadBeam(
             f"bad beam: wire sizes {sigma.tolist()} m outside [{cfg.min_size_m:g}, {cfg.max_size_m:g}] m"
         )
     return sigma, err
@@ -126,7 +126,7 @@ def _with_retries(attempt, retries: int) -> Sizes:
     for _ in range(retries + 1):
         try:
             return attempt()
-        except otr.BadImage as err:
+        except BadBeam as err:
             reasons.append(str(err))
         except PVDisconnected as err:
             raise MeasurementFailed(f"diagnostic PV lost: {err}") from None

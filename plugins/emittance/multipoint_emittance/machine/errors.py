@@ -19,6 +19,10 @@ class MagnetNotSettled(MeasurementFailed):
     """A magnet readback did not reach its setpoint within tolerance before the timeout."""
 
 
+class BadBeam(Exception):
+    """The beam or its image is unusable (no signal, size out of range, corrupted frame): worth a retry."""
+
+
 class MachineUnsafe(RuntimeError):
     """Going on would be unsafe (e.g. a magnet PV disconnected, magnets repeatedly not following).
 

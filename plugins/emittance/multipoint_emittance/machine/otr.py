@@ -11,8 +11,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .errors import BadBeam
 
-class BadImage(ValueError):
+
+class BadImage(BadBeam, ValueError):
     """The image or its beam is unusable; the message says why (the measurement may be retried)."""
 
 
