@@ -41,6 +41,7 @@ class ModelConfig(BaseModel):
     noise_std: list[float] | None = None
     min_noise_std: float = Field(1e-3, gt=0, description="floor of a learned noise std, in standardised units")
     fit_maxiter: int = Field(200, ge=1)
+    warm_start: bool = Field(True, description="start each fit from the previous fit's hyperparameters")
 
     @field_validator("noise_std")
     @classmethod
@@ -133,6 +134,8 @@ class ObservableModel:
                 raise ValueError(f"noise_std: {len(fixed)} values for {m} observables")
         self.fixed_noise_std = fixed if self.config.noise == "fixed" else None
         self.gpytorch_models: list = []
+        self.warm_start: list[dict[str, list]] | None = None
+        """Raw hyperparameters per observable that the next fit starts from (the last fit's, by default)."""
 
     @property
     def fitted(self) -> bool:
@@ -163,10 +166,13 @@ class ObservableModel:
             noise_var = None
             if self.fixed_noise_std is not None:
                 noise_var = (self.fixed_noise_std[j] / y_std) ** 2
-            gp = _fit_gpytorch(U, ys, self.config, noise_var, seed=seed * 7919 + j)
+            init = self.warm_start[j] if self.warm_start and len(self.warm_start) == self.m else None
+            gp = _fit_gpytorch(U, ys, self.config, noise_var, seed=seed * 7919 + j, init=init)
             models.append(gp)
             states.append(_freeze(gp, self.config.kernel, U, ys, y_mean, y_std, noise_var))
         self.states, self.gpytorch_models = states, models
+        if self.config.warm_start:
+            self.warm_start = [{n: p.detach().tolist() for n, p in gp.named_parameters()} for gp in models]
         return self
 
     def posterior(self, X: Tensor) -> tuple[Tensor, Tensor]:
@@ -195,8 +201,13 @@ class ObservableModel:
             raise RuntimeError("ObservableModel: call fit() first")
 
 
-def _fit_gpytorch(U: Tensor, ys: Tensor, config: ModelConfig, noise_var: float | None, seed: int):
-    """Build and fit a botorch SingleTaskGP on unit-cube inputs and standardised targets."""
+def _fit_gpytorch(U: Tensor, ys: Tensor, config: ModelConfig, noise_var: float | None, seed: int,
+                  init: dict[str, list] | None = None):
+    """Build and fit a botorch SingleTaskGP on unit-cube inputs and standardised targets.
+
+    ``init`` (raw parameter values by name, from an earlier fit) replaces the prior-mode starting point: a
+    step adds one measurement, so the previous optimum is a few L-BFGS iterations from the new one.
+    """
     from botorch.fit import fit_gpytorch_mll
     from botorch.models import SingleTaskGP
     from gpytorch.constraints import GreaterThan
@@ -225,6 +236,11 @@ def _fit_gpytorch(U: Tensor, ys: Tensor, config: ModelConfig, noise_var: float |
                                  noise_constraint=GreaterThan(floor, transform=None,
                                                               initial_value=max(math.exp(-4.0), 2 * floor)))
         model = SingleTaskGP(U, train_Y, likelihood=lik, covar_module=covar, outcome_transform=None)
+    if init:
+        with torch.no_grad():
+            for name, p in model.named_parameters():
+                if name in init and tuple(torch.as_tensor(init[name]).shape) == tuple(p.shape):
+                    p.copy_(torch.as_tensor(init[name], dtype=p.dtype))
     mll = ExactMarginalLogLikelihood(model.likelihood, model)
     with _torch_seed(seed):
         try:

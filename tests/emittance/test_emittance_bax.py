@@ -14,14 +14,6 @@ from multipoint_emittance.problem import make_emittance_problem  # noqa: E402
 from multipoint_emittance.virtual_emittance import VirtualScanConfig  # noqa: E402
 
 
-@pytest.fixture
-def one_thread():
-    """Many small torch ops: one thread avoids oversubscribing a shared machine (restored afterwards)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 
 def test_bax_finds_the_emittance_optimum_within_5_percent(ws02, one_thread):
     # analytic beam: the emittance is minimal at u = 0.6 and the waists move with u (3% size noise)

@@ -17,14 +17,6 @@ from multipoint_emittance.machine.adapter import MachineAdapter  # noqa: E402
 from multipoint_emittance.machine.events import MemoryEventLog  # noqa: E402
 
 
-@pytest.fixture
-def one_thread():
-    """Many small torch ops: one thread avoids oversubscribing the shared machine (restored afterwards)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 
 def test_short_bax_run_measures_through_the_machine_and_restores_it(lcls_ioc, one_thread):
     cfg = fast_config("lcls")

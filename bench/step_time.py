@@ -1,0 +1,71 @@
+"""Wall time of one Multipoint-BAX step, and of its parts, against the number of observations.
+
+    python bench/step_time.py [--n 50 200 500] [--samples 32] [--repeats 5] [--threads T] [--out FILE]
+
+Problem: toy-parabola with 3 controls and 1 measurement variable (the size of the paper's emittance problem),
+``n`` random measurements, ``K`` posterior samples. Each repeat refits the model from scratch (as a step does
+after a new measurement), then draws samples, runs the virtual objective and optimises the EIG. Prints JSON:
+the median seconds of the whole ``suggest()`` and of each part (fit, sampling, virtual_objective,
+acquisition), plus the estimate of the optimum that a run loop also computes each step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+
+import torch
+
+from multipoint.bax import BAXConfig, MultipointBAX
+from multipoint_toys.parabola import ToyParabola
+
+
+def time_steps(n: int, samples: int, repeats: int, seed: int = 0) -> dict:
+    problem = ToyParabola(n_controls=3, seed=seed)
+    bax = MultipointBAX.for_problem(problem, BAXConfig(n_samples=samples, seed=seed))
+    X = problem.domain.random(n, generator=torch.Generator().manual_seed(seed))
+    bax.observe(X, problem.measure(X).values)
+    parts: dict[str, list[float]] = {}
+    est_times = []
+    for r in range(repeats + 1):
+        bax._fitted_n = -1  # force the refit a new measurement would cause
+        bax.config = bax.config.model_copy(update={"seed": seed + r})
+        bax.suggest()
+        t0 = time.perf_counter()
+        bax.estimate()
+        est = time.perf_counter() - t0
+        if r == 0:
+            continue  # warm-up (first-call allocations and imports)
+        for k, v in bax.last_step.timings.items():
+            parts.setdefault(k, []).append(v)
+        est_times.append(est)
+    out = {k: statistics.median(v) for k, v in parts.items()}
+    out["estimate"] = statistics.median(est_times)
+    return {"n": n, "samples": samples, "repeats": repeats, "median_seconds": out}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, nargs="+", default=[50, 200, 500])
+    ap.add_argument("--samples", type=int, default=32)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    ap.add_argument("--out", help="also write the JSON here")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    result = {"torch_threads": torch.get_num_threads(), "problem": "toy-parabola, 3 controls + 1 measurement",
+              "results": [time_steps(n, args.samples, args.repeats) for n in args.n]}
+    text = json.dumps(result, indent=2)
+    print(text)
+    if args.out:
+        with open(args.out, "w") as fh:
+            fh.write(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

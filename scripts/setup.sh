@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# Create (or update) the project's virtual environment: pinned CPU torch first, then the project.
+# Idempotent; used by demo.sh, test.sh and .ci/run. VENV overrides the location (default .venv).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+VENV="${VENV:-.venv}"
+PY="${PYTHON:-python3}"
+if [ ! -x "$VENV/bin/python" ]; then
+    "$PY" -m venv "$VENV"
+fi
+# torch first and pinned: an unpinned torch would pull a multi-GB CUDA build
+if ! "$VENV/bin/python" -c "import torch, sys; sys.exit(0 if torch.__version__.startswith('2.13.0') else 1)" 2>/dev/null; then
+    "$VENV/bin/pip" install --quiet --disable-pip-version-check "torch==2.13.0"
+fi
+stamp="$VENV/.multipoint-installed"
+if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
+    "$VENV/bin/pip" install --quiet --disable-pip-version-check -e ".[test]"
+    touch "$stamp"
+fi

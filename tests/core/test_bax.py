@@ -1,0 +1,161 @@
+"""Multipoint-BAX end to end: known optima on the toys, beats a full-scan optimiser, seeded, pluggable."""
+
+import math
+import subprocess
+import sys
+import textwrap
+
+import pytest
+import torch
+
+from multipoint import JointDomain, Measurements, MultipointProblem, ScanObjective, control, measurement
+from multipoint.acquisition import AcquisitionConfig
+from multipoint.bax import BAXConfig, MultipointBAX
+from multipoint.baselines import NelderMeadConfig, run_nelder_mead
+from multipoint.registry import UnknownProblemError, available_problems, make_problem
+
+BUDGET = 80
+
+
+def true_ratio(problem, controls):
+    return float(problem.true_objective(controls.reshape(1, -1))[0] / problem.optimum.value)
+
+
+@pytest.mark.parametrize("name, seed", [("toy-parabola", 0), ("toy-resonance", 0)])
+def test_bax_within_5_percent_of_the_known_optimum_and_beats_a_full_scan_optimiser(name, seed, one_thread):
+    problem = make_problem(name, seed=seed)
+    bax = MultipointBAX.for_problem(problem, BAXConfig(seed=seed))
+    result = bax.run(problem, BUDGET, estimate_every=10**6)
+    assert result.X.shape == (BUDGET, problem.domain.d)
+    bax_ratio = true_ratio(problem, result.estimate.controls)
+    assert bax_ratio <= 1.05, bax_ratio
+    # the same budget spent by Nelder-Mead on full scans (one scan = many measurements per query)
+    nm = run_nelder_mead(make_problem(name, seed=seed), BUDGET, NelderMeadConfig(seed=seed))
+    nm_ratio = float(nm.best_true[-1] / problem.optimum.value)
+    assert int(nm.measurements[-1]) <= BUDGET + problem.virtual_objective.grid.shape[0]
+    assert bax_ratio < 1 + 0.5 * (nm_ratio - 1), (bax_ratio, nm_ratio)  # at least twice as close
+
+
+def small_config(seed):
+    return BAXConfig(seed=seed, n_initial=6, n_samples=8, n_features=256,
+                     acquisition=AcquisitionConfig(n_candidates=128, n_starts=2, steps=5))
+
+
+def test_same_seed_same_run(one_thread):
+    runs = []
+    for _ in range(2):
+        problem = make_problem("toy-parabola", seed=4)
+        bax = MultipointBAX.for_problem(problem, small_config(4))
+        runs.append(bax.run(problem, 12, estimate_every=10**6))
+    torch.testing.assert_close(runs[0].X, runs[1].X, rtol=0, atol=0)
+    torch.testing.assert_close(runs[0].estimate.controls, runs[1].estimate.controls, rtol=0, atol=0)
+    other = MultipointBAX.for_problem(make_problem("toy-parabola", seed=4), small_config(5))
+    assert not torch.equal(other.run(make_problem("toy-parabola", seed=4), 12, estimate_every=10**6).X, runs[0].X)
+
+
+class ThroughFocus(MultipointProblem):
+    """A problem defined here, not in plugins/: a lens focus scan, spot size w(z) = sqrt(w0^2 + (t (z - f))^2).
+
+    The objective is the smallest spot w0 from a fitted hyperbola, a function of one control (the lens
+    tilt u) with its minimum w0 = 0.2 at u = 0.3. The measured spot fails (NaN) beyond |z| > 1.8.
+    """
+
+    name = "through-focus"
+
+    def __init__(self):
+        self.domain = JointDomain([control("u", -1.0, 1.0, "mrad"), measurement("z", -2.0, 2.0, "mm")])
+        self.observable_names = ("spot",)
+        self.virtual_objective = ScanObjective(self.domain, self.waist, points_per_dim=11)
+        self.failures = 0
+
+    @staticmethod
+    def waist(z, w):
+        z, y = z[..., 0], w[..., 0] ** 2
+        design = torch.stack([z * z, z, torch.ones_like(z)], -1)
+        a, b, c = torch.linalg.lstsq(design, y.unsqueeze(-1)).solution[..., 0].unbind(-1)
+        disc = 4 * a * c - b * b
+        return torch.where((a > 0) & (disc > 0), (disc.clamp_min(1e-30) / (4 * a.clamp_min(1e-30))).sqrt(),
+                           torch.full_like(a, math.nan))
+
+    def measure(self, points):
+        u, z = points[:, 0], points[:, 1]
+        w0 = 0.2 + (u - 0.3) ** 2
+        spot = torch.sqrt(w0**2 + (1.0 * (z - 0.5 * u)) ** 2).unsqueeze(-1)
+        bad = z.abs() > 1.8
+        spot[bad] = math.nan
+        self.failures += int(bad.sum())
+        return Measurements(spot, ["spot off the camera" if b else None for b in bad.tolist()])
+
+
+def test_a_problem_defined_outside_the_plugins_runs_through_the_public_api(one_thread):
+    problem = ThroughFocus()
+    bax = MultipointBAX.for_problem(problem, small_config(0).model_copy(update={"n_samples": 16}))
+    result = bax.run(problem, 30, estimate_every=10**6)
+    # failed measurements are kept in the record with their reason, and skipped by the model
+    failed = [r for r in result.reasons if r is not None]
+    assert len(failed) == problem.failures and all(r == "spot off the camera" for r in failed)
+    assert torch.isnan(result.Y).any(dim=1).sum() == problem.failures
+    assert bax.model.states[0].n == 30 - problem.failures
+    u = float(result.estimate.controls[0])
+    assert abs(u - 0.3) < 0.15, u  # the known optimum
+
+
+def test_registry_lists_bundled_problems_and_names_unknown_ones():
+    names = set(available_problems())
+    assert {"toy-parabola", "toy-resonance"} <= names
+    with pytest.raises(UnknownProblemError, match="'no-such' is not installed; installed problems: .*toy-parabola"):
+        make_problem("no-such")
+
+
+def test_a_problem_packaged_outside_this_repository_registers_by_entry_point(tmp_path):
+    """An installed distribution (here: a dist-info on sys.path) adds a problem without touching this repo."""
+    pkg = tmp_path / "ext_optics"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text(textwrap.dedent('''
+        import torch
+        from multipoint import JointDomain, Measurements, MultipointProblem, ScanObjective, control, measurement
+
+        class Cavity(MultipointProblem):
+            name = "ext-cavity"
+            def __init__(self, centre=0.25):
+                self.centre = centre
+                self.domain = JointDomain([control("g", -1, 1), measurement("f", -1, 1)])
+                self.observable_names = ("power",)
+                self.virtual_objective = ScanObjective(self.domain, lambda z, y: y[..., 0].amax(-1), points_per_dim=5)
+            def measure(self, points):
+                return Measurements((points[:, :1] - self.centre) ** 2)
+
+        def make(**options):
+            return Cavity(**options)
+    '''))
+    dist = tmp_path / "ext_optics-1.0.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: ext-optics\nVersion: 1.0\n")
+    (dist / "entry_points.txt").write_text("[multipoint.problems]\next-cavity = ext_optics:make\n")
+    code = textwrap.dedent(f'''
+        import sys; sys.path.insert(0, {str(tmp_path)!r})
+        from multipoint.registry import make_problem
+        from multipoint.cli import main
+        p = make_problem("ext-cavity", centre=0.5)
+        import torch
+        print(type(p).__name__, float(p.measure(torch.tensor([[0.0, 0.1]])).values[0, 0]))
+        main(["problems"])
+    ''')
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    assert lines[0] == "Cavity 0.25"
+    assert any(line.startswith("ext-cavity") and "ext_optics:make" in line and "(ext-optics)" in line for line in lines)
+
+
+def test_observe_validates_its_input():
+    problem = make_problem("toy-parabola")
+    bax = MultipointBAX.for_problem(problem)
+    with pytest.raises(ValueError, match=r"values: shape \(1, 2\), expected \(1, 1\)"):
+        bax.observe(torch.tensor([[0.0, 0.0, 0.0]]), torch.tensor([[1.0, 2.0]]))
+    with pytest.raises(ValueError, match="z=5.0 is outside its bounds"):
+        bax.observe(torch.tensor([[0.0, 0.0, 5.0]]), torch.tensor([[1.0]]))
+    with pytest.raises(ValueError, match="n_initial"):
+        BAXConfig(n_initial=1)
+    with pytest.raises(ValueError, match="extra"):
+        BAXConfig(n_sample=3)
