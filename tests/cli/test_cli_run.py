@@ -64,14 +64,14 @@ def test_record_files(cli_run):
     assert len((out / "measurements.jsonl").read_text().splitlines()) == 4
 
 
-def test_report_writes_its_files_from_the_record(cli_run, tmp_path):
+def test_report_writes_its_files_from_the_record(cli_run, tmp_path, capsys):
+    from multipoint.cli import main
+
     out, _ = cli_run
     dest = tmp_path / "rep"
-    proc = subprocess.run([sys.executable, "-m", "multipoint.cli", "report", str(out), "--out", str(dest)],
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr
+    assert main(["report", str(out), "--out", str(dest)]) == 0
     names = {"convergence.png", "posterior_scans.png", "controls.png", "summary.md"}
-    assert {Path(p).name for p in proc.stdout.split()} == names
+    assert {Path(p).name for p in capsys.readouterr().out.split()} == names
     for png in names - {"summary.md"}:
         data = (dest / png).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000

@@ -15,6 +15,7 @@ from multipoint.bax import BAXConfig, MultipointBAX
 from multipoint.monitor import RerunMonitor
 from multipoint.registry import make_problem
 from multipoint.store import RunRecord
+from multipoint.virtual import MinimiserConfig
 
 
 class FlakyBeam:
@@ -38,7 +39,9 @@ class FlakyBeam:
 def test_failures_are_warnings_with_their_reason(tmp_path):
     problem = FlakyBeam({1})
     # three valid points are needed before the model: the run is all initial design plus the final estimate
-    bax = MultipointBAX.for_problem(problem.inner, BAXConfig(n_initial=3, n_samples=4, n_features=64, seed=2))
+    problem.inner.virtual_objective.minimiser = MinimiserConfig(n_candidates=32, n_starts=1, steps=2)
+    config = BAXConfig(n_initial=3, n_samples=4, n_features=64, seed=2, model={"fit_maxiter": 30})
+    bax = MultipointBAX.for_problem(problem.inner, config)
     rrd = tmp_path / "flaky.rrd"
     bax.run(problem, 4, sinks=[RunRecord(tmp_path), RerunMonitor(bax, path=rrd)])
     rec = read_recording(rrd)
