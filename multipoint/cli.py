@@ -233,7 +233,7 @@ def cmd_run(args) -> int:
 
 def cmd_resume(args) -> int:
     from .bax import BAXConfig, MultipointBAX
-    from .store import load_measurements, read_jsonl
+    from .store import last_model_state, load_measurements, read_jsonl
 
     problem_msg = _check_monitor_args(args)
     if problem_msg:
@@ -252,6 +252,7 @@ def cmd_resume(args) -> int:
     X, Y, reasons = load_measurements(run_dir, names, meta["problem"]["observables"])
     if X.shape[0]:
         bax.observe(X, Y, reasons)
+        bax.model.warm_start = last_model_state(run_dir)  # fit exactly as the uninterrupted run would
     n = args.measurements or meta["n_measurements"]
     keep = dict(problem_name=meta["problem_name"], problem_options=meta.get("problem_options", {}),
                 n_measurements=n)

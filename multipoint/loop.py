@@ -26,6 +26,8 @@ class StepReport:
     Attributes:
         step: index of this measurement (0-based); point ``(d,)``; values ``(m,)`` (NaN on failure); reason.
         info: what the optimiser did to choose the point (timings, execution paths, prediction).
+        model_state: the model's warm-start hyperparameters after this step's fit, kept in the record so that a
+            resumed run fits exactly as the uninterrupted one would.
         estimate: the estimate of the optimum with the data before this measurement (None early on).
         measure_time: seconds spent measuring.
     """
@@ -38,6 +40,7 @@ class StepReport:
     estimate: "Estimate | None"
     measure_time: float
     wall_time: float = field(default_factory=time.time)
+    model_state: list | None = None  # the fit's hyperparameters, where the next fit starts (for resume)
 
 
 @dataclass
@@ -77,11 +80,13 @@ def run_loop(bax: "MultipointBAX", problem: "MultipointProblem", n_measurements:
             est = bax.estimate()
             if est is not None:
                 estimates.append((step, est))
+        problem.prepare_measurement(step)
         t0 = time.perf_counter()
         res = problem.measure(point)
         dt = time.perf_counter() - t0
         bax.observe(point, res.values, res.reasons)
-        report = StepReport(step, point[0], res.values[0], res.reasons[0], info, est, dt)
+        report = StepReport(step, point[0], res.values[0], res.reasons[0], info, est, dt,
+                            model_state=bax.model.warm_start)
         _call(sinks, "on_step", report)
     final = bax.estimate()
     if final is not None:

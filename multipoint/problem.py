@@ -98,6 +98,13 @@ class MultipointProblem(ABC):
         Must not raise for a failed measurement: return NaN in that row with the reason.
         """
 
+    def prepare_measurement(self, step: int) -> None:
+        """Called by the run loop before measurement number ``step`` (0-based).
+
+        Simulated problems reseed their noise from ``(seed, step)`` here, so that a run resumed from its record
+        measures exactly what the uninterrupted run would have; a real machine ignores it (the default).
+        """
+
     def true_objective(self, controls: Tensor) -> Tensor:
         """Noise-free objective ``(C,)`` of control settings ``(C, dc)``; benchmarks only."""
         raise NotImplementedError(f"problem {self.name!r} has no ground-truth objective")

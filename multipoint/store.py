@@ -42,6 +42,7 @@ class JsonLines:
 
     def __init__(self, path: Path):
         self.path = Path(path)
+        _drop_torn_tail(self.path)
         self._fh = open(self.path, "a", encoding="utf-8")
 
     def append(self, record: dict) -> None:
@@ -51,6 +52,20 @@ class JsonLines:
 
     def close(self) -> None:
         self._fh.close()
+
+
+def _drop_torn_tail(path: Path) -> None:
+    """Cut a last line that a crash left without its newline, so appending starts on a fresh line."""
+    if not path.exists() or path.stat().st_size == 0:
+        return
+    data = path.read_bytes()
+    if data.endswith(b"\n"):
+        return
+    keep = data.rfind(b"\n") + 1
+    with open(path, "r+b") as fh:
+        fh.truncate(keep)
+        fh.flush()
+        os.fsync(fh.fileno())
 
 
 def read_jsonl(path: Path) -> list[dict]:
@@ -110,7 +125,7 @@ class RunRecord:
         self.measurements.append(dict(
             step=report.step, point=dict(zip(self._names, report.point.tolist())),
             values=dict(zip(self._obs, report.values.tolist())), reason=report.reason,
-            time=report.wall_time, measure_seconds=report.measure_time))
+            time=report.wall_time, measure_seconds=report.measure_time, model_state=report.model_state))
         info = report.info
         self.steps.append(dict(step=report.step, kind=info.kind, acquisition=info.acquisition_value,
                                timings=info.timings,
@@ -125,6 +140,12 @@ class RunRecord:
                                        **result.estimate.as_dict(self._controls)))
         for f in (self.measurements, self.estimates, self.steps):
             f.close()
+
+
+def last_model_state(run_dir: str | Path) -> list | None:
+    """The model's warm-start state recorded with the last measurement (``None`` if none was recorded)."""
+    rows = read_jsonl(Path(run_dir) / "measurements.jsonl")
+    return rows[-1].get("model_state") if rows else None
 
 
 def load_measurements(run_dir: str | Path, variable_names: list[str], observable_names: list[str]

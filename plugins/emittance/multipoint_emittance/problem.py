@@ -105,6 +105,12 @@ class EmittanceProblem(MultipointProblem):
     def _to_observable(self, sigma: Tensor) -> Tensor:
         return sigma if self.observable == "sigma" else sigma**2
 
+    def prepare_measurement(self, step: int) -> None:
+        """Simulated sources reseed their noise per measurement (replayable runs); machines have no such hook."""
+        reseed = getattr(self.source, "reseed", None)
+        if reseed is not None:
+            reseed(step)
+
     def measure(self, points: Tensor) -> Measurements:
         """Beam sizes at joint points ``(n, d)``: values ``(n, 2)`` in m (or m^2), NaN with a reason on failure."""
         X = self.domain.check_points(torch.as_tensor(points, dtype=torch.float64))

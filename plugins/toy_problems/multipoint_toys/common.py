@@ -15,7 +15,12 @@ class NoisyMeasurements:
         if not noise_std >= 0:
             raise ValueError(f"noise_std={noise_std!r}: expected a non-negative number")
         self.noise_std = float(noise_std)
-        self.generator = torch.Generator().manual_seed(int(seed))
+        self.seed = int(seed)
+        self.generator = torch.Generator().manual_seed(self.seed)
+
+    def reseed(self, step: int) -> None:
+        """Noise of measurement ``step`` depends only on ``(seed, step)``: resumed runs replay exactly."""
+        self.generator.manual_seed((self.seed * 1_000_003 + int(step) * 7_919 + 17) % (2**62))
 
     def __call__(self, exact: Tensor) -> Measurements:
         noise = self.noise_std * torch.randn(exact.shape, generator=self.generator, dtype=torch.float64)

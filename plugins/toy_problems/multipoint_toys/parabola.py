@@ -74,6 +74,9 @@ class ToyParabola(MultipointProblem):
         a, c, z0 = self._a_c_z0(x)
         return torch.sqrt(a * (z[..., 0] - z0) ** 2 + c).unsqueeze(-1)
 
+    def prepare_measurement(self, step: int) -> None:
+        self._noise.reseed(step)
+
     def measure(self, points: Tensor) -> Measurements:
         points = self.domain.check_points(torch.as_tensor(points, dtype=torch.float64))
         return self._noise(self.exact_size(points))

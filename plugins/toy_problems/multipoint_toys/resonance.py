@@ -66,6 +66,9 @@ class ToyResonance(MultipointProblem):
         P = 1 + 0.3 * x[..., 1]
         return (P / (1 + ((z[..., 0] - z0) / g) ** 2)).unsqueeze(-1)
 
+    def prepare_measurement(self, step: int) -> None:
+        self._noise.reseed(step)
+
     def measure(self, points: Tensor) -> Measurements:
         points = self.domain.check_points(torch.as_tensor(points, dtype=torch.float64))
         return self._noise(self.exact_power(points))

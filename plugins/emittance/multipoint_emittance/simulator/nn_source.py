@@ -30,7 +30,12 @@ class NNInjectorSource:
     def __init__(self, predict: Predictor, diagnostic: DiagnosticConfig, seed: int = 0):
         self.predict = predict
         self.diagnostic = diagnostic
-        self.generator = torch.Generator().manual_seed(int(seed))
+        self.seed = int(seed)
+        self.generator = torch.Generator().manual_seed(self.seed)
+
+    def reseed(self, step: int) -> None:
+        """Noise of measurement ``step`` from ``(seed, step)`` alone, so a resumed run replays exactly."""
+        self.generator.manual_seed((self.seed * 1_000_003 + int(step) * 7_919 + 17) % (2**62))
 
     def true_sizes(self, controls: Tensor, quad_kg: Tensor) -> Tensor:
         """The network's noise-free sizes ``(n, 2)`` (m)."""

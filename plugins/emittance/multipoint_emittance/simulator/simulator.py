@@ -41,7 +41,12 @@ class InjectorSimulator:
             config = config.model_copy(update={"diagnostic": diag})
         self.config = config
         self.optics = InjectorOptics(config)
-        self.generator = torch.Generator().manual_seed(int(seed))
+        self.seed = int(seed)
+        self.generator = torch.Generator().manual_seed(self.seed)
+
+    def reseed(self, step: int) -> None:
+        """Noise of measurement ``step`` from ``(seed, step)`` alone, so a resumed run replays exactly."""
+        self.generator.manual_seed((self.seed * 1_000_003 + int(step) * 7_919 + 17) % (2**62))
 
     @property
     def lower_bound(self) -> float:
