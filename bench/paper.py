@@ -1,0 +1,426 @@
+"""The paper's simulation benchmark (section 4, figures 6-7): Multipoint-BAX vs BO vs Nelder-Mead.
+
+For every (problem, noise level, seed, algorithm) one run is made; the metric is the paper's: the
+ground-truth objective at the algorithm's current best controls divided by the true optimum, against the
+number of observable (beam-size) measurements spent. Multipoint-BAX's best controls are its estimate
+(:meth:`MultipointBAX.estimate`, refreshed every ``--bax-estimate-every`` measurements); the baselines'
+are the best *measured* so far (:mod:`multipoint.baselines`).
+
+Runs are independent and go through Dask: a local cluster on 127.0.0.1 by default, or an existing one with
+``--scheduler ADDRESS``. Results are written as they arrive, so an interrupted benchmark keeps what it has:
+
+- ``<out>/<name>.json``: settings, every run's curve, and the summary;
+- ``<out>/<name>_table.md``: measurements needed to get within 10% and 5% of the optimum (median, quartiles);
+- ``<out>/<name>_fig6_<problem>_noise<level>.png``: mean and 2-sigma standard error of all algorithms, and a
+  magnified view of Multipoint-BAX (the paper's figure 6, without its beam-size-error axis);
+- ``<out>/<name>_fig7_<problem>.png``: the same curves per noise level (the paper's figure 7).
+
+``--compare-observable`` runs Multipoint-BAX with the model of sigma and of sigma^2 instead (both
+emittance observables) and reports which reached the optimum sooner.
+
+Examples::
+
+    python bench/paper.py --quick --out /tmp/q           # CI smoke test: a toy problem, seconds
+    python bench/paper.py --problems emittance-lcls-sim --noise 0.1 --seeds 8
+    python bench/paper.py --seeds 40 --noise 0.05 0.1 0.3 --scheduler tcp://10.0.0.5:8786
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field, asdict
+
+import numpy as np
+
+TOLERANCES = (0.10, 0.05)
+# problems whose noise option is an absolute std rather than the emittance problems' relative beam-size noise
+ABSOLUTE_NOISE_OPTION = {"toy-parabola": "noise_std", "toy-resonance": "noise_std"}
+ALGORITHMS = ("bax", "bo", "nm")
+LABELS = {"bax": "Multipoint-BAX", "bo": "BO (GP-UCB)", "nm": "Nelder-Mead"}
+COLOURS = {"bax": "tab:blue", "bo": "tab:orange", "nm": "tab:green"}
+
+
+@dataclass
+class RunSpec:
+    """One benchmark run: which algorithm on which problem, noise, seed and budget (in measurements)."""
+
+    algorithm: str
+    problem: str
+    noise: float
+    seed: int
+    budget: int
+    observable: str | None = None  # "sigma"/"sigma2" for emittance problems, None: the problem's default
+    bax: dict = field(default_factory=dict)  # n_samples, n_initial, estimate_every, minimiser settings
+
+    @property
+    def key(self) -> str:
+        obs = f"/{self.observable}" if self.observable else ""
+        return f"{self.algorithm}{obs}/{self.problem}/noise={self.noise:g}/seed={self.seed}"
+
+
+def make_benchmark_problem(spec: RunSpec):
+    """The problem of ``spec``; its noise stream is seeded by the run seed (each seed sees other noise)."""
+    from multipoint.registry import make_problem
+
+    options = {ABSOLUTE_NOISE_OPTION.get(spec.problem, "relative_noise"): spec.noise, "seed": 10_000 + spec.seed}
+    if spec.observable is not None:
+        options["observable"] = spec.observable
+    mc = spec.bax.get("minimiser")
+    if spec.algorithm == "bax" and mc:
+        from multipoint.virtual import MinimiserConfig
+
+        options["minimiser"] = MinimiserConfig(**mc)
+    return make_problem(spec.problem, **options)
+
+
+def run_one(spec: RunSpec) -> dict:
+    """Run ``spec`` (in a Dask worker) and return its curve: measurements ``(T,)`` and true/optimum ``(T,)``."""
+    import torch
+
+    torch.set_num_threads(1)  # one run per worker process; the workers already fill the cores
+    t0 = time.perf_counter()
+    problem = make_benchmark_problem(spec)
+    opt = float(problem.optimum.value)
+    extra: dict = {}
+    if spec.algorithm == "bax":
+        from multipoint.bax import BAXConfig, MultipointBAX
+
+        cfg = BAXConfig(seed=spec.seed, n_initial=spec.bax.get("n_initial", 10),
+                        n_samples=spec.bax.get("n_samples", 32))
+        bax = MultipointBAX.for_problem(problem, cfg)
+        res = bax.run(problem, spec.budget, estimate_every=spec.bax.get("estimate_every", 1))
+        steps = [s for s, _ in res.estimates]
+        controls = torch.stack([e.controls for _, e in res.estimates]) if steps else torch.empty(0, problem.domain.dc)
+        true = problem.true_objective(controls).tolist() if steps else []
+        measurements, values = steps, true
+        extra["n_failed_measurements"] = int((~torch.isfinite(res.Y).all(-1)).sum())
+    elif spec.algorithm in ("bo", "nm"):
+        from multipoint.baselines import BOConfig, NelderMeadConfig, run_bo, run_nelder_mead
+
+        if spec.algorithm == "bo":
+            curve = run_bo(problem, spec.budget, BOConfig(seed=spec.seed))
+        else:
+            curve = run_nelder_mead(problem, spec.budget, NelderMeadConfig(seed=spec.seed))
+        measurements, values = curve.measurements.int().tolist(), curve.best_true.tolist()
+        extra.update(best_measured=[v / opt for v in curve.best_measured.tolist()],
+                     n_queries=len(curve.queries), n_failed_queries=sum(not q.accepted for q in curve.queries))
+    else:
+        raise ValueError(f"algorithm={spec.algorithm!r}: expected one of {ALGORITHMS}")
+    problem.close()
+    return dict(key=spec.key, spec=asdict(spec), optimum=opt, measurements=list(measurements),
+                ratio=[v / opt for v in values], wall_time=time.perf_counter() - t0, **extra)
+
+
+# -- analysis ----------------------------------------------------------------------------------------------
+def on_grid(run: dict, n_max: int) -> np.ndarray:
+    """The run's ratio held constant between updates, on measurements ``1..n_max`` (NaN before the first)."""
+    out = np.full(n_max, np.nan)
+    m = np.asarray(run["measurements"], dtype=int)
+    r = np.asarray(run["ratio"], dtype=float)
+    for i, (n, v) in enumerate(zip(m, r)):
+        end = m[i + 1] if i + 1 < len(m) else n_max + 1
+        out[max(n, 1) - 1:max(min(end, n_max + 1) - 1, 0)] = v
+    # a run that stopped early (Nelder-Mead converged) keeps its last value to the end of its budget
+    last = min(int(run["spec"]["budget"]), n_max)
+    if len(m) and m[-1] < last:
+        out[m[-1] - 1:last] = r[-1]
+    return out
+
+
+def measurements_to(run: dict, tol: float) -> dict:
+    """Measurements needed to get within ``tol`` of the optimum: ``first`` reached, and ``stay``: from when on
+    the curve stays within ``tol`` to the end of the run. ``inf`` if never."""
+    m = np.asarray(run["measurements"], dtype=float)
+    ok = np.asarray(run["ratio"], dtype=float) <= 1 + tol
+    first = float(m[ok][0]) if ok.any() else math.inf
+    stay = math.inf
+    if ok.any() and ok[-1]:
+        bad = np.nonzero(~ok)[0]
+        stay = float(m[bad[-1] + 1]) if len(bad) else float(m[0])
+    return dict(first=first, stay=stay)
+
+
+def quartiles(x: list[float]) -> list[float]:
+    """25%, 50%, 75% quantiles (inverted CDF: ``inf`` for 'never' is ordered, not averaged)."""
+    return [float(np.quantile(np.asarray(x, dtype=float), q, method="inverted_cdf")) for q in (0.25, 0.5, 0.75)]
+
+
+def summarise(runs: list[dict]) -> list[dict]:
+    """One row per (problem, noise, algorithm/observable): the table numbers and the median curve's crossing."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in runs:
+        s = r["spec"]
+        groups.setdefault((s["problem"], s["noise"], s["algorithm"], s["observable"]), []).append(r)
+    rows = []
+    for (prob, noise, algo, obs), rs in sorted(groups.items(), key=lambda kv: tuple(str(k) for k in kv[0])):
+        budget = max(int(r["spec"]["budget"]) for r in rs)
+        grid = np.stack([on_grid(r, budget) for r in rs])
+        with np.errstate(all="ignore"):
+            median = np.where(np.isnan(grid).all(0), np.nan, np.nanmedian(np.where(np.isnan(grid), np.inf, grid), 0))
+        row = dict(problem=prob, noise=noise, algorithm=algo, observable=obs, n_seeds=len(rs), budget=budget,
+                   final_ratio_median=float(np.median([r["ratio"][-1] for r in rs if r["ratio"]] or [np.nan])),
+                   wall_time_median_s=float(np.median([r["wall_time"] for r in rs])))
+        for tol in TOLERANCES:
+            per = [measurements_to(r, tol) for r in rs]
+            pct = int(round(tol * 100))
+            row[f"stay_{pct}"] = quartiles([p["stay"] for p in per])
+            row[f"first_{pct}"] = quartiles([p["first"] for p in per])
+            row[f"reached_{pct}"] = sum(p["stay"] < math.inf for p in per)
+            hit = np.nonzero(median <= 1 + tol)[0]
+            row[f"median_curve_{pct}"] = float(hit[0] + 1) if len(hit) else math.inf
+        rows.append(row)
+    return rows
+
+
+def _fmt(x: float) -> str:
+    return "never" if x == math.inf else f"{x:.0f}"
+
+
+def table_markdown(rows: list[dict], settings: dict) -> str:
+    """The markdown table of measurements needed to get within 10% / 5% of the optimum."""
+    lines = ["# Measurements to get within 10% / 5% of the true optimum", "",
+             "Per-seed 'stays within': the measurement count from which the true objective at the algorithm's",
+             "best controls stays within the tolerance until the end of its budget; shown as median [25%, 75%]",
+             "over seeds ('never' if the seed did not). 'median curve': first measurement where the",
+             "median-over-seeds curve is within the tolerance.", "",
+             f"Settings: `{json.dumps(settings, sort_keys=True)}`", "",
+             "| problem | noise | algorithm | seeds | budget | within 10%: median [q25, q75] | seeds in | "
+             "median curve | within 5%: median [q25, q75] | seeds in | median curve | final ratio (median) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        name = LABELS.get(r["algorithm"], r["algorithm"]) + (f" ({r['observable']})" if r["observable"] else "")
+        cells = [r["problem"], f"{r['noise']:g}", name, str(r["n_seeds"]), str(r["budget"])]
+        for pct in (10, 5):
+            q1, med, q3 = r[f"stay_{pct}"]
+            cells += [f"{_fmt(med)} [{_fmt(q1)}, {_fmt(q3)}]", f"{r[f'reached_{pct}']}/{r['n_seeds']}",
+                      _fmt(r[f"median_curve_{pct}"])]
+        cells.append(f"{r['final_ratio_median']:.4f}")
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", *comparisons(rows)]
+    return "\n".join(lines) + "\n"
+
+
+def comparisons(rows: list[dict]) -> list[str]:
+    """Sentences comparing BAX with BO (median measurements to 5%) and, if run, sigma with sigma^2."""
+    out = []
+    by = {(r["problem"], r["noise"], r["algorithm"], r["observable"]): r for r in rows}
+    for (prob, noise, algo, obs), r in by.items():
+        if algo != "bax":
+            continue
+        bo = by.get((prob, noise, "bo", None))
+        if bo is None or obs is not None:
+            continue
+        a, b = r["stay_5"][1], bo["stay_5"][1]
+        if a < math.inf and b < math.inf:
+            txt = f"{b / a:.1f}x fewer"
+        elif a < math.inf:
+            txt = f"more than {bo['budget'] / a:.1f}x fewer (BO's median never got within 5% in {bo['budget']})"
+        else:
+            txt = "not measured (BAX's median did not get within 5%)"
+        out.append(f"- {prob}, noise {noise:g}: BAX median {_fmt(a)} vs BO {_fmt(b)} measurements to 5%: {txt}.")
+    for (prob, noise, algo, obs), r in by.items():
+        if algo == "bax" and obs == "sigma" and (prob, noise, "bax", "sigma2") in by:
+            s2 = by[(prob, noise, "bax", "sigma2")]
+            out.append(f"- {prob}, noise {noise:g}: observable sigma vs sigma^2, median to 10%: "
+                       f"{_fmt(r['stay_10'][1])} vs {_fmt(s2['stay_10'][1])}; to 5%: {_fmt(r['stay_5'][1])} vs "
+                       f"{_fmt(s2['stay_5'][1])}; final median ratio {r['final_ratio_median']:.4f} vs "
+                       f"{s2['final_ratio_median']:.4f}.")
+    return out
+
+
+def plot(runs: list[dict], out: str, name: str) -> list[str]:
+    """The figure-6 and figure-7 style PNGs; returns their paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    def band(ax, rs, colour, label, ls="-"):
+        budget = max(int(r["spec"]["budget"]) for r in rs)
+        g = np.stack([on_grid(r, budget) for r in rs])
+        n = np.arange(1, budget + 1)
+        with np.errstate(all="ignore"), __import__("warnings").catch_warnings():
+            __import__("warnings").simplefilter("ignore")
+            cnt = np.sum(~np.isnan(g), 0)
+            mean = np.nanmean(g, 0)
+            se = np.nanstd(g, 0) / np.sqrt(np.maximum(cnt, 1))
+        ax.plot(n, mean, ls, color=colour, label=f"{label} ({len(rs)} runs)")
+        ax.fill_between(n, mean - 2 * se, mean + 2 * se, color=colour, alpha=0.2, lw=0)
+
+    paths = []
+    groups: dict[tuple, dict[str, list[dict]]] = {}
+    for r in runs:
+        s = r["spec"]
+        algo = s["algorithm"] + (f"/{s['observable']}" if s["observable"] else "")
+        groups.setdefault((s["problem"], s["noise"]), {}).setdefault(algo, []).append(r)
+    for (prob, noise), algos in sorted(groups.items()):
+        fig, (top, bottom) = plt.subplots(2, 1, figsize=(7, 7.5))
+        for i, (algo, rs) in enumerate(sorted(algos.items())):
+            base = algo.split("/")[0]
+            colour = COLOURS.get(base, f"C{i}") if "/" not in algo else f"C{i + 3}"
+            label = LABELS.get(base, base) + (f" ({algo.split('/')[1]})" if "/" in algo else "")
+            band(top, rs, colour, label)
+            if base == "bax":
+                band(bottom, rs, colour, label)
+        for ax in (top, bottom):
+            ax.axhline(1.0, color="k", lw=0.8, ls=":")
+            ax.set_xlabel("beam-size measurements")
+            ax.set_ylabel("true objective / true optimum")
+            ax.legend(fontsize=8)
+        top.set_xscale("log")
+        top.set_title(f"{prob}, noise {noise:g}: best so far (mean, 2 s.e.)")
+        bottom.set_title("Multipoint-BAX, magnified")
+        fig.tight_layout()
+        p = os.path.join(out, f"{name}_fig6_{prob}_noise{noise:g}.png")
+        fig.savefig(p, dpi=90)
+        plt.close(fig)
+        paths.append(p)
+    for prob in sorted({k[0] for k in groups}):
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        noises = sorted(k[1] for k in groups if k[0] == prob)
+        styles = ["-", "--", ":", "-."]
+        for j, noise in enumerate(noises):
+            for algo, rs in sorted(groups[(prob, noise)].items()):
+                base = algo.split("/")[0]
+                band(ax, rs, COLOURS.get(base, "C4"), f"{LABELS.get(base, base)}{algo[len(base):]}, noise {noise:g}",
+                     styles[j % len(styles)])
+        ax.axhline(1.0, color="k", lw=0.8, ls=":")
+        ax.set_xscale("log")
+        ax.set_xlabel("beam-size measurements")
+        ax.set_ylabel("true objective / true optimum")
+        ax.set_title(f"{prob}: robustness to noise")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        p = os.path.join(out, f"{name}_fig7_{prob}.png")
+        fig.savefig(p, dpi=90)
+        plt.close(fig)
+        paths.append(p)
+    return paths
+
+
+def write_outputs(runs: list[dict], settings: dict, out: str, name: str, figures: bool = True) -> dict:
+    """Write the JSON (runs and summary), the table and (optionally) the figures; returns the file paths."""
+    os.makedirs(out, exist_ok=True)
+    rows = summarise(runs) if runs else []
+    paths = dict(json=os.path.join(out, f"{name}.json"), table=os.path.join(out, f"{name}_table.md"))
+    with open(paths["table"], "w") as fh:
+        fh.write(table_markdown(rows, settings))
+    paths["figures"] = plot(runs, out, name) if (figures and runs) else []
+    with open(paths["json"], "w") as fh:
+        json.dump(dict(settings=settings, summary=rows, runs=sorted(runs, key=lambda r: r["key"]),
+                       files=paths), fh, allow_nan=True)
+    return paths
+
+
+# -- driver ------------------------------------------------------------------------------------------------
+def build_specs(args) -> list[RunSpec]:
+    """Every run of the requested grid, cheapest first within each seed so early results cover all algorithms."""
+    bax = dict(n_samples=args.bax_samples, n_initial=args.bax_initial, estimate_every=args.bax_estimate_every)
+    if args.bax_minimiser:
+        c, s, st = (int(v) for v in args.bax_minimiser.split(","))
+        bax["minimiser"] = dict(n_candidates=c, n_starts=s, steps=st)
+    specs = []
+    for seed in range(args.seed_offset, args.seed_offset + args.seeds):
+        for prob in args.problems:
+            for noise in args.noise:
+                if args.compare_observable:
+                    for obs in ("sigma", "sigma2"):
+                        specs.append(RunSpec("bax", prob, noise, seed, args.bax_budget, obs, bax))
+                    continue
+                for algo in args.algorithms:
+                    budget = args.bax_budget if algo == "bax" else args.baseline_budget
+                    specs.append(RunSpec(algo, prob, noise, seed, budget, None, bax if algo == "bax" else {}))
+    return specs
+
+
+def parse(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--quick", action="store_true", help="smoke test: toy-parabola, 2 seeds, tiny budgets")
+    p.add_argument("--problems", nargs="+", default=["emittance-lcls-sim", "emittance-lcls-nn"])
+    p.add_argument("--noise", nargs="+", type=float, default=[0.05, 0.1, 0.3],
+                   help="relative beam-size noise (absolute noise_std for the toy problems)")
+    p.add_argument("--seeds", type=int, default=40)
+    p.add_argument("--seed-offset", type=int, default=0)
+    p.add_argument("--algorithms", nargs="+", choices=ALGORITHMS, default=list(ALGORITHMS))
+    p.add_argument("--bax-budget", type=int, default=200)
+    p.add_argument("--baseline-budget", type=int, default=3000)
+    p.add_argument("--bax-initial", type=int, default=10)
+    p.add_argument("--bax-samples", type=int, default=32)
+    p.add_argument("--bax-estimate-every", type=int, default=1)
+    p.add_argument("--bax-minimiser", default=None, metavar="CANDIDATES,STARTS,STEPS",
+                   help="cheaper virtual-objective minimiser, e.g. 128,2,10 (default: the problem's)")
+    p.add_argument("--compare-observable", action="store_true", help="BAX with sigma vs sigma^2 observables")
+    p.add_argument("--scheduler", default=None, help="address of an existing Dask scheduler")
+    p.add_argument("--workers", type=int, default=2, help="local cluster worker processes")
+    p.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
+    p.add_argument("--name", default=None, help="file name stem (default: 'quick' or 'paper')")
+    p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--merge", nargs="+", default=None, metavar="JSON",
+                   help="run nothing: combine the runs of earlier output files into one set of outputs")
+    args = p.parse_args(argv)
+    if args.quick:
+        args.problems, args.noise, args.seeds = ["toy-parabola"], [0.05], 2
+        args.bax_budget, args.baseline_budget, args.bax_samples, args.bax_initial = 12, 100, 8, 6
+        args.bax_estimate_every = 2
+        args.name = args.name or "quick"
+    args.name = args.name or "paper"
+    return args
+
+
+def merge(files: list[str], out: str, name: str, figures: bool) -> dict:
+    """Combine the runs of several output JSONs (e.g. runs made on different machines) into one output."""
+    runs, settings = {}, []
+    for f in files:
+        with open(f) as fh:
+            data = json.load(fh)
+        settings.append(dict(file=os.path.basename(f), **data["settings"]))
+        runs.update({r["key"]: r for r in data["runs"]})  # the same run twice counts once
+    return write_outputs(list(runs.values()), dict(merged=settings), out, name, figures)
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    if args.merge:
+        paths = merge(args.merge, args.out, args.name, not args.no_figures)
+        print(open(paths["table"]).read())
+        return 0
+    from dask.distributed import Client, LocalCluster, as_completed
+
+    specs = build_specs(args)
+    settings = {k: v for k, v in vars(args).items() if k not in ("out", "scheduler")}
+    cluster = None
+    if args.scheduler:
+        client = Client(args.scheduler)
+    else:
+        cluster = LocalCluster(host="127.0.0.1", n_workers=args.workers, threads_per_worker=1,
+                               dashboard_address=None, processes=True)
+        client = Client(cluster)
+    print(f"{len(specs)} runs on {client}", flush=True)
+    runs: list[dict] = []
+    t0 = time.perf_counter()
+    try:
+        futures = [client.submit(run_one, s, pure=False, key=f"run-{s.key}") for s in specs]
+        for fut in as_completed(futures):
+            run = fut.result()
+            runs.append(run)
+            r = run["ratio"][-1] if run["ratio"] else float("nan")
+            print(f"[{len(runs)}/{len(specs)} {time.perf_counter() - t0:7.1f}s] {run['key']}: final ratio {r:.4f}, "
+                  f"{run['wall_time']:.1f}s", flush=True)
+            write_outputs(runs, settings, args.out, args.name, figures=False)  # keep partial results
+    finally:
+        paths = write_outputs(runs, settings, args.out, args.name, figures=not args.no_figures)
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    print(open(paths["table"]).read())
+    print("wrote", paths["json"], paths["table"], *paths["figures"])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

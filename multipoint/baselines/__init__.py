@@ -1,0 +1,13 @@
+"""Black-box baselines on the full multipoint objective: BO (GP-UCB) and Nelder-Mead (paper appendix G).
+
+Both are generic over any :class:`~multipoint.problem.MultipointProblem`: each step calls
+``problem.query_objective(controls)`` (a whole scan, many observable measurements) and they count their cost
+in those measurements, as Multipoint-BAX does. Both return a :class:`BaselineCurve`.
+"""
+
+from .bo import BOConfig, run_bo
+from .curve import BaselineCurve, QueryRecord, accept_query
+from .nelder_mead import NelderMeadConfig, run_nelder_mead
+
+__all__ = ["BOConfig", "BaselineCurve", "NelderMeadConfig", "QueryRecord", "accept_query", "run_bo",
+           "run_nelder_mead"]

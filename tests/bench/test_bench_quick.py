@@ -1,0 +1,67 @@
+"""``bench/paper.py --quick`` end to end: real Dask on loopback, real BAX and baselines on toy-parabola."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    out = tmp_path_factory.mktemp("quick")
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "paper.py"), "--quick", "--out", str(out)],
+                          capture_output=True, text=True, env=env, timeout=600, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return out, json.loads((out / "quick.json").read_text())
+
+
+def test_every_run_is_there_with_its_files(quick):
+    out, data = quick
+    keys = {r["key"] for r in data["runs"]}
+    assert keys == {f"{a}/toy-parabola/noise=0.05/seed={s}" for a in ("bax", "bo", "nm") for s in (0, 1)}
+    assert sorted(Path(p).name for p in data["files"]["figures"]) == [
+        "quick_fig6_toy-parabola_noise0.05.png", "quick_fig7_toy-parabola.png"]
+    for p in data["files"]["figures"]:
+        assert Path(p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    table = (out / "quick_table.md").read_text()
+    for label in ("Multipoint-BAX", "BO (GP-UCB)", "Nelder-Mead"):
+        assert sum(line.startswith("| toy-parabola") and label in line for line in table.splitlines()) == 1
+
+
+def test_curves_are_consistent_with_the_known_optimum(quick):
+    _, data = quick
+    for r in data["runs"]:
+        m, ratio, budget = r["measurements"], r["ratio"], r["spec"]["budget"]
+        assert m == sorted(m) and len(m) == len(ratio) and m[-1] <= budget + 13
+        finite = [x for x in ratio if not math.isnan(x)]
+        assert finite, r["key"]
+        # the optimum is the true minimum: no setting can be below it
+        assert min(finite) >= 1 - 1e-9, r["key"]
+        if r["spec"]["algorithm"] in ("bo", "nm"):
+            best = [x for x in r["best_measured"] if not math.isnan(x)]
+            assert all(b <= a for a, b in zip(best, best[1:])), r["key"]  # best so far never gets worse
+            assert m[-1] >= budget
+        else:
+            assert m[-1] == budget  # BAX's final estimate is after its last measurement
+
+
+def test_summary_matches_the_curves(quick):
+    _, data = quick
+    rows = {r["algorithm"]: r for r in data["summary"]}
+    assert set(rows) == {"bax", "bo", "nm"}
+    for algo, row in rows.items():
+        runs = [r for r in data["runs"] if r["spec"]["algorithm"] == algo]
+        assert row["n_seeds"] == 2
+        # quartiles are ordered and within a tolerance of 10% can only be reached no later than of 5%
+        q1, med, q3 = row["stay_10"]
+        assert q1 <= med <= q3
+        assert row["first_10"][1] <= row["first_5"][1]
+        reached = sum(r["ratio"][-1] <= 1.10 for r in runs)
+        assert row["reached_10"] == reached
