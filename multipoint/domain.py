@@ -96,6 +96,8 @@ class JointDomain:
         self.bounds = torch.tensor([[v.lower for v in self.variables], [v.upper for v in self.variables]],
                                    dtype=torch.float64)
         """Bounds of the joint domain, shape ``(2, d)``: row 0 lower, row 1 upper (physical units)."""
+        self._control_bounds = self.bounds[:, list(self.control_index)]
+        self._measurement_bounds = self.bounds[:, list(self.measurement_index)]
 
     # -- sizes ---------------------------------------------------------------------------------------
     @property
@@ -116,12 +118,12 @@ class JointDomain:
     @property
     def control_bounds(self) -> Tensor:
         """Bounds of the controls, ``(2, dc)``."""
-        return self.bounds[:, list(self.control_index)]
+        return self._control_bounds
 
     @property
     def measurement_bounds(self) -> Tensor:
         """Bounds of the measurement variables, ``(2, dm)``."""
-        return self.bounds[:, list(self.measurement_index)]
+        return self._measurement_bounds
 
     def __repr__(self) -> str:
         inner = ", ".join(f"{v.name}[{v.role[0]}]({v.lower}, {v.upper}){v.unit and ' ' + v.unit}"

@@ -187,17 +187,24 @@ Reducer = Callable[[Tensor, Tensor], Tensor]
 """``reduce(settings (..., M, dm), observables (..., M, m)) -> (...)``: one objective value per scan."""
 
 
-@dataclass
 class ScanResult:
     """One scan per (sample, control setting).
 
-    values: ``(S, C)`` objective; points: ``(S, C, M, d)`` joint points scanned; observations:
-    ``(S, C, M, m)`` the function's values there.
+    values: ``(S, C)`` objective; points: ``(S, C, M, d)`` joint points scanned (may be given as a zero-argument
+    callable, built only if read: the minimiser never needs them); observations: ``(S, C, M, m)`` the
+    function's values there.
     """
 
-    values: Tensor
-    points: Tensor
-    observations: Tensor
+    def __init__(self, values: Tensor, points: Tensor | Callable[[], Tensor], observations: Tensor):
+        self.values = values
+        self._points = points
+        self.observations = observations
+
+    @property
+    def points(self) -> Tensor:
+        if callable(self._points):
+            self._points = self._points()
+        return self._points
 
 
 class ScanObjective(VirtualObjective):
@@ -235,13 +242,16 @@ class ScanObjective(VirtualObjective):
         S1, C, _ = controls.shape
         S, M = f.n_samples, self.grid.shape[0]
         grid = self.grid.to(controls)
-        pts = self.domain.join(controls.unsqueeze(2), grid)  # (S or 1, C, M, d)
+
+        def points() -> Tensor:  # (S, C, M, d)
+            return self.domain.join(controls.unsqueeze(2), grid).expand(S, C, M, -1)
+
         if hasattr(f, "scan_grid"):  # product structure known to the function batch: much faster
             obs = f.scan_grid(controls, grid)
         else:
-            obs = f(pts.reshape(S1, C * M, self.domain.d)).reshape(S, C, M, -1)
+            obs = f(points()[:S1].reshape(S1, C * M, self.domain.d)).reshape(S, C, M, -1)
         values = self.reduce(grid.expand(S, C, M, -1), obs)
-        return ScanResult(values, pts.expand(S, C, M, -1), obs)
+        return ScanResult(values, points, obs)
 
     def evaluate(self, f: FunctionBatch, controls: Tensor) -> Tensor:
         controls = _batched_controls(controls, f.n_samples, self.domain.dc)
@@ -273,6 +283,68 @@ def grid_over(bounds: Tensor, points_per_dim: int) -> Tensor:
     """A full factorial grid ``(points_per_dim ** k, k)`` over ``bounds (2, k)``."""
     axes = [torch.linspace(float(lo), float(hi), points_per_dim, dtype=torch.float64) for lo, hi in bounds.T]
     return torch.cartesian_prod(*axes).reshape(-1, bounds.shape[1])
+
+
+# ------------------------------------------------------------------------------------------------------
+# per-scan settings: exact pointwise evaluation, or a dense grid plus interpolation
+
+
+class ScanEvaluator:
+    """Values of a function batch at controls ``(S or 1, C, dc)`` and per-scan settings ``(S or 1, C, M)``.
+
+    For an adaptive scan the settings differ per sample and control, so the product-grid fast path of
+    :meth:`PathwiseSamples.scan_grid` does not apply directly. With one measurement variable and a batch that
+    has ``scan_grid``, this evaluates the batch once on a dense uniform grid of ``n_grid`` settings over the
+    measurement bounds and interpolates each request with Catmull-Rom cubics (error ~ (h / lengthscale)^3:
+    about 1e-4 of the sample's scale at the default 128 points for a lengthscale a quarter of the range).
+    Otherwise (``n_grid=None``, several measurement variables, or a plain callable) every point is evaluated
+    exactly. Either way the result is differentiable in the controls and the settings.
+    """
+
+    def __init__(self, f: FunctionBatch, domain: JointDomain, controls: Tensor, n_grid: int | None = 128):
+        self.f, self.domain, self.controls = f, domain, controls
+        self._grid_values = None
+        if n_grid is not None and domain.dm == 1 and hasattr(f, "scan_grid"):
+            if n_grid < 4:
+                raise ValueError(f"n_grid={n_grid}: expected at least 4 (cubic interpolation)")
+            lo, hi = (float(b) for b in domain.measurement_bounds[:, 0])
+            self._lo, self._h = lo, (hi - lo) / (n_grid - 1)
+            grid = torch.linspace(lo, hi, n_grid, dtype=controls.dtype).unsqueeze(-1)
+            self._grid_values = f.scan_grid(controls, grid)  # (S, C, G, m)
+
+    def points(self, settings: Tensor) -> Tensor:
+        """Joint points ``(S, C, M, d)`` of ``settings (S or 1, C, M)`` (or ``(S or 1, C, M, dm)``)."""
+        S1 = max(self.controls.shape[0], settings.shape[0])
+        C, M = settings.shape[1], settings.shape[2]
+        z = settings.unsqueeze(-1) if settings.ndim == 3 else settings
+        pts = self.domain.join(self.controls.unsqueeze(2).expand(S1, C, M, -1), z.expand(S1, C, M, self.domain.dm))
+        return pts.expand(self.f.n_samples, C, M, -1)
+
+    def values(self, settings: Tensor) -> Tensor:
+        """Values ``(S, C, M, m)`` at ``settings (S or 1, C, M)``."""
+        S = self.f.n_samples
+        if self._grid_values is None:
+            S1 = max(self.controls.shape[0], settings.shape[0])
+            pts = self.points(settings)[:S1]
+            return self.f(pts.reshape(S1, -1, self.domain.d)).reshape(S, settings.shape[1], settings.shape[2], -1)
+        return self._interpolate(settings.expand(S, *settings.shape[1:3]))
+
+    def __call__(self, settings: Tensor) -> tuple[Tensor, Tensor]:
+        """Joint points ``(S, C, M, d)`` and values ``(S, C, M, m)`` at ``settings (S or 1, C, M)``."""
+        return self.points(settings), self.values(settings)
+
+    def _interpolate(self, q: Tensor) -> Tensor:
+        V = self._grid_values  # (S, C, G, m)
+        G, m = V.shape[-2], V.shape[-1]
+        t = ((q - self._lo) / self._h).clamp(0.0, G - 1.0)
+        i = t.detach().floor().clamp(1, G - 3)  # cell start, kept off the ends so 4 neighbours exist
+        u = t - i  # in [-1, 2] at the ends (mild extrapolation of the end cubic), [0, 1] inside
+        w = torch.stack([(-u**3 + 2 * u**2 - u) / 2, (3 * u**3 - 5 * u**2 + 2) / 2,
+                         (-3 * u**3 + 4 * u**2 + u) / 2, (u**3 - u**2) / 2], -1)  # (S, C, M, 4)
+        idx = (i.long().unsqueeze(-1) + torch.arange(-1, 3)).clamp(0, G - 1)  # (S, C, M, 4)
+        gathered = torch.gather(V.unsqueeze(2).expand(*idx.shape[:3], G, m), 3,
+                                idx.unsqueeze(-1).expand(*idx.shape, m))  # (S, C, M, 4, m)
+        return (w.unsqueeze(-1) * gathered).sum(-2)
 
 
 # ------------------------------------------------------------------------------------------------------

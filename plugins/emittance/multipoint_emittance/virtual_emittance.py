@@ -31,7 +31,7 @@ from pydantic import Field
 from torch import Tensor
 
 from multipoint.domain import JointDomain
-from multipoint.virtual import FunctionBatch, MinimiserConfig, ScanObjective, ScanResult
+from multipoint.virtual import FunctionBatch, MinimiserConfig, ScanEvaluator, ScanObjective, ScanResult
 
 from .adaptive_scan import WindowConfig
 from .batched_fit import BatchedFit, fit_batched
@@ -50,6 +50,9 @@ class VirtualScanConfig(WindowConfig):
     n_dense: int = Field(default=30, ge=3)
     fit_on: Literal["window", "all"] = "window"
     weighting: Literal["relative", "uniform"] = "relative"
+    interpolation_grid: int | None = Field(
+        default=128, ge=4, description="dense quad grid the samples are evaluated on, then interpolated at the "
+        "scan's settings (fast); None evaluates every setting exactly")
 
 
 class VirtualEmittance(ScanObjective):
@@ -93,17 +96,12 @@ class VirtualEmittance(ScanObjective):
 
     # -- the scan ----------------------------------------------------------------------------------------
     def _query(self, f: FunctionBatch, controls: Tensor, q: Tensor) -> tuple[Tensor, Tensor]:
-        """Evaluate ``f`` at controls ``(S or 1, C, dc)`` and settings ``q (S or 1, C, M)``.
+        """Evaluate ``f`` exactly at controls ``(S or 1, C, dc)`` and settings ``q (S or 1, C, M)``.
 
         Returns points ``(S, C, M, d)`` and observations ``(S, C, M, m)``; a leading 1 (shared by every
         member) is passed to ``f`` as such, which broadcasts it over its members.
         """
-        S = f.n_samples
-        S1 = max(controls.shape[0], q.shape[0])
-        _, C, M = q.shape
-        pts = self.domain.join(controls.unsqueeze(2).expand(S1, C, M, -1), q.unsqueeze(-1).expand(S1, C, M, 1))
-        obs = f(pts.reshape(S1, C * M, self.domain.d)).reshape(S, C, M, -1)
-        return pts.expand(S, C, M, -1), obs
+        return ScanEvaluator(f, self.domain, controls, n_grid=None)(q)
 
     def _sig2(self, obs: Tensor) -> Tensor:
         return obs**2 if self.observable == "sigma" else obs
@@ -137,8 +135,7 @@ class VirtualEmittance(ScanObjective):
 
         Returns ``values (S, C)``, ``points (S, C, M, d)``, ``observations (S, C, M, m)``.
         """
-        values, _, res = self.scan_with_fit(f, controls)
-        return ScanResult(values, res.points, res.observations)
+        return self.scan_with_fit(f, controls)[2]
 
     def scan_with_fit(self, f: FunctionBatch, controls: Tensor, with_errors: bool = False
                       ) -> tuple[Tensor, BatchedFit, ScanResult]:
@@ -148,18 +145,25 @@ class VirtualEmittance(ScanObjective):
         if S1 not in (1, S):
             raise ValueError(f"controls: shape {tuple(controls.shape)}, expected (1 or {S}, C, {self.domain.dc})")
         lo_b, hi_b = self.optics.quad_bounds_kg
+        # one dense-grid evaluation of the samples serves every request of this scan (see ScanEvaluator)
+        query = ScanEvaluator(f, self.domain, controls, n_grid=cfg.interpolation_grid)
         if cfg.mode == "dense":
             q = self.grid[:, 0].to(controls).expand(1, C, -1)
-            pts, obs = self._query(f, controls, q)
+            obs = query.values(q)
+            pts = lambda: query.points(q)  # noqa: E731 - built only if the path is read
             q_fit, sig2_fit = q.expand(S, C, -1), self._sig2(obs)
         else:
             q0 = torch.linspace(lo_b, hi_b, cfg.n_initial, dtype=torch.float64)
-            pts0, obs0 = self._query(f, controls, q0.expand(1, C, -1))
+            obs0 = query.values(q0.expand(1, C, -1))
             lo, hi = self._windows(q0, self._sig2(obs0))
             t = torch.linspace(0.0, 1.0, cfg.n_final, dtype=torch.float64)
             qw = lo.unsqueeze(-1) + (hi - lo).unsqueeze(-1) * t  # (S, C, 2, n_final)
-            pts1, obs1 = self._query(f, controls, qw.reshape(S, C, 2 * cfg.n_final))
-            pts, obs = torch.cat([pts0, pts1], 2), torch.cat([obs0, obs1], 2)
+            q1 = qw.reshape(S, C, 2 * cfg.n_final)
+            obs1 = query.values(q1)
+            obs = torch.cat([obs0, obs1], 2)
+
+            def pts() -> Tensor:  # built only if the execution path is read
+                return torch.cat([query.points(q0.expand(1, C, -1)), query.points(q1)], 2)
             if cfg.fit_on == "all":
                 q_fit = torch.cat([q0.expand(S, C, -1), qw.reshape(S, C, -1)], -1)
                 sig2_fit = self._sig2(obs)
