@@ -85,3 +85,25 @@ def test_bad_inputs():
         f(torch.zeros(2, 4, 3, dtype=torch.float64))
     with pytest.raises(ValueError, match="n_samples=0"):
         PathwiseSamples(model, n_samples=0)
+
+
+def test_scan_evaluator_interpolation_matches_exact_evaluation():
+    from multipoint.virtual import ScanEvaluator
+
+    dom, model = fitted()
+    f = PathwiseSamples(model, n_samples=5, n_features=512, seed=2)
+    controls = dom.sobol_controls(7, seed=3).unsqueeze(0)
+    gen = torch.Generator().manual_seed(0)
+    q = -2.0 + 4.0 * torch.rand(5, 7, 9, generator=gen, dtype=torch.float64)  # per-scan settings
+    exact_pts, exact = ScanEvaluator(f, dom, controls, n_grid=None)(q)
+    pts, approx = ScanEvaluator(f, dom, controls, n_grid=128)(q)
+    torch.testing.assert_close(pts, exact_pts)
+    scale = exact.abs().mean()
+    assert ((approx - exact).abs() / scale).max() < 2e-3
+    # differentiable in the settings, with the exact derivative (finite differences of the exact values)
+    qq = q.clone().requires_grad_(True)
+    ScanEvaluator(f, dom, controls, n_grid=128).values(qq)[..., 0].sum().backward()
+    eps = 1e-5
+    fd = (ScanEvaluator(f, dom, controls, None).values(q + eps)[..., 0]
+          - ScanEvaluator(f, dom, controls, None).values(q - eps)[..., 0]) / (2 * eps)
+    assert ((qq.grad - fd).abs() / fd.abs().mean()).max() < 0.05
