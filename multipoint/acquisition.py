@@ -27,6 +27,7 @@ from torch import Tensor
 
 from .domain import JointDomain
 from .model import ExactGPState, ObservableModel
+from .optim import refine_in_unit_cube
 
 
 class AcquisitionConfig(BaseModel):
@@ -138,25 +139,9 @@ def optimize_acquisition(acq, domain: JointDomain, config: AcquisitionConfig | N
     k = min(cfg.n_starts, cand.shape[0])
     top_v, top_i = vals.topk(k)
     best_x, best_v = cand[top_i], top_v
-    if cfg.steps > 0:
-        u = domain.to_unit(best_x).clone().requires_grad_(True)
-        opt = torch.optim.Adam([u], lr=cfg.lr)
-        for _ in range(cfg.steps):
-            opt.zero_grad()
-            v = acq(domain.from_unit(u))
-            (-v[torch.isfinite(v)].sum()).backward()
-            with torch.no_grad():
-                better = torch.isfinite(v) & (v > best_v)
-                best_v = torch.where(better, v, best_v)
-                best_x = torch.where(better.unsqueeze(-1), domain.from_unit(u), best_x)
-            opt.step()
-            with torch.no_grad():
-                u.clamp_(0.0, 1.0)
-        with torch.no_grad():
-            x = domain.from_unit(u)
-            v = acq(x)
-            better = torch.isfinite(v) & (v > best_v)
-            best_v = torch.where(better, v, best_v)
-            best_x = torch.where(better.unsqueeze(-1), x, best_x)
+    if cfg.steps > 0:  # refinement minimises the negative acquisition
+        u, neg = refine_in_unit_cube(lambda u: -acq(domain.from_unit(u)), domain.to_unit(best_x), -best_v,
+                                     cfg.steps, cfg.lr)
+        best_x, best_v = domain.from_unit(u), -neg
     i = int(best_v.argmax())
     return AcquisitionResult(best_x[i:i + 1].detach(), float(best_v[i]))

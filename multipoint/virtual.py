@@ -24,6 +24,7 @@ import torch
 from torch import Tensor
 
 from .domain import JointDomain
+from .optim import refine_in_unit_cube
 
 
 class FunctionBatch(Protocol):
@@ -139,38 +140,11 @@ def minimise_batched(
     starts = cand[top_idx]  # (S, k, dc)
     best_x, best_v = starts[:, 0].clone(), top_vals[:, 0].clone()
     if differentiable and cfg.steps > 0:
-        u = domain.controls_to_unit(starts).clone().requires_grad_(True)
-        opt = torch.optim.Adam([u], lr=cfg.lr)
-        cur_x, cur_v = starts, top_vals
-        for _ in range(cfg.steps):
-            opt.zero_grad()
-            x = domain.controls_from_unit(u)
-            v = objective(x)  # (S, k)
-            finite = torch.isfinite(v)
-            # failed settings contribute no gradient; their starts stay where they are
-            loss = torch.where(finite, v, torch.zeros_like(v)).sum()
-            if not loss.requires_grad:  # nothing differentiable came back (e.g. every setting failed)
-                break
-            loss.backward()
-            with torch.no_grad():
-                vv = torch.where(finite, v, torch.full_like(v, float("inf")))
-                better = vv < cur_v
-                cur_v = torch.where(better, vv, cur_v)
-                cur_x = torch.where(better.unsqueeze(-1), x.detach(), cur_x)
-            opt.step()
-            with torch.no_grad():
-                u.clamp_(0.0, 1.0)
-        # the last step's update is evaluated too
-        with torch.no_grad():
-            x = domain.controls_from_unit(u)
-            vv = objective(x)
-            vv = torch.where(torch.isfinite(vv), vv, torch.full_like(vv, float("inf")))
-            better = vv < cur_v
-            cur_v = torch.where(better, vv, cur_v)
-            cur_x = torch.where(better.unsqueeze(-1), x, cur_x)
-        j = cur_v.argmin(dim=1)
+        u, v = refine_in_unit_cube(lambda u: objective(domain.controls_from_unit(u)),
+                                   domain.controls_to_unit(starts), top_vals, cfg.steps, cfg.lr)  # (S, k, dc), (S, k)
+        j = v.argmin(dim=1)
         rows = torch.arange(S)
-        best_x, best_v = cur_x[rows, j], cur_v[rows, j]
+        best_x, best_v = domain.controls_from_unit(u[rows, j]), v[rows, j]
     best_v = torch.where(torch.isfinite(best_v), best_v, torch.full_like(best_v, float("nan")))
     return best_x.detach(), best_v.detach()
 
