@@ -42,6 +42,10 @@ class ModelConfig(BaseModel):
     min_noise_std: float = Field(1e-3, gt=0, description="floor of a learned noise std, in standardised units")
     fit_maxiter: int = Field(200, ge=1)
     warm_start: bool = Field(True, description="start each fit from the previous fit's hyperparameters")
+    restart_every: int = Field(10, ge=0, description="with warm starts, also fit from the prior mode when the "
+                               "number of observations is a multiple of this, keeping the better fit (0: never)")
+    restart_until: int = Field(100, ge=0, description="no such restarts beyond this many observations: poor "
+                               "modes come from sparse early data, and a cold fit of a large data set is slow")
 
     @field_validator("noise_std")
     @classmethod
@@ -168,6 +172,14 @@ class ObservableModel:
                 noise_var = (self.fixed_noise_std[j] / y_std) ** 2
             init = self.warm_start[j] if self.warm_start and len(self.warm_start) == self.m else None
             gp = _fit_gpytorch(U, ys, self.config, noise_var, seed=seed * 7919 + j, init=init)
+            n = X.shape[0]
+            if (init is not None and self.config.restart_every and n % self.config.restart_every == 0
+                    and n <= self.config.restart_until):
+                # a warm start can stay in a poor mode (e.g. "it is all noise" from the first sparse data):
+                # periodically also fit from the prior's mode and keep the better posterior
+                fresh = _fit_gpytorch(U, ys, self.config, noise_var, seed=seed * 7919 + j, init=None)
+                if _map_objective(fresh) > _map_objective(gp):
+                    gp = fresh
             models.append(gp)
             states.append(_freeze(gp, self.config.kernel, U, ys, y_mean, y_std, noise_var))
         self.states, self.gpytorch_models = states, models
@@ -249,6 +261,20 @@ def _fit_gpytorch(U: Tensor, ys: Tensor, config: ModelConfig, noise_var: float |
             pass
     model.eval()
     return model
+
+
+def _map_objective(gp) -> float:
+    """Marginal log likelihood plus log prior of a fitted model (what the fit maximised), per data point."""
+    from gpytorch.mlls import ExactMarginalLogLikelihood
+
+    gp.train()
+    try:
+        with torch.no_grad():
+            mll = ExactMarginalLogLikelihood(gp.likelihood, gp)
+            value = float(mll(gp(*gp.train_inputs), gp.train_targets))
+    finally:
+        gp.eval()
+    return value if math.isfinite(value) else -math.inf
 
 
 def _freeze(gp, kernel: str, U: Tensor, ys: Tensor, y_mean: float, y_std: float,

@@ -1,16 +1,17 @@
 """``toy-resonance``: narrow a resonance (an optical cavity or RF resonator) by tuning two controls.
 
-Controls ``x1, x2`` in [-1, 1]; the measurement variable is the drive frequency detuning ``z`` in [-4, 4].
+Controls ``x1, x2`` in [-1, 1]; the measurement variable is the drive frequency detuning ``z`` in [-5, 5].
 With ``u = x - x*``, ``x* = (-0.3, 0.4)``, the observable is the transmitted power of a Lorentzian line
 
     power(x, z) = P(x) / (1 + ((z - z0(x)) / g(x))^2),
-    g(x)  = 0.6 + 0.6 u1^2 + 0.5 u2^2 + 0.4 u1 u2      (half width at half maximum, > 0.6 away from x*),
-    z0(x) = 1.5 x1 - x2,        P(x) = 1 + 0.3 x2.
+    g(x)  = 1 + 0.8 u1^2 + 0.6 u2^2 + 0.4 u1 u2        (half width at half maximum, > 1 away from x*),
+    z0(x) = 0.6 x1 - 0.4 x2,    P(x) = 1 + 0.2 x2.
 
 The objective is the half width obtained by fitting the sweep: ``p(z) = a z^2 + b z + c`` with
 ``power * p = 1`` is fitted by least squares weighted by ``power^2`` (rows ``power^2 [z^2, z, 1]``, target
 ``power``: exact for a Lorentzian, and the weights keep the noisy tails from dominating), and the half width is
-``sqrt(4ac - b^2) / (2a)``. Its minimum is at ``x*`` with value 0.6.
+``sqrt(4ac - b^2) / (2a)``. Its minimum is at ``x*`` with value 1. The line centre moves with the controls,
+so a fixed narrow window would miss it; the sweep covers the whole detuning range.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from multipoint import JointDomain, KnownOptimum, Measurements, MultipointProble
 from .common import NoisyMeasurements, weighted_quadratic_fit
 
 X_STAR = (-0.3, 0.4)
-G_STAR = 0.6
+G_STAR = 1.0
 
 
 def lorentzian_half_width(z: Tensor, power: Tensor) -> Tensor:
@@ -46,7 +47,7 @@ class ToyResonance(MultipointProblem):
     def __init__(self, noise_std: float = 0.02, seed: int = 0, scan_points: int = 33):
         self.name = "toy-resonance"
         self.domain = JointDomain([control("x1", -1.0, 1.0), control("x2", -1.0, 1.0),
-                                   measurement("detuning", -4.0, 4.0)])
+                                   measurement("detuning", -5.0, 5.0)])
         self.observable_names = ("power",)
         self.noise_std = torch.tensor([noise_std], dtype=torch.float64)
         self._noise = NoisyMeasurements(noise_std, seed)
@@ -56,14 +57,14 @@ class ToyResonance(MultipointProblem):
 
     def half_width(self, x: Tensor) -> Tensor:
         u = x - self.x_star
-        return G_STAR + 0.6 * u[..., 0] ** 2 + 0.5 * u[..., 1] ** 2 + 0.4 * u[..., 0] * u[..., 1]
+        return G_STAR + 0.8 * u[..., 0] ** 2 + 0.6 * u[..., 1] ** 2 + 0.4 * u[..., 0] * u[..., 1]
 
     def exact_power(self, points: Tensor) -> Tensor:
         """Noise-free observable ``(n, 1)`` at joint points ``(n, d)``."""
         x, z = self.domain.split(points)
         g = self.half_width(x)
-        z0 = 1.5 * x[..., 0] - x[..., 1]
-        P = 1 + 0.3 * x[..., 1]
+        z0 = 0.6 * x[..., 0] - 0.4 * x[..., 1]
+        P = 1 + 0.2 * x[..., 1]
         return (P / (1 + ((z[..., 0] - z0) / g) ** 2)).unsqueeze(-1)
 
     def prepare_measurement(self, step: int) -> None:
