@@ -167,6 +167,8 @@ def _execute(problem, bax, n_measurements: int, out: Path, metadata: dict, args)
     from .progress import ProgressPrinter
     from .store import RunRecord
 
+    out.mkdir(parents=True, exist_ok=True)
+    problem.bind_run_dir(out)
     diagnostics = Diagnostics(bax, problem, run_dir=out)
     sinks = [RunRecord(out, metadata), diagnostics]
     monitors = _monitor_sinks(args, bax, diagnostics)
@@ -209,7 +211,7 @@ def cmd_run(args) -> int:
     except registry.UnknownProblemError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    except TypeError as exc:
+    except (TypeError, ValueError) as exc:  # bad options: the factory's message names field and value
         print(f"error: problem {args.problem!r} options {options}: {exc}", file=sys.stderr)
         return 2
     bax_cfg = dict(cfg.get("bax") or {})

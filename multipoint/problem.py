@@ -128,6 +128,10 @@ class MultipointProblem(ABC):
         """A JSON-ready description (for the run record)."""
         return dict(name=self.name, domain=self.domain.describe(), observables=list(self.observable_names))
 
+    def bind_run_dir(self, run_dir) -> None:
+        """Called with the run directory before a recorded run starts: a problem may keep its own logs there
+        (e.g. every read and write of a machine). The default does nothing."""
+
     def close(self) -> None:
         """Release machine connections or other resources; the default does nothing."""
 

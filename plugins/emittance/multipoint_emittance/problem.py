@@ -105,6 +105,20 @@ class EmittanceProblem(MultipointProblem):
     def _to_observable(self, sigma: Tensor) -> Tensor:
         return sigma if self.observable == "sigma" else sigma**2
 
+    def bind_run_dir(self, run_dir) -> None:
+        """A machine source logs every get and put into the run directory (``machine-events.jsonl``)."""
+        log_to = getattr(self.source, "log_events_to", None)
+        if log_to is not None:
+            from pathlib import Path
+
+            log_to(Path(run_dir) / "machine-events.jsonl")
+
+    def close(self) -> None:
+        """Close the source if it can be closed (a machine adapter restores its starting setpoints)."""
+        close = getattr(self.source, "close", None)
+        if close is not None:
+            close()
+
     def prepare_measurement(self, step: int) -> None:
         """Simulated sources reseed their noise per measurement (replayable runs); machines have no such hook."""
         reseed = getattr(self.source, "reseed", None)

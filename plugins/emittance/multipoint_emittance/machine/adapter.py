@@ -64,6 +64,18 @@ class MachineAdapter:
         self._magnet_failures = 0
         self._failures = 0
 
+    def log_events_to(self, event_log: EventSink | str | Path) -> None:
+        """Send every later get/put event to ``event_log`` as well (e.g. the run record's directory)."""
+        previous, new = self._sink, make_sink(event_log)
+
+        def both(event: dict) -> None:
+            previous(event)
+            new(event)
+
+        self._sink = both
+        if self._io is not None:
+            self._io.sink = both
+
     # -- lifecycle -----------------------------------------------------------------------------------------
 
     @property

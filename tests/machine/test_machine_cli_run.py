@@ -1,0 +1,65 @@
+"""`multipoint run emittance-lcls-machine` at the console: dry run by default, then a real run that restores
+the magnets and logs every get and put into the run directory (against the real IOC on loopback)."""
+
+from __future__ import annotations
+
+import json
+
+import yaml
+
+from conftest import caget, fast_config
+from multipoint.cli import main
+
+SMALL = {"bax": {"n_initial": 4, "n_samples": 4, "n_features": 128, "seed": 1,
+                 "model": {"fit_maxiter": 20},
+                 "acquisition": {"n_candidates": 64, "n_starts": 2, "steps": 3}},
+         "problem": {"minimiser": None}}
+
+
+def write_inputs(tmp_path):
+    cfg = fast_config("lcls")
+    machine_yaml = tmp_path / "lcls-fast.yaml"
+    machine_yaml.write_text(yaml.safe_dump(json.loads(cfg.model_dump_json())))
+    run_yaml = tmp_path / "run.yaml"
+    small = {"bax": SMALL["bax"]}
+    run_yaml.write_text(yaml.safe_dump(small))
+    return cfg, machine_yaml, run_yaml
+
+
+def test_dry_run_is_the_default_and_writes_nothing(lcls_ioc, tmp_path, one_thread):
+    cfg, machine_yaml, run_yaml = write_inputs(tmp_path)
+    n_puts = len(lcls_ioc.puts())
+    out = tmp_path / "dry"
+    code = main(["run", "emittance-lcls-machine", "-n", "3", "--out", str(out), "--config", str(run_yaml),
+                 "-o", f"config={machine_yaml}", "--quiet"])
+    assert code == 1  # no estimate: nothing was measured
+    assert len(lcls_ioc.puts()) == n_puts  # not a single put reached the IOC
+    rows = [json.loads(line) for line in (out / "measurements.jsonl").read_text().splitlines()]
+    assert len(rows) == 3 and all(r["reason"].startswith("dry-run") for r in rows)
+    events = [json.loads(line) for line in (out / "machine-events.jsonl").read_text().splitlines()]
+    assert events and all(e["op"] == "get" or e.get("skipped") == "dry-run" for e in events)
+
+
+def test_a_real_run_measures_restores_and_logs_every_put(lcls_ioc, tmp_path, one_thread):
+    cfg, machine_yaml, run_yaml = write_inputs(tmp_path)
+    n_puts = len(lcls_ioc.puts())
+    out = tmp_path / "live"
+    code = main(["run", "emittance-lcls-machine", "-n", "6", "--out", str(out), "--config", str(run_yaml),
+                 "-o", f"config={machine_yaml}", "-o", "dry_run=false", "--quiet"])
+    assert code == 0
+    rows = [json.loads(line) for line in (out / "measurements.jsonl").read_text().splitlines()]
+    assert len(rows) == 6 and all(r["reason"] is None for r in rows)
+    # every put the IOC received is in the run's event log, in order
+    received = [(p["pv"], p["value"]) for p in lcls_ioc.puts()[n_puts:]]
+    events = [json.loads(line) for line in (out / "machine-events.jsonl").read_text().splitlines()]
+    logged = [(e["pv"], e["value"]) for e in events if e["op"] == "put" and not e.get("skipped")]
+    assert logged == received and received
+    # the magnets are back where they started, and nothing outside the bounds was ever put
+    for m in cfg.magnets:
+        assert caget(m.setpoint_pv) == cfg.simulation.initial[m.name]
+        values = [v for pv, v in received if pv == m.setpoint_pv]
+        assert all(m.bounds[0] <= v <= m.bounds[1] for v in values)
+
+
+def test_bad_machine_options_are_named(tmp_path):
+    assert main(["run", "emittance-lcls-machine", "-o", "dry_run=maybe", "--out", str(tmp_path / "x")]) == 2
