@@ -31,7 +31,7 @@ class ExactBatch:
     def __call__(self, X):
         dc = X.shape[-1] - 1
         sig = self.source.true_sizes(X[..., :dc], X[..., dc])
-        out = sig if self.observable == "sigma" else sig**2
+        out = {"sigma": sig, "sigma2": sig**2, "log_sigma": torch.log(sig)}[self.observable]
         return out.expand(self.n_samples, -1, -1)
 
 

@@ -58,7 +58,8 @@ def _problem_parts(optics):
     return src, dom
 
 
-@pytest.mark.parametrize("mode, observable", [("adaptive", "sigma"), ("dense", "sigma"), ("adaptive", "sigma2")])
+@pytest.mark.parametrize("mode, observable", [("adaptive", "sigma"), ("dense", "sigma"), ("adaptive", "sigma2"),
+                                              ("adaptive", "log_sigma")])
 def test_virtual_emittance_on_exact_function_is_true_emittance(optics, mode, observable):
     src, dom = _problem_parts(optics)
     ve = VirtualEmittance(dom, optics, observable=observable, scan=VirtualScanConfig(mode=mode))

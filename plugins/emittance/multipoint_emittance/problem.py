@@ -2,7 +2,9 @@
 
 The joint domain is the controls (machine units) plus one measurement variable, the scan quad (kG, its
 bounds from the beamline). Observables are ``("sigma_x", "sigma_y")`` in metres, or their squares in m^2
-with ``observable="sigma2"`` (the model then learns sigma^2). ``measure`` asks the source; ``query_objective``
+with ``observable="sigma2"`` (the model then learns sigma^2), or ``log(sigma / 1 m)`` with
+``observable="log_sigma"`` (sizes stay positive on every posterior sample, and a relative measurement noise
+becomes the constant noise a stationary GP assumes). ``measure`` asks the source; ``query_objective``
 runs the machine-side adaptive scan on the source (what a black-box baseline pays, about 18 beam sizes);
 the virtual objective is :class:`~multipoint_emittance.virtual_emittance.VirtualEmittance`.
 
@@ -29,7 +31,8 @@ from .beamline import Beamline, load_beamline
 from .source import BeamSizeSource
 from .virtual_emittance import Objective, Observable, VirtualEmittance, VirtualScanConfig
 
-OBSERVABLES = {"sigma": ("sigma_x", "sigma_y"), "sigma2": ("sigma_x^2", "sigma_y^2")}
+OBSERVABLES = {"sigma": ("sigma_x", "sigma_y"), "sigma2": ("sigma_x^2", "sigma_y^2"),
+               "log_sigma": ("log_sigma_x", "log_sigma_y")}
 
 
 class EmittanceProblem(MultipointProblem):
@@ -103,6 +106,8 @@ class EmittanceProblem(MultipointProblem):
 
     # -- measuring -----------------------------------------------------------------------------------------
     def _to_observable(self, sigma: Tensor) -> Tensor:
+        if self.observable == "log_sigma":
+            return torch.log(sigma)  # NaN (failed) stays NaN
         return sigma if self.observable == "sigma" else sigma**2
 
     def bind_run_dir(self, run_dir) -> None:

@@ -37,7 +37,7 @@ from .adaptive_scan import WindowConfig
 from .batched_fit import BatchedFit, fit_batched
 from .optics import ScanOptics
 
-Observable = Literal["sigma", "sigma2"]
+Observable = Literal["sigma", "sigma2", "log_sigma"]
 Objective = Literal["emittance", "emittance_bmag"]
 
 
@@ -61,7 +61,7 @@ class VirtualEmittance(ScanObjective):
     Args:
         domain: joint domain; its single measurement variable is the scan quad (kG).
         optics: the scan beamline; the scan always covers ``optics.quad_bounds_kg`` (never a shrunk domain).
-        observable: whether the functions return sigma (m) or sigma^2 (m^2), columns (x, y).
+        observable: whether the functions return sigma (m), sigma^2 (m^2) or log(sigma / m), columns (x, y).
         objective: ``"emittance"`` or ``"emittance_bmag"``.
         scan: :class:`VirtualScanConfig`; minimiser: settings of the core's batched minimiser.
         failure_penalty: value for failed fits (``None``: NaN, i.e. excluded from the argmin).
@@ -79,8 +79,8 @@ class VirtualEmittance(ScanObjective):
     ):
         if domain.dm != 1:
             raise ValueError(f"domain: {domain.dm} measurement variables, expected 1 (the scan quad)")
-        if observable not in ("sigma", "sigma2"):
-            raise ValueError(f"observable={observable!r}: expected 'sigma' or 'sigma2'")
+        if observable not in ("sigma", "sigma2", "log_sigma"):
+            raise ValueError(f"observable={observable!r}: expected 'sigma', 'sigma2' or 'log_sigma'")
         if objective not in ("emittance", "emittance_bmag"):
             raise ValueError(f"objective={objective!r}: expected 'emittance' or 'emittance_bmag'")
         self.optics, self.observable, self.objective = optics, observable, objective
@@ -104,6 +104,8 @@ class VirtualEmittance(ScanObjective):
         return ScanEvaluator(f, self.domain, controls, n_grid=None)(q)
 
     def _sig2(self, obs: Tensor) -> Tensor:
+        if self.observable == "log_sigma":
+            return torch.exp(2 * obs)
         return obs**2 if self.observable == "sigma" else obs
 
     def _windows(self, q: Tensor, sig2: Tensor) -> tuple[Tensor, Tensor]:
