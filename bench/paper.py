@@ -99,6 +99,8 @@ def run_one(spec: RunSpec) -> dict:
         true = problem.true_objective(controls).tolist() if steps else []
         measurements, values = steps, true
         extra["n_failed_measurements"] = int((~torch.isfinite(res.Y).all(-1)).sum())
+        extra["estimate_controls"] = controls.tolist()
+        extra["estimate_objective_mean"] = [e.objective_mean / opt for _, e in res.estimates]
     elif spec.algorithm in ("bo", "nm"):
         from multipoint.baselines import BOConfig, NelderMeadConfig, run_bo, run_nelder_mead
 
@@ -186,7 +188,8 @@ def table_markdown(rows: list[dict], settings: dict) -> str:
     lines = ["# Measurements to get within 10% / 5% of the true optimum", "",
              "Per-seed 'stays within': the measurement count from which the true objective at the algorithm's",
              "best controls stays within the tolerance until the end of its budget; shown as median [25%, 75%]",
-             "over seeds ('never' if the seed did not). 'median curve': first measurement where the",
+             "over seeds ('never' if the seed did not; quantiles by the inverted CDF, so with an even number of",
+             "seeds the median is the lower middle value). 'median curve': first measurement where the",
              "median-over-seeds curve is within the tolerance.", "",
              f"Settings: `{json.dumps(settings, sort_keys=True)}`", "",
              "| problem | noise | algorithm | seeds | budget | within 10%: median [q25, q75] | seeds in | "
@@ -224,7 +227,8 @@ def comparisons(rows: list[dict]) -> list[str]:
             txt = "not measured (BAX's median did not get within 5%)"
         out.append(f"- {prob}, noise {noise:g}: BAX median {_fmt(a)} vs BO {_fmt(b)} measurements to 5%: {txt}.")
     for (prob, noise, algo, obs), r in by.items():
-        if algo == "bax" and obs == "sigma" and (prob, noise, "bax", "sigma2") in by:
+        # the emittance problems' default observable is sigma: a run without one counts as sigma
+        if algo == "bax" and obs in ("sigma", None) and (prob, noise, "bax", "sigma2") in by:
             s2 = by[(prob, noise, "bax", "sigma2")]
             out.append(f"- {prob}, noise {noise:g}: observable sigma vs sigma^2, median to 10%: "
                        f"{_fmt(r['stay_10'][1])} vs {_fmt(s2['stay_10'][1])}; to 5%: {_fmt(r['stay_5'][1])} vs "
@@ -269,7 +273,7 @@ def plot(runs: list[dict], out: str, name: str) -> list[str]:
                 band(bottom, rs, colour, label)
         for ax in (top, bottom):
             ax.axhline(1.0, color="k", lw=0.8, ls=":")
-            ax.set_xlabel("beam-size measurements")
+            ax.set_xlabel("observable (beam-size) measurements")
             ax.set_ylabel("true objective / true optimum")
             ax.legend(fontsize=8)
         top.set_xscale("log")
@@ -291,7 +295,7 @@ def plot(runs: list[dict], out: str, name: str) -> list[str]:
                      styles[j % len(styles)])
         ax.axhline(1.0, color="k", lw=0.8, ls=":")
         ax.set_xscale("log")
-        ax.set_xlabel("beam-size measurements")
+        ax.set_xlabel("observable (beam-size) measurements")
         ax.set_ylabel("true objective / true optimum")
         ax.set_title(f"{prob}: robustness to noise")
         ax.legend(fontsize=7)
@@ -334,7 +338,8 @@ def build_specs(args) -> list[RunSpec]:
                     continue
                 for algo in args.algorithms:
                     budget = args.bax_budget if algo == "bax" else args.baseline_budget
-                    specs.append(RunSpec(algo, prob, noise, seed, budget, None, bax if algo == "bax" else {}))
+                    obs = args.observable if algo == "bax" else None
+                    specs.append(RunSpec(algo, prob, noise, seed, budget, obs, bax if algo == "bax" else {}))
     return specs
 
 
@@ -355,6 +360,8 @@ def parse(argv=None):
     p.add_argument("--bax-minimiser", default=None, metavar="CANDIDATES,STARTS,STEPS",
                    help="cheaper virtual-objective minimiser, e.g. 128,2,10 (default: the problem's)")
     p.add_argument("--compare-observable", action="store_true", help="BAX with sigma vs sigma^2 observables")
+    p.add_argument("--observable", choices=("sigma", "sigma2"), default=None,
+                   help="observable of the emittance problems for every BAX run (default: the problem's, sigma)")
     p.add_argument("--scheduler", default=None, help="address of an existing Dask scheduler")
     p.add_argument("--workers", type=int, default=2, help="local cluster worker processes")
     p.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
