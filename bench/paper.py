@@ -360,7 +360,7 @@ def parse(argv=None):
     p.add_argument("--bax-minimiser", default=None, metavar="CANDIDATES,STARTS,STEPS",
                    help="cheaper virtual-objective minimiser, e.g. 128,2,10 (default: the problem's)")
     p.add_argument("--compare-observable", action="store_true", help="BAX with sigma vs sigma^2 observables")
-    p.add_argument("--observable", choices=("sigma", "sigma2"), default=None,
+    p.add_argument("--observable", choices=("sigma", "sigma2", "log_sigma"), default=None,
                    help="observable of the emittance problems for every BAX run (default: the problem's, sigma)")
     p.add_argument("--scheduler", default=None, help="address of an existing Dask scheduler")
     p.add_argument("--workers", type=int, default=2, help="local cluster worker processes")
