@@ -64,7 +64,7 @@ class _ObservableEIG:
         """Latent variance ``(q,)`` given the data and ``(K, q)`` given data plus each path, at ``Ux (q, d)``."""
         st = self.st
         Vx = st.whiten(Ux)  # (n, q)
-        v = (st.outputscale - (Vx * Vx).sum(0)).clamp_min(1e-12 * st.outputscale)  # (q,)
+        v = (st.prior_variance(Ux) - (Vx * Vx).sum(0)).clamp_min(1e-12 * st.outputscale)  # (q,)
         c = st.k(self.P, Ux) - self.VP.transpose(-1, -2) @ Vx  # (K, N, q)
         W = torch.linalg.solve_triangular(self.LC, c, upper=False)  # (K, N, q)
         vk = (v - (W * W).sum(-2)).clamp_min(1e-12 * st.outputscale)  # (K, q)

@@ -37,6 +37,10 @@ class ModelConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     kernel: Literal["rbf", "matern52", "matern32"] = "rbf"
+    measurement_kernel: Literal["stationary", "quadratic"] = Field(
+        "stationary", description="'stationary': the kernel above over every variable; 'quadratic': the kernel "
+        "over the controls times (z z' + offset)^2 over the one measurement variable z, i.e. every function is a "
+        "parabola in z whose coefficients vary smoothly with the controls (sigma^2 of a quad scan)")
     noise: Literal["learned", "fixed"] = "learned"
     noise_std: list[float] | None = None
     min_noise_std: float = Field(1e-3, gt=0, description="floor of a learned noise std, in standardised units")
@@ -79,16 +83,18 @@ class ExactGPState:
     alpha: Tensor
     y_mean: float
     y_std: float
+    quadratic: "QuadraticFactor | None" = None
 
     @classmethod
     def build(cls, kernel: str, lengthscale: Tensor, outputscale: float, noise: float, mean: float,
-              U: Tensor, y: Tensor, y_mean: float, y_std: float) -> "ExactGPState":
-        K = kernel_matrix(kernel, U, U, lengthscale, outputscale)
-        K = K + (noise + JITTER * outputscale) * torch.eye(U.shape[0], dtype=U.dtype)
-        chol = torch.linalg.cholesky(K)
-        alpha = torch.cholesky_solve((y - mean).unsqueeze(-1), chol).squeeze(-1)
-        return cls(kernel, lengthscale, float(outputscale), float(noise), float(mean), U, y, chol, alpha,
-                   float(y_mean), float(y_std))
+              U: Tensor, y: Tensor, y_mean: float, y_std: float,
+              quadratic: "QuadraticFactor | None" = None) -> "ExactGPState":
+        st = cls(kernel, lengthscale, float(outputscale), float(noise), float(mean), U, y, None, None,
+                 float(y_mean), float(y_std), quadratic)
+        K = st.k(U, U) + (noise + JITTER * outputscale) * torch.eye(U.shape[0], dtype=U.dtype)
+        st.chol = torch.linalg.cholesky(K)
+        st.alpha = torch.cholesky_solve((y - mean).unsqueeze(-1), st.chol).squeeze(-1)
+        return st
 
     @property
     def n(self) -> int:
@@ -96,7 +102,20 @@ class ExactGPState:
 
     def k(self, A: Tensor, B: Tensor) -> Tensor:
         """Prior covariance ``(..., a, b)`` between unit-cube points ``A (..., a, d)`` and ``B (..., b, d)``."""
-        return kernel_matrix(self.kernel, A, B, self.lengthscale, self.outputscale)
+        q = self.quadratic
+        if q is None:
+            return kernel_matrix(self.kernel, A, B, self.lengthscale, self.outputscale)
+        kc = kernel_matrix(self.kernel, A[..., q.control_dims], B[..., q.control_dims], self.lengthscale,
+                           self.outputscale)
+        return kc * q.factor(A[..., q.measurement_dims], B[..., q.measurement_dims])
+
+    def prior_variance(self, A: Tensor) -> Tensor:
+        """Prior variance ``(..., a)`` at unit-cube points ``A (..., a, d)`` (the kernel's diagonal)."""
+        q = self.quadratic
+        if q is None:
+            return torch.full(A.shape[:-1], self.outputscale, dtype=A.dtype)
+        z = A[..., q.measurement_dims[0]]
+        return self.outputscale * (z * z + q.offset) ** 2
 
     def whiten(self, A: Tensor) -> Tensor:
         """``L^-1 K(U, A)``: ``(..., n, a)`` for ``A (..., a, d)``; the building block of every posterior."""
@@ -109,8 +128,30 @@ class ExactGPState:
         KaD = self.k(A, self.U)
         mean = self.mean + KaD @ self.alpha
         V = self.whiten(A)
-        var = (self.outputscale - (V * V).sum(-2)).clamp_min(1e-12 * self.outputscale)
+        var = (self.prior_variance(A) - (V * V).sum(-2)).clamp_min(1e-12 * self.outputscale)
         return mean, var
+
+
+@dataclass
+class QuadraticFactor:
+    """The measurement-variable factor ``(z z' + offset)^2`` of a ``measurement_kernel="quadratic"`` GP.
+
+    control_dims / measurement_dims: joint columns of each group (one measurement variable); the kernel's
+    lengthscales then cover the control columns only.
+    """
+
+    offset: float
+    control_dims: list[int]
+    measurement_dims: list[int]
+
+    def factor(self, A: Tensor, B: Tensor) -> Tensor:
+        """``(a b + offset)^2`` for ``A (..., a, 1)``, ``B (..., b, 1)``: ``(..., a, b)``."""
+        return (A @ B.transpose(-1, -2) + self.offset) ** 2
+
+    def features(self, z: Tensor) -> Tensor:
+        """Exact feature map ``(..., 3)`` of the factor: ``[z^2, sqrt(2 offset) z, offset]`` for ``z (..., 1)``."""
+        z = z[..., 0]
+        return torch.stack([z * z, (2 * self.offset) ** 0.5 * z, torch.full_like(z, self.offset)], -1)
 
 
 class ObservableModel:
@@ -171,21 +212,31 @@ class ObservableModel:
             if self.fixed_noise_std is not None:
                 noise_var = (self.fixed_noise_std[j] / y_std) ** 2
             init = self.warm_start[j] if self.warm_start and len(self.warm_start) == self.m else None
-            gp = _fit_gpytorch(U, ys, self.config, noise_var, seed=seed * 7919 + j, init=init)
+            gp = _fit_gpytorch(U, ys, self.config, noise_var, seed=seed * 7919 + j, init=init, dims=self._dims())
             n = X.shape[0]
             if (init is not None and self.config.restart_every and n % self.config.restart_every == 0
                     and n <= self.config.restart_until):
                 # a warm start can stay in a poor mode (e.g. "it is all noise" from the first sparse data):
                 # periodically also fit from the prior's mode and keep the better posterior
-                fresh = _fit_gpytorch(U, ys, self.config, noise_var, seed=seed * 7919 + j, init=None)
+                fresh = _fit_gpytorch(U, ys, self.config, noise_var, seed=seed * 7919 + j, init=None,
+                                      dims=self._dims())
                 if _map_objective(fresh) > _map_objective(gp):
                     gp = fresh
             models.append(gp)
-            states.append(_freeze(gp, self.config.kernel, U, ys, y_mean, y_std, noise_var))
+            states.append(_freeze(gp, self.config.kernel, U, ys, y_mean, y_std, noise_var, self._dims()))
         self.states, self.gpytorch_models = states, models
         if self.config.warm_start:
             self.warm_start = [{n: p.detach().tolist() for n, p in gp.named_parameters()} for gp in models]
         return self
+
+    def _dims(self) -> tuple[list[int], list[int]] | None:
+        """Control and measurement columns when the measurement kernel is quadratic, else ``None``."""
+        if self.config.measurement_kernel == "stationary":
+            return None
+        if self.domain.dm != 1:
+            raise ValueError(f"measurement_kernel='quadratic': needs exactly one measurement variable, the domain "
+                             f"has {self.domain.dm} ({', '.join(self.domain.measurement_names)})")
+        return list(self.domain.control_index), list(self.domain.measurement_index)
 
     def posterior(self, X: Tensor) -> tuple[Tensor, Tensor]:
         """Latent posterior mean and variance in physical units at joint points ``X (..., n, d)``: ``(..., n, m)``."""
@@ -206,7 +257,8 @@ class ObservableModel:
     def hyperparameters(self) -> list[dict]:
         """JSON-ready fitted hyperparameters per observable (lengthscales in unit-cube units)."""
         return [dict(kernel=s.kernel, lengthscale=s.lengthscale.tolist(), outputscale=s.outputscale,
-                     noise=s.noise, mean=s.mean, y_mean=s.y_mean, y_std=s.y_std, n=s.n) for s in self.states]
+                     noise=s.noise, mean=s.mean, y_mean=s.y_mean, y_std=s.y_std, n=s.n,
+                     quadratic_offset=None if s.quadratic is None else s.quadratic.offset) for s in self.states]
 
     def _require_fit(self) -> None:
         if not self.fitted:
@@ -214,7 +266,7 @@ class ObservableModel:
 
 
 def _fit_gpytorch(U: Tensor, ys: Tensor, config: ModelConfig, noise_var: float | None, seed: int,
-                  init: dict[str, list] | None = None):
+                  init: dict[str, list] | None = None, dims: tuple[list[int], list[int]] | None = None):
     """Build and fit a botorch SingleTaskGP on unit-cube inputs and standardised targets.
 
     ``init`` (raw parameter values by name, from an earlier fit) replaces the prior-mode starting point: a
@@ -228,14 +280,20 @@ def _fit_gpytorch(U: Tensor, ys: Tensor, config: ModelConfig, noise_var: float |
     from gpytorch.mlls import ExactMarginalLogLikelihood
     from gpytorch.priors import LogNormalPrior
 
-    d = U.shape[-1]
+    d = U.shape[-1] if dims is None else len(dims[0])
     ls_prior = LogNormalPrior(loc=math.sqrt(2.0) + 0.5 * math.log(d), scale=math.sqrt(3.0))
     ls_kwargs = dict(ard_num_dims=d, lengthscale_prior=ls_prior,
                      lengthscale_constraint=GreaterThan(2.5e-2, transform=None, initial_value=ls_prior.mode))
+    if dims is not None:
+        ls_kwargs["active_dims"] = dims[0]
     if config.kernel == "rbf":
         base = RBFKernel(**ls_kwargs)
     else:
         base = MaternKernel(nu=2.5 if config.kernel == "matern52" else 1.5, **ls_kwargs)
+    if dims is not None:  # smooth in the controls, exactly quadratic in the measurement variable
+        from gpytorch.kernels import PolynomialKernel
+
+        base = base * PolynomialKernel(power=2, active_dims=dims[1])
     covar = ScaleKernel(base, outputscale_prior=LogNormalPrior(0.0, 1.0))
     covar.outputscale = 1.0
     train_Y = ys.unsqueeze(-1)
@@ -278,13 +336,19 @@ def _map_objective(gp) -> float:
 
 
 def _freeze(gp, kernel: str, U: Tensor, ys: Tensor, y_mean: float, y_std: float,
-            noise_var: float | None) -> ExactGPState:
+            noise_var: float | None, dims: tuple[list[int], list[int]] | None = None) -> ExactGPState:
     covar = gp.covar_module
-    ls = covar.base_kernel.lengthscale.detach().reshape(-1).to(torch.float64)
+    quadratic = None
+    if dims is None:
+        ls = covar.base_kernel.lengthscale.detach().reshape(-1).to(torch.float64)
+    else:
+        stationary, poly = covar.base_kernel.kernels
+        ls = stationary.lengthscale.detach().reshape(-1).to(torch.float64)
+        quadratic = QuadraticFactor(float(poly.offset.detach().reshape(-1)[0]), list(dims[0]), list(dims[1]))
     outputscale = float(covar.outputscale.detach())
     noise = noise_var if noise_var is not None else float(gp.likelihood.noise.detach().reshape(-1)[0])
     mean = float(gp.mean_module.constant.detach().reshape(-1)[0])
-    return ExactGPState.build(kernel, ls, outputscale, noise, mean, U, ys, y_mean, y_std)
+    return ExactGPState.build(kernel, ls, outputscale, noise, mean, U, ys, y_mean, y_std, quadratic)
 
 
 class _torch_seed:

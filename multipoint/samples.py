@@ -51,7 +51,8 @@ class PathwiseSamples:
         self.n_samples = n_samples
         self.n_features = n_features
         gen = torch.Generator().manual_seed(int(seed))
-        self._parts = [_PathwiseObservable(s, n_samples, n_features, gen) for s in model.states]
+        self._parts = [(_PathwiseObservable if s.quadratic is None else _PathwiseQuadraticObservable)(
+            s, n_samples, n_features, gen) for s in model.states]
 
     def __call__(self, X: Tensor) -> Tensor:
         """Values ``(S, n, m)`` at joint points ``X (S, n, d)`` or ``(1, n, d)``, physical units."""
@@ -138,9 +139,58 @@ class _PathwiseObservable:
         return st.y_mean + st.y_std * (st.mean + prior + update)
 
 
+class _PathwiseQuadraticObservable:
+    """Pathwise samples of a GP with kernel ``k_c(c, c') (z z' + o)^2``: ``f(c, z) = sum_k phi_k(z) g_k(c)``.
+
+    The factor in ``z`` has an exact three-feature map ``phi(z) = [z^2, sqrt(2 o) z, o]``, so a prior sample is
+    three independent random-Fourier functions ``g_k`` of the controls combined by ``phi``; the data update is
+    exact as for :class:`_PathwiseObservable`.
+    """
+
+    def __init__(self, state: ExactGPState, S: int, F: int, gen: torch.Generator):
+        self.state = state
+        q = state.quadratic
+        self.ci, self.mi = q.control_dims, q.measurement_dims
+        self.W = spectral_frequencies(state.kernel, F, len(self.ci), state.lengthscale, gen)  # (F, dc)
+        self.b = 2 * math.pi * torch.rand(F, generator=gen, dtype=torch.float64)
+        self.w = torch.randn(S, 3, F, generator=gen, dtype=torch.float64)  # one RFF function per feature of z
+        self.scale = math.sqrt(2.0 * state.outputscale / F)
+        eps = math.sqrt(state.noise) * torch.randn(S, state.n, generator=gen, dtype=torch.float64)
+        resid = (state.y - state.mean).unsqueeze(0) - self._prior(state.U.unsqueeze(0)) - eps
+        self.v = torch.cholesky_solve(resid.T, state.chol).T  # (S, n)
+
+    def _g(self, Uc: Tensor) -> Tensor:
+        """The three control functions ``(S, ..., 3)`` at unit-cube controls ``Uc (S or 1, ..., dc)``."""
+        phi_c = self.scale * torch.cos(Uc @ self.W.T + self.b)  # (S', ..., F)
+        if phi_c.shape[0] == 1:
+            return torch.einsum("...f,skf->s...k", phi_c[0], self.w)
+        return torch.einsum("s...f,skf->s...k", phi_c, self.w)
+
+    def _prior(self, U: Tensor) -> Tensor:
+        """Prior part ``(S, n)`` at unit-cube points ``U (S or 1, n, d)``."""
+        g = self._g(U[..., self.ci])  # (S, n, 3)
+        return (g * self.state.quadratic.features(U[..., self.mi])).sum(-1)
+
+    def __call__(self, U: Tensor) -> Tensor:
+        st = self.state
+        K = st.k(U, st.U)  # (S or 1, n, n_data)
+        update = (K[0] @ self.v.T).T if U.shape[0] == 1 else torch.einsum("snk,sk->sn", K, self.v)
+        return st.y_mean + st.y_std * (st.mean + self._prior(U) + update)
+
+    def scan_grid(self, Uc: Tensor, Uz: Tensor, ci: list[int], mi: list[int]) -> Tensor:
+        st = self.state
+        prior = self._g(Uc) @ st.quadratic.features(Uz).T  # (S, C, 3) @ (3, M)
+        update = _data_update_on_grid(st, Uc, Uz, ci, mi, self.v)
+        return st.y_mean + st.y_std * (st.mean + prior + update)
+
+
 def _data_update_on_grid(st: ExactGPState, Uc: Tensor, Uz: Tensor, ci: list[int], mi: list[int],
                          v: Tensor) -> Tensor:
     """``sum_n k((c, z), U_n) v[s, n]`` on a control x setting grid: ``(S, C, M)``; ``v`` is ``(S, n)``."""
+    if st.quadratic is not None:  # separable: k_c(c, c_n) (z z_n + o)^2
+        Kc = kernel_matrix(st.kernel, Uc, st.U[:, ci], st.lengthscale, st.outputscale)  # (S', C, n)
+        Kz = st.quadratic.factor(Uz, st.U[:, mi])  # (M, n)
+        return (Kc * v.unsqueeze(1)) @ Kz.T
     if st.kernel == "rbf":  # separable: exp(-r_c^2/2) exp(-r_z^2/2)
         Kc = kernel_matrix("rbf", Uc, st.U[:, ci], st.lengthscale[ci], st.outputscale)  # (S', C, n)
         Kz = kernel_matrix("rbf", Uz, st.U[:, mi], st.lengthscale[mi], 1.0)  # (M, n)

@@ -83,3 +83,30 @@ def test_bad_shapes(domain):
         model.fit(torch.zeros(5, 3), torch.zeros(5, 2))
     with pytest.raises(ValueError, match="need at least 2"):
         model.fit(domain.sobol(3), torch.full((3, 2), math.nan))
+
+
+def test_quadratic_measurement_kernel_equals_botorch_and_is_a_parabola_in_z():
+    dom = JointDomain([control("a", -1.0, 1.0), control("c", 0.0, 1.0), measurement("z", -2.0, 2.0)])
+    X = dom.sobol(40, seed=0)
+    gen = torch.Generator().manual_seed(0)
+    Y = ((X[:, 2] - X[:, 0]) ** 2 * (1 + X[:, 1]) + 0.3).unsqueeze(-1) + 0.01 * torch.randn(40, 1, generator=gen,
+                                                                                              dtype=torch.float64)
+    model = ObservableModel(dom, 1, ModelConfig(measurement_kernel="quadratic")).fit(X, Y)
+    Xt = dom.sobol(30, seed=5)
+    mu, var = model.posterior(Xt)
+    gp, st = model.gpytorch_models[0], model.states[0]
+    with torch.no_grad():
+        post = gp.posterior(dom.to_unit(Xt))
+    # the product kernel is low-rank in z (three features), so the two jitters matter more than for a
+    # stationary kernel: agreement to 1e-4 relative
+    torch.testing.assert_close(mu[:, 0], st.y_mean + st.y_std * post.mean[:, 0], rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(var[:, 0], post.variance[:, 0] * st.y_std**2, rtol=1e-2, atol=1e-6)
+    # every posterior mean is exactly quadratic in z: third differences along z vanish
+    c = dom.sobol_controls(4, seed=2)
+    z = torch.linspace(-2, 2, 9, dtype=torch.float64).unsqueeze(-1)
+    m = model.posterior(dom.join(c.unsqueeze(1), z))[0][..., 0]  # (4, 9)
+    third = m[:, 3:] - 3 * m[:, 2:-1] + 3 * m[:, 1:-2] - m[:, :-3]
+    assert third.abs().max() < 1e-8 * m.abs().max()
+    with pytest.raises(ValueError, match="needs exactly one measurement variable"):
+        dom2 = JointDomain([control("a", 0, 1), measurement("z1", 0, 1), measurement("z2", 0, 1)])
+        ObservableModel(dom2, 1, ModelConfig(measurement_kernel="quadratic")).fit(dom2.sobol(5), torch.ones(5, 1))

@@ -8,11 +8,15 @@ from multipoint.model import ModelConfig, ObservableModel
 from multipoint.samples import PathwiseSamples, PosteriorMean
 
 
-def fitted(kernel="rbf", n=20):
+def fitted(kernel="rbf", n=20, measurement_kernel="stationary"):
     dom = JointDomain([control("a", -1.0, 1.0), control("c", 0.0, 1.0), measurement("z", -2.0, 2.0)])
     X = dom.sobol(n, seed=0)
     Y = torch.stack([torch.sin(3 * X[:, 0]) * X[:, 2] + X[:, 1], X[:, 2] ** 2 - X[:, 0]], -1)
-    return dom, ObservableModel(dom, 2, ModelConfig(kernel=kernel)).fit(X, Y)
+    config = ModelConfig(kernel=kernel, measurement_kernel=measurement_kernel)
+    return dom, ObservableModel(dom, 2, config).fit(X, Y)
+
+
+KERNELS = [("rbf", "stationary"), ("matern52", "stationary"), ("rbf", "quadratic")]
 
 
 def test_same_sample_same_function_in_any_batch():
@@ -29,9 +33,9 @@ def test_same_sample_same_function_in_any_batch():
     assert (whole[0] - whole[1]).abs().max() > 1e-3
 
 
-@pytest.mark.parametrize("kernel", ["rbf", "matern52"])
-def test_scan_grid_equals_pointwise_evaluation(kernel):
-    dom, model = fitted(kernel)
+@pytest.mark.parametrize("kernel, measurement_kernel", KERNELS)
+def test_scan_grid_equals_pointwise_evaluation(kernel, measurement_kernel):
+    dom, model = fitted(kernel, measurement_kernel=measurement_kernel)
     f = PathwiseSamples(model, n_samples=4, n_features=128, seed=3)
     controls = dom.sobol_controls(5, seed=1).expand(4, -1, -1).clone()
     controls[2] += 0.01  # per-sample controls differ
@@ -44,9 +48,9 @@ def test_scan_grid_equals_pointwise_evaluation(kernel):
     torch.testing.assert_close(shared[0], grid[0], rtol=1e-9, atol=1e-9)
 
 
-@pytest.mark.parametrize("kernel", ["rbf", "matern52"])
-def test_sample_mean_and_covariance_match_the_exact_posterior(kernel):
-    dom, model = fitted(kernel, n=12)
+@pytest.mark.parametrize("kernel, measurement_kernel", KERNELS)
+def test_sample_mean_and_covariance_match_the_exact_posterior(kernel, measurement_kernel):
+    dom, model = fitted(kernel, n=12, measurement_kernel=measurement_kernel)
     S = 4000
     f = PathwiseSamples(model, n_samples=S, n_features=4096, seed=7)
     X = dom.sobol(5, seed=11)
@@ -55,7 +59,7 @@ def test_sample_mean_and_covariance_match_the_exact_posterior(kernel):
     U = dom.to_unit(X)
     mu, var = model.posterior(X)
     # exact posterior covariance (physical units) as the oracle
-    Kxx = st.k(U, U)
+    Kxx = st.k(U, U)  # the kernel's own covariance (any prior variance, stationary or not)
     V = st.whiten(U)
     cov = (Kxx - V.T @ V) * st.y_std**2
     emp_mean = vals.mean(0)
