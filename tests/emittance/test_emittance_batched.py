@@ -74,7 +74,13 @@ def test_virtual_scan_shapes_and_gradient(optics):
     ve = VirtualEmittance(dom, optics, scan=VirtualScanConfig(n_initial=6, n_final=5))
     c = dom.sobol_controls(8, seed=2).expand(3, -1, -1).clone().requires_grad_(True)
     res = ve.scan(ExactBatch(src, 3), c)
-    assert res.points.shape == (3, 8, 16, 3) and res.observations.shape == (3, 8, 16, 2)
+    # the execution path is cropped to the 2 x 5 window points the fit uses
+    assert res.points.shape == (3, 8, 10, 3) and res.observations.shape == (3, 8, 10, 2)
+    full = VirtualEmittance(dom, optics, scan=VirtualScanConfig(n_initial=6, n_final=5, path="all"))
+    res_all = full.scan(ExactBatch(src, 3), c.detach())
+    assert res_all.points.shape == (3, 8, 16, 3)  # 6 rough + 2 x 5 window points
+    torch.testing.assert_close(res_all.points[:, :, 6:], res.points.detach())
+    torch.testing.assert_close(res_all.values, res.values.detach())
     # the fine points lie inside the quad bounds and differ from each other
     qs = res.points[..., 2]
     assert (qs >= -8 - 1e-12).all() and (qs <= 2 + 1e-12).all()

@@ -50,6 +50,9 @@ class VirtualScanConfig(WindowConfig):
     n_dense: int = Field(default=30, ge=3)
     fit_on: Literal["window", "all"] = "window"
     weighting: Literal["relative", "uniform"] = "relative"
+    path: Literal["fit", "all"] = Field(
+        default="fit", description="execution path given to the EIG: 'fit' the window points the fit uses "
+        "(a cropped path: measurements go where the emittance is decided), 'all' the rough scan too")
     interpolation_grid: int | None = Field(
         default=128, ge=4, description="dense quad grid the samples are evaluated on, then interpolated at the "
         "scan's settings (fast); None evaluates every setting exactly")
@@ -166,9 +169,16 @@ class VirtualEmittance(ScanObjective):
 
             def pts() -> Tensor:  # built only if the execution path is read
                 return torch.cat([query.points(q0.expand(1, C, -1)), query.points(q1)], 2)
+
+            if cfg.path == "fit" and cfg.fit_on == "window":
+                # the cropped execution path: the window points the fit uses; the rough scan only placed them
+                obs = obs1
+
+                def pts() -> Tensor:  # noqa: F811 - the cropped path replaces the full one
+                    return query.points(q1)
             if cfg.fit_on == "all":
                 q_fit = torch.cat([q0.expand(S, C, -1), qw.reshape(S, C, -1)], -1)
-                sig2_fit = self._sig2(obs)
+                sig2_fit = self._sig2(torch.cat([obs0, obs1], 2))
             else:
                 s2 = self._sig2(obs1).reshape(S, C, 2, cfg.n_final, 2)  # window plane, point, observable
                 q_fit = qw.transpose(-1, -2)  # (S, C, n_final, 2)
