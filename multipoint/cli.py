@@ -197,6 +197,17 @@ def _execute(problem, bax, n_measurements: int, out: Path, metadata: dict, args)
     return 0
 
 
+def _build_problem(name: str, options: dict):
+    """The registered problem, or ``None`` after printing why it could not be built."""
+    try:
+        return registry.make_problem(name, **options)
+    except registry.UnknownProblemError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+    except (TypeError, ValueError) as exc:  # bad options: the factory's message names field and value
+        print(f"error: problem {name!r} options {options}: {exc}", file=sys.stderr)
+    return None
+
+
 def cmd_run(args) -> int:
     from .bax import BAXConfig, MultipointBAX
 
@@ -206,13 +217,8 @@ def cmd_run(args) -> int:
         return 2
     cfg = _load_config(args.config)
     options = {**(cfg.get("problem") or {}), **_parse_options(args.option)}
-    try:
-        problem = registry.make_problem(args.problem, **options)
-    except registry.UnknownProblemError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except (TypeError, ValueError) as exc:  # bad options: the factory's message names field and value
-        print(f"error: problem {args.problem!r} options {options}: {exc}", file=sys.stderr)
+    problem = _build_problem(args.problem, options)
+    if problem is None:
         return 2
     bax_cfg = dict(cfg.get("bax") or {})
     if args.seed is not None:
@@ -247,7 +253,9 @@ def cmd_resume(args) -> int:
         print(f"error: {str(run_dir)!r} is not a run directory (no run.json)", file=sys.stderr)
         return 2
     meta = json.loads(meta_path.read_text())
-    problem = registry.make_problem(meta["problem_name"], **meta.get("problem_options", {}))
+    problem = _build_problem(meta["problem_name"], meta.get("problem_options", {}))
+    if problem is None:
+        return 2
     config = BAXConfig(**meta["config"])
     bax = MultipointBAX.for_problem(problem, config)
     names = [v["name"] for v in meta["problem"]["domain"]]
