@@ -29,6 +29,7 @@ from .domain import JointDomain
 from .model import ModelConfig, ObservableModel
 from .problem import MultipointProblem, as_points, validate_values
 from .samples import PathwiseSamples, PosteriorMean
+from .seeding import step_seed
 from .virtual import Execution, MinimiserConfig, VirtualObjective, minimise_batched
 
 
@@ -143,7 +144,7 @@ class MultipointBAX:
         self.reasons.extend(reasons)
 
     def _step_seed(self, salt: int = 0) -> int:
-        return (self.config.seed * 1_000_003 + self.n_observations * 7_919 + salt) % (2**62)
+        return step_seed(self.config.seed, self.n_observations, salt)
 
     # -- model ---------------------------------------------------------------------------------------
     def fit(self) -> ObservableModel:

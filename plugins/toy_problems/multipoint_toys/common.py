@@ -6,6 +6,7 @@ import torch
 from torch import Tensor
 
 from multipoint import Measurements
+from multipoint.seeding import measurement_noise_seed
 
 
 class NoisyMeasurements:
@@ -20,7 +21,7 @@ class NoisyMeasurements:
 
     def reseed(self, step: int) -> None:
         """Noise of measurement ``step`` depends only on ``(seed, step)``: resumed runs replay exactly."""
-        self.generator.manual_seed((self.seed * 1_000_003 + int(step) * 7_919 + 17) % (2**62))
+        self.generator.manual_seed(measurement_noise_seed(self.seed, step))
 
     def __call__(self, exact: Tensor) -> Measurements:
         noise = self.noise_std * torch.randn(exact.shape, generator=self.generator, dtype=torch.float64)

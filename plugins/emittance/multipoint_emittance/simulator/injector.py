@@ -68,6 +68,17 @@ def as_controls(controls: Tensor, where: str = "controls") -> Tensor:
     return c
 
 
+def as_scan_settings(controls: Tensor, quad_kg: Tensor) -> tuple[Tensor, Tensor]:
+    """Controls ``(n, 3)`` and scan-quad settings ``(n,)`` (kG) as float64, one setting per control row."""
+    controls = as_controls(controls)
+    quad_kg = torch.as_tensor(quad_kg, dtype=torch.float64).reshape(-1)
+    if quad_kg.shape[0] != controls.shape[0]:
+        raise ValueError(
+            f"quad_kg: {quad_kg.shape[0]} settings for {controls.shape[0]} control rows, expected one per row"
+        )
+    return controls, quad_kg
+
+
 class InjectorOptics:
     """Noise-free optics of one injector configuration: moments, true emittances, beam sizes."""
 
@@ -218,12 +229,7 @@ class InjectorOptics:
 
     def sizes(self, controls: Tensor, quad_kg: Tensor) -> Tensor:
         """Noise-free rms beam sizes ``(n, 2)`` (m) at the screen for controls ``(n, 3)`` and quads ``(n,)``."""
-        controls = as_controls(controls)
-        quad_kg = torch.as_tensor(quad_kg, dtype=torch.float64).reshape(-1)
-        if quad_kg.shape[0] != controls.shape[0]:
-            raise ValueError(
-                f"quad_kg: {quad_kg.shape[0]} settings for {controls.shape[0]} control rows, expected one per row"
-            )
+        controls, quad_kg = as_scan_settings(controls, quad_kg)
         sig = self.moments(controls)
         mx, my = self.scan_maps(quad_kg)
         sx2 = (mx @ sig[:, :2, :2] @ mx.transpose(-1, -2))[:, 0, 0]

@@ -7,10 +7,12 @@ from typing import Callable
 import torch
 from torch import Tensor
 
+from multipoint.seeding import measurement_noise_seed
+
 from ..source import BeamSizes
 from .config import DiagnosticConfig
 from .diagnostic import observe
-from .injector import CONTROL_NAMES, as_controls
+from .injector import CONTROL_NAMES, as_scan_settings
 
 Predictor = Callable[[Tensor, Tensor], Tensor]  # (controls (n, 3), quad_kg (n,)) -> sigma (n, 2) in m
 
@@ -35,16 +37,11 @@ class NNInjectorSource:
 
     def reseed(self, step: int) -> None:
         """Noise of measurement ``step`` from ``(seed, step)`` alone, so a resumed run replays exactly."""
-        self.generator.manual_seed((self.seed * 1_000_003 + int(step) * 7_919 + 17) % (2**62))
+        self.generator.manual_seed(measurement_noise_seed(self.seed, step))
 
     def true_sizes(self, controls: Tensor, quad_kg: Tensor) -> Tensor:
         """The network's noise-free sizes ``(n, 2)`` (m)."""
-        controls = as_controls(controls)
-        quad_kg = torch.as_tensor(quad_kg, dtype=torch.float64).reshape(-1)
-        if quad_kg.shape[0] != controls.shape[0]:
-            raise ValueError(
-                f"quad_kg: {quad_kg.shape[0]} settings for {controls.shape[0]} control rows, expected one per row"
-            )
+        controls, quad_kg = as_scan_settings(controls, quad_kg)
         with torch.no_grad():
             return self.predict(controls, quad_kg)
 

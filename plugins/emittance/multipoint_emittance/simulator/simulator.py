@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from multipoint.seeding import measurement_noise_seed
+
 from ..source import BeamSizes
 from .config import InjectorConfig
 from .diagnostic import observe
@@ -46,7 +48,7 @@ class InjectorSimulator:
 
     def reseed(self, step: int) -> None:
         """Noise of measurement ``step`` from ``(seed, step)`` alone, so a resumed run replays exactly."""
-        self.generator.manual_seed((self.seed * 1_000_003 + int(step) * 7_919 + 17) % (2**62))
+        self.generator.manual_seed(measurement_noise_seed(self.seed, step))
 
     @property
     def lower_bound(self) -> float:
