@@ -90,8 +90,9 @@ def run_one(spec: RunSpec) -> dict:
     if spec.algorithm == "bax":
         from multipoint.bax import BAXConfig, MultipointBAX
 
-        cfg = BAXConfig(seed=spec.seed, n_initial=spec.bax.get("n_initial", 10),
-                        n_samples=spec.bax.get("n_samples", 32))
+        cfg = BAXConfig.model_validate({**spec.bax.get("config", {}), "seed": spec.seed,
+                                        "n_initial": spec.bax.get("n_initial", 10),
+                                        "n_samples": spec.bax.get("n_samples", 32)})
         bax = MultipointBAX.for_problem(problem, cfg)
         res = bax.run(problem, spec.budget, estimate_every=spec.bax.get("estimate_every", 1))
         steps = [s for s, _ in res.estimates]
@@ -325,6 +326,8 @@ def write_outputs(runs: list[dict], settings: dict, out: str, name: str, figures
 def build_specs(args) -> list[RunSpec]:
     """Every run of the requested grid, cheapest first within each seed so early results cover all algorithms."""
     bax = dict(n_samples=args.bax_samples, n_initial=args.bax_initial, estimate_every=args.bax_estimate_every)
+    if args.bax_config:
+        bax["config"] = json.loads(args.bax_config)
     if args.bax_minimiser:
         c, s, st = (int(v) for v in args.bax_minimiser.split(","))
         bax["minimiser"] = dict(n_candidates=c, n_starts=s, steps=st)
@@ -359,6 +362,8 @@ def parse(argv=None):
     p.add_argument("--bax-estimate-every", type=int, default=1)
     p.add_argument("--bax-minimiser", default=None, metavar="CANDIDATES,STARTS,STEPS",
                    help="cheaper virtual-objective minimiser, e.g. 128,2,10 (default: the problem's)")
+    p.add_argument("--bax-config", default=None, metavar="JSON",
+                   help='further BAXConfig fields, e.g. \'{"estimate_risk": 2, "model": {"noise": "relative"}}\'')
     p.add_argument("--compare-observable", action="store_true", help="BAX with sigma vs sigma^2 observables")
     p.add_argument("--observable", choices=("sigma", "sigma2", "log_sigma"), default=None,
                    help="observable of the emittance problems for every BAX run (default: the problem's, sigma)")

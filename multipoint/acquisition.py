@@ -1,6 +1,6 @@
 """The InfoBAX expected information gain over execution paths, and its optimiser over the joint domain.
 
-For observable ``j`` with noise variance ``s_j^2``, latent posterior variance ``v_j(x)`` given the data and
+For observable ``j`` with noise variance ``s_j^2`` (at ``x``, for a relative noise model), latent posterior variance ``v_j(x)`` given the data and
 ``v_j^k(x)`` given the data plus the execution path of sample ``k`` (noise-free values, a small jitter):
 
     EIG(x) = sum_j [ 1/2 log(v_j(x) + s_j^2) - 1/K sum_k 1/2 log(v_j^k(x) + s_j^2) ]
@@ -94,7 +94,7 @@ class PathEIG:
         total = torch.zeros(X.shape[0], dtype=X.dtype)
         for part in self._parts:
             v, vk = part.variances(U)
-            s2 = part.st.noise
+            s2 = part.st.noise_at(part.st.predictive_mean(U))  # (q,): the noise of a measurement at U
             total = total + 0.5 * torch.log(v + s2) - 0.5 * torch.log(vk + s2).mean(0)
         return total
 
@@ -109,8 +109,8 @@ class PredictiveEntropy:
         U = self.model.domain.to_unit(X)
         total = torch.zeros(X.shape[0], dtype=X.dtype)
         for st in self.model.states:
-            _, var = st.posterior(U)
-            total = total + 0.5 * torch.log1p(var / st.noise)
+            mean, var = st.posterior(U)
+            total = total + 0.5 * torch.log1p(var / st.noise_at(mean))
         return total
 
 

@@ -45,6 +45,9 @@ class BAXConfig(BaseModel):
     n_initial: int = Field(10, ge=2)
     n_samples: int = Field(32, ge=1)
     n_features: int = Field(1024, ge=16)
+    estimate_risk: float = Field(0.0, ge=0.0, description="the estimate minimises the mean plus estimate_risk "
+                                 "standard deviations of the objective over the posterior samples: 0 is the "
+                                 "expected objective; > 0 prefers controls the model is sure of")
     seed: int = 0
     model: ModelConfig = Field(default_factory=ModelConfig)
     acquisition: AcquisitionConfig = Field(default_factory=AcquisitionConfig)
@@ -98,15 +101,21 @@ class MultipointBAX:
         virtual_objective: the objective procedure run on posterior samples.
         config: see :class:`BAXConfig`.
         noise_std: known noise per observable (physical units), used if the model's noise is fixed.
+        relative_noise: known noise std per observable as a fraction of the value, used if the model's noise
+            is relative.
+        measurement_features: the problem's known features of the measurement variable (physical settings
+            ``(..., dm)`` -> ``(..., m, F)``), used by a ``"features"`` measurement kernel.
     """
 
     def __init__(self, domain: JointDomain, observable_names: Sequence[str], virtual_objective: VirtualObjective,
-                 config: BAXConfig | None = None, noise_std: Sequence[float] | Tensor | None = None):
+                 config: BAXConfig | None = None, noise_std: Sequence[float] | Tensor | None = None,
+                 relative_noise: Sequence[float] | Tensor | None = None, measurement_features=None):
         self.domain = domain
         self.observable_names = tuple(observable_names)
         self.virtual_objective = virtual_objective
         self.config = config or BAXConfig()
-        self.model = ObservableModel(domain, len(self.observable_names), self.config.model, noise_std)
+        self.model = ObservableModel(domain, len(self.observable_names), self.config.model, noise_std,
+                                     relative_noise, measurement_features)
         self.X = torch.empty(0, domain.d, dtype=torch.float64)
         self.Y = torch.empty(0, len(self.observable_names), dtype=torch.float64)
         self.reasons: list[str | None] = []
@@ -117,7 +126,8 @@ class MultipointBAX:
     @classmethod
     def for_problem(cls, problem: MultipointProblem, config: BAXConfig | None = None) -> "MultipointBAX":
         """An optimiser for ``problem`` (its domain, observables, virtual objective and known noise)."""
-        return cls(problem.domain, problem.observable_names, problem.virtual_objective, config, problem.noise_std)
+        return cls(problem.domain, problem.observable_names, problem.virtual_objective, config, problem.noise_std,
+                   problem.relative_noise_std, problem.measurement_features)
 
     # -- data ----------------------------------------------------------------------------------------
     @property
@@ -210,7 +220,7 @@ class MultipointBAX:
         t["total"] = sum(t.values())
         with torch.no_grad():
             mu, var = self.model.posterior(res.point)
-        pred_std = (var[0] + self.model.noise_variance()).sqrt()
+        pred_std = (var[0] + self.model.noise_variance(res.point)[0]).sqrt()
         self.last_step = StepInfo(step, res.point, kind, res.value, t, ex, mu[0], pred_std)
         return res.point
 
@@ -218,7 +228,10 @@ class MultipointBAX:
     def estimate(self) -> Estimate | None:
         """The controls that minimise the posterior expectation of the objective, with its spread.
 
-        The expectation is the mean of the virtual objective over the posterior samples (samples where the
+        With ``config.estimate_risk = r > 0`` they minimise the expectation plus ``r`` standard deviations over
+        the samples instead: the minimum of a noisy model landscape sits where the model is most optimistic,
+        and a risk-averse estimate recommends controls whose objective the model has pinned down. The
+        expectation is the mean of the virtual objective over the posterior samples (samples where the
         procedure fails are left out; a setting that fails on more than half of them is not eligible). This
         is more robust than minimising the objective of the posterior-mean function, which is smoother than
         any sample and so biased for curvature-like objectives; that value is reported too
@@ -229,10 +242,16 @@ class MultipointBAX:
         self.fit()
         samples, vo = self.samples, self.virtual_objective
 
+        risk = self.config.estimate_risk
+
         def expected(controls: Tensor) -> Tensor:  # (1 or S', C, dc) -> (1, C)
             vals = vo.evaluate(samples, controls if controls.shape[0] == 1 else controls[:1])
             ok = torch.isfinite(vals)
-            mean = torch.where(ok, vals, torch.zeros_like(vals)).sum(0) / ok.sum(0).clamp_min(1)
+            count = ok.sum(0).clamp_min(1)
+            mean = torch.where(ok, vals, torch.zeros_like(vals)).sum(0) / count
+            if risk > 0:  # the spread over the samples: where the model is unsure, the value is worse
+                dev = torch.where(ok, vals - mean, torch.zeros_like(vals))
+                mean = mean + risk * ((dev * dev).sum(0) / count).clamp_min(1e-30).sqrt()
             return torch.where(ok.float().mean(0) > 0.5, mean, torch.full_like(mean, float("nan"))).unsqueeze(0)
 
         with torch.enable_grad():

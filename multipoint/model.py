@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal, Sequence
+from typing import Callable, Literal, Sequence
 
 import torch
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -37,12 +37,21 @@ class ModelConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     kernel: Literal["rbf", "matern52", "matern32"] = "rbf"
-    measurement_kernel: Literal["stationary", "quadratic"] = Field(
-        "stationary", description="'stationary': the kernel above over every variable; 'quadratic': the kernel "
-        "over the controls times (z z' + offset)^2 over the one measurement variable z, i.e. every function is a "
-        "parabola in z whose coefficients vary smoothly with the controls (sigma^2 of a quad scan)")
-    noise: Literal["learned", "fixed"] = "learned"
+    measurement_kernel: Literal["stationary", "quadratic", "polynomial", "features"] = Field(
+        "stationary", description="'stationary': the kernel above over every variable; 'polynomial': the kernel "
+        "over the controls times (z z' + offset)^p over the one measurement variable z (unit cube), i.e. every "
+        "function is a polynomial of degree p = measurement_degree in z whose coefficients vary smoothly with the "
+        "controls (sigma^2 of a quad scan: 2 for a thin quad, 4 for a thick one); 'quadratic': the same with p = 2; "
+        "'features': every function is sum_i phi_i(z) g_i(controls) with phi the problem's known measurement "
+        "features (MultipointProblem.measurement_features) and each g_i its own GP over the controls")
+    measurement_degree: int = Field(4, ge=1, le=8, description="p of measurement_kernel='polynomial'")
+    noise: Literal["learned", "fixed", "relative"] = Field(
+        "learned", description="'relative': a known noise std proportional to the value, relative_noise[j] * |y| "
+        "per observable (a beam size measured to 10%); the GP's noise then differs per point")
     noise_std: list[float] | None = None
+    relative_noise: list[float] | None = Field(
+        None, description="noise std per observable as a fraction of the value (noise='relative'); default: "
+        "the problem's relative_noise_std")
     min_noise_std: float = Field(1e-3, gt=0, description="floor of a learned noise std, in standardised units")
     fit_maxiter: int = Field(200, ge=1)
     warm_start: bool = Field(True, description="start each fit from the previous fit's hyperparameters")
@@ -51,14 +60,20 @@ class ModelConfig(BaseModel):
     restart_until: int = Field(100, ge=0, description="no such restarts beyond this many observations: poor "
                                "modes come from sparse early data, and a cold fit of a large data set is slow")
 
-    @field_validator("noise_std")
+    @field_validator("noise_std", "relative_noise")
     @classmethod
-    def _positive(cls, v: list[float] | None) -> list[float] | None:
+    def _positive(cls, v: list[float] | None, info) -> list[float] | None:
         if v is not None:
             for i, s in enumerate(v):
                 if not (math.isfinite(s) and s > 0):
-                    raise ValueError(f"noise_std[{i}]={s!r}: expected a positive finite std in physical units")
+                    unit = "in physical units" if info.field_name == "noise_std" else "as a fraction of the value"
+                    raise ValueError(f"{info.field_name}[{i}]={s!r}: expected a positive finite std {unit}")
         return v
+
+    @property
+    def degree(self) -> int:
+        """Degree in the measurement variable of a polynomial measurement kernel."""
+        return 2 if self.measurement_kernel == "quadratic" else self.measurement_degree
 
 
 @dataclass
@@ -66,10 +81,19 @@ class ExactGPState:
     """A fitted GP of one observable, frozen for fast posterior algebra (all in standardised units).
 
     Attributes:
-        kernel: kernel name; lengthscale ``(d,)`` in the unit cube; outputscale, noise: variances.
+        kernel: kernel name; lengthscale ``(d,)`` in the unit cube; outputscale: variance.
+        noise: the noise variance (homoscedastic), or the median of ``train_noise`` (relative noise).
         mean: constant prior mean. U: ``(n, d)`` training inputs in the unit cube; y: ``(n,)`` targets.
-        chol: ``(n, n)`` lower Cholesky factor of ``K + noise I``; alpha: ``(n,)`` ``(K + noise I)^-1 (y - mean)``.
+        chol: ``(n, n)`` lower Cholesky factor of ``K + diag(train_noise)``; alpha: ``(n,)``
+            ``(K + diag(train_noise))^-1 (y - mean)``.
         y_mean, y_std: the standardisation, physical = y_mean + y_std * standardised.
+        polynomial: the measurement factor of a polynomial measurement kernel, else ``None``.
+        features: the known measurement features and per-feature control kernels of a ``"features"``
+            measurement kernel, else ``None`` (then ``lengthscale`` is ``(F, dc)`` and ``outputscale`` the sum).
+        train_noise: ``(n,)`` noise variance of each training point (all equal to ``noise`` unless relative).
+        relative_noise: noise std as a fraction of the physical value (``None``: homoscedastic); the noise of
+            a new measurement is then taken at the posterior mean, see :meth:`noise_at`.
+        noise_floor: smallest noise variance :meth:`noise_at` returns (relative noise near a zero value).
     """
 
     kernel: str
@@ -83,15 +107,23 @@ class ExactGPState:
     alpha: Tensor
     y_mean: float
     y_std: float
-    quadratic: "QuadraticFactor | None" = None
+    polynomial: "PolynomialFactor | None" = None
+    features: "FeatureFactor | None" = None
+    train_noise: Tensor | None = None
+    relative_noise: float | None = None
+    noise_floor: float = 0.0
 
     @classmethod
-    def build(cls, kernel: str, lengthscale: Tensor, outputscale: float, noise: float, mean: float,
+    def build(cls, kernel: str, lengthscale: Tensor, outputscale: float, noise: float | Tensor, mean: float,
               U: Tensor, y: Tensor, y_mean: float, y_std: float,
-              quadratic: "QuadraticFactor | None" = None) -> "ExactGPState":
-        st = cls(kernel, lengthscale, float(outputscale), float(noise), float(mean), U, y, None, None,
-                 float(y_mean), float(y_std), quadratic)
-        K = st.k(U, U) + (noise + JITTER * outputscale) * torch.eye(U.shape[0], dtype=U.dtype)
+              polynomial: "PolynomialFactor | None" = None, relative_noise: float | None = None,
+              noise_floor: float = 0.0, features: "FeatureFactor | None" = None) -> "ExactGPState":
+        """Factorise ``K + noise``; ``noise`` is a variance, or ``(n,)`` variances for relative noise."""
+        train_noise = torch.as_tensor(noise, dtype=torch.float64).expand(U.shape[0]).clone()
+        st = cls(kernel, lengthscale, float(outputscale), float(train_noise.median()), float(mean), U, y, None,
+                 None, float(y_mean), float(y_std), polynomial, features, train_noise,
+                 None if relative_noise is None else float(relative_noise), float(noise_floor))
+        K = st.k(U, U) + torch.diag(train_noise + JITTER * outputscale)
         st.chol = torch.linalg.cholesky(K)
         st.alpha = torch.cholesky_solve((y - mean).unsqueeze(-1), st.chol).squeeze(-1)
         return st
@@ -100,9 +132,22 @@ class ExactGPState:
     def n(self) -> int:
         return self.U.shape[0]
 
+    def noise_at(self, mean: Tensor) -> Tensor:
+        """Noise variance of a new measurement whose latent posterior mean is ``mean (...)`` (standardised)."""
+        if self.relative_noise is None:
+            return torch.full_like(mean, self.noise)
+        physical = self.y_mean + self.y_std * mean
+        return ((self.relative_noise * physical / self.y_std) ** 2).clamp_min(self.noise_floor)
+
+    def predictive_mean(self, A: Tensor) -> Tensor:
+        """Latent posterior mean ``(..., a)`` at unit-cube points ``A (..., a, d)`` (no variance)."""
+        return self.mean + self.k(A, self.U) @ self.alpha
+
     def k(self, A: Tensor, B: Tensor) -> Tensor:
         """Prior covariance ``(..., a, b)`` between unit-cube points ``A (..., a, d)`` and ``B (..., b, d)``."""
-        q = self.quadratic
+        if self.features is not None:
+            return self.features.k(self.kernel, A, B)
+        q = self.polynomial
         if q is None:
             return kernel_matrix(self.kernel, A, B, self.lengthscale, self.outputscale)
         kc = kernel_matrix(self.kernel, A[..., q.control_dims], B[..., q.control_dims], self.lengthscale,
@@ -111,11 +156,14 @@ class ExactGPState:
 
     def prior_variance(self, A: Tensor) -> Tensor:
         """Prior variance ``(..., a)`` at unit-cube points ``A (..., a, d)`` (the kernel's diagonal)."""
-        q = self.quadratic
+        if self.features is not None:
+            phi = self.features.phi(A[..., self.features.measurement_dims])
+            return (phi * phi * self.features.outputscales).sum(-1)
+        q = self.polynomial
         if q is None:
             return torch.full(A.shape[:-1], self.outputscale, dtype=A.dtype)
         z = A[..., q.measurement_dims[0]]
-        return self.outputscale * (z * z + q.offset) ** 2
+        return self.outputscale * (z * z + q.offset) ** q.power
 
     def whiten(self, A: Tensor) -> Tensor:
         """``L^-1 K(U, A)``: ``(..., n, a)`` for ``A (..., a, d)``; the building block of every posterior."""
@@ -125,16 +173,15 @@ class ExactGPState:
 
     def posterior(self, A: Tensor) -> tuple[Tensor, Tensor]:
         """Latent posterior mean and variance ``(..., a)`` at unit-cube points ``A (..., a, d)``."""
-        KaD = self.k(A, self.U)
-        mean = self.mean + KaD @ self.alpha
+        mean = self.predictive_mean(A)
         V = self.whiten(A)
         var = (self.prior_variance(A) - (V * V).sum(-2)).clamp_min(1e-12 * self.outputscale)
         return mean, var
 
 
 @dataclass
-class QuadraticFactor:
-    """The measurement-variable factor ``(z z' + offset)^2`` of a ``measurement_kernel="quadratic"`` GP.
+class PolynomialFactor:
+    """The measurement-variable factor ``(z z' + offset)^power`` of a polynomial measurement kernel.
 
     control_dims / measurement_dims: joint columns of each group (one measurement variable); the kernel's
     lengthscales then cover the control columns only.
@@ -143,15 +190,81 @@ class QuadraticFactor:
     offset: float
     control_dims: list[int]
     measurement_dims: list[int]
+    power: int = 2
 
     def factor(self, A: Tensor, B: Tensor) -> Tensor:
-        """``(a b + offset)^2`` for ``A (..., a, 1)``, ``B (..., b, 1)``: ``(..., a, b)``."""
-        return (A @ B.transpose(-1, -2) + self.offset) ** 2
+        """``(a b + offset)^power`` for ``A (..., a, 1)``, ``B (..., b, 1)``: ``(..., a, b)``."""
+        return (A @ B.transpose(-1, -2) + self.offset) ** self.power
 
     def features(self, z: Tensor) -> Tensor:
-        """Exact feature map ``(..., 3)`` of the factor: ``[z^2, sqrt(2 offset) z, offset]`` for ``z (..., 1)``."""
+        """Exact feature map ``(..., power + 1)`` of the factor, for ``z (..., 1)``.
+
+        By the binomial theorem ``(z z' + o)^p = sum_i C(p, i) o^(p - i) (z z')^i``, so feature ``i`` is
+        ``sqrt(C(p, i) o^(p - i)) z^i``.
+        """
         z = z[..., 0]
-        return torch.stack([z * z, (2 * self.offset) ** 0.5 * z, torch.full_like(z, self.offset)], -1)
+        p, o = self.power, self.offset
+        return torch.stack([math.sqrt(math.comb(p, i) * o ** (p - i)) * z**i for i in range(p + 1)], -1)
+
+
+@dataclass
+class FeatureFactor:
+    """A ``"features"`` measurement kernel: ``k = sum_i s_i k_c(c, c'; l_i) phi_i(z) phi_i(z')``.
+
+    That is the prior of ``f(c, z) = sum_i phi_i(z) g_i(c)`` with independent GPs ``g_i`` over the controls:
+    the problem knows how an observable depends on the measurement variable up to a few unknown functions of
+    the controls (a beam size squared is linear in the three beam-matrix elements at the scan quad).
+
+    Attributes:
+        features: physical settings ``(..., dm)`` -> this observable's features ``(..., F)``.
+        lower, upper: ``(dm,)`` measurement bounds (to map the unit cube back to physical settings).
+        scale: ``(F,)`` each feature's largest magnitude over the measurement range (features are divided by
+            it, so the output scales of the ``g_i`` are comparable).
+        control_dims / measurement_dims: joint columns of each group.
+        lengthscales: ``(F, dc)`` per-feature control lengthscales (unit cube); outputscales: ``(F,)``.
+    """
+
+    features: Callable[[Tensor], Tensor]
+    lower: Tensor
+    upper: Tensor
+    scale: Tensor
+    control_dims: list[int]
+    measurement_dims: list[int]
+    lengthscales: Tensor | None = None
+    outputscales: Tensor | None = None
+
+    @property
+    def n_features(self) -> int:
+        return self.scale.shape[0]
+
+    def phi(self, Uz: Tensor) -> Tensor:
+        """Scaled features ``(..., F)`` at unit-cube settings ``Uz (..., dm)``."""
+        return self.features(self.lower + Uz * (self.upper - self.lower)) / self.scale
+
+    def k(self, kind: str, A: Tensor, B: Tensor) -> Tensor:
+        """Prior covariance ``(..., a, b)`` between unit-cube joint points ``A (..., a, d)``, ``B (..., b, d)``."""
+        pa, pb = self.phi(A[..., self.measurement_dims]), self.phi(B[..., self.measurement_dims])
+        Ac, Bc = A[..., self.control_dims], B[..., self.control_dims]
+        out = 0.0
+        for i in range(self.n_features):  # F is a handful: loop over features, batched over everything else
+            kc = kernel_matrix(kind, Ac, Bc, self.lengthscales[i], self.outputscales[i])
+            out = out + kc * pa[..., :, i:i + 1] * pb[..., i].unsqueeze(-2)
+        return out
+
+    @classmethod
+    def for_domain(cls, domain: JointDomain, features: Callable[[Tensor], Tensor]) -> "FeatureFactor":
+        """The factor of one observable's ``features`` over ``domain`` (scales from a 257-point grid)."""
+        lo, hi = domain.measurement_bounds
+        grid = lo + torch.linspace(0, 1, 257, dtype=torch.float64).unsqueeze(-1) * (hi - lo)
+        phi = torch.as_tensor(features(grid), dtype=torch.float64)
+        if phi.ndim != 2 or phi.shape[0] != grid.shape[0] or not torch.isfinite(phi).all():
+            raise ValueError(f"measurement_features: {tuple(phi.shape)} values on {grid.shape[0]} settings, "
+                             "expected finite (M, F) per observable")
+        scale = phi.abs().amax(0)
+        if (scale <= 0).any():
+            raise ValueError(f"measurement_features: feature(s) {(scale <= 0).nonzero().flatten().tolist()} "
+                             "vanish over the whole measurement range")
+        return cls(features, lo, hi, scale, list(domain.control_index), list(domain.measurement_index))
 
 
 class ObservableModel:
@@ -162,13 +275,26 @@ class ObservableModel:
         config: kernel and noise settings.
         noise_std: ``(m,)`` known measurement noise in physical units (used when ``config.noise == "fixed"``
             and ``config.noise_std`` is not given).
+        relative_noise: ``(m,)`` known noise std as a fraction of the value (used when
+            ``config.noise == "relative"`` and ``config.relative_noise`` is not given).
+        measurement_features: physical settings ``(..., dm)`` -> ``(..., m, F)`` known features of each
+            observable (needed by ``config.measurement_kernel == "features"``).
     """
 
     def __init__(self, domain: JointDomain, m: int, config: ModelConfig | None = None,
-                 noise_std: Sequence[float] | Tensor | None = None):
+                 noise_std: Sequence[float] | Tensor | None = None,
+                 relative_noise: Sequence[float] | Tensor | None = None,
+                 measurement_features: Callable[[Tensor], Tensor] | None = None):
         self.domain = domain
         self.m = m
         self.config = config or ModelConfig()
+        self.feature_factors: list[FeatureFactor] | None = None
+        if self.config.measurement_kernel == "features":
+            if measurement_features is None:
+                raise ValueError("model measurement_kernel='features' needs the problem's measurement_features")
+            self._dims()  # one measurement variable
+            self.feature_factors = [FeatureFactor.for_domain(domain, _select(measurement_features, j))
+                                    for j in range(m)]
         self.states: list[ExactGPState] = []
         fixed = self.config.noise_std if self.config.noise_std is not None else noise_std
         if self.config.noise == "fixed":
@@ -178,6 +304,16 @@ class ObservableModel:
             if len(fixed) != m:
                 raise ValueError(f"noise_std: {len(fixed)} values for {m} observables")
         self.fixed_noise_std = fixed if self.config.noise == "fixed" else None
+        self.relative_noise = None
+        if self.config.noise == "relative":
+            rel = self.config.relative_noise if self.config.relative_noise is not None else relative_noise
+            if rel is None:
+                raise ValueError("model noise='relative' needs relative_noise (in the config or from the problem's "
+                                 "relative_noise_std)")
+            rel = [float(r) for r in torch.as_tensor(rel, dtype=torch.float64).reshape(-1)]
+            if len(rel) != m:
+                raise ValueError(f"relative_noise: {len(rel)} values for {m} observables")
+            self.relative_noise = rel
         self.gpytorch_models: list = []
         self.warm_start: list[dict[str, list]] | None = None
         """Raw hyperparameters per observable that the next fit starts from (the last fit's, by default)."""
@@ -209,32 +345,51 @@ class ObservableModel:
             y_std = float(y.std()) if y.numel() > 1 and float(y.std()) > 0 else 1.0
             ys = (y - y_mean) / y_std
             noise_var = None
+            rel = None if self.relative_noise is None else self.relative_noise[j]
             if self.fixed_noise_std is not None:
                 noise_var = (self.fixed_noise_std[j] / y_std) ** 2
+            elif rel is not None:  # first pass: the noise of each point from its measured value
+                noise_var = self._relative_variance(y, rel, y_std)
             init = self.warm_start[j] if self.warm_start and len(self.warm_start) == self.m else None
-            gp = _fit_gpytorch(U, ys, self.config, noise_var, seed=seed * 7919 + j, init=init, dims=self._dims())
+            ff = None if self.feature_factors is None else self.feature_factors[j]
+            gp = _fit_gpytorch(U, ys, self.config, noise_var, seed=seed * 7919 + j, init=init, dims=self._dims(),
+                               features=ff)
             n = X.shape[0]
             if (init is not None and self.config.restart_every and n % self.config.restart_every == 0
                     and n <= self.config.restart_until):
                 # a warm start can stay in a poor mode (e.g. "it is all noise" from the first sparse data):
                 # periodically also fit from the prior's mode and keep the better posterior
                 fresh = _fit_gpytorch(U, ys, self.config, noise_var, seed=seed * 7919 + j, init=None,
-                                      dims=self._dims())
+                                      dims=self._dims(), features=ff)
                 if _map_objective(fresh) > _map_objective(gp):
                     gp = fresh
+            if rel is not None:
+                # second pass: noise from the fitted values, because weights 1/y_i^2 from the noisy values
+                # favour the points that happened to be measured low (an optimistic, too-small waist)
+                with torch.no_grad():
+                    fitted = y_mean + y_std * gp.posterior(U).mean.reshape(-1)
+                noise_var = self._relative_variance(fitted, rel, y_std)
+                init2 = {n_: p.detach().tolist() for n_, p in gp.named_parameters()}
+                gp = _fit_gpytorch(U, ys, self.config, noise_var, seed=seed * 7919 + j, init=init2,
+                                   dims=self._dims(), features=ff)
             models.append(gp)
-            states.append(_freeze(gp, self.config.kernel, U, ys, y_mean, y_std, noise_var, self._dims()))
+            states.append(_freeze(gp, self.config.kernel, U, ys, y_mean, y_std, noise_var, self._dims(), rel,
+                                  self.config.min_noise_std**2, ff))
         self.states, self.gpytorch_models = states, models
         if self.config.warm_start:
             self.warm_start = [{n: p.detach().tolist() for n, p in gp.named_parameters()} for gp in models]
         return self
 
+    def _relative_variance(self, values: Tensor, rel: float, y_std: float) -> Tensor:
+        """Standardised noise variances ``(n,)`` of relative noise ``rel`` at physical ``values (n,)``."""
+        return ((rel * values.abs() / y_std) ** 2).clamp_min(self.config.min_noise_std**2)
+
     def _dims(self) -> tuple[list[int], list[int]] | None:
-        """Control and measurement columns when the measurement kernel is quadratic, else ``None``."""
+        """Control and measurement columns when the measurement kernel is polynomial, else ``None``."""
         if self.config.measurement_kernel == "stationary":
             return None
         if self.domain.dm != 1:
-            raise ValueError(f"measurement_kernel='quadratic': needs exactly one measurement variable, the domain "
+            raise ValueError(f"measurement_kernel={self.config.measurement_kernel!r}: needs exactly one measurement variable, the domain "
                              f"has {self.domain.dm} ({', '.join(self.domain.measurement_names)})")
         return list(self.domain.control_index), list(self.domain.measurement_index)
 
@@ -249,24 +404,66 @@ class ObservableModel:
             variances.append(var * s.y_std**2)
         return torch.stack(means, -1), torch.stack(variances, -1)
 
-    def noise_variance(self) -> Tensor:
-        """Observation-noise variance per observable in physical units, ``(m,)``."""
+    def noise_variance(self, X: Tensor | None = None) -> Tensor:
+        """Observation-noise variance in physical units: ``(m,)`` (typical), or ``(..., n, m)`` at joint points
+        ``X (..., n, d)`` (differs from the typical one only for relative noise, taken at the posterior mean)."""
         self._require_fit()
-        return torch.tensor([s.noise * s.y_std**2 for s in self.states], dtype=torch.float64)
+        if X is None:
+            return torch.tensor([s.noise * s.y_std**2 for s in self.states], dtype=torch.float64)
+        U = self.domain.to_unit(X)
+        return torch.stack([s.noise_at(s.predictive_mean(U)) * s.y_std**2 for s in self.states], -1)
 
     def hyperparameters(self) -> list[dict]:
         """JSON-ready fitted hyperparameters per observable (lengthscales in unit-cube units)."""
         return [dict(kernel=s.kernel, lengthscale=s.lengthscale.tolist(), outputscale=s.outputscale,
                      noise=s.noise, mean=s.mean, y_mean=s.y_mean, y_std=s.y_std, n=s.n,
-                     quadratic_offset=None if s.quadratic is None else s.quadratic.offset) for s in self.states]
+                     relative_noise=s.relative_noise,
+                     polynomial_offset=None if s.polynomial is None else s.polynomial.offset,
+                     polynomial_degree=None if s.polynomial is None else s.polynomial.power,
+                     feature_outputscales=None if s.features is None else s.features.outputscales.tolist())
+                for s in self.states]
 
     def _require_fit(self) -> None:
         if not self.fitted:
             raise RuntimeError("ObservableModel: call fit() first")
 
 
-def _fit_gpytorch(U: Tensor, ys: Tensor, config: ModelConfig, noise_var: float | None, seed: int,
-                  init: dict[str, list] | None = None, dims: tuple[list[int], list[int]] | None = None):
+def _select(features: Callable[[Tensor], Tensor], j: int) -> Callable[[Tensor], Tensor]:
+    """Observable ``j``'s features ``(..., F)`` from a problem's ``(..., m, F)`` feature function."""
+    return lambda z: torch.as_tensor(features(z), dtype=torch.float64)[..., j, :]
+
+
+def _feature_kernel(config: ModelConfig, ff: "FeatureFactor", dims: tuple[list[int], list[int]], ls_kwargs: dict):
+    """The gpytorch form of a ``"features"`` kernel: a sum over features of (scaled control kernel) x phi phi'."""
+    from gpytorch.kernels import AdditiveKernel, Kernel, MaternKernel, RBFKernel, ScaleKernel
+    from gpytorch.priors import LogNormalPrior
+
+    class FeatureColumn(Kernel):
+        """``phi_i(z) phi_i(z')``: a rank-one kernel over the measurement variable (no parameters)."""
+
+        is_stationary = False
+
+        def __init__(self, index: int, **kwargs):
+            super().__init__(**kwargs)
+            self.index = index
+
+        def forward(self, x1, x2, diag=False, last_dim_is_batch=False, **params):
+            a, b = ff.phi(x1)[..., self.index], ff.phi(x2)[..., self.index]
+            return a * b if diag else a.unsqueeze(-1) * b.unsqueeze(-2)
+
+    parts = []
+    for i in range(ff.n_features):
+        base = (RBFKernel(**ls_kwargs) if config.kernel == "rbf" else
+                MaternKernel(nu=2.5 if config.kernel == "matern52" else 1.5, **ls_kwargs))
+        scaled = ScaleKernel(base, outputscale_prior=LogNormalPrior(0.0, 1.0))
+        scaled.outputscale = 1.0 / ff.n_features
+        parts.append(scaled * FeatureColumn(i, active_dims=dims[1]))
+    return AdditiveKernel(*parts)
+
+
+def _fit_gpytorch(U: Tensor, ys: Tensor, config: ModelConfig, noise_var: float | Tensor | None, seed: int,
+                  init: dict[str, list] | None = None, dims: tuple[list[int], list[int]] | None = None,
+                  features: "FeatureFactor | None" = None):
     """Build and fit a botorch SingleTaskGP on unit-cube inputs and standardised targets.
 
     ``init`` (raw parameter values by name, from an earlier fit) replaces the prior-mode starting point: a
@@ -286,19 +483,23 @@ def _fit_gpytorch(U: Tensor, ys: Tensor, config: ModelConfig, noise_var: float |
                      lengthscale_constraint=GreaterThan(2.5e-2, transform=None, initial_value=ls_prior.mode))
     if dims is not None:
         ls_kwargs["active_dims"] = dims[0]
-    if config.kernel == "rbf":
-        base = RBFKernel(**ls_kwargs)
+    if features is not None:
+        covar = _feature_kernel(config, features, dims, ls_kwargs)
     else:
-        base = MaternKernel(nu=2.5 if config.kernel == "matern52" else 1.5, **ls_kwargs)
-    if dims is not None:  # smooth in the controls, exactly quadratic in the measurement variable
-        from gpytorch.kernels import PolynomialKernel
+        if config.kernel == "rbf":
+            base = RBFKernel(**ls_kwargs)
+        else:
+            base = MaternKernel(nu=2.5 if config.kernel == "matern52" else 1.5, **ls_kwargs)
+        if dims is not None:  # smooth in the controls, a polynomial in the measurement variable
+            from gpytorch.kernels import PolynomialKernel
 
-        base = base * PolynomialKernel(power=2, active_dims=dims[1])
-    covar = ScaleKernel(base, outputscale_prior=LogNormalPrior(0.0, 1.0))
-    covar.outputscale = 1.0
+            base = base * PolynomialKernel(power=config.degree, active_dims=dims[1])
+        covar = ScaleKernel(base, outputscale_prior=LogNormalPrior(0.0, 1.0))
+        covar.outputscale = 1.0
     train_Y = ys.unsqueeze(-1)
     if noise_var is not None:
-        model = SingleTaskGP(U, train_Y, train_Yvar=torch.full_like(train_Y, noise_var), covar_module=covar,
+        train_Yvar = torch.as_tensor(noise_var, dtype=train_Y.dtype).expand(train_Y.shape[0]).reshape(-1, 1)
+        model = SingleTaskGP(U, train_Y, train_Yvar=train_Yvar.clone(), covar_module=covar,
                              outcome_transform=None)
     else:
         floor = config.min_noise_std**2
@@ -336,19 +537,31 @@ def _map_objective(gp) -> float:
 
 
 def _freeze(gp, kernel: str, U: Tensor, ys: Tensor, y_mean: float, y_std: float,
-            noise_var: float | None, dims: tuple[list[int], list[int]] | None = None) -> ExactGPState:
+            noise_var: float | Tensor | None, dims: tuple[list[int], list[int]] | None = None,
+            relative_noise: float | None = None, noise_floor: float = 0.0,
+            features: "FeatureFactor | None" = None) -> ExactGPState:
     covar = gp.covar_module
-    quadratic = None
+    polynomial = None
+    noise = noise_var if noise_var is not None else float(gp.likelihood.noise.detach().reshape(-1)[0])
+    mean = float(gp.mean_module.constant.detach().reshape(-1)[0])
+    if features is not None:
+        scaled = [part.kernels[0] for part in covar.kernels]
+        ls = torch.stack([k.base_kernel.lengthscale.detach().reshape(-1) for k in scaled]).to(torch.float64)
+        os_ = torch.stack([k.outputscale.detach().reshape(()) for k in scaled]).to(torch.float64)
+        ff = FeatureFactor(features.features, features.lower, features.upper, features.scale,
+                           features.control_dims, features.measurement_dims, ls, os_)
+        return ExactGPState.build(kernel, ls, float(os_.sum()), noise, mean, U, ys, y_mean, y_std, None,
+                                  relative_noise, noise_floor, ff)
     if dims is None:
         ls = covar.base_kernel.lengthscale.detach().reshape(-1).to(torch.float64)
     else:
         stationary, poly = covar.base_kernel.kernels
         ls = stationary.lengthscale.detach().reshape(-1).to(torch.float64)
-        quadratic = QuadraticFactor(float(poly.offset.detach().reshape(-1)[0]), list(dims[0]), list(dims[1]))
+        polynomial = PolynomialFactor(float(poly.offset.detach().reshape(-1)[0]), list(dims[0]), list(dims[1]),
+                                      int(poly.power))
     outputscale = float(covar.outputscale.detach())
-    noise = noise_var if noise_var is not None else float(gp.likelihood.noise.detach().reshape(-1)[0])
-    mean = float(gp.mean_module.constant.detach().reshape(-1)[0])
-    return ExactGPState.build(kernel, ls, outputscale, noise, mean, U, ys, y_mean, y_std, quadratic)
+    return ExactGPState.build(kernel, ls, outputscale, noise, mean, U, ys, y_mean, y_std, polynomial,
+                              relative_noise, noise_floor)
 
 
 class _torch_seed:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import torch
 from torch import Tensor
@@ -76,7 +76,11 @@ class MultipointProblem(ABC):
     Subclasses set ``name``, ``domain``, ``observable_names`` and ``virtual_objective`` and implement
     :meth:`measure`. Benchmarks with a ground truth also implement :meth:`true_objective` and ``optimum``.
     ``noise_std`` ``(m,)``, when known, is the measurement noise per observable in physical units; a model
-    configured with fixed noise uses it.
+    configured with fixed noise uses it. ``relative_noise_std`` ``(m,)``, when known, is the noise std per
+    observable as a fraction of the measured value; a model configured with relative noise uses it.
+    ``measurement_features``, when known, maps physical measurement settings ``(..., dm)`` to features
+    ``(..., m, F)`` such that each observable is ``sum_i phi_i(z) g_i(controls)`` for unknown ``g_i``; a model
+    with ``measurement_kernel="features"`` uses it.
     """
 
     name: str = "unnamed"
@@ -84,6 +88,8 @@ class MultipointProblem(ABC):
     observable_names: tuple[str, ...]
     virtual_objective: "VirtualObjective"
     noise_std: Tensor | None = None
+    relative_noise_std: Tensor | None = None
+    measurement_features: "Callable[[Tensor], Tensor] | None" = None
     optimum: KnownOptimum | None = None
 
     @property

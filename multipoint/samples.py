@@ -3,9 +3,9 @@
 :class:`PathwiseSamples` draws ``S`` functions from the GP posterior by Matheron's rule (pathwise
 conditioning): a prior function built from random Fourier features plus a data-dependent update,
 
-    f_s(x) = mean + phi(x)^T w_s + k(x, U) (K + noise I)^-1 (y - mean - phi(U)^T w_s - eps_s),
+    f_s(x) = mean + phi(x)^T w_s + k(x, U) (K + Sigma)^-1 (y - mean - phi(U)^T w_s - eps_s),
 
-so sample ``s`` is one fixed function: the same at a point whatever batch it is evaluated in, and
+with ``Sigma`` the noise covariance of the data and ``eps_s ~ N(0, Sigma)``, so sample ``s`` is one fixed function: the same at a point whatever batch it is evaluated in, and
 whenever. That is what lets an adaptive procedure choose later points from earlier answers.
 
 :class:`PosteriorMean` has the same interface and evaluates the posterior mean.
@@ -51,8 +51,7 @@ class PathwiseSamples:
         self.n_samples = n_samples
         self.n_features = n_features
         gen = torch.Generator().manual_seed(int(seed))
-        self._parts = [(_PathwiseObservable if s.quadratic is None else _PathwiseQuadraticObservable)(
-            s, n_samples, n_features, gen) for s in model.states]
+        self._parts = [_pathwise_class(s)(s, n_samples, n_features, gen) for s in model.states]
 
     def __call__(self, X: Tensor) -> Tensor:
         """Values ``(S, n, m)`` at joint points ``X (S, n, d)`` or ``(1, n, d)``, physical units."""
@@ -92,7 +91,7 @@ class _PathwiseObservable:
         self.b = 2 * math.pi * torch.rand(F, generator=gen, dtype=torch.float64)  # (F,)
         self.w = torch.randn(S, F, generator=gen, dtype=torch.float64)  # (S, F)
         self.scale = math.sqrt(2.0 * state.outputscale / F)
-        eps = math.sqrt(state.noise) * torch.randn(S, state.n, generator=gen, dtype=torch.float64)
+        eps = state.train_noise.sqrt() * torch.randn(S, state.n, generator=gen, dtype=torch.float64)
         prior_at_data = self._prior_shared(state.U)  # (S, n)
         resid = (state.y - state.mean).unsqueeze(0) - prior_at_data - eps  # (S, n)
         self.v = torch.cholesky_solve(resid.T, state.chol).T  # (S, n): update weights, one solve for all S
@@ -139,28 +138,28 @@ class _PathwiseObservable:
         return st.y_mean + st.y_std * (st.mean + prior + update)
 
 
-class _PathwiseQuadraticObservable:
-    """Pathwise samples of a GP with kernel ``k_c(c, c') (z z' + o)^2``: ``f(c, z) = sum_k phi_k(z) g_k(c)``.
+class _PathwisePolynomialObservable:
+    """Pathwise samples of a GP with kernel ``k_c(c, c') (z z' + o)^p``: ``f(c, z) = sum_k phi_k(z) g_k(c)``.
 
-    The factor in ``z`` has an exact three-feature map ``phi(z) = [z^2, sqrt(2 o) z, o]``, so a prior sample is
-    three independent random-Fourier functions ``g_k`` of the controls combined by ``phi``; the data update is
-    exact as for :class:`_PathwiseObservable`.
+    The factor in ``z`` has an exact ``p + 1``-feature map ``phi(z)`` (:meth:`PolynomialFactor.features`), so a
+    prior sample is ``p + 1`` independent random-Fourier functions ``g_k`` of the controls combined by ``phi``;
+    the data update is exact as for :class:`_PathwiseObservable`.
     """
 
     def __init__(self, state: ExactGPState, S: int, F: int, gen: torch.Generator):
         self.state = state
-        q = state.quadratic
+        q = state.polynomial
         self.ci, self.mi = q.control_dims, q.measurement_dims
         self.W = spectral_frequencies(state.kernel, F, len(self.ci), state.lengthscale, gen)  # (F, dc)
         self.b = 2 * math.pi * torch.rand(F, generator=gen, dtype=torch.float64)
-        self.w = torch.randn(S, 3, F, generator=gen, dtype=torch.float64)  # one RFF function per feature of z
+        self.w = torch.randn(S, q.power + 1, F, generator=gen, dtype=torch.float64)  # an RFF function per feature
         self.scale = math.sqrt(2.0 * state.outputscale / F)
-        eps = math.sqrt(state.noise) * torch.randn(S, state.n, generator=gen, dtype=torch.float64)
+        eps = state.train_noise.sqrt() * torch.randn(S, state.n, generator=gen, dtype=torch.float64)
         resid = (state.y - state.mean).unsqueeze(0) - self._prior(state.U.unsqueeze(0)) - eps
         self.v = torch.cholesky_solve(resid.T, state.chol).T  # (S, n)
 
     def _g(self, Uc: Tensor) -> Tensor:
-        """The three control functions ``(S, ..., 3)`` at unit-cube controls ``Uc (S or 1, ..., dc)``."""
+        """The ``p + 1`` control functions ``(S, ..., p + 1)`` at unit-cube controls ``Uc (S or 1, ..., dc)``."""
         phi_c = self.scale * torch.cos(Uc @ self.W.T + self.b)  # (S', ..., F)
         if phi_c.shape[0] == 1:
             return torch.einsum("...f,skf->s...k", phi_c[0], self.w)
@@ -168,8 +167,8 @@ class _PathwiseQuadraticObservable:
 
     def _prior(self, U: Tensor) -> Tensor:
         """Prior part ``(S, n)`` at unit-cube points ``U (S or 1, n, d)``."""
-        g = self._g(U[..., self.ci])  # (S, n, 3)
-        return (g * self.state.quadratic.features(U[..., self.mi])).sum(-1)
+        g = self._g(U[..., self.ci])  # (S, n, p + 1)
+        return (g * self.state.polynomial.features(U[..., self.mi])).sum(-1)
 
     def __call__(self, U: Tensor) -> Tensor:
         st = self.state
@@ -179,17 +178,79 @@ class _PathwiseQuadraticObservable:
 
     def scan_grid(self, Uc: Tensor, Uz: Tensor, ci: list[int], mi: list[int]) -> Tensor:
         st = self.state
-        prior = self._g(Uc) @ st.quadratic.features(Uz).T  # (S, C, 3) @ (3, M)
+        prior = self._g(Uc) @ st.polynomial.features(Uz).T  # (S, C, p + 1) @ (p + 1, M)
         update = _data_update_on_grid(st, Uc, Uz, ci, mi, self.v)
         return st.y_mean + st.y_std * (st.mean + prior + update)
+
+
+class _PathwiseFeatureObservable(_PathwisePolynomialObservable):
+    """Pathwise samples of a ``"features"`` GP: ``f(c, z) = sum_i phi_i(z) g_i(c)``, ``g_i`` independent.
+
+    Each ``g_i`` is a random-Fourier prior function with its own lengthscales and output scale; the data
+    update is exact as for :class:`_PathwiseObservable`.
+    """
+
+    def __init__(self, state: ExactGPState, S: int, F: int, gen: torch.Generator):
+        self.state = state
+        ff = state.features
+        self.ci, self.mi = ff.control_dims, ff.measurement_dims
+        P = ff.n_features
+        self.W = torch.stack([spectral_frequencies(state.kernel, F, len(self.ci), ff.lengthscales[i], gen)
+                              for i in range(P)])  # (P, F, dc)
+        self.b = 2 * math.pi * torch.rand(P, F, generator=gen, dtype=torch.float64)
+        self.w = torch.randn(S, P, F, generator=gen, dtype=torch.float64)
+        self.amp = (2.0 * ff.outputscales / F).sqrt()  # (P,)
+        eps = state.train_noise.sqrt() * torch.randn(S, state.n, generator=gen, dtype=torch.float64)
+        resid = (state.y - state.mean).unsqueeze(0) - self._prior(state.U.unsqueeze(0)) - eps
+        self.v = torch.cholesky_solve(resid.T, state.chol).T  # (S, n)
+
+    def _g(self, Uc: Tensor) -> Tensor:
+        """The ``P`` control functions ``(S, ..., P)`` at unit-cube controls ``Uc (S or 1, ..., dc)``."""
+        P, F = self.b.shape
+        flat = Uc.reshape(Uc.shape[0], -1, Uc.shape[-1])  # (S', N, dc)
+        chunk = max(1, _MAX_BLOCK // (self.w.shape[0] * P * F))
+        out = []
+        for i in range(0, flat.shape[1], chunk):  # bounded memory: S x chunk x P x F at once
+            phase = torch.einsum("snd,pfd->snpf", flat[:, i:i + chunk], self.W) + self.b
+            cos = torch.cos(phase)
+            g = (torch.einsum("snpf,spf->snp", cos.expand(self.w.shape[0], *cos.shape[1:]), self.w)
+                 if cos.shape[0] == 1 else torch.einsum("snpf,spf->snp", cos, self.w))
+            out.append(g * self.amp)
+        return torch.cat(out, 1).reshape(self.w.shape[0], *Uc.shape[1:-1], P)
+
+    def _prior(self, U: Tensor) -> Tensor:
+        g = self._g(U[..., self.ci])  # (S, n, P)
+        return (g * self.state.features.phi(U[..., self.mi])).sum(-1)
+
+    def scan_grid(self, Uc: Tensor, Uz: Tensor, ci: list[int], mi: list[int]) -> Tensor:
+        st = self.state
+        prior = self._g(Uc) @ st.features.phi(Uz).T  # (S, C, P) @ (P, M)
+        update = _data_update_on_grid(st, Uc, Uz, ci, mi, self.v)
+        return st.y_mean + st.y_std * (st.mean + prior + update)
+
+
+def _pathwise_class(state: ExactGPState) -> type:
+    if state.features is not None:
+        return _PathwiseFeatureObservable
+    return _PathwiseObservable if state.polynomial is None else _PathwisePolynomialObservable
 
 
 def _data_update_on_grid(st: ExactGPState, Uc: Tensor, Uz: Tensor, ci: list[int], mi: list[int],
                          v: Tensor) -> Tensor:
     """``sum_n k((c, z), U_n) v[s, n]`` on a control x setting grid: ``(S, C, M)``; ``v`` is ``(S, n)``."""
-    if st.quadratic is not None:  # separable: k_c(c, c_n) (z z_n + o)^2
+    ff = st.features
+    if ff is not None:  # sum_i phi_i(z) [sum_n s_i k_c(c, c_n; l_i) phi_i(z_n) v[s, n]]
+        phi_z, phi_n = ff.phi(Uz), ff.phi(st.U[:, mi])  # (M, P), (n, P)
+        hs = []
+        for i in range(ff.n_features):
+            Kc = kernel_matrix(st.kernel, Uc, st.U[:, ci], ff.lengthscales[i], ff.outputscales[i])  # (S', C, n)
+            wv = phi_n[:, i] * v  # (S, n)
+            hs.append((Kc @ wv.unsqueeze(-1)).squeeze(-1) if Kc.shape[0] == v.shape[0] else (Kc[0] @ wv.T).T)
+        h = torch.stack(hs, -1)  # (S, C, P)
+        return h @ phi_z.T
+    if st.polynomial is not None:  # separable: k_c(c, c_n) (z z_n + o)^p
         Kc = kernel_matrix(st.kernel, Uc, st.U[:, ci], st.lengthscale, st.outputscale)  # (S', C, n)
-        Kz = st.quadratic.factor(Uz, st.U[:, mi])  # (M, n)
+        Kz = st.polynomial.factor(Uz, st.U[:, mi])  # (M, n)
         return (Kc * v.unsqueeze(1)) @ Kz.T
     if st.kernel == "rbf":  # separable: exp(-r_c^2/2) exp(-r_z^2/2)
         Kc = kernel_matrix("rbf", Uc, st.U[:, ci], st.lengthscale[ci], st.outputscale)  # (S', C, n)

@@ -159,3 +159,27 @@ def test_observe_validates_its_input():
         BAXConfig(n_initial=1)
     with pytest.raises(ValueError, match="extra"):
         BAXConfig(n_sample=3)
+
+
+def test_risk_averse_estimate_trades_expected_value_for_certainty(one_thread):
+    # same data, same samples: the risk-averse estimate minimises mean + 2 std, the plain one the mean.
+    # Each is (up to its minimiser's tolerance) optimal for its own criterion, which implies the risk-averse
+    # estimate's spread over the samples is no larger than the plain one's.
+    problem = make_problem("toy-resonance", seed=3)
+    gen = torch.Generator().manual_seed(3)
+    X = problem.domain.random(25, generator=gen)
+    Y = problem.measure(X).values
+    estimates = {}
+    for risk in (0.0, 2.0):
+        bax = MultipointBAX.for_problem(problem, BAXConfig(seed=3, n_samples=16, estimate_risk=risk))
+        bax.observe(X, Y)
+        estimates[risk] = bax.estimate()
+    plain, averse = estimates[0.0], estimates[2.0]
+    crit = lambda e: e.objective_mean + 2 * e.objective_std  # noqa: E731
+    scale = abs(plain.objective_mean)
+    assert crit(averse) <= crit(plain) + 1e-3 * scale
+    assert plain.objective_mean <= averse.objective_mean + 1e-3 * scale
+    assert averse.objective_std <= plain.objective_std + 1e-3 * scale
+    assert averse.objective_std < 0.9 * plain.objective_std  # this case does exercise the trade-off
+    with pytest.raises(ValueError, match="estimate_risk"):
+        BAXConfig(estimate_risk=-1.0)

@@ -13,10 +13,18 @@ def fitted(kernel="rbf", n=20, measurement_kernel="stationary"):
     X = dom.sobol(n, seed=0)
     Y = torch.stack([torch.sin(3 * X[:, 0]) * X[:, 2] + X[:, 1], X[:, 2] ** 2 - X[:, 0]], -1)
     config = ModelConfig(kernel=kernel, measurement_kernel=measurement_kernel)
-    return dom, ObservableModel(dom, 2, config).fit(X, Y)
+    return dom, ObservableModel(dom, 2, config, measurement_features=_poly_features).fit(X, Y)
 
 
-KERNELS = [("rbf", "stationary"), ("matern52", "stationary"), ("rbf", "quadratic")]
+def _poly_features(z):
+    """``[1, z, z^2]`` for both observables, ``(..., 2, 3)`` (for the ``"features"`` kernel)."""
+    z = z[..., 0]
+    phi = torch.stack([torch.ones_like(z), z, z * z], -1)
+    return torch.stack([phi, phi], -2)
+
+
+KERNELS = [("rbf", "stationary"), ("matern52", "stationary"), ("rbf", "quadratic"), ("rbf", "polynomial"),
+           ("matern52", "features")]
 
 
 def test_same_sample_same_function_in_any_batch():

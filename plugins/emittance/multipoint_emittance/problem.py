@@ -15,6 +15,8 @@ Ground truth (``true_objective``) needs a source with ``true_beam_matrices(contr
 
 from __future__ import annotations
 
+import math
+
 from typing import Sequence
 
 import numpy as np
@@ -49,6 +51,9 @@ class EmittanceProblem(MultipointProblem):
         max_relative_error: machine-side fits with a larger relative error of the emittance are NaN (the
             paper ignored emittances above 70% uncertainty).
         noise_std: ``(2,)`` measurement noise per observable, if known; optimum: the known optimum.
+        relative_noise: the relative error of one beam-size measurement (0.1: 10%), if known; it sets the
+            problem's noise per observable: ``relative_noise_std`` = r for sigma, 2 r for sigma^2 (first order),
+            and ``noise_std`` = r for log(sigma), whose noise is then constant.
     """
 
     def __init__(
@@ -65,6 +70,7 @@ class EmittanceProblem(MultipointProblem):
         max_relative_error: float | None = 0.7,
         noise_std: Tensor | None = None,
         optimum: KnownOptimum | None = None,
+        relative_noise: float | None = None,
         thin: bool = False,
     ):
         self.beamline = load_beamline(beamline) if not isinstance(beamline, Beamline) else beamline
@@ -91,6 +97,17 @@ class EmittanceProblem(MultipointProblem):
             update={"max_relative_error": max_relative_error} if max_relative_error is not None else {}
         )
         self.noise_std = None if noise_std is None else torch.as_tensor(noise_std, dtype=torch.float64)
+        if relative_noise is not None:
+            if not (math.isfinite(relative_noise) and relative_noise > 0):
+                raise ValueError(f"relative_noise={relative_noise!r}: expected a positive relative error (0.1: 10%)")
+            if observable == "log_sigma":
+                if self.noise_std is None:
+                    self.noise_std = torch.full((2,), float(relative_noise), dtype=torch.float64)
+            else:
+                factor = 1.0 if observable == "sigma" else 2.0
+                self.relative_noise_std = torch.full((2,), factor * relative_noise, dtype=torch.float64)
+        # sigma^2 at the screen is linear in the beam matrix at the scan quad: a model can use that exactly
+        self.measurement_features = self.beam_matrix_features if observable == "sigma2" else None
         # a source's optimum is that of the emittance objective
         self.optimum = optimum if optimum is not None else (
             getattr(source, "optimum", None) if objective == "emittance" else None)
@@ -103,6 +120,22 @@ class EmittanceProblem(MultipointProblem):
                 return control(cv.name, cv.lower, cv.upper, cv.unit)
         known = [cv.name for cv in self.beamline.controls]
         raise ValueError(f"controls: {c!r} is not a control of beamline {self.beamline.name!r}; expected one of {known}")
+
+    def beam_matrix_features(self, settings: Tensor) -> Tensor:
+        """Features ``(..., 2, 3)`` of sigma_x^2, sigma_y^2 at scan-quad settings ``settings (..., 1)`` (kG).
+
+        With ``R`` the quad-entrance-to-screen matrix of a plane, ``sigma^2 = R11^2 s11 + 2 R11 R12 s12 +
+        R12^2 s22`` for the beam matrix ``(s11, s12, s22)`` at the quad entrance, which depends on the
+        controls only: the features are ``(R11^2, 2 R11 R12, R12^2)``. Used by ``measurement_kernel="features"``
+        with ``observable="sigma2"``.
+        """
+        q = torch.as_tensor(settings, dtype=torch.float64)[..., 0]
+        out = []
+        for plane in ("x", "y"):
+            R = self.optics.matrices(q, plane)
+            r11, r12 = R[..., 0, 0], R[..., 0, 1]
+            out.append(torch.stack([r11 * r11, 2 * r11 * r12, r12 * r12], -1))
+        return torch.stack(out, -2)
 
     # -- measuring -----------------------------------------------------------------------------------------
     def _to_observable(self, sigma: Tensor) -> Tensor:
