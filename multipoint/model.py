@@ -30,8 +30,9 @@ class ModelConfig(BaseModel):
     """How the observable GPs are built and fitted.
 
     kernel: ``"rbf"`` (the paper), ``"matern52"`` or ``"matern32"``, ARD over every joint variable.
-    noise: ``"learned"`` (by marginal likelihood, floor ``min_noise_std``) or ``"fixed"`` (the paper: a
-    noise level estimated offline, ``noise_std`` per observable in physical units, else the problem's).
+    noise: ``"learned"`` (by marginal likelihood, floor ``min_noise_std``), ``"fixed"`` (the paper: a
+    noise level estimated offline, ``noise_std`` per observable in physical units, else the problem's),
+    ``"relative"`` (a known std proportional to the value) or ``"auto"`` (relative if known, else learned).
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -45,14 +46,20 @@ class ModelConfig(BaseModel):
         "'features': every function is sum_i phi_i(z) g_i(controls) with phi the problem's known measurement "
         "features (MultipointProblem.measurement_features) and each g_i its own GP over the controls")
     measurement_degree: int = Field(4, ge=1, le=8, description="p of measurement_kernel='polynomial'")
-    noise: Literal["learned", "fixed", "relative"] = Field(
-        "learned", description="'relative': a known noise std proportional to the value, relative_noise[j] * |y| "
-        "per observable (a beam size measured to 10%); the GP's noise then differs per point")
+    noise: Literal["auto", "learned", "fixed", "relative"] = Field(
+        "auto", description="'relative': a known noise std proportional to the value, relative_noise[j] * |y| "
+        "per observable (a beam size measured to 10%); the GP's noise then differs per point. 'auto': "
+        "'relative' when a relative noise is known (config or problem), else 'learned'")
     noise_std: list[float] | None = None
     relative_noise: list[float] | None = Field(
         None, description="noise std per observable as a fraction of the value (noise='relative'); default: "
         "the problem's relative_noise_std")
     min_noise_std: float = Field(1e-3, gt=0, description="floor of a learned noise std, in standardised units")
+    max_lengthscale: float | None = Field(
+        None, gt=0, description="upper bound of every lengthscale (unit cube). A lengthscale well beyond 1 says "
+        "a variable hardly matters over its range; a small effect confined to part of the domain (a corrector "
+        "seen only at the beam waist) is then fitted that way and the model cannot represent the optimum it "
+        "makes. A bound of about 1 keeps every variable in play. None: unbounded (the prior alone)")
     fit_maxiter: int = Field(200, ge=1)
     warm_start: bool = Field(True, description="start each fit from the previous fit's hyperparameters")
     restart_every: int = Field(10, ge=0, description="with warm starts, also fit from the prior mode when the "
@@ -297,16 +304,19 @@ class ObservableModel:
                                     for j in range(m)]
         self.states: list[ExactGPState] = []
         fixed = self.config.noise_std if self.config.noise_std is not None else noise_std
-        if self.config.noise == "fixed":
+        rel = self.config.relative_noise if self.config.relative_noise is not None else relative_noise
+        self.noise_mode = self.config.noise
+        if self.noise_mode == "auto":
+            self.noise_mode = "relative" if rel is not None else "learned"
+        if self.noise_mode == "fixed":
             if fixed is None:
                 raise ValueError("model noise='fixed' needs noise_std (in the config or from the problem)")
             fixed = [float(s) for s in torch.as_tensor(fixed, dtype=torch.float64).reshape(-1)]
             if len(fixed) != m:
                 raise ValueError(f"noise_std: {len(fixed)} values for {m} observables")
-        self.fixed_noise_std = fixed if self.config.noise == "fixed" else None
+        self.fixed_noise_std = fixed if self.noise_mode == "fixed" else None
         self.relative_noise = None
-        if self.config.noise == "relative":
-            rel = self.config.relative_noise if self.config.relative_noise is not None else relative_noise
+        if self.noise_mode == "relative":
             if rel is None:
                 raise ValueError("model noise='relative' needs relative_noise (in the config or from the problem's "
                                  "relative_noise_std)")
@@ -471,7 +481,7 @@ def _fit_gpytorch(U: Tensor, ys: Tensor, config: ModelConfig, noise_var: float |
     """
     from botorch.fit import fit_gpytorch_mll
     from botorch.models import SingleTaskGP
-    from gpytorch.constraints import GreaterThan
+    from gpytorch.constraints import GreaterThan, Interval
     from gpytorch.kernels import MaternKernel, RBFKernel, ScaleKernel
     from gpytorch.likelihoods import GaussianLikelihood
     from gpytorch.mlls import ExactMarginalLogLikelihood
@@ -479,8 +489,12 @@ def _fit_gpytorch(U: Tensor, ys: Tensor, config: ModelConfig, noise_var: float |
 
     d = U.shape[-1] if dims is None else len(dims[0])
     ls_prior = LogNormalPrior(loc=math.sqrt(2.0) + 0.5 * math.log(d), scale=math.sqrt(3.0))
-    ls_kwargs = dict(ard_num_dims=d, lengthscale_prior=ls_prior,
-                     lengthscale_constraint=GreaterThan(2.5e-2, transform=None, initial_value=ls_prior.mode))
+    if config.max_lengthscale is None:
+        ls_constraint = GreaterThan(2.5e-2, transform=None, initial_value=ls_prior.mode)
+    else:
+        ls_constraint = Interval(2.5e-2, config.max_lengthscale, transform=None,
+                                 initial_value=min(float(ls_prior.mode), 0.5 * config.max_lengthscale))
+    ls_kwargs = dict(ard_num_dims=d, lengthscale_prior=ls_prior, lengthscale_constraint=ls_constraint)
     if dims is not None:
         ls_kwargs["active_dims"] = dims[0]
     if features is not None:

@@ -93,6 +93,9 @@ def test_relative_noise_per_point_matches_botorch_and_the_noise_model():
         torch.testing.assert_close(mu[:, j], st.y_mean + st.y_std * post.mean[:, 0], rtol=1e-4, atol=1e-6)
         # a new measurement's noise is 10% of the predicted value
         torch.testing.assert_close(model.noise_variance(Xt)[:, j], (0.1 * mu[:, j]) ** 2, rtol=1e-10, atol=1e-30)
+    # the default ('auto') uses a known relative noise, and learns the noise when none is known
+    assert ObservableModel(DOM, 2, relative_noise=[0.1, 0.1]).noise_mode == "relative"
+    assert ObservableModel(DOM, 2).noise_mode == "learned"
     with pytest.raises(ValueError, match="noise='relative' needs relative_noise"):
         ObservableModel(DOM, 2, ModelConfig(noise="relative"))
     with pytest.raises(ValueError, match=r"relative_noise\[0\]=0.0: expected a positive finite std as a fraction"):
@@ -154,3 +157,18 @@ def test_features_kernel_needs_the_features_and_one_measurement_variable():
     with pytest.raises(ValueError, match=r"feature\(s\) \[0\] vanish"):
         ObservableModel(DOM, 2, ModelConfig(measurement_kernel="features"),
                         measurement_features=lambda z: quad_features(z) * torch.tensor([0.0, 1.0, 1.0]))
+
+
+def test_max_lengthscale_bounds_every_lengthscale_and_keeps_the_fit():
+    # 'c' does nothing here, so an unbounded fit sends its lengthscale far beyond the range
+    X = DOM.sobol(40, seed=0)
+    Y = (X[:, :1] + X[:, 2:] ** 2)
+    free = ObservableModel(DOM, 1).fit(X, Y)
+    bounded = ObservableModel(DOM, 1, ModelConfig(max_lengthscale=1.0)).fit(X, Y)
+    assert free.states[0].lengthscale[1] > 3.0
+    assert (bounded.states[0].lengthscale <= 1.0 + 1e-9).all()
+    Xt = DOM.sobol(50, seed=3)
+    truth = Xt[:, :1] + Xt[:, 2:] ** 2
+    # a bounded lengthscale lets the model wiggle along 'c', at a small cost in accuracy (40 noise-free points)
+    err = (bounded.posterior(Xt)[0] - truth).abs()
+    assert err.pow(2).mean().sqrt() < 0.015 * truth.abs().max() and err.max() < 0.05 * truth.abs().max()
