@@ -14,12 +14,12 @@ def _problem(ws02, **kw):
 
 
 def test_domain_and_measure(ws02):
-    p, src = _problem(ws02)
+    p, src = _problem(ws02, observable="sigma")
     assert p.domain.names == ("u1", "u2", "Q525") and p.domain.measurement_bounds.tolist() == [[-8.0], [2.0]]
     X = p.domain.sobol(5)
     m = p.measure(X)
     assert torch.allclose(m.values, src.true_sizes(X[:, :2], X[:, 2]))
-    p2, _ = _problem(ws02, observable="sigma2")
+    p2, _ = _problem(ws02)  # the default observable: sizes squared
     assert p2.observable_names == ("sigma_x^2", "sigma_y^2")
     assert torch.allclose(p2.measure(X).values, m.values**2)
 
@@ -50,3 +50,16 @@ def test_beamline_controls_and_mismatch(ws02):
         make_emittance_problem("lcls-ws02", src, controls=["CQ1", "SOL1"])
     with pytest.raises(ValueError, match="'XQ9' is not a control of beamline 'lcls-ws02'"):
         make_emittance_problem("lcls-ws02", src, controls=["XQ9", "SOL1"])
+
+
+def test_the_noise_model_takes_the_sources_relative_error_else_the_default(ws02):
+    from multipoint_emittance.problem import DEFAULT_RELATIVE_NOISE
+
+    p, _ = _problem(ws02, noise=0.03)  # the source knows its 3% size error: 6% on sigma^2
+    torch.testing.assert_close(p.relative_noise_std, torch.full((2,), 0.06, dtype=torch.float64))
+    p, _ = _problem(ws02, noise=0.0)  # a source that does not know: the default assumption
+    torch.testing.assert_close(p.relative_noise_std, torch.full((2,), 2 * DEFAULT_RELATIVE_NOISE, dtype=torch.float64))
+    p, _ = _problem(ws02, noise=0.03, relative_noise=0.05, observable="sigma")  # the caller's figure wins
+    torch.testing.assert_close(p.relative_noise_std, torch.full((2,), 0.05, dtype=torch.float64))
+    with pytest.raises(ValueError, match=r"relative_noise=-0.1: expected a positive relative error"):
+        _problem(ws02, relative_noise=-0.1)

@@ -67,6 +67,7 @@ class AnalyticBeam:
             if tuple(v.shape) != shape:
                 raise ValueError(f"{name}: shape {tuple(v.shape)}, expected {shape} for {dc} controls")
         self.noise = float(noise)
+        self.relative_noise = self.noise  # what the problem's noise model assumes (0: none known)
         self.generator = torch.Generator().manual_seed(seed)
 
     def true_beam_matrices(self, controls: Tensor) -> Tensor:

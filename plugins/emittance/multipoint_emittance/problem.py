@@ -1,10 +1,11 @@
 """The emittance problem: a beamline, the control variables and a source of beam sizes, as a MultipointProblem.
 
 The joint domain is the controls (machine units) plus one measurement variable, the scan quad (kG, its
-bounds from the beamline). Observables are ``("sigma_x", "sigma_y")`` in metres, or their squares in m^2
-with ``observable="sigma2"`` (the model then learns sigma^2), or ``log(sigma / 1 m)`` with
-``observable="log_sigma"`` (sizes stay positive on every posterior sample, and a relative measurement noise
-becomes the constant noise a stationary GP assumes). ``measure`` asks the source; ``query_objective``
+bounds from the beamline). Observables are the squared sizes ``("sigma_x^2", "sigma_y^2")`` in m^2 (the
+default, ``observable="sigma2"``: smooth in the scan quad, no cusp at the waist; with a known relative size
+error the model weights each point by it), the sizes ``("sigma_x", "sigma_y")`` in metres
+(``observable="sigma"``), or ``log(sigma / 1 m)`` (``observable="log_sigma"``: a relative noise becomes
+constant). ``bench/results/NOTES.md`` has the measurements behind the default. ``measure`` asks the source; ``query_objective``
 runs the machine-side adaptive scan on the source (what a black-box baseline pays, about 18 beam sizes);
 the virtual objective is :class:`~multipoint_emittance.virtual_emittance.VirtualEmittance`.
 
@@ -33,6 +34,9 @@ from .beamline import Beamline, load_beamline
 from .source import BeamSizeSource
 from .virtual_emittance import Objective, Observable, VirtualEmittance, VirtualScanConfig
 
+DEFAULT_RELATIVE_NOISE = 0.1
+"""Relative rms error of one beam-size measurement assumed when neither the caller nor the source gives one."""
+
 OBSERVABLES = {"sigma": ("sigma_x", "sigma_y"), "sigma2": ("sigma_x^2", "sigma_y^2"),
                "log_sigma": ("log_sigma_x", "log_sigma_y")}
 
@@ -51,9 +55,11 @@ class EmittanceProblem(MultipointProblem):
         max_relative_error: machine-side fits with a larger relative error of the emittance are NaN (the
             paper ignored emittances above 70% uncertainty).
         noise_std: ``(2,)`` measurement noise per observable, if known; optimum: the known optimum.
-        relative_noise: the relative error of one beam-size measurement (0.1: 10%), if known; it sets the
-            problem's noise per observable: ``relative_noise_std`` = r for sigma, 2 r for sigma^2 (first order),
-            and ``noise_std`` = r for log(sigma), whose noise is then constant.
+        relative_noise: the relative error of one beam-size measurement (0.1: 10%); default: the source's
+            ``relative_noise`` if it has one (a simulator), else :data:`DEFAULT_RELATIVE_NOISE` (a machine: the
+            model's noise prior, as the paper's noise level estimated offline). It sets the problem's noise per
+            observable: ``relative_noise_std`` = r for sigma, 2 r for sigma^2 (first order), and ``noise_std``
+            = r for log(sigma), whose noise is then constant. A model with ``noise="learned"`` ignores it.
     """
 
     def __init__(
@@ -61,7 +67,7 @@ class EmittanceProblem(MultipointProblem):
         beamline: Beamline | str,
         source: BeamSizeSource,
         controls: Sequence[str | Variable] | None = None,
-        observable: Observable = "sigma",
+        observable: Observable = "sigma2",
         objective: Objective = "emittance",
         virtual: VirtualScanConfig | None = None,
         adaptive: AdaptiveScanConfig | None = None,
@@ -97,6 +103,8 @@ class EmittanceProblem(MultipointProblem):
             update={"max_relative_error": max_relative_error} if max_relative_error is not None else {}
         )
         self.noise_std = None if noise_std is None else torch.as_tensor(noise_std, dtype=torch.float64)
+        if relative_noise is None:
+            relative_noise = getattr(source, "relative_noise", None) or DEFAULT_RELATIVE_NOISE
         if relative_noise is not None:
             if not (math.isfinite(relative_noise) and relative_noise > 0):
                 raise ValueError(f"relative_noise={relative_noise!r}: expected a positive relative error (0.1: 10%)")

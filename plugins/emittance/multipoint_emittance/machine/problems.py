@@ -8,6 +8,9 @@ The control bounds are the machine configuration's (never wider than what it all
 refuses anything outside the records' drive limits. The adapter is opened (starting setpoints saved) when the
 problem is built and restored when the run ends, also on an error or Ctrl-C. Every get and put goes to
 ``machine-events.jsonl`` in the run directory.
+
+The model assumes each beam size is measured to ``relative_noise`` (default 0.1, i.e. 10%); give your
+diagnostic's figure with ``-o relative_noise=0.05``.
 """
 
 from __future__ import annotations

@@ -35,6 +35,11 @@ class NNInjectorSource:
         self.seed = int(seed)
         self.generator = torch.Generator().manual_seed(self.seed)
 
+    @property
+    def relative_noise(self) -> float:
+        """Relative rms error of one simulated beam size (the problem's noise model uses it)."""
+        return self.diagnostic.relative_noise
+
     def reseed(self, step: int) -> None:
         """Noise of measurement ``step`` from ``(seed, step)`` alone, so a resumed run replays exactly."""
         self.generator.manual_seed(measurement_noise_seed(self.seed, step))

@@ -40,8 +40,6 @@ def _known(controls, value: float) -> KnownOptimum:
 def _sim_problem(machine: str, beamline: str, relative_noise: float, seed: int, **options) -> EmittanceProblem:
     sim = InjectorSimulator(machine, relative_noise=relative_noise, seed=seed)
     options.setdefault("optimum", _known(sim.optimum.controls, sim.optimum.value))
-    if relative_noise > 0:
-        options.setdefault("relative_noise", relative_noise)
     problem = make_emittance_problem(beamline, sim, controls=_controls(sim.config), **options)
     problem.name = f"emittance-{machine}-sim"
     return problem
@@ -75,8 +73,6 @@ def make_lcls_nn(relative_noise: float = 0.1, seed: int = 0, **options) -> Emitt
     """``emittance-lcls-nn``: the bundled NN surrogate of the LCLS-like simulator, at WS02."""
     src = SurrogateSource(relative_noise, seed)
     options.setdefault("optimum", src.optimum)
-    if relative_noise > 0:
-        options.setdefault("relative_noise", relative_noise)
     problem = make_emittance_problem("lcls-ws02", src, controls=_controls(LCLS), **options)
     problem.name = "emittance-lcls-nn"
     return problem
@@ -86,8 +82,6 @@ def make_lcls_nn_files(directory=None, reference=None, relative_noise: float = 0
                        **options) -> EmittanceProblem:
     """``emittance-lcls-nn-files``: the user's LCLS injector NN files (predictions at OTR2), no known optimum."""
     src = lcls_nn_files_source(directory, reference, relative_noise, seed)
-    if relative_noise > 0:
-        options.setdefault("relative_noise", relative_noise)
     problem = make_emittance_problem("lcls-otr2", src, controls=_controls(LCLS), **options)
     problem.name = "emittance-lcls-nn-files"
     return problem

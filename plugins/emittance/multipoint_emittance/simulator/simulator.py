@@ -51,6 +51,11 @@ class InjectorSimulator:
         self.generator.manual_seed(measurement_noise_seed(self.seed, step))
 
     @property
+    def relative_noise(self) -> float:
+        """Relative rms error of one simulated beam size (the problem's noise model uses it)."""
+        return self.config.diagnostic.relative_noise
+
+    @property
     def lower_bound(self) -> float:
         """Exact lower bound of the objective (m rad); see :attr:`InjectorOptics.lower_bound`."""
         return self.optics.lower_bound
