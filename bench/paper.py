@@ -56,11 +56,18 @@ class RunSpec:
     budget: int
     observable: str | None = None  # "sigma"/"sigma2" for emittance problems, None: the problem's default
     bax: dict = field(default_factory=dict)  # n_samples, n_initial, estimate_every, minimiser settings
+    variant: str | None = None  # a name for non-default BAX settings (--bax-config), kept apart in tables
 
     @property
     def key(self) -> str:
-        obs = f"/{self.observable}" if self.observable else ""
-        return f"{self.algorithm}{obs}/{self.problem}/noise={self.noise:g}/seed={self.seed}"
+        label = variant_label(asdict(self))
+        return f"{self.algorithm}{'/' + label if label else ''}/{self.problem}/noise={self.noise:g}/seed={self.seed}"
+
+
+def variant_label(spec: dict) -> str | None:
+    """What tells runs of one algorithm apart in tables and figures: the observable and the variant name."""
+    parts = [p for p in (spec.get("observable"), spec.get("variant")) if p]
+    return "+".join(parts) or None
 
 
 def make_benchmark_problem(spec: RunSpec):
@@ -158,7 +165,7 @@ def summarise(runs: list[dict]) -> list[dict]:
     groups: dict[tuple, list[dict]] = {}
     for r in runs:
         s = r["spec"]
-        groups.setdefault((s["problem"], s["noise"], s["algorithm"], s["observable"]), []).append(r)
+        groups.setdefault((s["problem"], s["noise"], s["algorithm"], variant_label(s)), []).append(r)
     rows = []
     for (prob, noise, algo, obs), rs in sorted(groups.items(), key=lambda kv: tuple(str(k) for k in kv[0])):
         budget = max(int(r["spec"]["budget"]) for r in rs)
@@ -228,9 +235,9 @@ def comparisons(rows: list[dict]) -> list[str]:
             txt = "not measured (BAX's median did not get within 5%)"
         out.append(f"- {prob}, noise {noise:g}: BAX median {_fmt(a)} vs BO {_fmt(b)} measurements to 5%: {txt}.")
     for (prob, noise, algo, obs), r in by.items():
-        # the emittance problems' default observable is sigma: a run without one counts as sigma
-        if algo == "bax" and obs in ("sigma", None) and (prob, noise, "bax", "sigma2") in by:
-            s2 = by[(prob, noise, "bax", "sigma2")]
+        # the emittance problems' default observable is sigma^2: a run without one counts as sigma^2
+        s2 = by.get((prob, noise, "bax", "sigma2")) or by.get((prob, noise, "bax", None))
+        if algo == "bax" and obs == "sigma" and s2 is not None:
             out.append(f"- {prob}, noise {noise:g}: observable sigma vs sigma^2, median to 10%: "
                        f"{_fmt(r['stay_10'][1])} vs {_fmt(s2['stay_10'][1])}; to 5%: {_fmt(r['stay_5'][1])} vs "
                        f"{_fmt(s2['stay_5'][1])}; final median ratio {r['final_ratio_median']:.4f} vs "
@@ -261,7 +268,7 @@ def plot(runs: list[dict], out: str, name: str) -> list[str]:
     groups: dict[tuple, dict[str, list[dict]]] = {}
     for r in runs:
         s = r["spec"]
-        algo = s["algorithm"] + (f"/{s['observable']}" if s["observable"] else "")
+        algo = s["algorithm"] + (f"/{variant_label(s)}" if variant_label(s) else "")
         groups.setdefault((s["problem"], s["noise"]), {}).setdefault(algo, []).append(r)
     for (prob, noise), algos in sorted(groups.items()):
         fig, (top, bottom) = plt.subplots(2, 1, figsize=(7, 7.5))
@@ -337,12 +344,13 @@ def build_specs(args) -> list[RunSpec]:
             for noise in args.noise:
                 if args.compare_observable:
                     for obs in ("sigma", "sigma2"):
-                        specs.append(RunSpec("bax", prob, noise, seed, args.bax_budget, obs, bax))
+                        specs.append(RunSpec("bax", prob, noise, seed, args.bax_budget, obs, bax, args.variant))
                     continue
                 for algo in args.algorithms:
                     budget = args.bax_budget if algo == "bax" else args.baseline_budget
                     obs = args.observable if algo == "bax" else None
-                    specs.append(RunSpec(algo, prob, noise, seed, budget, obs, bax if algo == "bax" else {}))
+                    specs.append(RunSpec(algo, prob, noise, seed, budget, obs, bax if algo == "bax" else {},
+                                         args.variant if algo == "bax" else None))
     return specs
 
 
@@ -364,9 +372,10 @@ def parse(argv=None):
                    help="cheaper virtual-objective minimiser, e.g. 128,2,10 (default: the problem's)")
     p.add_argument("--bax-config", default=None, metavar="JSON",
                    help='further BAXConfig fields, e.g. \'{"estimate_risk": 2, "model": {"noise": "relative"}}\'')
+    p.add_argument("--variant", default=None, help="name of the --bax-config settings in keys, tables, figures")
     p.add_argument("--compare-observable", action="store_true", help="BAX with sigma vs sigma^2 observables")
     p.add_argument("--observable", choices=("sigma", "sigma2", "log_sigma"), default=None,
-                   help="observable of the emittance problems for every BAX run (default: the problem's, sigma)")
+                   help="observable of the emittance problems for every BAX run (default: the problem's, sigma2)")
     p.add_argument("--scheduler", default=None, help="address of an existing Dask scheduler")
     p.add_argument("--workers", type=int, default=2, help="local cluster worker processes")
     p.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
