@@ -10,8 +10,8 @@ import importlib
 import inspect
 import sys
 
-MODULES = ("multipoint.domain", "multipoint.problem", "multipoint.virtual", "multipoint.model", "multipoint.samples",
-           "multipoint.acquisition", "multipoint.bax", "multipoint.loop", "multipoint.store", "multipoint.registry",
+MODULES = ("multipoint.domain", "multipoint.problem", "multipoint.virtual", "multipoint.model",
+           "multipoint.measurement_factors", "multipoint.samples", "multipoint.acquisition", "multipoint.bax", "multipoint.loop", "multipoint.store", "multipoint.registry",
            "multipoint.diagnostics", "multipoint.monitor", "multipoint.report", "multipoint.progress")
 
 

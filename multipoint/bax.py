@@ -284,4 +284,4 @@ def _estimate_minimiser(vo: VirtualObjective) -> MinimiserConfig:
     return getattr(vo, "minimiser", None) or MinimiserConfig()
 
 
-from .loop import RunResult, StepReport  # noqa: E402  (re-exported for users of bax)
+from .loop import RunResult, StepReport  # noqa: E402,F401  (re-exported for users of bax)

@@ -241,7 +241,7 @@ def cmd_run(args) -> int:
 
 def cmd_resume(args) -> int:
     from .bax import BAXConfig, MultipointBAX
-    from .store import last_model_state, load_measurements, read_jsonl
+    from .store import last_model_state, load_measurements
 
     problem_msg = _check_monitor_args(args)
     if problem_msg:

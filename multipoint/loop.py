@@ -11,7 +11,6 @@ import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Sequence
 
-import torch
 from torch import Tensor
 
 if TYPE_CHECKING:  # pragma: no cover

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import Callable, Protocol, Sequence
+from typing import Callable, Protocol
 
 import torch
 from torch import Tensor
@@ -129,7 +129,7 @@ def minimise_batched(
         best controls ``(S, dc)`` and best values ``(S,)`` (NaN where no candidate was valid).
     """
     cfg = config or MinimiserConfig()
-    S, dc = n_samples, domain.dc
+    S = n_samples
     cand = domain.sobol_controls(cfg.n_candidates, seed=seed)  # (C, dc)
     with torch.no_grad():
         vals = objective(cand.unsqueeze(0))  # shared candidates, (S, C)
