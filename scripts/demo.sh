@@ -7,6 +7,6 @@ cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 MP="${VENV:-.venv}/bin/multipoint"
 OUT="${OUT:-runs/demo-$(date +%Y%m%d-%H%M%S)}"
-"$MP" run emittance-lcls-sim --measurements 60 --seed 0 --out "$OUT" --rerun "$OUT/run.rrd" "$@"
+"$MP" run emittance-lcls-sim --measurements 80 --seed 0 --out "$OUT" --rerun "$OUT/run.rrd" "$@"
 "$MP" report "$OUT"
 echo "view the recording: ${VENV:-.venv}/bin/rerun $OUT/run.rrd"
