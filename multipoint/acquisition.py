@@ -94,7 +94,7 @@ class PathEIG:
         total = torch.zeros(X.shape[0], dtype=X.dtype)
         for part in self._parts:
             v, vk = part.variances(U)
-            s2 = part.st.noise_at(part.st.predictive_mean(U))  # (q,): the noise of a measurement at U
+            s2 = part.st.noise_at_points(U)  # (q,): the noise of a measurement at U
             total = total + 0.5 * torch.log(v + s2) - 0.5 * torch.log(vk + s2).mean(0)
         return total
 

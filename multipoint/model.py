@@ -147,6 +147,15 @@ class ExactGPState:
         physical = self.y_mean + self.y_std * mean
         return ((self.relative_noise * physical / self.y_std) ** 2).clamp_min(self.noise_floor)
 
+    def noise_at_points(self, A: Tensor) -> Tensor:
+        """Noise variance ``(..., a)`` of new measurements at unit-cube points ``A (..., a, d)``.
+
+        Homoscedastic noise is a constant, so the posterior mean is only computed for relative noise.
+        """
+        if self.relative_noise is None:
+            return torch.full(A.shape[:-1], self.noise, dtype=A.dtype)
+        return self.noise_at(self.predictive_mean(A))
+
     def predictive_mean(self, A: Tensor) -> Tensor:
         """Latent posterior mean ``(..., a)`` at unit-cube points ``A (..., a, d)`` (no variance)."""
         return self.mean + self.k(A, self.U) @ self.alpha
@@ -334,7 +343,7 @@ class ObservableModel:
         if X is None:
             return torch.tensor([s.noise * s.y_std**2 for s in self.states], dtype=torch.float64)
         U = self.domain.to_unit(X)
-        return torch.stack([s.noise_at(s.predictive_mean(U)) * s.y_std**2 for s in self.states], -1)
+        return torch.stack([s.noise_at_points(U) * s.y_std**2 for s in self.states], -1)
 
     def hyperparameters(self) -> list[dict]:
         """JSON-ready fitted hyperparameters per observable (lengthscales in unit-cube units)."""
