@@ -91,10 +91,7 @@ class _PathwiseObservable:
         self.b = 2 * math.pi * torch.rand(F, generator=gen, dtype=torch.float64)  # (F,)
         self.w = torch.randn(S, F, generator=gen, dtype=torch.float64)  # (S, F)
         self.scale = math.sqrt(2.0 * state.outputscale / F)
-        eps = state.train_noise.sqrt() * torch.randn(S, state.n, generator=gen, dtype=torch.float64)
-        prior_at_data = self._prior_shared(state.U)  # (S, n)
-        resid = (state.y - state.mean).unsqueeze(0) - prior_at_data - eps  # (S, n)
-        self.v = torch.cholesky_solve(resid.T, state.chol).T  # (S, n): update weights, one solve for all S
+        self.v = _update_weights(state, self._prior_shared(state.U), gen)
 
     def _features(self, U: Tensor) -> Tensor:
         return self.scale * torch.cos(U @ self.W.T + self.b)
@@ -154,9 +151,7 @@ class _PathwisePolynomialObservable:
         self.b = 2 * math.pi * torch.rand(F, generator=gen, dtype=torch.float64)
         self.w = torch.randn(S, q.power + 1, F, generator=gen, dtype=torch.float64)  # an RFF function per feature
         self.scale = math.sqrt(2.0 * state.outputscale / F)
-        eps = state.train_noise.sqrt() * torch.randn(S, state.n, generator=gen, dtype=torch.float64)
-        resid = (state.y - state.mean).unsqueeze(0) - self._prior(state.U.unsqueeze(0)) - eps
-        self.v = torch.cholesky_solve(resid.T, state.chol).T  # (S, n)
+        self.v = _update_weights(state, self._prior(state.U.unsqueeze(0)), gen)
 
     def _g(self, Uc: Tensor) -> Tensor:
         """The ``p + 1`` control functions ``(S, ..., p + 1)`` at unit-cube controls ``Uc (S or 1, ..., dc)``."""
@@ -200,9 +195,7 @@ class _PathwiseFeatureObservable(_PathwisePolynomialObservable):
         self.b = 2 * math.pi * torch.rand(P, F, generator=gen, dtype=torch.float64)
         self.w = torch.randn(S, P, F, generator=gen, dtype=torch.float64)
         self.amp = (2.0 * ff.outputscales / F).sqrt()  # (P,)
-        eps = state.train_noise.sqrt() * torch.randn(S, state.n, generator=gen, dtype=torch.float64)
-        resid = (state.y - state.mean).unsqueeze(0) - self._prior(state.U.unsqueeze(0)) - eps
-        self.v = torch.cholesky_solve(resid.T, state.chol).T  # (S, n)
+        self.v = _update_weights(state, self._prior(state.U.unsqueeze(0)), gen)
 
     def _g(self, Uc: Tensor) -> Tensor:
         """The ``P`` control functions ``(S, ..., P)`` at unit-cube controls ``Uc (S or 1, ..., dc)``."""
@@ -227,6 +220,17 @@ class _PathwiseFeatureObservable(_PathwisePolynomialObservable):
         prior = self._g(Uc) @ st.features.phi(Uz).T  # (S, C, P) @ (P, M)
         update = _data_update_on_grid(st, Uc, Uz, ci, mi, self.v)
         return st.y_mean + st.y_std * (st.mean + prior + update)
+
+
+def _update_weights(state: ExactGPState, prior_at_data: Tensor, gen: torch.Generator) -> Tensor:
+    """Matheron's data-update weights ``(S, n) = (K + Sigma)^-1 (y - mean - prior(U) - eps)``, one solve for all S.
+
+    ``prior_at_data (S, n)`` is each prior sample at the training inputs; ``eps ~ N(0, Sigma)`` is drawn here.
+    """
+    S = prior_at_data.shape[0]
+    eps = state.train_noise.sqrt() * torch.randn(S, state.n, generator=gen, dtype=torch.float64)
+    resid = (state.y - state.mean).unsqueeze(0) - prior_at_data - eps
+    return torch.cholesky_solve(resid.T, state.chol).T
 
 
 def _pathwise_class(state: ExactGPState) -> type:
