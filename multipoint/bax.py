@@ -232,7 +232,8 @@ class MultipointBAX:
         the samples instead: the minimum of a noisy model landscape sits where the model is most optimistic,
         and a risk-averse estimate recommends controls whose objective the model has pinned down. The
         expectation is the mean of the virtual objective over the posterior samples (samples where the
-        procedure fails are left out; a setting that fails on more than half of them is not eligible). This
+        procedure fails are left out; a setting is eligible if it succeeds on at least half as many samples as
+        the most successful of the minimiser's candidates: on more than half of them with a confident model). This
         is more robust than minimising the objective of the posterior-mean function, which is smoother than
         any sample and so biased for curvature-like objectives; that value is reported too
         (``objective_at_mean``). ``None`` before the model can be fitted (during the initial design).
@@ -242,7 +243,13 @@ class MultipointBAX:
         self.fit()
         samples, vo = self.samples, self.virtual_objective
 
-        risk = self.config.estimate_risk
+        risk, minimiser, seed = self.config.estimate_risk, _estimate_minimiser(vo), self._step_seed(6)
+        # eligible: settings where at least half as many samples succeed as at the most successful of the
+        # minimiser's candidates (all of them with a confident model; still some with a vague one, where
+        # a fixed "more than half" can leave no setting at all and the argmin an arbitrary corner)
+        with torch.no_grad():
+            success = torch.isfinite(vo.evaluate(samples, self.domain.sobol_controls(minimiser.n_candidates, seed)[None]))
+        eligible_fraction = 0.5 * float(success.double().mean(0).max())
 
         def expected(controls: Tensor) -> Tensor:  # (1 or S', C, dc) -> (1, C)
             vals = vo.evaluate(samples, controls if controls.shape[0] == 1 else controls[:1])
@@ -252,10 +259,11 @@ class MultipointBAX:
             if risk > 0:  # the spread over the samples: where the model is unsure, the value is worse
                 dev = torch.where(ok, vals - mean, torch.zeros_like(vals))
                 mean = mean + risk * ((dev * dev).sum(0) / count).clamp_min(1e-30).sqrt()
-            return torch.where(ok.float().mean(0) > 0.5, mean, torch.full_like(mean, float("nan"))).unsqueeze(0)
+            eligible = (ok.double().mean(0) >= eligible_fraction) & ok.any(0)
+            return torch.where(eligible, mean, torch.full_like(mean, float("nan"))).unsqueeze(0)
 
         with torch.enable_grad():
-            best, _ = minimise_batched(expected, 1, self.domain, _estimate_minimiser(vo), seed=self._step_seed(6))
+            best, _ = minimise_batched(expected, 1, self.domain, minimiser, seed=seed)
         controls = best[0]
         with torch.no_grad():
             vals = vo.evaluate(samples, controls.reshape(1, -1))[:, 0]

@@ -13,6 +13,7 @@ from multipoint.acquisition import AcquisitionConfig
 from multipoint.bax import BAXConfig, MultipointBAX
 from multipoint.baselines import NelderMeadConfig, run_nelder_mead
 from multipoint.registry import UnknownProblemError, available_problems, make_problem
+from multipoint.virtual import VirtualObjective
 
 BUDGET = 80
 
@@ -183,3 +184,31 @@ def test_risk_averse_estimate_trades_expected_value_for_certainty(one_thread):
     assert averse.objective_std < 0.9 * plain.objective_std  # this case does exercise the trade-off
     with pytest.raises(ValueError, match="estimate_risk"):
         BAXConfig(estimate_risk=-1.0)
+
+
+class _FailsOnMostSamples(VirtualObjective):
+    """A problem's own objective, failing (NaN) on three of every four posterior samples at every setting."""
+
+    def __init__(self, inner):
+        self.inner, self.minimiser = inner, inner.minimiser
+
+    def evaluate(self, f, controls):
+        vals = self.inner.evaluate(f, controls)
+        kept = (torch.arange(vals.shape[0]) % 4 == 0).unsqueeze(-1)
+        return torch.where(kept, vals, torch.full_like(vals, float("nan")))
+
+    def execute(self, f, domain, seed=0):
+        return self.inner.execute(f, domain, seed)
+
+
+def test_estimate_still_finds_the_optimum_when_the_objective_fails_on_most_samples(one_thread):
+    # a vague model can make the procedure fail on most samples everywhere; the estimate must then rank the
+    # settings by the samples that do succeed, not fall back to an arbitrary candidate
+    problem = make_problem("toy-parabola", seed=5)
+    bax = MultipointBAX.for_problem(problem, BAXConfig(seed=5, n_samples=16))
+    plain = bax.run(problem, 60, estimate_every=10**6).estimate
+    assert true_ratio(problem, plain.controls) <= 1.05  # the data pin the optimum down
+    bax.virtual_objective = _FailsOnMostSamples(problem.virtual_objective)
+    est = bax.estimate()
+    assert 0 < est.n_valid <= 4  # only the kept samples count
+    assert true_ratio(problem, est.controls) <= 1.05
