@@ -33,11 +33,13 @@ import math
 import os
 import sys
 import time
+import warnings
 from dataclasses import dataclass, field, asdict
 
 import numpy as np
 
 TOLERANCES = (0.10, 0.05)
+CHECKPOINTS = (50, 100, 200)  # measurements at which the mean curve (the paper's figures) is tabulated
 # problems whose noise option is an absolute std rather than the emittance problems' relative beam-size noise
 ABSOLUTE_NOISE_OPTION = {"toy-parabola": "noise_std", "toy-resonance": "noise_std"}
 ALGORITHMS = ("bax", "bo", "nm")
@@ -172,9 +174,17 @@ def summarise(runs: list[dict]) -> list[dict]:
         grid = np.stack([on_grid(r, budget) for r in rs])
         with np.errstate(all="ignore"):
             median = np.where(np.isnan(grid).all(0), np.nan, np.nanmedian(np.where(np.isnan(grid), np.inf, grid), 0))
+            with warnings.catch_warnings():  # columns before a run's first estimate are all NaN
+                warnings.simplefilter("ignore", RuntimeWarning)
+                mean = np.nanmean(grid, 0)
         row = dict(problem=prob, noise=noise, algorithm=algo, observable=obs, n_seeds=len(rs), budget=budget,
                    final_ratio_median=float(np.median([r["ratio"][-1] for r in rs if r["ratio"]] or [np.nan])),
                    wall_time_median_s=float(np.median([r["wall_time"] for r in rs])))
+        for n in CHECKPOINTS:  # the paper's figures: mean and standard error over seeds of the held curve
+            at = grid[:, n - 1] if n <= budget else np.full(len(rs), np.nan)
+            at = at[np.isfinite(at)]
+            row[f"mean_at_{n}"] = ([float(at.mean()), float(at.std(ddof=1) / math.sqrt(len(at))) if len(at) > 1
+                                    else math.nan] if len(at) else [math.nan, math.nan])
         for tol in TOLERANCES:
             per = [measurements_to(r, tol) for r in rs]
             pct = int(round(tol * 100))
@@ -183,12 +193,21 @@ def summarise(runs: list[dict]) -> list[dict]:
             row[f"reached_{pct}"] = sum(p["stay"] < math.inf for p in per)
             hit = np.nonzero(median <= 1 + tol)[0]
             row[f"median_curve_{pct}"] = float(hit[0] + 1) if len(hit) else math.inf
+            out = np.nonzero(~(mean <= 1 + tol))[0]  # the mean curve stays within from the last miss on
+            row[f"mean_curve_{pct}"] = (math.inf if len(out) and out[-1] == budget - 1
+                                        else float(out[-1] + 2) if len(out) else 1.0)
         rows.append(row)
     return rows
 
 
 def _fmt(x: float) -> str:
     return "never" if x == math.inf else f"{x:.0f}"
+
+
+def _fmt_mean(mean: float, se: float) -> str:
+    if math.isnan(mean):
+        return "-"
+    return f"{mean:.3f}" + ("" if math.isnan(se) else f" ± {se:.3f}")
 
 
 def table_markdown(rows: list[dict], settings: dict) -> str:
@@ -198,11 +217,14 @@ def table_markdown(rows: list[dict], settings: dict) -> str:
              "best controls stays within the tolerance until the end of its budget; shown as median [25%, 75%]",
              "over seeds ('never' if the seed did not; quantiles by the inverted CDF, so with an even number of",
              "seeds the median is the lower middle value). 'median curve': first measurement where the",
-             "median-over-seeds curve is within the tolerance.", "",
+             "median-over-seeds curve is within the tolerance. 'mean at N': the mean over seeds and its standard",
+             "error at N measurements (what the paper's figures 6 and 7 plot); the mean curve's own 'stays within'",
+             "is in the sentences below the table.", "",
              f"Settings: `{json.dumps(settings, sort_keys=True)}`", "",
              "| problem | noise | algorithm | seeds | budget | within 10%: median [q25, q75] | seeds in | "
-             "median curve | within 5%: median [q25, q75] | seeds in | median curve | final ratio (median) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "median curve | within 5%: median [q25, q75] | seeds in | median curve | final ratio (median) | "
+             + " | ".join(f"mean at {n}" for n in CHECKPOINTS) + " |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|" + "---|" * len(CHECKPOINTS)]
     for r in rows:
         name = LABELS.get(r["algorithm"], r["algorithm"]) + (f" ({r['observable']})" if r["observable"] else "")
         cells = [r["problem"], f"{r['noise']:g}", name, str(r["n_seeds"]), str(r["budget"])]
@@ -211,13 +233,15 @@ def table_markdown(rows: list[dict], settings: dict) -> str:
             cells += [f"{_fmt(med)} [{_fmt(q1)}, {_fmt(q3)}]", f"{r[f'reached_{pct}']}/{r['n_seeds']}",
                       _fmt(r[f"median_curve_{pct}"])]
         cells.append(f"{r['final_ratio_median']:.4f}")
+        cells += [_fmt_mean(*r[f"mean_at_{n}"]) for n in CHECKPOINTS]
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", *comparisons(rows)]
     return "\n".join(lines) + "\n"
 
 
 def comparisons(rows: list[dict]) -> list[str]:
-    """Sentences comparing BAX with BO (median measurements to 5%) and, if run, sigma with sigma^2."""
+    """Sentences comparing BAX with BO (median measurements to 5%), each across noise levels (the mean curve
+    at the largest checkpoint every run reached) and, if run, sigma with sigma^2."""
     out = []
     by = {(r["problem"], r["noise"], r["algorithm"], r["observable"]): r for r in rows}
     for (prob, noise, algo, obs), r in by.items():
@@ -234,6 +258,18 @@ def comparisons(rows: list[dict]) -> list[str]:
         else:
             txt = "not measured (BAX's median did not get within 5%)"
         out.append(f"- {prob}, noise {noise:g}: BAX median {_fmt(a)} vs BO {_fmt(b)} measurements to 5%: {txt}.")
+        a, b = r["mean_curve_5"], bo["mean_curve_5"]
+        if a < math.inf:
+            out.append(f"  Mean curves (the paper's figures) stay within 5% from {_fmt(a)} (BAX) and {_fmt(b)} (BO)"
+                       + (f": {b / a:.1f}x fewer." if b < math.inf else "."))
+    for prob in sorted({k[0] for k in by}):  # the paper's figure 7: the mean curve against the noise level
+        for algo in ("bax", "bo"):
+            cell = sorted((r for (p_, _, a, obs), r in by.items() if p_ == prob and a == algo and obs is None),
+                          key=lambda r: r["noise"])
+            n_at = max((c for c in CHECKPOINTS if all(c <= r["budget"] for r in cell)), default=None)
+            if len(cell) > 1 and n_at is not None:
+                vals = ", ".join(f"noise {r['noise']:g}: {_fmt_mean(*r[f'mean_at_{n_at}'])}" for r in cell)
+                out.append(f"- {prob}, {LABELS[algo]}, mean ratio at {n_at} measurements by noise: {vals}.")
     for (prob, noise, algo, obs), r in by.items():
         # the emittance problems' default observable is sigma^2: a run without one counts as sigma^2
         s2 = by.get((prob, noise, "bax", "sigma2")) or by.get((prob, noise, "bax", None))
@@ -256,8 +292,8 @@ def plot(runs: list[dict], out: str, name: str) -> list[str]:
         budget = max(int(r["spec"]["budget"]) for r in rs)
         g = np.stack([on_grid(r, budget) for r in rs])
         n = np.arange(1, budget + 1)
-        with np.errstate(all="ignore"), __import__("warnings").catch_warnings():
-            __import__("warnings").simplefilter("ignore")
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
             cnt = np.sum(~np.isnan(g), 0)
             mean = np.nanmean(g, 0)
             se = np.nanstd(g, 0) / np.sqrt(np.maximum(cnt, 1))

@@ -65,3 +65,27 @@ def test_summary_matches_the_curves(quick):
         assert row["first_10"][1] <= row["first_5"][1]
         reached = sum(r["ratio"][-1] <= 1.10 for r in runs)
         assert row["reached_10"] == reached
+
+
+def _paper_module():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("paper_bench", ROOT / "bench" / "paper.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_mean_curve_checkpoints_by_hand():
+    # two held curves whose mean is known by hand: A is 1.3 until 60 then 1.02, B 1.2 until 120 then 1.04
+    paper = _paper_module()
+    spec = dict(problem="p", noise=0.1, algorithm="bax", budget=200, observable=None, bax={}, variant=None)
+    runs = [dict(spec=dict(spec, seed=0), measurements=[10, 60], ratio=[1.3, 1.02], wall_time=1.0),
+            dict(spec=dict(spec, seed=1), measurements=[10, 120], ratio=[1.2, 1.04], wall_time=1.0)]
+    (row,) = paper.summarise(runs)
+    assert row["mean_at_50"] == pytest.approx([1.25, 0.05])  # std (ddof 1) 0.0707 / sqrt(2)
+    assert row["mean_at_100"] == pytest.approx([1.11, 0.09])
+    assert row["mean_at_200"] == pytest.approx([1.03, 0.01])
+    assert row["mean_curve_5"] == row["mean_curve_10"] == 120  # at 119 the mean is still 1.11
+    assert "1.030 ± 0.010" in paper.table_markdown([row], {})
