@@ -73,7 +73,10 @@ class ProgressPrinter:
         est = report.estimate
         if est is not None:
             ctl = " ".join(f"{n}={v:.4g}" for n, v in zip(self.control_names, est.controls.tolist()))
-            line += f" objective {_fmt(est.objective_mean)} ± {_fmt(est.objective_std)}  at {ctl}"
+            line += f" objective {_fmt(est.objective_mean)} ± {_fmt(est.objective_std)}"
+            if est.n_valid < est.samples.numel():  # a vague model: the procedure failed on some samples there
+                line += f" (on {est.n_valid} of {est.samples.numel()} samples)"
+            line += f"  at {ctl}"
         if report.reason:
             line += f"  FAILED: {report.reason}"
         line += f"  ({dt:.2f} s)"

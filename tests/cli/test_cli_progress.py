@@ -43,6 +43,14 @@ def test_not_a_terminal_gives_one_line_per_measurement():
     assert "\r" not in text and "\033" not in text
 
 
+def test_an_estimate_from_some_of_the_samples_says_how_many():
+    p = ProgressPrinter(3, ("x1", "x2"), stream=io.StringIO(), live=False)
+    samples = torch.tensor([0.35, float("nan"), 0.45, float("nan")])
+    report = _reports()[2]
+    report.estimate = Estimate(torch.tensor([0.25, -0.5]), 0.4, 0.05, 0.39, samples, 2)
+    assert "objective 0.4 ± 0.05 (on 2 of 4 samples)  at x1=0.25" in p.describe(report, 0.01)
+
+
 def test_a_stringio_is_not_a_terminal():
     assert ProgressPrinter(3, ("x1",), stream=io.StringIO()).live is False
 
