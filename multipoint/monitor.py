@@ -8,6 +8,7 @@ it was measured). Entity paths (``<obs>``: an observable, ``<var>``: a joint var
 - ``controls/<c>/measured``: the control trajectory; ``controls/<c>/estimate``: the estimated optimum;
 - ``estimate/objective/{mean,plus_std,minus_std,at_posterior_mean,samples,true}``: its virtual objective with
   the spread over posterior samples (``true`` only for benchmarks with a ground truth);
+  ``estimate/valid_samples``: on how many samples the procedure succeeded there (few: a vague model);
 - ``posterior_scan/<obs>``: the paper's figures 9 and 10: posterior samples (grey), posterior mean (red) and the
   measurements near the estimated controls (blue) along the measurement variable, at the estimate. The curves
   under ``posterior_scan/<obs>/data`` are in physical units; a transform maps them onto a framed canvas with
@@ -97,6 +98,7 @@ class RerunMonitor:
             rrb.TimeSeriesView(origin="estimate/objective", name="estimated optimum: virtual objective"),
             rrb.TimeSeriesView(origin="convergence/prediction_error", name="prediction error (measured - predicted)"),
             rrb.TimeSeriesView(origin="convergence/z_score", name="prediction error / predictive std"),
+            rrb.TimeSeriesView(origin="estimate/valid_samples", name="posterior samples the estimate rests on"),
             rrb.TimeSeriesView(origin="timing", name="seconds per step"),
         )
         bounds = rrb.VisualBounds2D(x_range=[-22.0, _W + 4.0], y_range=[-8.0, _H + 10.0])
@@ -174,6 +176,8 @@ class RerunMonitor:
                 rec.log("estimate/objective/plus_std", rr.Scalars(est.objective_mean + est.objective_std))
                 rec.log("estimate/objective/minus_std", rr.Scalars(est.objective_mean - est.objective_std))
             rec.log("estimate/objective/at_posterior_mean", rr.Scalars(est.objective_at_mean))
+            # how many posterior samples the estimate rests on: a falling count says the model is vague
+            rec.log("estimate/valid_samples", rr.Scalars(est.n_valid))
             finite = est.samples[torch.isfinite(est.samples)]
             if finite.numel():
                 rec.log("estimate/objective/samples", rr.Scalars(finite.tolist()))

@@ -40,6 +40,7 @@ def test_entity_paths(run):
         *(f"/measurements/point/{n}" for n in ("x1", "x2", "z")),
         *(f"/controls/{c}/{k}" for c in ("x1", "x2") for k in ("measured", "estimate")),
         *(f"/estimate/objective/{k}" for k in ("mean", "plus_std", "minus_std", "at_posterior_mean", "samples", "true")),
+        "/estimate/valid_samples",
         "/posterior_scan/size/data", "/posterior_scan/size/data/samples", "/posterior_scan/size/data/mean",
         "/posterior_scan/size/data/measured", "/posterior_scan/size/axes", "/posterior_scan/size/axes/ticks",
         "/eig/slice", "/eig/slice/chosen", "/eig/slice/path", "/eig/value",
@@ -98,8 +99,9 @@ def test_estimates_equal_the_record(run):
         assert all(est[e["step"]] == e["controls"][c] for e in per_step + final)
     # the spread is over the posterior samples: one value per sample that succeeded
     samples = {s: row[SCALARS] for s, row in rec["/estimate/objective/samples"] if s is not None}
+    valid = dict(_series(rec, "/estimate/valid_samples"))
     for e in per_step:
-        assert len(samples[e["step"]]) == e["n_valid"]
+        assert len(samples[e["step"]]) == e["n_valid"] == valid[e["step"]]
         assert sum(samples[e["step"]]) / e["n_valid"] == pytest.approx(e["objective_mean"], rel=1e-9)
 
 
