@@ -244,15 +244,15 @@ class MultipointBAX:
         samples, vo = self.samples, self.virtual_objective
 
         risk, minimiser, seed = self.config.estimate_risk, _estimate_minimiser(vo), self._step_seed(6)
-        # eligible: settings where at least half as many samples succeed as at the most successful of the
-        # minimiser's candidates (all of them with a confident model; still some with a vague one, where
-        # a fixed "more than half" can leave no setting at all and the argmin an arbitrary corner)
+        candidates = self.domain.sobol_controls(minimiser.n_candidates, seed)  # the minimiser's own
         with torch.no_grad():
-            success = torch.isfinite(vo.evaluate(samples, self.domain.sobol_controls(minimiser.n_candidates, seed)[None]))
-        eligible_fraction = 0.5 * float(success.double().mean(0).max())
+            at_candidates = vo.evaluate(samples, candidates[None])  # (S, C)
+        # eligible: settings where at least half as many samples succeed as at the most successful candidate
+        # (all of them with a confident model; still some with a vague one, where a fixed "more than half"
+        # can leave no setting at all and the argmin an arbitrary corner)
+        eligible_fraction = 0.5 * float(torch.isfinite(at_candidates).double().mean(0).max())
 
-        def expected(controls: Tensor) -> Tensor:  # (1 or S', C, dc) -> (1, C)
-            vals = vo.evaluate(samples, controls if controls.shape[0] == 1 else controls[:1])
+        def criterion(vals: Tensor) -> Tensor:  # (S, C) -> (1, C)
             ok = torch.isfinite(vals)
             count = ok.sum(0).clamp_min(1)
             mean = torch.where(ok, vals, torch.zeros_like(vals)).sum(0) / count
@@ -262,8 +262,12 @@ class MultipointBAX:
             eligible = (ok.double().mean(0) >= eligible_fraction) & ok.any(0)
             return torch.where(eligible, mean, torch.full_like(mean, float("nan"))).unsqueeze(0)
 
+        def expected(controls: Tensor) -> Tensor:  # (1 or S', C, dc) -> (1, C)
+            return criterion(vo.evaluate(samples, controls if controls.shape[0] == 1 else controls[:1]))
+
         with torch.enable_grad():
-            best, _ = minimise_batched(expected, 1, self.domain, minimiser, seed=seed)
+            best, _ = minimise_batched(expected, 1, self.domain, minimiser, seed=seed,
+                                       candidate_values=criterion(at_candidates))
         controls = best[0]
         with torch.no_grad():
             vals = vo.evaluate(samples, controls.reshape(1, -1))[:, 0]

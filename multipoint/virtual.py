@@ -116,6 +116,7 @@ def minimise_batched(
     config: MinimiserConfig | None = None,
     seed: int = 0,
     differentiable: bool = True,
+    candidate_values: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Minimise ``objective`` over the control box independently for ``S`` samples, all at once.
 
@@ -124,6 +125,8 @@ def minimise_batched(
             NaN counts as failure.
         n_samples: ``S``.
         differentiable: whether autograd through ``objective`` is meaningful (else candidates only).
+        candidate_values: ``(S, n_candidates)`` the objective at ``domain.sobol_controls(config.n_candidates,
+            seed)``, if the caller has evaluated them already (then they are not evaluated again).
 
     Returns:
         best controls ``(S, dc)`` and best values ``(S,)`` (NaN where no candidate was valid).
@@ -131,8 +134,11 @@ def minimise_batched(
     cfg = config or MinimiserConfig()
     S = n_samples
     cand = domain.sobol_controls(cfg.n_candidates, seed=seed)  # (C, dc)
-    with torch.no_grad():
-        vals = objective(cand.unsqueeze(0))  # shared candidates, (S, C)
+    if candidate_values is None:
+        with torch.no_grad():
+            vals = objective(cand.unsqueeze(0))  # shared candidates, (S, C)
+    else:
+        vals = candidate_values.detach()
     _check_values(vals, (S, cfg.n_candidates), "objective(candidates)")
     safe = torch.where(torch.isfinite(vals), vals, torch.full_like(vals, float("inf")))
     k = min(cfg.n_starts, cfg.n_candidates)

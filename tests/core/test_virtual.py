@@ -77,6 +77,26 @@ def test_minimiser_refines_beyond_the_candidates(domain):
     assert (val < 1e-4).all()
 
 
+def test_minimiser_takes_candidate_values_the_caller_has(domain):
+    target = torch.tensor([[0.123, -0.456, 0.789], [-0.9, 0.05, 0.3]], dtype=torch.float64)
+    calls = []
+
+    def obj(c):
+        calls.append(tuple(c.shape))
+        return ((c - target[:, None, :]) ** 2).sum(-1)
+
+    cfg = MinimiserConfig(n_candidates=16, steps=20)
+    own = minimise_batched(obj, 2, domain, cfg, seed=3)
+    n_own = len(calls)
+    given = obj(domain.sobol_controls(16, seed=3)[None])
+    calls.clear()
+    reused = minimise_batched(obj, 2, domain, cfg, seed=3, candidate_values=given)
+    torch.testing.assert_close(reused, own, rtol=0, atol=0)  # the same search
+    assert len(calls) == n_own - 1 and (1, 16, 3) not in calls  # without evaluating the candidates again
+    with pytest.raises(ExecutionShapeError):
+        minimise_batched(obj, 2, domain, cfg, seed=3, candidate_values=given[:, :8])
+
+
 def test_minimiser_handles_failures(domain):
     def obj(c):  # fails (NaN) in half of the box; the best valid value is at a = 0 boundary of that half
         v = ((c - 0.5) ** 2).sum(-1)
