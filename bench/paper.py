@@ -111,6 +111,8 @@ def run_one(spec: RunSpec) -> dict:
         extra["n_failed_measurements"] = int((~torch.isfinite(res.Y).all(-1)).sum())
         extra["estimate_controls"] = controls.tolist()
         extra["estimate_objective_mean"] = [e.objective_mean / opt for _, e in res.estimates]
+        # every measurement, so estimates can be studied again offline on the same data (NaN: failed)
+        extra["points"], extra["values"] = res.X.tolist(), res.Y.tolist()
     elif spec.algorithm in ("bo", "nm"):
         from multipoint.baselines import BOConfig, NelderMeadConfig, run_bo, run_nelder_mead
 
