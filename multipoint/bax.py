@@ -233,7 +233,7 @@ class MultipointBAX:
         and a risk-averse estimate recommends controls whose objective the model has pinned down. The
         expectation is the mean of the virtual objective over the posterior samples (samples where the
         procedure fails are left out; a setting is eligible if it succeeds on at least half as many samples as
-        the most successful of the minimiser's candidates: on more than half of them with a confident model). This
+        the most successful of the minimiser's candidates: on half of them when that one succeeds on all). This
         is more robust than minimising the objective of the posterior-mean function, which is smoother than
         any sample and so biased for curvature-like objectives; that value is reported too
         (``objective_at_mean``). ``None`` before the model can be fitted (during the initial design).
