@@ -48,6 +48,9 @@ class BAXConfig(BaseModel):
     estimate_risk: float = Field(0.0, ge=0.0, description="the estimate minimises the mean plus estimate_risk "
                                  "standard deviations of the objective over the posterior samples: 0 is the "
                                  "expected objective; > 0 prefers controls the model is sure of")
+    estimate_samples: int | None = Field(None, ge=1, description="posterior samples the estimate averages over "
+                                         "(None: the step's own n_samples draws); more samples steady the "
+                                         "estimate of a vague model at a proportional cost")
     seed: int = 0
     model: ModelConfig = Field(default_factory=ModelConfig)
     acquisition: AcquisitionConfig = Field(default_factory=AcquisitionConfig)
@@ -183,7 +186,9 @@ class MultipointBAX:
         """
         return self._samples
 
-    def _model_ready(self) -> bool:
+    @property
+    def model_ready(self) -> bool:
+        """Whether the initial design is done: enough valid measurements to fit the model."""
         finite = torch.isfinite(self.Y)
         return int(finite.all(-1).sum()) >= self.config.n_initial and bool((finite.sum(0) >= 2).all())
 
@@ -191,7 +196,7 @@ class MultipointBAX:
     def suggest(self) -> Tensor:
         """The next joint point to measure, ``(1, d)`` in physical units."""
         step = self.n_observations
-        if not self._model_ready():
+        if not self.model_ready:
             gen = torch.Generator().manual_seed(self._step_seed(3))
             x = self.domain.random(1, generator=gen)
             self.last_step = StepInfo(step, x, "initial")
@@ -238,10 +243,12 @@ class MultipointBAX:
         any sample and so biased for curvature-like objectives; that value is reported too
         (``objective_at_mean``). ``None`` before the model can be fitted (during the initial design).
         """
-        if not self._model_ready():
+        if not self.model_ready:
             return None
         self.fit()
-        samples, vo = self.samples, self.virtual_objective
+        k, vo = self.config.estimate_samples, self.virtual_objective
+        samples = self.samples if k is None or k == self.config.n_samples else PathwiseSamples(
+            self.model, k, self.config.n_features, seed=self._step_seed(7))
 
         risk, minimiser, seed = self.config.estimate_risk, _estimate_minimiser(vo), self._step_seed(6)
         candidates = self.domain.sobol_controls(minimiser.n_candidates, seed)  # the minimiser's own

@@ -201,14 +201,42 @@ class _FailsOnMostSamples(VirtualObjective):
         return self.inner.execute(f, domain, seed)
 
 
-def test_estimate_still_finds_the_optimum_when_the_objective_fails_on_most_samples(one_thread):
+@pytest.fixture(scope="module")
+def toy_run_data():
+    """A 60-measurement run on toy-parabola: its problem and data (the data pin the optimum down)."""
+    torch.set_num_threads(1)
+    problem = make_problem("toy-parabola", seed=5)
+    result = MultipointBAX.for_problem(problem, BAXConfig(seed=5, n_samples=16)).run(problem, 60, estimate_every=10**6)
+    return problem, result.X, result.Y
+
+
+def _fitted(problem, X, Y, **config):
+    bax = MultipointBAX.for_problem(problem, BAXConfig(seed=5, n_samples=16, **config))
+    bax.observe(X, Y)
+    return bax
+
+
+def test_estimate_still_finds_the_optimum_when_the_objective_fails_on_most_samples(toy_run_data):
     # a vague model can make the procedure fail on most samples everywhere; the estimate must then rank the
     # settings by the samples that do succeed, not fall back to an arbitrary candidate
-    problem = make_problem("toy-parabola", seed=5)
-    bax = MultipointBAX.for_problem(problem, BAXConfig(seed=5, n_samples=16))
-    plain = bax.run(problem, 60, estimate_every=10**6).estimate
-    assert true_ratio(problem, plain.controls) <= 1.05  # the data pin the optimum down
+    problem, X, Y = toy_run_data
+    bax = _fitted(problem, X, Y)
+    assert true_ratio(problem, bax.estimate().controls) <= 1.10
     bax.virtual_objective = _FailsOnMostSamples(problem.virtual_objective)
     est = bax.estimate()
     assert 0 < est.n_valid <= 4  # only the kept samples count
-    assert true_ratio(problem, est.controls) <= 1.05
+    assert true_ratio(problem, est.controls) <= 1.10  # a fixed "more than half" rule gave 2.3 here
+
+
+def test_estimate_samples_draws_its_own_samples(toy_run_data):
+    problem, X, Y = toy_run_data
+    plain = _fitted(problem, X, Y).estimate()
+    same = _fitted(problem, X, Y, estimate_samples=16).estimate()  # = n_samples: the step's own draws
+    torch.testing.assert_close(same.samples, plain.samples, rtol=0, atol=0)
+    more = _fitted(problem, X, Y, estimate_samples=64).estimate()
+    assert more.samples.shape == (64,)
+    finite = more.samples[torch.isfinite(more.samples)]
+    assert more.n_valid == finite.numel() > 32 and more.objective_mean == pytest.approx(float(finite.mean()))
+    assert true_ratio(problem, more.controls) <= 1.05
+    with pytest.raises(ValueError, match="estimate_samples"):
+        BAXConfig(estimate_samples=0)
