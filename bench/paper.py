@@ -23,6 +23,8 @@ Examples::
     python bench/paper.py --quick --out /tmp/q           # CI smoke test: a toy problem, seconds
     python bench/paper.py --problems emittance-lcls-sim --noise 0.1 --seeds 8
     python bench/paper.py --seeds 40 --noise 0.05 0.1 0.3 --scheduler tcp://10.0.0.5:8786
+    python bench/paper.py --reestimate bench/results/bax200.json --bax-config '{"estimate_samples": 128}' \
+        --variant est128 --name bax200_est128           # other estimate settings, same measurements
 """
 
 from __future__ import annotations
@@ -87,6 +89,77 @@ def make_benchmark_problem(spec: RunSpec):
     return make_problem(spec.problem, **options)
 
 
+def bax_config(spec: RunSpec):
+    """The :class:`BAXConfig` of a BAX run spec."""
+    from multipoint.bax import BAXConfig
+
+    return BAXConfig.model_validate({**spec.bax.get("config", {}), "seed": spec.seed,
+                                     "n_initial": spec.bax.get("n_initial", 10),
+                                     "n_samples": spec.bax.get("n_samples", 32)})
+
+
+def bax_curve(problem, estimates: list, X, Y) -> tuple[list, list, dict]:
+    """A BAX run's curve from its estimates ``[(measurements, Estimate)]``, and what else its record keeps."""
+    import torch
+
+    opt = float(problem.optimum.value)
+    steps = [s for s, _ in estimates]
+    controls = torch.stack([e.controls for _, e in estimates]) if steps else torch.empty(0, problem.domain.dc)
+    true = problem.true_objective(controls).tolist() if steps else []
+    extra = dict(n_failed_measurements=int((~torch.isfinite(Y).all(-1)).sum()), estimate_controls=controls.tolist(),
+                 estimate_objective_mean=[e.objective_mean / opt for _, e in estimates],
+                 # every measurement, so estimates can be studied again offline on the same data (NaN: failed)
+                 points=X.tolist(), values=Y.tolist())
+    return steps, true, extra
+
+
+# BAX settings that change only the estimate, never the next suggestion: what a replay may vary
+ESTIMATE_ONLY = ("estimate_samples", "estimate_risk")
+
+
+def replay_one(run: dict, update: dict, variant: str | None) -> dict:
+    """A recorded BAX run's curve with other estimate settings ``update``, on the run's own measurements.
+
+    The estimate never feeds the next suggestion, so the run would have measured exactly the same points
+    with these settings; replaying the measurements through the same sequence of fits (same seeds, same warm
+    starts) and estimating where the run did gives the curve it would have had. With ``update = {}`` this
+    reproduces the recorded curve.
+    """
+    import torch
+
+    from multipoint.bax import MultipointBAX
+
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    bad = sorted(set(update) - set(ESTIMATE_ONLY))
+    if bad:
+        raise ValueError(f"--bax-config {bad}: a replay can only change {list(ESTIMATE_ONLY)} (the rest changes "
+                         "the measurements: run the benchmark instead)")
+    if "points" not in run:
+        raise ValueError(f"run {run['key']}: no recorded measurements (recorded before they were kept)")
+    spec = RunSpec(**run["spec"])
+    spec.bax = {**spec.bax, "config": {**spec.bax.get("config", {}), **update}}
+    spec.variant = variant
+    problem = make_benchmark_problem(spec)
+    bax = MultipointBAX.for_problem(problem, bax_config(spec))
+    X = torch.tensor(run["points"], dtype=torch.float64)
+    Y = torch.tensor(run["values"], dtype=torch.float64)
+    every, estimates = spec.bax.get("estimate_every", 1), []
+    for step in range(X.shape[0]):  # as the run loop: a fit per step once ready, estimates where it made them
+        if bax.model_ready:
+            if step % every == 0:
+                estimates.append((step, bax.estimate()))
+            else:
+                bax.fit()
+        bax.observe(X[step:step + 1], Y[step:step + 1])
+    estimates.append((X.shape[0], bax.estimate()))
+    measurements, values, extra = bax_curve(problem, estimates, X, Y)
+    opt = float(problem.optimum.value)
+    problem.close()
+    return dict(key=spec.key, spec=asdict(spec), optimum=opt, measurements=measurements,
+                ratio=[v / opt for v in values], wall_time=time.perf_counter() - t0, replay_of=run["key"], **extra)
+
+
 def run_one(spec: RunSpec) -> dict:
     """Run ``spec`` (in a Dask worker) and return its curve: measurements ``(T,)`` and true/optimum ``(T,)``."""
     import torch
@@ -97,22 +170,11 @@ def run_one(spec: RunSpec) -> dict:
     opt = float(problem.optimum.value)
     extra: dict = {}
     if spec.algorithm == "bax":
-        from multipoint.bax import BAXConfig, MultipointBAX
+        from multipoint.bax import MultipointBAX
 
-        cfg = BAXConfig.model_validate({**spec.bax.get("config", {}), "seed": spec.seed,
-                                        "n_initial": spec.bax.get("n_initial", 10),
-                                        "n_samples": spec.bax.get("n_samples", 32)})
-        bax = MultipointBAX.for_problem(problem, cfg)
+        bax = MultipointBAX.for_problem(problem, bax_config(spec))
         res = bax.run(problem, spec.budget, estimate_every=spec.bax.get("estimate_every", 1))
-        steps = [s for s, _ in res.estimates]
-        controls = torch.stack([e.controls for _, e in res.estimates]) if steps else torch.empty(0, problem.domain.dc)
-        true = problem.true_objective(controls).tolist() if steps else []
-        measurements, values = steps, true
-        extra["n_failed_measurements"] = int((~torch.isfinite(res.Y).all(-1)).sum())
-        extra["estimate_controls"] = controls.tolist()
-        extra["estimate_objective_mean"] = [e.objective_mean / opt for _, e in res.estimates]
-        # every measurement, so estimates can be studied again offline on the same data (NaN: failed)
-        extra["points"], extra["values"] = res.X.tolist(), res.Y.tolist()
+        measurements, values, extra = bax_curve(problem, res.estimates, res.X, res.Y)
     elif spec.algorithm in ("bo", "nm"):
         from multipoint.baselines import BOConfig, NelderMeadConfig, run_bo, run_nelder_mead
 
@@ -419,6 +481,9 @@ def parse(argv=None):
     p.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
     p.add_argument("--name", default=None, help="file name stem (default: 'quick' or 'paper')")
     p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--reestimate", nargs="+", default=None, metavar="JSON",
+                   help="replay the BAX runs of earlier output files with other estimate settings (--bax-config "
+                        f"with only {', '.join(ESTIMATE_ONLY)}; name them with --variant): same measurements")
     p.add_argument("--merge", nargs="+", default=None, metavar="JSON",
                    help="run nothing: combine the runs of earlier output files into one set of outputs")
     args = p.parse_args(argv)
@@ -450,7 +515,12 @@ def main(argv=None) -> int:
         return 0
     from dask.distributed import Client, LocalCluster, as_completed
 
-    specs = build_specs(args)
+    if args.reestimate:  # replays of recorded BAX runs with other estimate settings
+        update = json.loads(args.bax_config) if args.bax_config else {}
+        recorded = [r for f in args.reestimate for r in json.load(open(f))["runs"] if r["spec"]["algorithm"] == "bax"]
+        tasks = [(replay_one, (r, update, args.variant), f"replay-{r['key']}") for r in recorded]
+    else:
+        tasks = [(run_one, (s,), f"run-{s.key}") for s in build_specs(args)]
     settings = {k: v for k, v in vars(args).items() if k not in ("out", "scheduler")}
     cluster = None
     if args.scheduler:
@@ -459,16 +529,16 @@ def main(argv=None) -> int:
         cluster = LocalCluster(host="127.0.0.1", n_workers=args.workers, threads_per_worker=1,
                                dashboard_address=None, processes=True)
         client = Client(cluster)
-    print(f"{len(specs)} runs on {client}", flush=True)
+    print(f"{len(tasks)} runs on {client}", flush=True)
     runs: list[dict] = []
     t0 = time.perf_counter()
     try:
-        futures = [client.submit(run_one, s, pure=False, key=f"run-{s.key}") for s in specs]
+        futures = [client.submit(fn, *a, pure=False, key=key) for fn, a, key in tasks]
         for fut in as_completed(futures):
             run = fut.result()
             runs.append(run)
             r = run["ratio"][-1] if run["ratio"] else float("nan")
-            print(f"[{len(runs)}/{len(specs)} {time.perf_counter() - t0:7.1f}s] {run['key']}: final ratio {r:.4f}, "
+            print(f"[{len(runs)}/{len(tasks)} {time.perf_counter() - t0:7.1f}s] {run['key']}: final ratio {r:.4f}, "
                   f"{run['wall_time']:.1f}s", flush=True)
             write_outputs(runs, settings, args.out, args.name, figures=False)  # keep partial results
     finally:

@@ -89,3 +89,38 @@ def test_mean_curve_checkpoints_by_hand():
     assert row["mean_at_200"] == pytest.approx([1.03, 0.01])
     assert row["mean_curve_5"] == row["mean_curve_10"] == 120  # at 119 the mean is still 1.11
     assert "1.030 ± 0.010" in paper.table_markdown([row], {})
+
+
+def test_a_replay_with_the_runs_own_settings_reproduces_its_curve(quick):
+    # the estimate never feeds the next suggestion: replaying the recorded measurements through the same fits
+    # must give the recorded curve exactly; other estimate settings give another curve on the same data
+    _, data = quick
+    paper = _paper_module()
+    bax_runs = [r for r in data["runs"] if r["spec"]["algorithm"] == "bax"]
+    assert bax_runs
+    for run in bax_runs:
+        again = paper.replay_one(run, {}, None)
+        assert again["key"] == run["key"] and again["measurements"] == run["measurements"]
+        assert again["ratio"] == run["ratio"]
+        assert again["estimate_controls"] == run["estimate_controls"]
+    other = paper.replay_one(bax_runs[0], {"estimate_samples": 64}, "est64")
+    assert other["key"].startswith("bax/est64/") and other["measurements"] == bax_runs[0]["measurements"]
+    assert other["points"] == bax_runs[0]["points"]
+    with pytest.raises(ValueError, match="n_samples"):
+        paper.replay_one(bax_runs[0], {"n_samples": 8}, None)  # would change the measurements
+
+
+def test_reestimate_from_the_command_line(quick, tmp_path):
+    out, data = quick
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "paper.py"), "--reestimate", str(out / "quick.json"),
+                           "--bax-config", '{"estimate_samples": 16}', "--variant", "est16", "--workers", "1",
+                           "--no-figures", "--out", str(tmp_path), "--name", "again"],
+                          capture_output=True, text=True, env=env, timeout=600, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    again = json.loads((tmp_path / "again.json").read_text())
+    recorded = {r["key"]: r for r in data["runs"] if r["spec"]["algorithm"] == "bax"}
+    assert {r["replay_of"] for r in again["runs"]} == set(recorded)
+    for r in again["runs"]:
+        assert r["spec"]["variant"] == "est16" and r["spec"]["bax"]["config"]["estimate_samples"] == 16
+        assert r["points"] == recorded[r["replay_of"]]["points"]
