@@ -232,7 +232,7 @@ def summarise(runs: list[dict]) -> list[dict]:
     for r in runs:
         s = r["spec"]
         groups.setdefault((s["problem"], s["noise"], s["algorithm"], variant_label(s)), []).append(r)
-    rows = []
+    rows, mean_curves = [], {}
     for (prob, noise, algo, obs), rs in sorted(groups.items(), key=lambda kv: tuple(str(k) for k in kv[0])):
         budget = max(int(r["spec"]["budget"]) for r in rs)
         grid = np.stack([on_grid(r, budget) for r in rs])
@@ -257,11 +257,26 @@ def summarise(runs: list[dict]) -> list[dict]:
             row[f"reached_{pct}"] = sum(p["stay"] < math.inf for p in per)
             hit = np.nonzero(median <= 1 + tol)[0]
             row[f"median_curve_{pct}"] = float(hit[0] + 1) if len(hit) else math.inf
-            out = np.nonzero(~(mean <= 1 + tol))[0]  # the mean curve stays within from the last miss on
-            row[f"mean_curve_{pct}"] = (math.inf if len(out) and out[-1] == budget - 1
-                                        else float(out[-1] + 2) if len(out) else 1.0)
+            row[f"mean_curve_{pct}"] = stays_below(mean, 1 + tol)
         rows.append(row)
+        mean_curves[(prob, noise, algo, obs)] = mean
+    for row in rows:  # the paper's comparison: BAX to the level BO's mean curve ends at
+        bo = mean_curves.get((row["problem"], row["noise"], "bo", None))
+        if row["algorithm"] == "bax" and bo is not None and np.isfinite(bo[-1]):
+            level = float(bo[-1]) * (1 + 1e-12)  # the end of BO's curve counts as reaching it
+            row["bo_final_mean"] = float(bo[-1])
+            row["bo_final_mean_from"] = stays_below(bo, level)
+            row["bax_to_bo_final_mean"] = stays_below(mean_curves[(row["problem"], row["noise"], "bax",
+                                                                   row["observable"])], level)
     return rows
+
+
+def stays_below(curve: np.ndarray, level: float) -> float:
+    """The measurement (1-based) from which ``curve`` stays at or below ``level`` to its end (``inf``: never)."""
+    miss = np.nonzero(~(curve <= level))[0]
+    if len(miss) and miss[-1] == len(curve) - 1:
+        return math.inf
+    return float(miss[-1] + 2) if len(miss) else 1.0
 
 
 def _fmt(x: float) -> str:
@@ -326,6 +341,12 @@ def comparisons(rows: list[dict]) -> list[str]:
         if a < math.inf:
             out.append(f"  Mean curves (the paper's figures) stay within 5% from {_fmt(a)} (BAX) and {_fmt(b)} (BO)"
                        + (f": {b / a:.1f}x fewer." if b < math.inf else "."))
+        if "bo_final_mean" in r:
+            a, b = r["bax_to_bo_final_mean"], r["bo_final_mean_from"]
+            bax_part = (f"BAX's mean curve from {_fmt(a)}: {b / a:.1f}x fewer." if a < math.inf else
+                        f"BAX's mean curve does not get there in its {r['budget']}.")
+            out.append(f"  BO's mean curve ends at {r['bo_final_mean']:.3f} ({bo['budget']}) and is there from "
+                       f"{_fmt(b)}; {bax_part}")
     for prob in sorted({k[0] for k in by}):  # the paper's figure 7: the mean curve against the noise level
         for algo in ("bax", "bo"):
             cell = sorted((r for (p_, _, a, obs), r in by.items() if p_ == prob and a == algo and obs is None),

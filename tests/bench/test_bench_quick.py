@@ -89,6 +89,13 @@ def test_mean_curve_checkpoints_by_hand():
     assert row["mean_at_200"] == pytest.approx([1.03, 0.01])
     assert row["mean_curve_5"] == row["mean_curve_10"] == 120  # at 119 the mean is still 1.11
     assert "1.030 ± 0.010" in paper.table_markdown([row], {})
+    # with a BO run that is at 1.03 from 100 to the end of its 3000: BAX's mean curve gets there at 120
+    bo = dict(spec=dict(spec, algorithm="bo", budget=3000, seed=0), measurements=[18, 100], ratio=[1.2, 1.03],
+              wall_time=1.0)
+    rows = {r["algorithm"]: r for r in paper.summarise(runs + [bo])}
+    assert rows["bax"]["bo_final_mean"] == pytest.approx(1.03)
+    assert (rows["bax"]["bo_final_mean_from"], rows["bax"]["bax_to_bo_final_mean"]) == (100, 120)
+    assert "is there from 100; BAX's mean curve from 120" in paper.table_markdown(list(rows.values()), {})
 
 
 def test_a_replay_with_the_runs_own_settings_reproduces_its_curve(quick):
