@@ -23,8 +23,8 @@ Examples::
     python bench/paper.py --quick --out /tmp/q           # CI smoke test: a toy problem, seconds
     python bench/paper.py --problems emittance-lcls-sim --noise 0.1 --seeds 8
     python bench/paper.py --seeds 40 --noise 0.05 0.1 0.3 --scheduler tcp://10.0.0.5:8786
-    python bench/paper.py --reestimate bench/results/bax200.json --bax-config '{"estimate_samples": 128}' \
-        --variant est128 --name bax200_est128           # other estimate settings, same measurements
+    python bench/paper.py --reestimate bench/results/lcls-sim_noise0.1_bax200_seeds6-9.json \
+        --bax-config '{"estimate_samples": 128}' --variant est128 --name est128  # same measurements
 """
 
 from __future__ import annotations
