@@ -156,8 +156,16 @@ def replay_one(run: dict, update: dict, variant: str | None) -> dict:
     measurements, values, extra = bax_curve(problem, estimates, X, Y)
     opt = float(problem.optimum.value)
     problem.close()
-    return dict(key=spec.key, spec=asdict(spec), optimum=opt, measurements=measurements,
-                ratio=[v / opt for v in values], wall_time=time.perf_counter() - t0, replay_of=run["key"], **extra)
+    return run_record(spec, opt, measurements, values, t0, replay_of=run["key"], **extra)
+
+
+def run_record(spec: RunSpec, optimum: float, measurements, values, t0: float, /, **extra) -> dict:
+    """The JSON record of one run: its spec, curve (true objective / optimum per measurement count), time.
+
+    Positional-only: a BAX run's ``extra`` has ``values`` of its own (the measured observables).
+    """
+    return dict(key=spec.key, spec=asdict(spec), optimum=optimum, measurements=list(measurements),
+                ratio=[v / optimum for v in values], wall_time=time.perf_counter() - t0, **extra)
 
 
 def run_one(spec: RunSpec) -> dict:
@@ -188,8 +196,7 @@ def run_one(spec: RunSpec) -> dict:
     else:
         raise ValueError(f"algorithm={spec.algorithm!r}: expected one of {ALGORITHMS}")
     problem.close()
-    return dict(key=spec.key, spec=asdict(spec), optimum=opt, measurements=list(measurements),
-                ratio=[v / opt for v in values], wall_time=time.perf_counter() - t0, **extra)
+    return run_record(spec, opt, measurements, values, t0, **extra)
 
 
 # -- analysis ----------------------------------------------------------------------------------------------
