@@ -1,0 +1,99 @@
+"""Why did a BAX run's estimate miss the optimum? The model's view at the true optimum and at its estimate.
+
+For each recorded BAX run (``bench/paper.py`` output, whose records keep their measurements) the model is
+fitted to the run's first ``--at`` measurements (default: all; one cold fit, not the run's chain of
+warm-started fits) and the virtual objective is run on a large posterior draw at two control settings: the
+problem's known optimum and the run's last estimate made with at most that many measurements. Printed per
+run (one JSON line), objective values divided by the true optimum:
+
+- ``model_at_optimum`` / ``model_at_estimate``: the mean over the samples (``*_se``: its standard error;
+  ``*_valid``: samples on which the virtual objective succeeded there);
+- ``p_optimum_better``: the fraction of samples, among those valid at both, on which the optimum is lower;
+- ``true_at_estimate``: the true objective at the estimate (the benchmark curve's value there).
+
+Reading it: ``model_at_estimate`` close to ``true_at_estimate`` with a small ``p_optimum_better`` means the
+model is right where it measured and confidently wrong about the optimum's region: too few measurements
+went there (an exploration failure, which no estimate setting mends). A ``p_optimum_better`` near 0.5 or
+above means the model does not tell the two apart: the miss is the noise of the argmin (a larger estimate
+draw, ``estimate_samples``, can help).
+
+    python bench/estimate_diagnosis.py bench/results/lcls-nn_noise0.1_bax200_seeds6-9.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from paper import RunSpec, bax_config, make_benchmark_problem  # noqa: E402
+
+
+def diagnose(run: dict, at: int | None = None, n_samples: int = 256, seed: int = 11) -> dict:
+    """The figures above for one recorded BAX run, using its first ``at`` measurements (``None``: all)."""
+    from multipoint.bax import MultipointBAX
+    from multipoint.samples import PathwiseSamples
+
+    if "points" not in run:
+        raise ValueError(f"run {run['key']}: no recorded measurements (recorded before they were kept)")
+    X = torch.tensor(run["points"], dtype=torch.float64)
+    Y = torch.tensor(run["values"], dtype=torch.float64)
+    n = X.shape[0] if at is None else int(at)
+    if not 1 <= n <= X.shape[0]:
+        raise ValueError(f"at={at}: expected 1 to {X.shape[0]} (the run's measurements)")
+    made = [i for i, m in enumerate(run["measurements"]) if m <= n]
+    if not made:
+        raise ValueError(f"at={at}: run {run['key']} made its first estimate after {run['measurements'][0]} "
+                         "measurements")
+    i = made[-1]
+    spec = RunSpec(**run["spec"])
+    problem = make_benchmark_problem(spec)
+    try:
+        if problem.optimum is None:
+            raise ValueError(f"problem {spec.problem!r} has no known optimum to diagnose against")
+        bax = MultipointBAX.for_problem(problem, bax_config(spec))
+        bax.observe(X[:n], Y[:n])
+        bax.fit()
+        optimum = float(problem.optimum.value)
+        controls = torch.stack([torch.as_tensor(problem.optimum.controls, dtype=torch.float64).reshape(-1),
+                                torch.tensor(run["estimate_controls"][i], dtype=torch.float64)])  # (2, dc)
+        with torch.no_grad():
+            draw = PathwiseSamples(bax.model, n_samples, bax.config.n_features, seed=seed)
+            values = problem.virtual_objective.evaluate(draw, controls[None]) / optimum  # (S, 2)
+    finally:
+        problem.close()
+    ok = torch.isfinite(values)
+    both = ok.all(-1)
+    out = dict(key=run["key"], measurements=n, estimate_made_at=run["measurements"][i])
+    for j, name in enumerate(("optimum", "estimate")):
+        v = values[ok[:, j], j]
+        out[f"model_at_{name}"] = round(float(v.mean()), 4) if v.numel() else None
+        out[f"model_at_{name}_se"] = round(float(v.std() / v.numel() ** 0.5), 4) if v.numel() > 1 else None
+        out[f"model_at_{name}_valid"] = int(v.numel())
+    better = (values[both, 0] < values[both, 1]).double()
+    out["p_optimum_better"] = round(float(better.mean()), 3) if better.numel() else None
+    out["true_at_estimate"] = round(run["ratio"][i], 4)
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("files", nargs="+", metavar="JSON", help="bench/paper.py output files")
+    p.add_argument("--at", type=int, default=None, help="use the first AT measurements (default: all)")
+    p.add_argument("--samples", type=int, default=256, help="posterior samples of the draw")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    runs = [r for f in args.files for r in json.load(open(f))["runs"] if r["spec"]["algorithm"] == "bax"]
+    if not runs:
+        p.error("no Multipoint-BAX runs in " + ", ".join(args.files))
+    for run in runs:
+        print(json.dumps(diagnose(run, args.at, args.samples)), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

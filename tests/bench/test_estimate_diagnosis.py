@@ -1,0 +1,75 @@
+"""``bench/estimate_diagnosis.py``: the model's view at the known optimum and at a run's estimate."""
+
+import json
+import subprocess
+import sys
+from dataclasses import asdict
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "bench"))
+
+from estimate_diagnosis import diagnose  # noqa: E402
+from paper import RunSpec, make_benchmark_problem  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def dense_record():
+    """A BAX-like record on toy-parabola: 400 random low-noise measurements, the 'estimate' a far corner.
+
+    (400, because with 150 random points over the 3-d joint domain the model does not yet pin the invariant
+    at the optimum down: the virtual objective fails on half the samples there.)"""
+    spec = RunSpec("bax", "toy-parabola", 0.01, 0, 400, bax={"n_samples": 8, "n_initial": 6})
+    problem = make_benchmark_problem(spec)
+    X = problem.domain.random(400, generator=torch.Generator().manual_seed(3))
+    Y = problem.measure(X).values
+    corner = torch.tensor([[-0.9, 0.9]], dtype=torch.float64)
+    true_corner = float(problem.true_objective(corner)[0] / problem.optimum.value)
+    return dict(key="bax/toy-parabola/noise=0.01/seed=0", spec=asdict(spec), points=X.tolist(), values=Y.tolist(),
+                measurements=[400], estimate_controls=corner.tolist(), ratio=[true_corner]), true_corner
+
+
+def test_a_well_measured_model_sees_the_known_optimum_and_the_bad_estimate(dense_record):
+    record, true_corner = dense_record
+    out = diagnose(record, n_samples=64)
+    assert true_corner > 1.5  # the corner is far from the optimum (sqrt(a c) there vs sqrt(0.1))
+    assert out["true_at_estimate"] == pytest.approx(true_corner, abs=1e-4)
+    # the closed-form optimum: the model's objective there is the true minimum, to a few percent
+    assert out["model_at_optimum"] == pytest.approx(1.0, abs=0.08)
+    assert out["model_at_estimate"] == pytest.approx(true_corner, rel=0.15)
+    assert out["p_optimum_better"] > 0.95
+    assert out["model_at_optimum_valid"] > 56 and out["measurements"] == 400 == out["estimate_made_at"]
+
+
+def test_it_uses_the_last_estimate_made_with_at_most_that_many_measurements(dense_record):
+    record, _ = dense_record
+    record = dict(record, measurements=[100, 400], estimate_controls=[[0.35, -0.25]] + record["estimate_controls"],
+                  ratio=[1.0] + record["ratio"])
+    out = diagnose(record, at=120, n_samples=16)
+    assert (out["measurements"], out["estimate_made_at"], out["true_at_estimate"]) == (120, 100, 1.0)
+
+
+def test_bad_requests_name_what_is_wrong(dense_record):
+    record, _ = dense_record
+    with pytest.raises(ValueError, match="at=0: expected 1 to 400"):
+        diagnose(record, at=0)
+    with pytest.raises(ValueError, match="first estimate after 400"):
+        diagnose(record, at=40)
+    no_points = {k: v for k, v in record.items() if k not in ("points", "values")}
+    with pytest.raises(ValueError, match="no recorded measurements"):
+        diagnose(no_points)
+
+
+def test_command_line_prints_one_line_per_bax_run(dense_record, tmp_path):
+    record, true_corner = dense_record
+    path = tmp_path / "runs.json"
+    path.write_text(json.dumps({"runs": [record, dict(record, key="bo/x", spec=dict(record["spec"], algorithm="bo"))]}))
+    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "estimate_diagnosis.py"), str(path), "--samples", "16"],
+                          capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    lines = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert [line["key"] for line in lines] == [record["key"]]
+    assert lines[0]["true_at_estimate"] == pytest.approx(true_corner, abs=1e-4)
