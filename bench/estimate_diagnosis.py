@@ -30,7 +30,7 @@ import sys
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from paper import RunSpec, bax_config, make_benchmark_problem  # noqa: E402
+from paper import RunSpec, bax_config, make_benchmark_problem, recorded_measurements  # noqa: E402
 
 
 def diagnose(run: dict, at: int | None = None, n_samples: int = 256, seed: int = 11) -> dict:
@@ -38,10 +38,7 @@ def diagnose(run: dict, at: int | None = None, n_samples: int = 256, seed: int =
     from multipoint.bax import MultipointBAX
     from multipoint.samples import PathwiseSamples
 
-    if "points" not in run:
-        raise ValueError(f"run {run['key']}: no recorded measurements (recorded before they were kept)")
-    X = torch.tensor(run["points"], dtype=torch.float64)
-    Y = torch.tensor(run["values"], dtype=torch.float64)
+    X, Y = recorded_measurements(run)
     n = X.shape[0] if at is None else int(at)
     if not 1 <= n <= X.shape[0]:
         raise ValueError(f"at={at}: expected 1 to {X.shape[0]} (the run's measurements)")

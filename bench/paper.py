@@ -117,6 +117,18 @@ def bax_curve(problem, estimates: list, X, Y) -> tuple[list, list, dict]:
 ESTIMATE_ONLY = ("estimate_samples", "estimate_risk")
 
 
+def recorded_measurements(run: dict):
+    """A BAX record's measurements: joint points ``X (n, d)`` and observables ``Y (n, m)`` (NaN: failed).
+
+    float64, as measured: float32 would move a setting at a bound just outside it.
+    """
+    import torch
+
+    if "points" not in run:
+        raise ValueError(f"run {run['key']}: no recorded measurements (recorded before they were kept)")
+    return torch.tensor(run["points"], dtype=torch.float64), torch.tensor(run["values"], dtype=torch.float64)
+
+
 def replay_one(run: dict, update: dict, variant: str | None) -> dict:
     """A recorded BAX run's curve with other estimate settings ``update``, on the run's own measurements.
 
@@ -135,15 +147,12 @@ def replay_one(run: dict, update: dict, variant: str | None) -> dict:
     if bad:
         raise ValueError(f"--bax-config {bad}: a replay can only change {list(ESTIMATE_ONLY)} (the rest changes "
                          "the measurements: run the benchmark instead)")
-    if "points" not in run:
-        raise ValueError(f"run {run['key']}: no recorded measurements (recorded before they were kept)")
+    X, Y = recorded_measurements(run)
     spec = RunSpec(**run["spec"])
     spec.bax = {**spec.bax, "config": {**spec.bax.get("config", {}), **update}}
     spec.variant = variant
     problem = make_benchmark_problem(spec)
     bax = MultipointBAX.for_problem(problem, bax_config(spec))
-    X = torch.tensor(run["points"], dtype=torch.float64)
-    Y = torch.tensor(run["values"], dtype=torch.float64)
     every, estimates = spec.bax.get("estimate_every", 1), []
     for step in range(X.shape[0]):  # as the run loop: a fit per step once ready, estimates where it made them
         if bax.model_ready:
