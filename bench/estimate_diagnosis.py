@@ -11,6 +11,16 @@ run (one JSON line), objective values divided by the true optimum:
 - ``p_optimum_better``: the fraction of samples, among those valid at both, on which the optimum is lower;
 - ``true_at_estimate``: the true objective at the estimate (the benchmark curve's value there).
 
+- ``lengthscales``: the fitted lengthscales per observable (unit cube, joint variables in order);
+- ``argmins``: what the acquisition step aims at, the virtual objective minimised on the step's own draw
+  (the BAX config's ``n_samples``): how many samples found a valid minimum, per control the fraction of
+  them at a bound (within 1% of its range), and the median true objective at them. A long lengthscale
+  makes the samples nearly linear in that control, so their minima sit at its bounds and the measurements
+  go there.
+
+``--model JSON`` refits with other model settings (``ModelConfig`` fields, e.g. ``'{"max_lengthscale": 2}'``)
+on the same measurements, to see how they change the two views.
+
 Reading it: ``model_at_estimate`` close to ``true_at_estimate`` with a small ``p_optimum_better`` means the
 model is right where it measured and confidently wrong about the optimum's region: too few measurements
 went there (an exploration failure, which no estimate setting mends). A ``p_optimum_better`` near 0.5 or
@@ -33,8 +43,12 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from paper import RunSpec, bax_config, make_benchmark_problem, recorded_measurements  # noqa: E402
 
 
-def diagnose(run: dict, at: int | None = None, n_samples: int = 256, seed: int = 11) -> dict:
-    """The figures above for one recorded BAX run, using its first ``at`` measurements (``None``: all)."""
+def diagnose(run: dict, at: int | None = None, n_samples: int = 256, seed: int = 11,
+             model: dict | None = None) -> dict:
+    """The figures above for one recorded BAX run, using its first ``at`` measurements (``None``: all).
+
+    ``model``: ``ModelConfig`` fields replacing the run's (``None``: the run's own model).
+    """
     from multipoint.bax import MultipointBAX
     from multipoint.samples import PathwiseSamples
 
@@ -52,7 +66,11 @@ def diagnose(run: dict, at: int | None = None, n_samples: int = 256, seed: int =
     try:
         if problem.optimum is None:
             raise ValueError(f"problem {spec.problem!r} has no known optimum to diagnose against")
-        bax = MultipointBAX.for_problem(problem, bax_config(spec))
+        config = bax_config(spec)
+        if model:
+            config = config.model_copy(update={"model": config.model.model_validate(
+                {**config.model.model_dump(), **model})})
+        bax = MultipointBAX.for_problem(problem, config)
         bax.observe(X[:n], Y[:n])
         bax.fit()
         optimum = float(problem.optimum.value)
@@ -61,6 +79,7 @@ def diagnose(run: dict, at: int | None = None, n_samples: int = 256, seed: int =
         with torch.no_grad():
             draw = PathwiseSamples(bax.model, n_samples, bax.config.n_features, seed=seed)
             values = problem.virtual_objective.evaluate(draw, controls[None]) / optimum  # (S, 2)
+        argmins = sample_argmins(problem, bax, optimum)
     finally:
         problem.close()
     ok = torch.isfinite(values)
@@ -74,6 +93,23 @@ def diagnose(run: dict, at: int | None = None, n_samples: int = 256, seed: int =
     better = (values[both, 0] < values[both, 1]).double()
     out["p_optimum_better"] = round(float(better.mean()), 3) if better.numel() else None
     out["true_at_estimate"] = round(run["ratio"][i], 4)
+    out["lengthscales"] = [[round(v, 3) for v in h["lengthscale"]] for h in bax.model.hyperparameters()]
+    out["argmins"] = argmins
+    return out
+
+
+def sample_argmins(problem, bax, optimum: float) -> dict:
+    """Where the virtual objective's minima lie on the step's own draw (see the module docstring)."""
+    ex = problem.virtual_objective.execute(bax.samples, bax.domain, seed=bax.config.seed)
+    ok = torch.isfinite(ex.best_values)
+    best = ex.best_controls[ok]  # (S_ok, dc)
+    lo, hi = bax.domain.control_bounds  # (dc,) each
+    margin = 0.01 * (hi - lo)
+    at_bound = ((best <= lo + margin) | (best >= hi - margin)).double()  # (S_ok, dc)
+    out = dict(valid=int(ok.sum()), samples=int(ok.numel()))
+    if best.shape[0]:
+        out["at_bound"] = {name: round(float(f), 3) for name, f in zip(bax.domain.control_names, at_bound.mean(0))}
+        out["true_median"] = round(float((problem.true_objective(best) / optimum).median()), 4)
     return out
 
 
@@ -82,13 +118,19 @@ def main(argv=None) -> int:
     p.add_argument("files", nargs="+", metavar="JSON", help="bench/paper.py output files")
     p.add_argument("--at", type=int, default=None, help="use the first AT measurements (default: all)")
     p.add_argument("--samples", type=int, default=256, help="posterior samples of the draw")
+    p.add_argument("--seeds", type=lambda v: {int(x) for x in v.split(",")}, default=None, metavar="S,S,...",
+                   help="only the runs of these seeds (default: every BAX run in the files)")
+    p.add_argument("--model", type=json.loads, default=None, metavar="JSON",
+                   help="ModelConfig fields to refit with, e.g. '{\"max_lengthscale\": 2}' (default: the run's)")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
-    runs = [r for f in args.files for r in json.load(open(f))["runs"] if r["spec"]["algorithm"] == "bax"]
+    runs = [r for f in args.files for r in json.load(open(f))["runs"] if r["spec"]["algorithm"] == "bax"
+            and (args.seeds is None or r["spec"]["seed"] in args.seeds)]
     if not runs:
-        p.error("no Multipoint-BAX runs in " + ", ".join(args.files))
+        p.error("no Multipoint-BAX runs" + (f" of seeds {sorted(args.seeds)}" if args.seeds else "") + " in "
+                + ", ".join(args.files))
     for run in runs:
-        print(json.dumps(diagnose(run, args.at, args.samples)), flush=True)
+        print(json.dumps(diagnose(run, args.at, args.samples, model=args.model)), flush=True)
     return 0
 
 

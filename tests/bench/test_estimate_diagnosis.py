@@ -73,3 +73,35 @@ def test_command_line_prints_one_line_per_bax_run(dense_record, tmp_path):
     lines = [json.loads(line) for line in proc.stdout.splitlines()]
     assert [line["key"] for line in lines] == [record["key"]]
     assert lines[0]["true_at_estimate"] == pytest.approx(true_corner, abs=1e-4)
+
+
+def test_sample_argmins_and_a_refit_with_other_model_settings(dense_record):
+    record, _ = dense_record
+    out = diagnose(record, n_samples=16, model={"max_lengthscale": 0.5})
+    # the refit honours the bound on every lengthscale of every observable
+    assert max(max(ls) for ls in out["lengthscales"]) <= 0.5 + 1e-9
+    arg = out["argmins"]
+    assert arg["samples"] == 8 and 0 < arg["valid"] <= 8  # the step's own draw: the run's n_samples
+    assert set(arg["at_bound"]) == {"x1", "x2"}  # per control, by name
+    assert all(0.0 <= f <= 1.0 for f in arg["at_bound"].values())
+    # no control setting beats the stored true optimum (the closed form of toy-parabola)
+    assert arg["true_median"] >= 1.0 - 1e-9
+    # the well-measured model's sample minima lie near the optimum, not at the box's corners
+    assert arg["true_median"] < 1.2
+
+
+def test_unknown_model_settings_are_refused_by_name(dense_record):
+    from pydantic import ValidationError
+
+    record, _ = dense_record
+    with pytest.raises(ValidationError, match="max_lengthscal"):
+        diagnose(record, n_samples=8, model={"max_lengthscal": 2})
+
+
+def test_command_line_seed_filter_names_what_it_did_not_find(dense_record, tmp_path):
+    record, _ = dense_record
+    path = tmp_path / "runs.json"
+    path.write_text(json.dumps({"runs": [record]}))
+    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "estimate_diagnosis.py"), str(path), "--seeds", "7,9"],
+                          capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert proc.returncode == 2 and "no Multipoint-BAX runs of seeds [7, 9]" in proc.stderr
