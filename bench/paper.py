@@ -140,8 +140,10 @@ def replay_one(run: dict, update: dict, variant: str | None) -> dict:
     import torch
 
     from multipoint.bax import MultipointBAX
+    from multipoint.runtime import keep_freed_memory
 
     torch.set_num_threads(1)
+    keep_freed_memory()
     t0 = time.perf_counter()
     bad = sorted(set(update) - set(ESTIMATE_ONLY))
     if bad:
@@ -181,7 +183,10 @@ def run_one(spec: RunSpec) -> dict:
     """Run ``spec`` (in a Dask worker) and return its curve: measurements ``(T,)`` and true/optimum ``(T,)``."""
     import torch
 
+    from multipoint.runtime import keep_freed_memory
+
     torch.set_num_threads(1)  # one run per worker process; the workers already fill the cores
+    keep_freed_memory()  # Dask's workers trim the heap eagerly: a BAX step then runs about 1.8x slower
     t0 = time.perf_counter()
     problem = make_benchmark_problem(spec)
     opt = float(problem.optimum.value)

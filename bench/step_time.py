@@ -20,6 +20,7 @@ import time
 import torch
 
 from multipoint.bax import BAXConfig, MultipointBAX
+from multipoint.runtime import keep_freed_memory
 from multipoint_toys.parabola import ToyParabola
 
 
@@ -59,6 +60,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    keep_freed_memory()  # as `multipoint run` does
     result = {"torch_threads": torch.get_num_threads(), "problem": "toy-parabola, 3 controls + 1 measurement",
               "results": [time_steps(n, args.samples, args.repeats) for n in args.n]}
     text = json.dumps(result, indent=2)

@@ -165,8 +165,10 @@ def cmd_problems(args) -> int:
 def _execute(problem, bax, n_measurements: int, out: Path, metadata: dict, args) -> int:
     from .diagnostics import Diagnostics
     from .progress import ProgressPrinter
+    from .runtime import keep_freed_memory
     from .store import RunRecord
 
+    keep_freed_memory()  # a long run: reuse freed tensor memory instead of faulting fresh pages in each step
     out.mkdir(parents=True, exist_ok=True)
     problem.bind_run_dir(out)
     diagnostics = Diagnostics(bax, problem, run_dir=out)

@@ -1,0 +1,50 @@
+"""Process-level settings for long optimisation runs: faster, with every result unchanged.
+
+A Multipoint-BAX step allocates and frees tensors of tens of MB hundreds of times (the virtual objective's
+sample x candidate x setting grids, their gradients). glibc serves every block above its mmap threshold
+(at most 32 MiB) with fresh pages from the kernel and unmaps it on free, and trims the heap top back to the
+kernel as soon as more than ``M_TRIM_THRESHOLD`` is free; each fresh 4 KiB page then costs a page fault and
+its zeroing. Dask's worker processes make it worse (their nanny sets ``MALLOC_TRIM_THRESHOLD_=65536``).
+Measured (emittance step at 150 observations, one thread, on this project's 2-core VMs): 4.7 million minor
+faults and 20 s of system time in 61 s of CPU with Dask's setting, 0.7 million with glibc's defaults and
+0.1 million once freed memory is kept; a step 15.7 s -> 8.5 s against Dask's setting, about 7% faster
+against glibc's defaults.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import sys
+
+# mallopt parameters (glibc <malloc.h>)
+_M_TRIM_THRESHOLD = -1
+_M_TOP_PAD = -2
+_M_MMAP_MAX = -4
+
+
+def keep_freed_memory(top_pad_bytes: int = 1 << 30) -> bool:
+    """Ask glibc's allocator to keep freed memory for reuse instead of returning it to the kernel.
+
+    Every allocation then comes from the heap (no mmap), the heap is never trimmed, and it grows by at
+    least ``top_pad_bytes`` at a time, so the same pages serve the same tensors again and again. The price
+    is that the process keeps its peak memory (about 0.6 GB for an emittance run) until it exits.
+
+    Process-wide and idempotent. Returns whether it applied: ``False`` on a C library without ``mallopt``
+    (macOS, musl), where nothing changes.
+    """
+    if top_pad_bytes < 0:
+        raise ValueError(f"top_pad_bytes={top_pad_bytes!r}: expected a non-negative number of bytes")
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    top_pad = min(top_pad_bytes, 2**31 - 1)  # an int in mallopt's signature
+    ok = mallopt(_M_MMAP_MAX, 0) == 1
+    ok &= mallopt(_M_TRIM_THRESHOLD, 2**31 - 1) == 1
+    ok &= mallopt(_M_TOP_PAD, top_pad) == 1
+    return bool(ok)
