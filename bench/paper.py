@@ -310,6 +310,22 @@ def _fmt_mean(mean: float, se: float) -> str:
     return f"{mean:.3f}" + ("" if math.isnan(se) else f" ± {se:.3f}")
 
 
+def _run_files(settings: dict) -> list[str]:
+    """The output files a merged output was made from, nested merges flattened, in merge order."""
+    out: list[str] = []
+    for entry in settings["merged"]:
+        out.extend(_run_files(entry) if "merged" in entry else [entry["file"]])
+    return out
+
+
+def _settings_line(settings: dict) -> str:
+    if "merged" not in settings:
+        return f"Settings: `{json.dumps(settings, sort_keys=True)}`"
+    files = list(dict.fromkeys(_run_files(settings)))
+    return (f"Merged from {len(files)} output files (each one's settings are in the JSON's `settings`): "
+            + ", ".join(f"`{f}`" for f in files))
+
+
 def table_markdown(rows: list[dict], settings: dict) -> str:
     """The markdown table of measurements needed to get within 10% / 5% of the optimum."""
     lines = ["# Measurements to get within 10% / 5% of the true optimum", "",
@@ -320,7 +336,7 @@ def table_markdown(rows: list[dict], settings: dict) -> str:
              "median-over-seeds curve is within the tolerance. 'mean at N': the mean over seeds and its standard",
              "error at N measurements (what the paper's figures 6 and 7 plot); the mean curve's own 'stays within'",
              "is in the sentences below the table.", "",
-             f"Settings: `{json.dumps(settings, sort_keys=True)}`", "",
+             _settings_line(settings), "",
              "| problem | noise | algorithm | seeds | budget | within 10%: median [q25, q75] | seeds in | "
              "median curve | within 5%: median [q25, q75] | seeds in | median curve | final ratio (median) | "
              + " | ".join(f"mean at {n}" for n in CHECKPOINTS) + " |",

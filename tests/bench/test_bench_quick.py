@@ -131,3 +131,21 @@ def test_reestimate_from_the_command_line(quick, tmp_path):
     for r in again["runs"]:
         assert r["spec"]["variant"] == "est16" and r["spec"]["bax"]["config"]["estimate_samples"] == 16
         assert r["points"] == recorded[r["replay_of"]]["points"]
+
+
+def test_merge_unites_runs_once_each_and_names_its_sources(quick, tmp_path):
+    # two partial outputs sharing one run, then a merge of that merge with a third file: every run once, the
+    # summary recomputed from the union, and the table names the three leaf files (not a nested JSON blob)
+    _, data = quick
+    paper = _paper_module()
+    runs = data["runs"]
+    parts = {"a": runs[:4], "b": runs[3:], "c": runs[:1]}
+    for name, part in parts.items():
+        (tmp_path / f"{name}.json").write_text(json.dumps(dict(settings={"seeds": 2}, runs=part)))
+    first = paper.merge([str(tmp_path / "a.json"), str(tmp_path / "b.json")], str(tmp_path), "ab", False)
+    paths = paper.merge([first["json"], str(tmp_path / "c.json")], str(tmp_path), "abc", False)
+    merged = json.loads(Path(paths["json"]).read_text())
+    assert sorted(r["key"] for r in merged["runs"]) == sorted(r["key"] for r in runs)
+    assert {r["algorithm"]: r["n_seeds"] for r in merged["summary"]} == {"bax": 2, "bo": 2, "nm": 2}
+    table = Path(paths["table"]).read_text()
+    assert "Merged from 3 output files" in table and "`a.json`, `b.json`, `c.json`" in table
