@@ -19,9 +19,7 @@ run (one JSON line), objective values divided by the true optimum:
   go there.
 
 ``--model JSON`` refits with other model settings (``ModelConfig`` fields, e.g. ``'{"max_lengthscale": 2}'``)
-on the same measurements, to see how they change the two views; ``--bax JSON`` replaces other ``BAXConfig``
-fields of the step's draw (e.g. ``'{"hyperparameter_groups": 4}'``: then ``argmins`` also has ``groups``,
-per group of samples its lengthscales and its share of minima at each bound).
+on the same measurements, to see how they change the two views.
 
 Reading it: ``model_at_estimate`` close to ``true_at_estimate`` with a small ``p_optimum_better`` means the
 model is right where it measured and confidently wrong about the optimum's region: too few measurements
@@ -46,11 +44,10 @@ from paper import RunSpec, bax_config, make_benchmark_problem, recorded_measurem
 
 
 def diagnose(run: dict, at: int | None = None, n_samples: int = 256, seed: int = 11,
-             model: dict | None = None, bax_fields: dict | None = None) -> dict:
+             model: dict | None = None) -> dict:
     """The figures above for one recorded BAX run, using its first ``at`` measurements (``None``: all).
 
-    ``model``: ``ModelConfig`` fields replacing the run's (``None``: the run's own model); ``bax_fields``:
-    other ``BAXConfig`` fields replacing the run's.
+    ``model``: ``ModelConfig`` fields replacing the run's (``None``: the run's own model).
     """
     from multipoint.bax import MultipointBAX
     from multipoint.samples import PathwiseSamples
@@ -73,8 +70,6 @@ def diagnose(run: dict, at: int | None = None, n_samples: int = 256, seed: int =
         if model:
             config = config.model_copy(update={"model": config.model.model_validate(
                 {**config.model.model_dump(), **model})})
-        if bax_fields:
-            config = config.model_validate({**config.model_dump(), **bax_fields})
         bax = MultipointBAX.for_problem(problem, config)
         bax.observe(X[:n], Y[:n])
         bax.fit()
@@ -115,21 +110,6 @@ def sample_argmins(problem, bax, optimum: float) -> dict:
     if best.shape[0]:
         out["at_bound"] = {name: round(float(f), 3) for name, f in zip(bax.domain.control_names, at_bound.mean(0))}
         out["true_median"] = round(float((problem.true_objective(best) / optimum).median()), 4)
-    sizes = bax.samples.group_sizes
-    if len(sizes) > 1:
-        groups, start = [], 0
-        for g, size in enumerate(sizes):
-            in_group = ok.clone()
-            in_group[:start] = False
-            in_group[start + size:] = False
-            bound = at_bound[in_group[ok]]
-            groups.append(dict(valid=int(in_group.sum()),
-                               lengthscales=[[round(float(v), 3) for v in states[g].lengthscale]
-                                             for states in bax.samples.group_states],
-                               at_bound={name: round(float(f), 3) for name, f in
-                                         zip(bax.domain.control_names, bound.mean(0))} if bound.shape[0] else None))
-            start += size
-        out["groups"] = groups
     return out
 
 
@@ -142,8 +122,6 @@ def main(argv=None) -> int:
                    help="only the runs of these seeds (default: every BAX run in the files)")
     p.add_argument("--model", type=json.loads, default=None, metavar="JSON",
                    help="ModelConfig fields to refit with, e.g. '{\"max_lengthscale\": 2}' (default: the run's)")
-    p.add_argument("--bax", type=json.loads, default=None, metavar="JSON",
-                   help="other BAXConfig fields of the draw, e.g. '{\"hyperparameter_groups\": 4}'")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     runs = [r for f in args.files for r in json.load(open(f))["runs"] if r["spec"]["algorithm"] == "bax"
@@ -152,7 +130,7 @@ def main(argv=None) -> int:
         p.error("no Multipoint-BAX runs" + (f" of seeds {sorted(args.seeds)}" if args.seeds else "") + " in "
                 + ", ".join(args.files))
     for run in runs:
-        print(json.dumps(diagnose(run, args.at, args.samples, model=args.model, bax_fields=args.bax)), flush=True)
+        print(json.dumps(diagnose(run, args.at, args.samples, model=args.model)), flush=True)
     return 0
 
 

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from typing import Sequence
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor
 
 from .acquisition import AcquisitionConfig, PathEIG, PredictiveEntropy, optimize_acquisition
@@ -51,21 +51,9 @@ class BAXConfig(BaseModel):
     estimate_samples: int | None = Field(None, ge=1, description="posterior samples the estimate averages over "
                                          "(None: the step's own n_samples draws); more samples steady the "
                                          "estimate of a vague model at a proportional cost")
-    hyperparameter_groups: int = Field(1, ge=1, description="the step's samples come in this many groups, the "
-                                       "first from the fitted hyperparameters, each other from a draw of their "
-                                       "Laplace posterior (multipoint.hyperposterior): execution paths then also "
-                                       "go where a variable the fit deems irrelevant could matter. The estimate "
-                                       "keeps samples of the fit alone. 1: the fit only (the paper)")
     seed: int = 0
     model: ModelConfig = Field(default_factory=ModelConfig)
     acquisition: AcquisitionConfig = Field(default_factory=AcquisitionConfig)
-
-    @model_validator(mode="after")
-    def _groups_fit_samples(self) -> "BAXConfig":
-        if self.hyperparameter_groups > self.n_samples:
-            raise ValueError(f"hyperparameter_groups={self.hyperparameter_groups}: expected at most n_samples="
-                             f"{self.n_samples} (one group per sample at most)")
-        return self
 
 
 @dataclass
@@ -177,8 +165,7 @@ class MultipointBAX:
         if self._fitted_n != self.n_observations:
             self.model.fit(self.X, self.Y, seed=self._step_seed(1))
             self._samples = PathwiseSamples(self.model, self.config.n_samples, self.config.n_features,
-                                            seed=self._step_seed(2),
-                                            hyperparameter_groups=self.config.hyperparameter_groups)
+                                            seed=self._step_seed(2))
             self._fitted_n = self.n_observations
         return self.model
 
@@ -259,12 +246,9 @@ class MultipointBAX:
         if not self.model_ready:
             return None
         self.fit()
-        cfg, vo = self.config, self.virtual_objective
-        k = cfg.estimate_samples or cfg.n_samples
-        # the step's own samples unless another number is asked for, or they mix in drawn hyperparameters:
-        # the estimate is the fit's view (samples of a drawn short lengthscale scatter their minima)
-        own = k == cfg.n_samples and cfg.hyperparameter_groups == 1
-        samples = self.samples if own else PathwiseSamples(self.model, k, cfg.n_features, seed=self._step_seed(7))
+        k, vo = self.config.estimate_samples, self.virtual_objective
+        samples = self.samples if k is None or k == self.config.n_samples else PathwiseSamples(
+            self.model, k, self.config.n_features, seed=self._step_seed(7))
 
         risk, minimiser, seed = self.config.estimate_risk, _estimate_minimiser(vo), self._step_seed(6)
         candidates = self.domain.sobol_controls(minimiser.n_candidates, seed)  # the minimiser's own

@@ -25,16 +25,6 @@ from .kernels import kernel_matrix
 from .measurement_factors import FeatureFactor, PolynomialFactor, feature_kernel_gpytorch
 
 JITTER = 1e-8  # relative to the output scale, added to the noisy kernel matrix before Cholesky
-MIN_LENGTHSCALE = 2.5e-2  # unit cube: a lower bound that keeps the kernel matrix well conditioned
-OUTPUTSCALE_PRIOR = (0.0, 1.0)  # LogNormal (loc, scale) of the output scale (standardised targets)
-
-
-def lengthscale_prior(d: int) -> tuple[float, float]:
-    """LogNormal ``(loc, scale)`` of every lengthscale of a kernel over ``d`` unit-cube variables.
-
-    Its median grows like ``sqrt(d)`` (Hvarfner et al. 2024): the more variables, the smoother a priori.
-    """
-    return math.sqrt(2.0) + 0.5 * math.log(d), math.sqrt(3.0)
 
 
 class ModelConfig(BaseModel):
@@ -392,12 +382,11 @@ def _fit_gpytorch(U: Tensor, ys: Tensor, config: ModelConfig, noise_var: float |
     from gpytorch.priors import LogNormalPrior
 
     d = U.shape[-1] if dims is None else len(dims[0])
-    loc, scale = lengthscale_prior(d)
-    ls_prior = LogNormalPrior(loc=loc, scale=scale)
+    ls_prior = LogNormalPrior(loc=math.sqrt(2.0) + 0.5 * math.log(d), scale=math.sqrt(3.0))
     if config.max_lengthscale is None:
-        ls_constraint = GreaterThan(MIN_LENGTHSCALE, transform=None, initial_value=ls_prior.mode)
+        ls_constraint = GreaterThan(2.5e-2, transform=None, initial_value=ls_prior.mode)
     else:
-        ls_constraint = Interval(MIN_LENGTHSCALE, config.max_lengthscale, transform=None,
+        ls_constraint = Interval(2.5e-2, config.max_lengthscale, transform=None,
                                  initial_value=min(float(ls_prior.mode), 0.5 * config.max_lengthscale))
     ls_kwargs = dict(ard_num_dims=d, lengthscale_prior=ls_prior, lengthscale_constraint=ls_constraint)
     if dims is not None:
@@ -413,7 +402,7 @@ def _fit_gpytorch(U: Tensor, ys: Tensor, config: ModelConfig, noise_var: float |
             from gpytorch.kernels import PolynomialKernel
 
             base = base * PolynomialKernel(power=config.degree, active_dims=dims[1])
-        covar = ScaleKernel(base, outputscale_prior=LogNormalPrior(*OUTPUTSCALE_PRIOR))
+        covar = ScaleKernel(base, outputscale_prior=LogNormalPrior(0.0, 1.0))
         covar.outputscale = 1.0
     train_Y = ys.unsqueeze(-1)
     if noise_var is not None:

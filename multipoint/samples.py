@@ -21,7 +21,6 @@ import math
 import torch
 from torch import Tensor
 
-from .hyperposterior import draw_states
 from .kernels import kernel_matrix, spectral_frequencies
 from .model import ExactGPState, ObservableModel
 
@@ -38,24 +37,13 @@ class PathwiseSamples:
         n_features: random Fourier features of the prior part (its approximation error falls as
             ``1/sqrt(n_features)``; the data update is exact).
         seed: fixes the frequencies, the weights and the noise draws.
-        hyperparameter_groups: ``G``: the samples come in ``G`` consecutive groups of (nearly) equal size; the
-            first uses the fitted hyperparameters, each other a draw from their Laplace approximation
-            (:mod:`multipoint.hyperposterior`), so the samples also carry the hyperparameters' uncertainty.
-            1: every sample from the fit.
-
-    Attributes:
-        group_states: per observable, the ``G`` GP states the groups were drawn from (the fit's first).
-        group_sizes: the ``G`` group sizes, summing to ``S``.
     """
 
-    def __init__(self, model: ObservableModel, n_samples: int, n_features: int = 1024, seed: int = 0,
-                 hyperparameter_groups: int = 1):
+    def __init__(self, model: ObservableModel, n_samples: int, n_features: int = 1024, seed: int = 0):
         if n_samples < 1:
             raise ValueError(f"n_samples={n_samples}: expected at least 1")
         if n_features < 1:
             raise ValueError(f"n_features={n_features}: expected at least 1")
-        if not 1 <= hyperparameter_groups <= n_samples:
-            raise ValueError(f"hyperparameter_groups={hyperparameter_groups}: expected 1 to n_samples={n_samples}")
         if not model.fitted:
             raise RuntimeError("PathwiseSamples: the model is not fitted")
         self.model = model
@@ -63,17 +51,7 @@ class PathwiseSamples:
         self.n_samples = n_samples
         self.n_features = n_features
         gen = torch.Generator().manual_seed(int(seed))
-        G = hyperparameter_groups
-        self.group_sizes = [n_samples // G + (1 if g < n_samples % G else 0) for g in range(G)]
-        if G == 1:
-            self.group_states = [[s] for s in model.states]
-            self._parts = [_pathwise_class(s)(s, n_samples, n_features, gen) for s in model.states]
-        else:
-            cap = model.config.max_lengthscale
-            self.group_states = [[s] + draw_states(s, G - 1, gen, cap) for s in model.states]
-            self._parts = [_Groups([_pathwise_class(t)(t, k, n_features, gen)
-                                    for t, k in zip(states, self.group_sizes)], self.group_sizes)
-                           for states in self.group_states]
+        self._parts = [_pathwise_class(s)(s, n_samples, n_features, gen) for s in model.states]
 
     def __call__(self, X: Tensor) -> Tensor:
         """Values ``(S, n, m)`` at joint points ``X (S, n, d)`` or ``(1, n, d)``, physical units."""
@@ -101,25 +79,6 @@ class PathwiseSamples:
         Uz = (settings - lo) / (hi - lo)
         ci, mi = list(dom.control_index), list(dom.measurement_index)
         return torch.stack([p.scan_grid(Uc, Uz, ci, mi) for p in self._parts], -1)
-
-
-class _Groups:
-    """Samples of one observable in consecutive groups, each group its own pathwise part (its own GP state)."""
-
-    def __init__(self, parts: list, sizes: list[int]):
-        self.parts, self.sizes = parts, sizes
-
-    def __call__(self, U: Tensor) -> Tensor:
-        """Physical values ``(S, n)`` at unit-cube points ``U (S or 1, n, d)``."""
-        if U.shape[0] == 1:
-            return torch.cat([p(U) for p in self.parts], 0)
-        return torch.cat([p(u) for p, u in zip(self.parts, U.split(self.sizes, 0))], 0)
-
-    def scan_grid(self, Uc: Tensor, Uz: Tensor, ci: list[int], mi: list[int]) -> Tensor:
-        """Physical values ``(S, C, M)`` on unit-cube controls ``Uc (S or 1, C, dc)`` x settings ``Uz (M, dm)``."""
-        if Uc.shape[0] == 1:
-            return torch.cat([p.scan_grid(Uc, Uz, ci, mi) for p in self.parts], 0)
-        return torch.cat([p.scan_grid(u, Uz, ci, mi) for p, u in zip(self.parts, Uc.split(self.sizes, 0))], 0)
 
 
 class _PathwiseObservable:
