@@ -21,6 +21,11 @@ run (one JSON line), objective values divided by the true optimum:
 ``--model JSON`` refits with other model settings (``ModelConfig`` fields, e.g. ``'{"max_lengthscale": 2}'``)
 on the same measurements, to see how they change the two views.
 
+``--renoise N`` asks whether the points or the noise let the estimate down: the simulator is measured again
+at the run's first ``--at`` points, without noise (``clean``) and with ``N`` fresh noise draws
+(``renoise``), and the model refitted to each set gives its estimate (true objective / optimum, controls).
+A good ``clean`` estimate with scattered ``renoise`` ones says the points would do and the noise misleads.
+
 Reading it: ``model_at_estimate`` close to ``true_at_estimate`` with a small ``p_optimum_better`` means the
 model is right where it measured and confidently wrong about the optimum's region: too few measurements
 went there (an exploration failure, which no estimate setting mends). A ``p_optimum_better`` near 0.5 or
@@ -33,6 +38,7 @@ draw, ``estimate_samples``, can help).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -49,7 +55,6 @@ def diagnose(run: dict, at: int | None = None, n_samples: int = 256, seed: int =
 
     ``model``: ``ModelConfig`` fields replacing the run's (``None``: the run's own model).
     """
-    from multipoint.bax import MultipointBAX
     from multipoint.samples import PathwiseSamples
 
     X, Y = recorded_measurements(run)
@@ -66,13 +71,7 @@ def diagnose(run: dict, at: int | None = None, n_samples: int = 256, seed: int =
     try:
         if problem.optimum is None:
             raise ValueError(f"problem {spec.problem!r} has no known optimum to diagnose against")
-        config = bax_config(spec)
-        if model:
-            config = config.model_copy(update={"model": config.model.model_validate(
-                {**config.model.model_dump(), **model})})
-        bax = MultipointBAX.for_problem(problem, config)
-        bax.observe(X[:n], Y[:n])
-        bax.fit()
+        bax = _fitted(problem, spec, X[:n], Y[:n], model)
         optimum = float(problem.optimum.value)
         controls = torch.stack([torch.as_tensor(problem.optimum.controls, dtype=torch.float64).reshape(-1),
                                 torch.tensor(run["estimate_controls"][i], dtype=torch.float64)])  # (2, dc)
@@ -96,6 +95,47 @@ def diagnose(run: dict, at: int | None = None, n_samples: int = 256, seed: int =
     out["lengthscales"] = [[round(v, 3) for v in h["lengthscale"]] for h in bax.model.hyperparameters()]
     out["argmins"] = argmins
     return out
+
+
+def _fitted(problem, spec: RunSpec, X, Y, model: dict | None):
+    """A :class:`MultipointBAX` of the run's settings (``model``: other ``ModelConfig`` fields) fitted to ``X, Y``."""
+    from multipoint.bax import MultipointBAX
+
+    config = bax_config(spec)
+    if model:
+        fields = {**config.model.model_dump(), **model}
+        config = config.model_copy(update={"model": config.model.model_validate(fields)})
+    bax = MultipointBAX.for_problem(problem, config)
+    bax.observe(X, Y)
+    bax.fit()
+    return bax
+
+
+def noise_sensitivity(run: dict, at: int | None, draws: int, model: dict | None = None) -> dict:
+    """The estimate from the run's first ``at`` points measured again: without noise, and with ``draws`` fresh
+    noise draws (seeds 100000 + i); per set the true objective at the estimate / optimum and its controls."""
+    X, _ = recorded_measurements(run)
+    X = X[: X.shape[0] if at is None else int(at)]
+    spec = RunSpec(**run["spec"])
+    problem = make_benchmark_problem(spec)  # the run's own model settings (its assumed noise)
+    try:
+        optimum = float(problem.optimum.value)
+
+        def estimate_from(remeasure: RunSpec) -> dict:
+            source = make_benchmark_problem(remeasure)
+            try:
+                Y = source.measure(X).values
+            finally:
+                source.close()
+            controls = _fitted(problem, spec, X, Y, model).estimate().controls
+            true = float(problem.true_objective(controls.reshape(1, -1))[0]) / optimum
+            return dict(true=round(true, 4), controls=[round(float(c), 5) for c in controls])
+
+        clean = estimate_from(dataclasses.replace(spec, noise=0.0))
+        renoise = [estimate_from(dataclasses.replace(spec, seed=90_000 + i)) for i in range(draws)]
+    finally:
+        problem.close()
+    return dict(clean=clean, renoise=renoise)
 
 
 def sample_argmins(problem, bax, optimum: float) -> dict:
@@ -122,6 +162,8 @@ def main(argv=None) -> int:
                    help="only the runs of these seeds (default: every BAX run in the files)")
     p.add_argument("--model", type=json.loads, default=None, metavar="JSON",
                    help="ModelConfig fields to refit with, e.g. '{\"max_lengthscale\": 2}' (default: the run's)")
+    p.add_argument("--renoise", type=int, default=0, metavar="N",
+                   help="also re-measure the run's points without noise and with N fresh noise draws, and refit")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     runs = [r for f in args.files for r in json.load(open(f))["runs"] if r["spec"]["algorithm"] == "bax"
@@ -130,7 +172,10 @@ def main(argv=None) -> int:
         p.error("no Multipoint-BAX runs" + (f" of seeds {sorted(args.seeds)}" if args.seeds else "") + " in "
                 + ", ".join(args.files))
     for run in runs:
-        print(json.dumps(diagnose(run, args.at, args.samples, model=args.model)), flush=True)
+        out = diagnose(run, args.at, args.samples, model=args.model)
+        if args.renoise:
+            out["noise_sensitivity"] = noise_sensitivity(run, args.at, args.renoise, args.model)
+        print(json.dumps(out), flush=True)
     return 0
 
 

@@ -12,7 +12,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "bench"))
 
-from estimate_diagnosis import diagnose  # noqa: E402
+from estimate_diagnosis import diagnose, noise_sensitivity  # noqa: E402
 from paper import RunSpec, make_benchmark_problem  # noqa: E402
 
 
@@ -105,3 +105,16 @@ def test_command_line_seed_filter_names_what_it_did_not_find(dense_record, tmp_p
     proc = subprocess.run([sys.executable, str(ROOT / "bench" / "estimate_diagnosis.py"), str(path), "--seeds", "7,9"],
                           capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert proc.returncode == 2 and "no Multipoint-BAX runs of seeds [7, 9]" in proc.stderr
+
+
+def test_noise_sensitivity_remeasures_the_runs_points(dense_record):
+    record, _ = dense_record
+    out = noise_sensitivity(record, at=None, draws=2)
+    assert len(out["renoise"]) == 2
+    # 400 points at a small noise pin the closed-form optimum down, with or without noise
+    for estimate in [out["clean"], *out["renoise"]]:
+        assert 1.0 - 1e-9 <= estimate["true"] <= 1.05
+        assert len(estimate["controls"]) == 2
+    # fresh noise draws are other data: the two refits land on other controls, the clean one on a third
+    a, b, c = out["renoise"][0]["controls"], out["renoise"][1]["controls"], out["clean"]["controls"]
+    assert a != b and c not in (a, b)
