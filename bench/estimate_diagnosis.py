@@ -28,9 +28,9 @@ A good ``clean`` estimate with scattered ``renoise`` ones says the points would 
 
 Reading it: ``model_at_estimate`` close to ``true_at_estimate`` with a small ``p_optimum_better`` means the
 model is right where it measured and confidently wrong about the optimum's region: too few measurements
-went there (an exploration failure, which no estimate setting mends). A ``p_optimum_better`` near 0.5 or
-above means the model does not tell the two apart: the miss is the noise of the argmin (a larger estimate
-draw, ``estimate_samples``, can help).
+went there, or their noise misled the model (``--renoise`` tells which; on the lcls-nn misses, the
+noise). A ``p_optimum_better`` near 0.5 or above means the model does not tell the two apart: the miss is
+the noise of the argmin (a larger estimate draw, ``estimate_samples``, can help).
 
     python bench/estimate_diagnosis.py bench/results/lcls-nn_noise0.1_bax200_seeds6-9.json
 """
@@ -165,6 +165,8 @@ def main(argv=None) -> int:
     p.add_argument("--renoise", type=int, default=0, metavar="N",
                    help="also re-measure the run's points without noise and with N fresh noise draws, and refit")
     args = p.parse_args(argv)
+    if args.renoise < 0:
+        p.error(f"--renoise {args.renoise}: expected a number of noise draws, 0 or more")
     torch.set_num_threads(1)
     runs = [r for f in args.files for r in json.load(open(f))["runs"] if r["spec"]["algorithm"] == "bax"
             and (args.seeds is None or r["spec"]["seed"] in args.seeds)]
