@@ -119,6 +119,8 @@ def noise_sensitivity(run: dict, at: int | None, draws: int, model: dict | None 
     spec = RunSpec(**run["spec"])
     problem = make_benchmark_problem(spec)  # the run's own model settings (its assumed noise)
     try:
+        if problem.optimum is None:
+            raise ValueError(f"problem {spec.problem!r} has no known optimum to diagnose against")
         optimum = float(problem.optimum.value)
 
         def estimate_from(remeasure: RunSpec) -> dict:
