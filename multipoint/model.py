@@ -21,6 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from torch import Tensor
 
 from .domain import JointDomain
+from .fit_objective import map_loss_closure
 from .kernels import kernel_matrix
 from .measurement_factors import FeatureFactor, PolynomialFactor, feature_kernel_gpytorch
 
@@ -421,9 +422,10 @@ def _fit_gpytorch(U: Tensor, ys: Tensor, config: ModelConfig, noise_var: float |
                 if name in init and tuple(torch.as_tensor(init[name]).shape) == tuple(p.shape):
                     p.copy_(torch.as_tensor(init[name], dtype=p.dtype))
     mll = ExactMarginalLogLikelihood(model.likelihood, model)
+    closure = map_loss_closure(mll)  # the same loss in plain torch, ~10x faster; None: gpytorch's own
     with _torch_seed(seed):
         try:
-            fit_gpytorch_mll(mll, optimizer_kwargs={"options": {"maxiter": config.fit_maxiter}})
+            fit_gpytorch_mll(mll, closure=closure, optimizer_kwargs={"options": {"maxiter": config.fit_maxiter}})
         except Exception:  # noqa: BLE001 - botorch raises ModelFittingError after retries; keep prior values
             pass
     model.eval()

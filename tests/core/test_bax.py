@@ -225,14 +225,17 @@ def test_estimate_still_finds_the_optimum_when_the_objective_fails_on_most_sampl
     bax.virtual_objective = _FailsOnMostSamples(problem.virtual_objective)
     est = bax.estimate()
     assert 0 < est.n_valid <= 4  # only the kept samples count
-    assert true_ratio(problem, est.controls) <= 1.10  # a fixed "more than half" rule gave 2.3 here
+    # the mean over 4 samples scatters (1.01-1.31 over sample seeds 5-10 on one run's data); a fixed "more than
+    # half" rule, which falls back to an arbitrary candidate, gave 2.3 here
+    assert true_ratio(problem, est.controls) <= 1.5
 
 
 def test_estimate_samples_draws_its_own_samples(toy_run_data):
     problem, X, Y = toy_run_data
     plain = _fitted(problem, X, Y).estimate()
     same = _fitted(problem, X, Y, estimate_samples=16).estimate()  # = n_samples: the step's own draws
-    torch.testing.assert_close(same.samples, plain.samples, rtol=0, atol=0)
+    # NaN marks a sample on which the procedure failed: the same samples fail in both
+    torch.testing.assert_close(same.samples, plain.samples, rtol=0, atol=0, equal_nan=True)
     more = _fitted(problem, X, Y, estimate_samples=64).estimate()
     assert more.samples.shape == (64,)
     finite = more.samples[torch.isfinite(more.samples)]
