@@ -129,7 +129,14 @@ class _PathwiseObservable:
         a = Uc @ self.W[:, ci].T + self.b  # (S', C, F)
         bz = Uz @ self.W[:, mi].T  # (M, F)
         w = self.w.unsqueeze(1)  # (S, 1, F)
-        prior = (torch.cos(a) * w) @ torch.cos(bz).T - (torch.sin(a) * w) @ torch.sin(bz).T  # (S, C, M)
+        S, C, M, F = self.w.shape[0], a.shape[1], bz.shape[0], bz.shape[1]
+        if a.shape[0] == 1 and M < C:
+            # controls shared by all samples, more of them than settings: weigh the settings' features instead
+            # of the controls' ((S, M, F) products, not (S, C, F)) and do one (C, F) x (F, S M) product
+            cos_w, sin_w = (w * torch.cos(bz)).reshape(S * M, F), (w * torch.sin(bz)).reshape(S * M, F)
+            prior = (torch.cos(a[0]) @ cos_w.T - torch.sin(a[0]) @ sin_w.T).reshape(C, S, M).transpose(0, 1)
+        else:
+            prior = (torch.cos(a) * w) @ torch.cos(bz).T - (torch.sin(a) * w) @ torch.sin(bz).T  # (S, C, M)
         prior = self.scale * prior
         update = _data_update_on_grid(st, Uc, Uz, ci, mi, self.v)
         return st.y_mean + st.y_std * (st.mean + prior + update)

@@ -54,6 +54,12 @@ def test_scan_grid_equals_pointwise_evaluation(kernel, measurement_kernel):
     torch.testing.assert_close(grid, direct, rtol=1e-9, atol=1e-9)
     shared = f.scan_grid(controls[:1], settings)
     torch.testing.assert_close(shared[0], grid[0], rtol=1e-9, atol=1e-9)
+    # shared controls, more of them than settings (the shape of the minimiser's candidate pass): the prior
+    # takes the other product order
+    many, few = dom.sobol_controls(9, seed=2).unsqueeze(0), settings[::3]  # (1, 9, dc), (3, 1)
+    wide = f.scan_grid(many, few)
+    direct = f(dom.join(many.expand(4, -1, -1).unsqueeze(2), few).reshape(4, 27, 3)).reshape(4, 9, 3, 2)
+    torch.testing.assert_close(wide, direct, rtol=1e-9, atol=1e-9)
 
 
 @pytest.mark.parametrize("kernel, measurement_kernel", KERNELS)
