@@ -90,7 +90,7 @@ def test_fit_with_the_plain_loss_finds_gpytorchs_optimum(fixed_noise, one_thread
         gp, mll = _gp("rbf", fixed_noise, n=60, seed=3)
         fit_gpytorch_mll(mll, closure=map_loss_closure(mll) if plain else None)
         fitted.append((gp.covar_module.base_kernel.lengthscale.detach().reshape(-1),
-                       float(gp.covar_module.outputscale), float(gp.likelihood.noise.reshape(-1)[0])))
+                       gp.covar_module.outputscale.item(), gp.likelihood.noise.reshape(-1)[0].item()))
     (ls0, os0, nz0), (ls1, os1, nz1) = fitted
     torch.testing.assert_close(ls1, ls0, rtol=1e-3, atol=0.0)
     assert os1 == pytest.approx(os0, rel=1e-3) and nz1 == pytest.approx(nz0, rel=1e-3)
