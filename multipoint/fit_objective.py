@@ -2,9 +2,9 @@
 
 botorch fits the hyperparameters by L-BFGS-B on the negative MAP objective (log marginal likelihood plus
 log priors, per data point) and evaluates it, with its gradient, about 40 times per fit; a Multipoint-BAX
-step fits each observable twice. Through gpytorch's lazy-operator machinery one evaluation costs about
-10 ms at 150 points, almost all of it Python overhead around a 150 x 150 Cholesky factorisation. This
-module evaluates the same function of the same parameters directly (the value agrees to rounding, checked
+step fits each observable twice. Through gpytorch's lazy operators and autograd through the Cholesky
+factorisation one evaluation at 150 points costs about twice as much CPU as here, where the gradient is
+in closed form. The function is the same, of the same parameters (the value agrees to rounding, checked
 against gpytorch in ``tests/core/test_fit_objective.py``); botorch still drives the fit: parameters,
 bounds, L-BFGS-B, the retries from prior draws.
 
@@ -21,7 +21,7 @@ from typing import Callable
 import torch
 from torch import Tensor
 
-from .kernels import scaled_distance
+from .kernels import kernel_profile, kernel_profile_slope, scaled_distance
 
 
 def _kernel_name(base) -> str | None:
@@ -71,25 +71,12 @@ def map_loss(mll) -> Callable[[], Tensor] | None:
     def loss() -> Tensor:
         noise = model.likelihood.noise.reshape(-1).expand(n)  # (n,): fixed per point, or one learned level
         resid = y - model.mean_module(U)
-        half_quad_logdet = _HalfQuadLogdet.apply(kind, U, base.lengthscale.reshape(-1), covar.outputscale, noise, resid)
-        log_marginal = -half_quad_logdet - 0.5 * log_2pi
+        lengthscale = base.lengthscale.reshape(-1)
+        log_marginal = -_HalfQuadLogdet.apply(kind, U, lengthscale, covar.outputscale, noise, resid) - 0.5 * log_2pi
         log_prior = sum(prior.log_prob(closure(module)).sum() for _, module, prior, closure, _ in model.named_priors())
         return -(log_marginal + log_prior) / n
 
     return loss
-
-
-def _profile_and_slope(kind: str, r2: Tensor) -> tuple[Tensor, Tensor]:
-    """The unit-scale kernel profile ``k(r^2)`` and its derivative ``dk / d(r^2)`` at squared scaled distances."""
-    if kind == "rbf":
-        k = torch.exp(-0.5 * r2)
-        return k, -0.5 * k
-    r = torch.sqrt(r2 + 1e-30)
-    if kind == "matern52":
-        e = torch.exp(-math.sqrt(5.0) * r)
-        return (1.0 + math.sqrt(5.0) * r + 5.0 / 3.0 * r2) * e, -5.0 / 6.0 * (1.0 + math.sqrt(5.0) * r) * e
-    e = torch.exp(-math.sqrt(3.0) * r)  # matern32
-    return (1.0 + math.sqrt(3.0) * r) * e, -1.5 * e
 
 
 class _HalfQuadLogdet(torch.autograd.Function):
@@ -110,7 +97,7 @@ class _HalfQuadLogdet(torch.autograd.Function):
         from linear_operator.utils.cholesky import psd_safe_cholesky
 
         r2 = scaled_distance(U, U, lengthscale)
-        k, slope = _profile_and_slope(kind, r2)
+        k, slope = kernel_profile(kind, r2), kernel_profile_slope(kind, r2)
         L = psd_safe_cholesky(outputscale * k + torch.diag(noise))
         a = torch.cholesky_solve(r.unsqueeze(-1), L).squeeze(-1)
         ctx.save_for_backward(U, lengthscale, outputscale, L, a, k, slope)

@@ -28,22 +28,36 @@ def scaled_distance(A: Tensor, B: Tensor, lengthscale: Tensor) -> Tensor:
     return sq.clamp_min(0.0)
 
 
-def kernel_matrix(kind: str, A: Tensor, B: Tensor, lengthscale: Tensor, outputscale: float | Tensor) -> Tensor:
-    """Covariance ``outputscale * k(A, B)`` for ``A (..., a, d)``, ``B (..., b, d)``: ``(..., a, b)``."""
-    r2 = scaled_distance(A, B, lengthscale)
+def kernel_profile(kind: str, r2: Tensor) -> Tensor:
+    """The unit-scale kernel as a function of the squared scaled distance ``r2``: ``k(r^2)``, same shape."""
     if kind == "rbf":
-        k = torch.exp(-0.5 * r2)
-    elif kind == "matern52":
+        return torch.exp(-0.5 * r2)
+    if kind == "matern52":
         r = torch.sqrt(r2 + 1e-30)
         s5 = math.sqrt(5.0) * r
-        k = (1.0 + s5 + 5.0 / 3.0 * r2) * torch.exp(-s5)
-    elif kind == "matern32":
+        return (1.0 + s5 + 5.0 / 3.0 * r2) * torch.exp(-s5)
+    if kind == "matern32":
         r = torch.sqrt(r2 + 1e-30)
         s3 = math.sqrt(3.0) * r
-        k = (1.0 + s3) * torch.exp(-s3)
-    else:
-        raise ValueError(f"kernel={kind!r}: expected one of {KERNELS}")
-    return outputscale * k
+        return (1.0 + s3) * torch.exp(-s3)
+    raise ValueError(f"kernel={kind!r}: expected one of {KERNELS}")
+
+
+def kernel_profile_slope(kind: str, r2: Tensor) -> Tensor:
+    """``dk / d(r^2)`` of :func:`kernel_profile` (for gradients in closed form), same shape as ``r2``."""
+    if kind == "rbf":
+        return -0.5 * torch.exp(-0.5 * r2)
+    r = torch.sqrt(r2 + 1e-30)
+    if kind == "matern52":
+        return -5.0 / 6.0 * (1.0 + math.sqrt(5.0) * r) * torch.exp(-math.sqrt(5.0) * r)
+    if kind == "matern32":
+        return -1.5 * torch.exp(-math.sqrt(3.0) * r)
+    raise ValueError(f"kernel={kind!r}: expected one of {KERNELS}")
+
+
+def kernel_matrix(kind: str, A: Tensor, B: Tensor, lengthscale: Tensor, outputscale: float | Tensor) -> Tensor:
+    """Covariance ``outputscale * k(A, B)`` for ``A (..., a, d)``, ``B (..., b, d)``: ``(..., a, b)``."""
+    return outputscale * kernel_profile(kind, scaled_distance(A, B, lengthscale))
 
 
 def spectral_frequencies(kind: str, n_features: int, d: int, lengthscale: Tensor,

@@ -422,7 +422,7 @@ def _fit_gpytorch(U: Tensor, ys: Tensor, config: ModelConfig, noise_var: float |
                 if name in init and tuple(torch.as_tensor(init[name]).shape) == tuple(p.shape):
                     p.copy_(torch.as_tensor(init[name], dtype=p.dtype))
     mll = ExactMarginalLogLikelihood(model.likelihood, model)
-    closure = map_loss_closure(mll)  # the same loss in plain torch, ~10x faster; None: gpytorch's own
+    closure = map_loss_closure(mll)  # the same loss in plain torch, half the CPU; None: gpytorch's own
     with _torch_seed(seed):
         try:
             fit_gpytorch_mll(mll, closure=closure, optimizer_kwargs={"options": {"maxiter": config.fit_maxiter}})
