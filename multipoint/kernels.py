@@ -1,8 +1,9 @@
 """Stationary kernels in closed form, and their spectral densities for random Fourier features.
 
-The GP hyperparameters are fitted with gpytorch (see :mod:`multipoint.model`); the posterior algebra of the
-hot loop (pathwise samples, path-conditioned variances) is done with these plain torch functions, so that a
-factorisation computed once per step can be reused and every operation batches freely.
+The GP hyperparameters are fitted by botorch on gpytorch models (see :mod:`multipoint.model`), with the loss
+itself evaluated from these functions (:mod:`multipoint.fit_objective`); the posterior algebra of the hot
+loop (pathwise samples, path-conditioned variances) is done with them too, so that a factorisation computed
+once per step can be reused and every operation batches freely.
 
 Inputs are in the unit cube; ``lengthscale`` has shape ``(d,)``.
 """
