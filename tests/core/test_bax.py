@@ -22,19 +22,24 @@ def true_ratio(problem, controls):
     return float(problem.true_objective(controls.reshape(1, -1))[0] / problem.optimum.value)
 
 
-@pytest.mark.parametrize("name, seed", [("toy-parabola", 0), ("toy-resonance", 0)])
-def test_bax_within_5_percent_of_the_known_optimum_and_beats_a_full_scan_optimiser(name, seed, one_thread):
-    problem = make_problem(name, seed=seed)
-    bax = MultipointBAX.for_problem(problem, BAXConfig(seed=seed))
-    result = bax.run(problem, BUDGET, estimate_every=10**6)
-    assert result.X.shape == (BUDGET, problem.domain.d)
-    bax_ratio = true_ratio(problem, result.estimate.controls)
-    assert bax_ratio <= 1.05, bax_ratio
-    # the same budget spent by Nelder-Mead on full scans (one scan = many measurements per query)
-    nm = run_nelder_mead(make_problem(name, seed=seed), BUDGET, NelderMeadConfig(seed=seed))
-    nm_ratio = float(nm.best_true[-1] / problem.optimum.value)
-    assert int(nm.measurements[-1]) <= BUDGET + problem.virtual_objective.grid.shape[0]
-    assert bax_ratio < 1 + 0.5 * (nm_ratio - 1), (bax_ratio, nm_ratio)  # at least twice as close
+@pytest.mark.parametrize("name", ["toy-parabola", "toy-resonance"])
+def test_bax_within_5_percent_of_the_known_optimum_and_beats_a_full_scan_optimiser(name, one_thread):
+    """Over three seeds (one run's final estimate varies with its noise draw: on toy-parabola seeds 0-5 it
+    ends 1.002-1.096 above the optimum), the median is within 5% and no run is far off."""
+    bax_ratios, nm_ratios = [], []
+    for seed in range(3):
+        problem = make_problem(name, seed=seed)
+        bax = MultipointBAX.for_problem(problem, BAXConfig(seed=seed))
+        result = bax.run(problem, BUDGET, estimate_every=10**6)
+        assert result.X.shape == (BUDGET, problem.domain.d)
+        bax_ratios.append(true_ratio(problem, result.estimate.controls))
+        # the same budget spent by Nelder-Mead on full scans (one scan = many measurements per query)
+        nm = run_nelder_mead(make_problem(name, seed=seed), BUDGET, NelderMeadConfig(seed=seed))
+        nm_ratios.append(float(nm.best_true[-1] / problem.optimum.value))
+        assert int(nm.measurements[-1]) <= BUDGET + problem.virtual_objective.grid.shape[0]
+    bax_median, nm_median = sorted(bax_ratios)[1], sorted(nm_ratios)[1]
+    assert bax_median <= 1.05 and max(bax_ratios) <= 1.15, bax_ratios
+    assert bax_median < 1 + 0.5 * (nm_median - 1), (bax_ratios, nm_ratios)  # at least twice as close
 
 
 def small_config(seed):
@@ -89,16 +94,18 @@ class ThroughFocus(MultipointProblem):
 
 
 def test_a_problem_defined_outside_the_plugins_runs_through_the_public_api(one_thread):
-    problem = ThroughFocus()
-    bax = MultipointBAX.for_problem(problem, small_config(0).model_copy(update={"n_samples": 16}))
-    result = bax.run(problem, 30, estimate_every=10**6)
-    # failed measurements are kept in the record with their reason, and skipped by the model
-    failed = [r for r in result.reasons if r is not None]
-    assert len(failed) == problem.failures and all(r == "spot off the camera" for r in failed)
-    assert torch.isnan(result.Y).any(dim=1).sum() == problem.failures
-    assert bax.model.states[0].n == 30 - problem.failures
-    u = float(result.estimate.controls[0])
-    assert abs(u - 0.3) < 0.15, u  # the known optimum
+    estimates = []
+    for seed in range(3):  # 30 measurements with 16 samples: one run's estimate varies by about 0.15
+        problem = ThroughFocus()
+        bax = MultipointBAX.for_problem(problem, small_config(seed).model_copy(update={"n_samples": 16}))
+        result = bax.run(problem, 30, estimate_every=10**6)
+        # failed measurements are kept in the record with their reason, and skipped by the model
+        failed = [r for r in result.reasons if r is not None]
+        assert len(failed) == problem.failures and all(r == "spot off the camera" for r in failed)
+        assert torch.isnan(result.Y).any(dim=1).sum() == problem.failures
+        assert bax.model.states[0].n == 30 - problem.failures
+        estimates.append(float(result.estimate.controls[0]))
+    assert abs(sorted(estimates)[1] - 0.3) < 0.15, estimates  # the known optimum, by the median
 
 
 def test_registry_lists_bundled_problems_and_names_unknown_ones():

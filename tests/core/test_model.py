@@ -110,3 +110,31 @@ def test_quadratic_measurement_kernel_equals_botorch_and_is_a_parabola_in_z():
     with pytest.raises(ValueError, match="needs exactly one measurement variable"):
         dom2 = JointDomain([control("a", 0, 1), measurement("z1", 0, 1), measurement("z2", 0, 1)])
         ObservableModel(dom2, 1, ModelConfig(measurement_kernel="quadratic")).fit(dom2.sobol(5), torch.ones(5, 1))
+
+
+def test_default_fit_tolerance_reaches_the_tight_fits_map_value(domain):
+    """The default ``fit_ftol`` stops early but at the same MAP objective as scipy's own tolerance (the oracle).
+
+    Each fit is warm-started from the previous one over 40 -> 70 observations, as in a run; a tolerance too
+    loose (1e-2) fails this by stopping where the warm start left it.
+    """
+    from multipoint.model import _map_objective
+
+    X = domain.sobol(70, seed=3)
+    gen = torch.Generator().manual_seed(3)
+    Y = smooth(X) + 0.05 * torch.randn(70, 2, generator=gen, dtype=torch.float64)
+    finals = {}
+    for ftol in (2.2e-9, ModelConfig().fit_ftol, 1e-2):
+        model = ObservableModel(domain, 2, ModelConfig(fit_ftol=ftol, restart_every=0))
+        for n in range(40, 71, 3):
+            model.fit(X[:n], Y[:n])
+        finals[ftol] = [_map_objective(gp) for gp in model.gpytorch_models]
+    tight, default, loose = finals.values()
+    # per point: 0.14 nats over the 70 observations (measured: 1e-3 below the tight fit, or equal)
+    assert default == pytest.approx(tight, abs=2e-3)
+    assert max(t - v for t, v in zip(tight, loose)) > 2e-3  # the check can fail (measured: 0.05)
+
+
+def test_fit_tolerance_must_be_in_0_1():
+    with pytest.raises(ValueError, match="fit_ftol"):
+        ModelConfig(fit_ftol=0.0)
