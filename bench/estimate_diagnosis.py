@@ -76,7 +76,8 @@ def diagnose(run: dict, at: int | None = None, n_samples: int = 256, seed: int =
         controls = torch.stack([torch.as_tensor(problem.optimum.controls, dtype=torch.float64).reshape(-1),
                                 torch.tensor(run["estimate_controls"][i], dtype=torch.float64)])  # (2, dc)
         with torch.no_grad():
-            draw = PathwiseSamples(bax.model, n_samples, bax.config.n_features, seed=seed)
+            draw = PathwiseSamples(bax.model, n_samples, bax.config.n_features, seed=seed,
+                                   grid_precision=bax.config.grid_precision)
             values = problem.virtual_objective.evaluate(draw, controls[None]) / optimum  # (S, 2)
         argmins = sample_argmins(problem, bax, optimum)
     finally:

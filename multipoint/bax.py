@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Literal, Sequence
 
 import torch
 from pydantic import BaseModel, ConfigDict, Field
@@ -51,6 +51,10 @@ class BAXConfig(BaseModel):
     estimate_samples: int | None = Field(None, ge=1, description="posterior samples the estimate averages over "
                                          "(None: the step's own n_samples draws); more samples steady the "
                                          "estimate of a vague model at a proportional cost")
+    grid_precision: Literal["double", "single"] = Field(
+        "single", description="precision of the posterior samples' feature sums on scan grids (the virtual "
+        "objective's largest cost): 'single' sums in float32, about 2x faster, within ~1e-7 of the sample's "
+        "scale of double (see PathwiseSamples)")
     seed: int = 0
     model: ModelConfig = Field(default_factory=ModelConfig)
     acquisition: AcquisitionConfig = Field(default_factory=AcquisitionConfig)
@@ -165,7 +169,7 @@ class MultipointBAX:
         if self._fitted_n != self.n_observations:
             self.model.fit(self.X, self.Y, seed=self._step_seed(1))
             self._samples = PathwiseSamples(self.model, self.config.n_samples, self.config.n_features,
-                                            seed=self._step_seed(2))
+                                            seed=self._step_seed(2), grid_precision=self.config.grid_precision)
             self._fitted_n = self.n_observations
         return self.model
 
@@ -248,7 +252,7 @@ class MultipointBAX:
         self.fit()
         k, vo = self.config.estimate_samples, self.virtual_objective
         samples = self.samples if k is None or k == self.config.n_samples else PathwiseSamples(
-            self.model, k, self.config.n_features, seed=self._step_seed(7))
+            self.model, k, self.config.n_features, seed=self._step_seed(7), grid_precision=self.config.grid_precision)
 
         risk, minimiser, seed = self.config.estimate_risk, _estimate_minimiser(vo), self._step_seed(6)
         candidates = self.domain.sobol_controls(minimiser.n_candidates, seed)  # the minimiser's own

@@ -26,6 +26,7 @@ from .model import ExactGPState, ObservableModel
 
 # bound on doubles materialised at once by one feature block (S x chunk x F): ~128 MB
 _MAX_BLOCK = 1 << 24
+_GRID_DTYPES = {"double": torch.float64, "single": torch.float32}
 
 
 class PathwiseSamples:
@@ -37,13 +38,20 @@ class PathwiseSamples:
         n_features: random Fourier features of the prior part (its approximation error falls as
             ``1/sqrt(n_features)``; the data update is exact).
         seed: fixes the frequencies, the weights and the noise draws.
+        grid_precision: ``"double"``, or ``"single"`` for the feature sums of :meth:`scan_grid` (stationary
+            kernels): the features are computed in double and their products with the weights summed in
+            float32, about twice as fast. A sample's values then differ from pointwise evaluation by ~1e-7 of
+            its prior scale (float32 rounding over ``n_features`` terms), far below any model noise.
     """
 
-    def __init__(self, model: ObservableModel, n_samples: int, n_features: int = 1024, seed: int = 0):
+    def __init__(self, model: ObservableModel, n_samples: int, n_features: int = 1024, seed: int = 0,
+                 grid_precision: str = "double"):
         if n_samples < 1:
             raise ValueError(f"n_samples={n_samples}: expected at least 1")
         if n_features < 1:
             raise ValueError(f"n_features={n_features}: expected at least 1")
+        if grid_precision not in _GRID_DTYPES:
+            raise ValueError(f"grid_precision={grid_precision!r}: expected 'double' or 'single'")
         if not model.fitted:
             raise RuntimeError("PathwiseSamples: the model is not fitted")
         self.model = model
@@ -52,6 +60,8 @@ class PathwiseSamples:
         self.n_features = n_features
         gen = torch.Generator().manual_seed(int(seed))
         self._parts = [_pathwise_class(s)(s, n_samples, n_features, gen) for s in model.states]
+        for part in self._parts:
+            part.grid_dtype = _GRID_DTYPES[grid_precision]
 
     def __call__(self, X: Tensor) -> Tensor:
         """Values ``(S, n, m)`` at joint points ``X (S, n, d)`` or ``(1, n, d)``, physical units."""
@@ -83,6 +93,8 @@ class PathwiseSamples:
 
 class _PathwiseObservable:
     """Pathwise samples of one observable, in physical units."""
+
+    grid_dtype = torch.float64  # of the feature sums in scan_grid (PathwiseSamples' grid_precision)
 
     def __init__(self, state: ExactGPState, S: int, F: int, gen: torch.Generator):
         self.state = state
@@ -128,16 +140,18 @@ class _PathwiseObservable:
         st = self.state
         a = Uc @ self.W[:, ci].T + self.b  # (S', C, F)
         bz = Uz @ self.W[:, mi].T  # (M, F)
-        w = self.w.unsqueeze(1)  # (S, 1, F)
+        lo = self.grid_dtype  # the phases stay double; .to() is a no-op in double precision
+        w = self.w.to(lo).unsqueeze(1)  # (S, 1, F)
+        cos_a, sin_a, cos_z, sin_z = (t.to(lo) for t in (torch.cos(a), torch.sin(a), torch.cos(bz), torch.sin(bz)))
         S, C, M, F = self.w.shape[0], a.shape[1], bz.shape[0], bz.shape[1]
         if a.shape[0] == 1 and M < C:
             # controls shared by all samples, more of them than settings: weigh the settings' features instead
             # of the controls' ((S, M, F) products, not (S, C, F)) and do one (C, F) x (F, S M) product
-            cos_w, sin_w = (w * torch.cos(bz)).reshape(S * M, F), (w * torch.sin(bz)).reshape(S * M, F)
-            prior = (torch.cos(a[0]) @ cos_w.T - torch.sin(a[0]) @ sin_w.T).reshape(C, S, M).transpose(0, 1)
+            cos_w, sin_w = (w * cos_z).reshape(S * M, F), (w * sin_z).reshape(S * M, F)
+            prior = (cos_a[0] @ cos_w.T - sin_a[0] @ sin_w.T).reshape(C, S, M).transpose(0, 1)
         else:
-            prior = (torch.cos(a) * w) @ torch.cos(bz).T - (torch.sin(a) * w) @ torch.sin(bz).T  # (S, C, M)
-        prior = self.scale * prior
+            prior = (cos_a * w) @ cos_z.T - (sin_a * w) @ sin_z.T  # (S, C, M)
+        prior = self.scale * prior.to(torch.float64)
         update = _data_update_on_grid(st, Uc, Uz, ci, mi, self.v)
         return st.y_mean + st.y_std * (st.mean + prior + update)
 

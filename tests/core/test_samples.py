@@ -62,6 +62,22 @@ def test_scan_grid_equals_pointwise_evaluation(kernel, measurement_kernel):
     torch.testing.assert_close(wide, direct, rtol=1e-9, atol=1e-9)
 
 
+@pytest.mark.parametrize("kernel", ["rbf", "matern52"])
+def test_single_precision_scan_grid_is_pointwise_evaluation_to_float32_rounding(kernel):
+    dom, model = fitted(kernel)
+    exact = PathwiseSamples(model, n_samples=4, n_features=1024, seed=3)
+    fast = PathwiseSamples(model, n_samples=4, n_features=1024, seed=3, grid_precision="single")
+    settings = torch.linspace(-2, 2, 7, dtype=torch.float64).unsqueeze(-1)
+    for controls in (dom.sobol_controls(5, seed=1).expand(4, -1, -1), dom.sobol_controls(9, seed=2)[None]):
+        direct = exact(dom.join(controls.expand(4, -1, -1).unsqueeze(2), settings).reshape(4, -1, 3))
+        grid = fast.scan_grid(controls, settings).reshape(direct.shape)
+        assert grid.dtype == torch.float64
+        err = (grid - direct).abs().max() / direct.std()
+        assert 0 < err < 1e-5, err  # float32 sums of 1024 terms; exactly 0 would mean double was used
+    with pytest.raises(ValueError, match="grid_precision='half'"):
+        PathwiseSamples(model, n_samples=2, grid_precision="half")
+
+
 @pytest.mark.parametrize("kernel, measurement_kernel", KERNELS)
 def test_sample_mean_and_covariance_match_the_exact_posterior(kernel, measurement_kernel):
     dom, model = fitted(kernel, n=12, measurement_kernel=measurement_kernel)
