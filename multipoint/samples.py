@@ -17,6 +17,7 @@ Both are function batches in the sense of :mod:`multipoint.virtual`: ``f(X)`` wi
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import torch
 from torch import Tensor
@@ -45,7 +46,7 @@ class PathwiseSamples:
     """
 
     def __init__(self, model: ObservableModel, n_samples: int, n_features: int = 1024, seed: int = 0,
-                 grid_precision: str = "double"):
+                 grid_precision: Literal["double", "single"] = "double"):
         if n_samples < 1:
             raise ValueError(f"n_samples={n_samples}: expected at least 1")
         if n_features < 1:

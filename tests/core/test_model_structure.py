@@ -165,7 +165,8 @@ def test_max_lengthscale_bounds_every_lengthscale_and_keeps_the_fit():
     Y = (X[:, :1] + X[:, 2:] ** 2)
     free = ObservableModel(DOM, 1).fit(X, Y)
     bounded = ObservableModel(DOM, 1, ModelConfig(max_lengthscale=1.0)).fit(X, Y)
-    assert free.states[0].lengthscale[1] > 3.0
+    # beyond the bound below (2.1 at the default fit_ftol; beyond 3 at scipy's 2.2e-9: the MAP is flat there)
+    assert free.states[0].lengthscale[1] > 1.5
     assert (bounded.states[0].lengthscale <= 1.0 + 1e-9).all()
     Xt = DOM.sobol(50, seed=3)
     truth = Xt[:, :1] + Xt[:, 2:] ** 2
