@@ -62,7 +62,8 @@ class PathwiseSamples:
         gen = torch.Generator().manual_seed(int(seed))
         self._parts = [_pathwise_class(s)(s, n_samples, n_features, gen) for s in model.states]
         for part in self._parts:
-            part.grid_dtype = _GRID_DTYPES[grid_precision]
+            if isinstance(part, _PathwiseObservable):  # the other kinds' grid sums are small: always double
+                part.grid_dtype = _GRID_DTYPES[grid_precision]
 
     def __call__(self, X: Tensor) -> Tensor:
         """Values ``(S, n, m)`` at joint points ``X (S, n, d)`` or ``(1, n, d)``, physical units."""
