@@ -24,10 +24,11 @@ def true_ratio(problem, controls):
 
 @pytest.mark.parametrize("name", ["toy-parabola", "toy-resonance"])
 def test_bax_within_5_percent_of_the_known_optimum_and_beats_a_full_scan_optimiser(name, one_thread):
-    """Over three seeds (one run's final estimate varies with its noise draw: on toy-parabola seeds 0-5 it
-    ends 1.002-1.096 above the optimum), the median is within 5% and no run is far off."""
+    """Over five seeds (one run's final estimate varies with its noise draw and, in the last bits, with the
+    CPU's float kernels: on toy-parabola seeds 0-6 it ends 1.002-1.096 above the optimum, on an AMD EPYC
+    seeds 0-2 gave 1.052, 1.004, 1.062), the median is within 5% and no run is far off."""
     bax_ratios, nm_ratios = [], []
-    for seed in range(3):
+    for seed in range(5):
         problem = make_problem(name, seed=seed)
         bax = MultipointBAX.for_problem(problem, BAXConfig(seed=seed))
         result = bax.run(problem, BUDGET, estimate_every=10**6)
@@ -37,7 +38,7 @@ def test_bax_within_5_percent_of_the_known_optimum_and_beats_a_full_scan_optimis
         nm = run_nelder_mead(make_problem(name, seed=seed), BUDGET, NelderMeadConfig(seed=seed))
         nm_ratios.append(float(nm.best_true[-1] / problem.optimum.value))
         assert int(nm.measurements[-1]) <= BUDGET + problem.virtual_objective.grid.shape[0]
-    bax_median, nm_median = sorted(bax_ratios)[1], sorted(nm_ratios)[1]
+    bax_median, nm_median = sorted(bax_ratios)[2], sorted(nm_ratios)[2]
     assert bax_median <= 1.05 and max(bax_ratios) <= 1.15, bax_ratios
     assert bax_median < 1 + 0.5 * (nm_median - 1), (bax_ratios, nm_ratios)  # at least twice as close
 

@@ -101,7 +101,8 @@ def test_recorded_points_are_what_was_measured_and_exact_without_noise(optics):
     src, measure = _analytic_measure(optics)
     res = adaptive_scan(measure, optics, AdaptiveScanConfig(reuse_tol_kg=0.3))
     truth = src.true_sizes(torch.zeros(res.n_measurements, 2), torch.as_tensor(res.q)).numpy()
-    assert np.array_equal(res.sigma, truth)
+    # the same sizes, not bitwise: the batched recomputation may round differently on another CPU
+    np.testing.assert_allclose(res.sigma, truth, rtol=1e-12, atol=0)
     assert res.fit.geometric_mean == pytest.approx(float(src.true_emittance(torch.zeros(2))), rel=1e-9)
 
 
