@@ -2,9 +2,10 @@
 
 For every (problem, noise level, seed, algorithm) one run is made; the metric is the paper's: the
 ground-truth objective at the algorithm's current best controls divided by the true optimum, against the
-number of observable (beam-size) measurements spent. Multipoint-BAX's best controls are its estimate
-(:meth:`MultipointBAX.estimate`, refreshed every ``--bax-estimate-every`` measurements); the baselines'
-are the best *measured* so far (:mod:`multipoint.baselines`).
+number of observable (beam-size) measurements spent. Multipoint-BAX's best controls are its estimate's
+recommended controls (:meth:`MultipointBAX.estimate`, refreshed every ``--bax-estimate-every``
+measurements: a recency-weighted mean of the argmins found so far, ``estimate_halflife``); the
+baselines' are the best *measured* so far (:mod:`multipoint.baselines`).
 
 Runs are independent and go through Dask: a local cluster on 127.0.0.1 by default, or an existing one with
 ``--scheduler ADDRESS``. Results are written as they arrive, so an interrupted benchmark keeps what it has:
@@ -25,6 +26,7 @@ Examples::
     python bench/paper.py --seeds 40 --noise 0.05 0.1 0.3 --scheduler tcp://10.0.0.5:8786
     python bench/paper.py --reestimate bench/results/lcls-sim_noise0.1_bax200_seeds6-9.json \
         --bax-config '{"estimate_samples": 128}' --variant est128 --name est128  # same measurements
+    python bench/paper.py --reaverage bench/results/paper.json --halflife 0 --variant argmin --name argmin
 """
 
 from __future__ import annotations
@@ -106,7 +108,9 @@ def bax_curve(problem, estimates: list, X, Y) -> tuple[list, list, dict]:
     steps = [s for s, _ in estimates]
     controls = torch.stack([e.controls for _, e in estimates]) if steps else torch.empty(0, problem.domain.dc)
     true = problem.true_objective(controls).tolist() if steps else []
+    argmins = [(e.controls if e.argmin is None else e.argmin).tolist() for _, e in estimates]
     extra = dict(n_failed_measurements=int((~torch.isfinite(Y).all(-1)).sum()), estimate_controls=controls.tolist(),
+                 estimate_argmin=argmins,  # each estimate's own minimiser: what the recommendations average
                  estimate_objective_mean=[e.objective_mean / opt for _, e in estimates],
                  # every measurement, so estimates can be studied again offline on the same data (NaN: failed)
                  points=X.tolist(), values=Y.tolist())
@@ -114,7 +118,7 @@ def bax_curve(problem, estimates: list, X, Y) -> tuple[list, list, dict]:
 
 
 # BAX settings that change only the estimate, never the next suggestion: what a replay may vary
-ESTIMATE_ONLY = ("estimate_samples", "estimate_risk")
+ESTIMATE_ONLY = ("estimate_samples", "estimate_risk", "estimate_halflife")
 
 
 def recorded_measurements(run: dict):
@@ -125,7 +129,9 @@ def recorded_measurements(run: dict):
     import torch
 
     if "points" not in run:
-        raise ValueError(f"run {run['key']}: no recorded measurements (recorded before they were kept)")
+        where = (f"derived from run {run['reaverage_of']}: use the file that holds that one" if "reaverage_of" in run
+                 else "recorded before they were kept")
+        raise ValueError(f"run {run['key']}: no recorded measurements ({where})")
     return torch.tensor(run["points"], dtype=torch.float64), torch.tensor(run["values"], dtype=torch.float64)
 
 
@@ -168,6 +174,37 @@ def replay_one(run: dict, update: dict, variant: str | None) -> dict:
     opt = float(problem.optimum.value)
     problem.close()
     return run_record(spec, opt, measurements, values, t0, replay_of=run["key"], **extra)
+
+
+def reaverage_one(run: dict, halflife: float, variant: str | None) -> dict:
+    """A recorded BAX run's curve had it recommended the recency-weighted mean of its estimates' minimisers
+    with ``halflife`` (``BAXConfig.estimate_halflife``), derived from the minimisers it recorded.
+
+    Exact and cheap: the weights change neither the measurements nor any estimate's own minimiser, only how
+    the recommendation averages them, so this needs the true objective alone (no model, no refit). Records
+    made before the minimisers were kept recommended the minimiser itself: their ``estimate_controls``.
+    The model's objective at the new recommendations is not known without a replay, so it is left out, and
+    so are the measurements (``points``, ``values``): they are the recorded run's, ``reaverage_of``.
+    """
+    import torch
+
+    from multipoint.bax import recency_weighted_mean
+
+    t0 = time.perf_counter()
+    spec = RunSpec(**run["spec"])
+    spec.bax = {**spec.bax, "config": {**spec.bax.get("config", {}), "estimate_halflife": halflife}}
+    spec.variant = variant
+    problem = make_benchmark_problem(spec)
+    argmins = torch.tensor(run.get("estimate_argmin") or run["estimate_controls"], dtype=torch.float64)
+    history = list(zip(run["measurements"], argmins))
+    controls = (torch.stack([recency_weighted_mean(history, n, halflife)[0] for n in run["measurements"]])
+                if history else argmins)
+    values = problem.true_objective(controls).tolist() if history else []
+    opt = float(problem.optimum.value)
+    problem.close()
+    kept = {k: run[k] for k in ("n_failed_measurements",) if k in run}
+    return run_record(spec, opt, run["measurements"], values, t0, reaverage_of=run["key"],
+                      estimate_controls=controls.tolist(), estimate_argmin=argmins.tolist(), **kept)
 
 
 def run_record(spec: RunSpec, optimum: float, measurements, values, t0: float, /, **extra) -> dict:
@@ -443,7 +480,7 @@ def plot(runs: list[dict], out: str, name: str) -> list[str]:
             ax.set_ylabel("true objective / true optimum")
             ax.legend(fontsize=8)
         top.set_xscale("log")
-        top.set_title(f"{prob}, noise {noise:g}: best so far (mean, 2 s.e.)")
+        top.set_title(f"{prob}, noise {noise:g}: at the current best controls (mean, 2 s.e.)")
         bottom.set_title("Multipoint-BAX, magnified")
         fig.tight_layout()
         p = os.path.join(out, f"{name}_fig6_{prob}_noise{noise:g}.png")
@@ -456,6 +493,8 @@ def plot(runs: list[dict], out: str, name: str) -> list[str]:
         styles = ["-", "--", ":", "-."]
         for j, noise in enumerate(noises):
             for algo, rs in sorted(groups[(prob, noise)].items()):
+                if "/" in algo:  # variants are compared in figure 6; here each algorithm's default per noise
+                    continue
                 base = algo.split("/")[0]
                 band(ax, rs, COLOURS.get(base, "C4"), f"{LABELS.get(base, base)}{algo[len(base):]}, noise {noise:g}",
                      styles[j % len(styles)])
@@ -542,9 +581,18 @@ def parse(argv=None):
     p.add_argument("--reestimate", nargs="+", default=None, metavar="JSON",
                    help="replay the BAX runs of earlier output files with other estimate settings (--bax-config "
                         f"with only {', '.join(ESTIMATE_ONLY)}; name them with --variant): same measurements")
+    p.add_argument("--reaverage", nargs="+", default=None, metavar="JSON",
+                   help="run nothing: the BAX runs of earlier output files as they would have recommended with "
+                        "--halflife (their recorded minimisers averaged; name them with --variant)")
+    p.add_argument("--halflife", type=float, default=None,
+                   help="estimate_halflife for --reaverage (measurements; 0: the latest minimiser)")
     p.add_argument("--merge", nargs="+", default=None, metavar="JSON",
                    help="run nothing: combine the runs of earlier output files into one set of outputs")
     args = p.parse_args(argv)
+    if (args.reaverage is None) != (args.halflife is None):
+        p.error(f"--reaverage and --halflife go together (got --reaverage {args.reaverage}, --halflife {args.halflife})")
+    if args.halflife is not None and not args.halflife >= 0:
+        p.error(f"--halflife {args.halflife}: expected a number of measurements >= 0")
     if args.quick:
         args.problems, args.noise, args.seeds = ["toy-parabola"], [0.05], 2
         args.bax_budget, args.baseline_budget, args.bax_samples, args.bax_initial = 12, 100, 8, 6
@@ -569,6 +617,14 @@ def main(argv=None) -> int:
     args = parse(argv)
     if args.merge:
         paths = merge(args.merge, args.out, args.name, not args.no_figures)
+        print(open(paths["table"]).read())
+        return 0
+    if args.reaverage:
+        runs = [reaverage_one(r, args.halflife, args.variant) for f in args.reaverage for r in json.load(open(f))["runs"]
+                if r["spec"]["algorithm"] == "bax"]
+        settings = dict(reaverage=[os.path.basename(f) for f in args.reaverage], halflife=args.halflife,
+                        variant=args.variant, name=args.name)
+        paths = write_outputs(runs, settings, args.out, args.name, figures=not args.no_figures)
         print(open(paths["table"]).read())
         return 0
     from dask.distributed import Client, LocalCluster, as_completed

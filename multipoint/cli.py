@@ -243,7 +243,7 @@ def cmd_run(args) -> int:
 
 def cmd_resume(args) -> int:
     from .bax import BAXConfig, MultipointBAX
-    from .store import last_model_state, load_measurements
+    from .store import last_model_state, load_argmins, load_measurements
 
     problem_msg = _check_monitor_args(args)
     if problem_msg:
@@ -265,6 +265,7 @@ def cmd_resume(args) -> int:
     if X.shape[0]:
         bax.observe(X, Y, reasons)
         bax.model.warm_start = last_model_state(run_dir)  # fit exactly as the uninterrupted run would
+        bax.restore_argmins(load_argmins(run_dir, list(problem.domain.control_names)))  # and recommend so
     n = args.measurements or meta["n_measurements"]
     keep = dict(problem_name=meta["problem_name"], problem_options=meta.get("problem_options", {}),
                 n_measurements=n)

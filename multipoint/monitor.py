@@ -5,7 +5,9 @@ it was measured). Entity paths (``<obs>``: an observable, ``<var>``: a joint var
 
 - ``measurements/values/<obs>``, ``measurements/point/<var>``: every measurement (NaN where it failed);
   ``measurements/log``: one text line per measurement, failures at WARN level with the reason;
-- ``controls/<c>/measured``: the control trajectory; ``controls/<c>/estimate``: the estimated optimum;
+- ``controls/<c>/measured``: the control trajectory; ``controls/<c>/estimate``: the estimated optimum (the
+  recommended controls); ``controls/<c>/argmin``: each estimate's own minimiser, which the recommendation
+  averages over recent measurements (its scatter is the noise the average removes);
 - ``estimate/objective/{mean,plus_std,minus_std,at_posterior_mean,samples,true}``: its virtual objective with
   the spread over posterior samples (``true`` only for benchmarks with a ground truth);
   ``estimate/valid_samples``: on how many samples the procedure succeeded there (few: a vague model);
@@ -138,11 +140,19 @@ class RerunMonitor:
         for c in self.bax.domain.control_names:
             rec.log(f"controls/{c}/measured", rr.SeriesPoints(names="measured", marker_sizes=2.5), static=True)
             rec.log(f"controls/{c}/estimate", rr.SeriesLines(names="estimate", widths=2.0), static=True)
+            rec.log(f"controls/{c}/argmin", rr.SeriesPoints(names="estimate's own minimiser", colors=_GREY,
+                                                            marker_sizes=1.5), static=True)
         rec.log("estimate/objective/samples", rr.SeriesPoints(colors=_GREY, marker_sizes=1.5), static=True)
         rec.log("estimate/objective/mean", rr.SeriesLines(names="mean over samples", widths=2.0), static=True)
         for k in ("plus_std", "minus_std"):
             rec.log(f"estimate/objective/{k}", rr.SeriesLines(names=k.replace("_", " "), colors=_GREY), static=True)
         self._t = time.perf_counter()
+
+    def _log_estimate_controls(self, est) -> None:
+        argmin = est.controls if est.argmin is None else est.argmin
+        for c, v, a in zip(self.bax.domain.control_names, est.controls.tolist(), argmin.tolist()):
+            self.rec.log(f"controls/{c}/estimate", self.rr.Scalars(v))
+            self.rec.log(f"controls/{c}/argmin", self.rr.Scalars(a))
 
     def on_step(self, report: "StepReport") -> None:
         rr, rec, bax = self.rr, self.rec, self.bax
@@ -169,8 +179,7 @@ class RerunMonitor:
             rec.log(f"controls/{c}/measured", rr.Scalars(v))
         est = report.estimate
         if est is not None:
-            for c, v in zip(dom.control_names, est.controls.tolist()):
-                rec.log(f"controls/{c}/estimate", rr.Scalars(v))
+            self._log_estimate_controls(est)
             rec.log("estimate/objective/mean", rr.Scalars(est.objective_mean))
             if math.isfinite(est.objective_std):
                 rec.log("estimate/objective/plus_std", rr.Scalars(est.objective_mean + est.objective_std))
@@ -207,8 +216,7 @@ class RerunMonitor:
             rec.set_time("step", sequence=final.step)
             rec.set_time("wall_time", timestamp=time.time())
             est = result.estimate
-            for c, v in zip(self.bax.domain.control_names, est.controls.tolist()):
-                rec.log(f"controls/{c}/estimate", rr.Scalars(v))
+            self._log_estimate_controls(est)
             rec.log("estimate/objective/mean", rr.Scalars(est.objective_mean))
             if final.true_objective is not None:
                 rec.log("estimate/objective/true", rr.Scalars(final.true_objective))

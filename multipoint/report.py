@@ -176,7 +176,8 @@ def plot_scans(data: RunData, path: Path) -> None:
 
 
 def plot_controls(data: RunData, path: Path) -> None:
-    """Per control: the measured controls (initial design and model-chosen) and the estimate per step."""
+    """Per control: the measured controls (initial design and model-chosen), the estimate per step and each
+    estimate's own minimiser (which the estimate averages over recent measurements)."""
     plt = _pyplot()
     nc = len(data.controls)
     fig, axes = plt.subplots(nc, 1, figsize=(8, 2.2 * nc + 0.6), sharex=True, squeeze=False)
@@ -190,6 +191,9 @@ def plot_controls(data: RunData, path: Path) -> None:
             if rows:
                 ax.plot(*zip(*rows), "o", color=color, ms=3, label=label)
         if data.trajectory:
+            own = [(r["step"], r["argmin"][c]) for r in data.trajectory if r.get("argmin")]
+            if own:  # what the recommendation averages: its scatter is the noise the average removes
+                ax.plot(*zip(*own), "x", color="0.6", ms=3, label="estimate's own minimiser")
             ax.plot([r["step"] for r in data.trajectory], [r["controls"][c] for r in data.trajectory], color="C0",
                     lw=2, marker=".", label="estimate")
         if data.optimum:

@@ -5,10 +5,11 @@ Layout of ``RUN_DIR``:
 - ``run.json``: problem description, optimiser configuration, seed, budget (written once, atomically);
 - ``measurements.jsonl``: one line per measurement (step, joint point by name, observables, failure reason,
   wall time), appended, flushed and fsynced before the run goes on, so nothing measured is ever lost;
-- ``estimates.jsonl``: the estimate of the optimum after each step;
+- ``estimates.jsonl``: the estimate of the optimum after each step (recommended controls, the estimate's own
+  minimiser ``argmin`` that later recommendations average, the objective's statistics);
 - ``steps.jsonl``: per step, how the point was chosen and how long each part took.
 
-The record is a sink of the run loop (:mod:`multipoint.loop`); :func:`load_measurements` reads it back.
+The record is a sink of the run loop (:mod:`multipoint.loop`); :func:`load_measurements` and :func:`load_argmins` read it back.
 """
 
 from __future__ import annotations
@@ -157,3 +158,14 @@ def load_measurements(run_dir: str | Path, variable_names: list[str], observable
     Y = torch.tensor([[float("nan") if r["values"][k] is None else r["values"][k] for k in observable_names]
                       for r in rows], dtype=torch.float64).reshape(-1, len(observable_names))
     return X, Y, [r.get("reason") for r in rows]
+
+
+def load_argmins(run_dir: str | Path, control_names: list[str]) -> list[tuple[int, Tensor]]:
+    """The minimiser ``(dc,)`` found by each recorded estimate, with the measurement count it was made at.
+
+    What :meth:`multipoint.bax.MultipointBAX.restore_argmins` takes on resume. Records written before estimates
+    kept their ``argmin`` recommended the minimiser itself, as ``controls``.
+    """
+    rows = read_jsonl(Path(run_dir) / "estimates.jsonl")
+    return [(int(r["step"]), torch.tensor([(r.get("argmin") or r["controls"])[k] for k in control_names],
+                                          dtype=torch.float64)) for r in rows]

@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -149,3 +150,29 @@ def test_merge_unites_runs_once_each_and_names_its_sources(quick, tmp_path):
     assert {r["algorithm"]: r["n_seeds"] for r in merged["summary"]} == {"bax": 2, "bo": 2, "nm": 2}
     table = Path(paths["table"]).read_text()
     assert "Merged from 3 output files" in table and "`a.json`, `b.json`, `c.json`" in table
+
+
+def test_reaverage_with_the_runs_own_halflife_reproduces_its_curve(quick):
+    # the recommendation averages recorded minimisers: derived offline with the half-life the run used (the
+    # default), it must give the run's own curve; with half-life 0 it recommends each estimate's minimiser
+    _, data = quick
+    paper = _paper_module()
+    from multipoint.bax import BAXConfig
+
+    halflife = BAXConfig().estimate_halflife
+    for run in (r for r in data["runs"] if r["spec"]["algorithm"] == "bax"):
+        again = paper.reaverage_one(run, halflife, None)
+        assert again["key"] == run["key"] and again["reaverage_of"] == run["key"]
+        assert np.allclose(again["estimate_controls"], run["estimate_controls"], rtol=0, atol=1e-12)
+        assert again["ratio"] == pytest.approx(run["ratio"], rel=1e-12)
+        latest = paper.reaverage_one(run, 0, "argmin")
+        assert latest["key"].startswith("bax/argmin/") and latest["spec"]["bax"]["config"]["estimate_halflife"] == 0
+        assert latest["estimate_controls"] == run["estimate_argmin"] and "points" not in latest
+    moved = [r for r in data["runs"] if r["spec"]["algorithm"] == "bax" and r["estimate_argmin"] != r["estimate_controls"]]
+    assert moved  # the runs' minimisers did move, so the two rules differ
+
+
+def test_reaverage_needs_its_halflife():
+    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "paper.py"), "--reaverage", "x.json"],
+                          capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert proc.returncode == 2 and "--reaverage and --halflife go together" in proc.stderr

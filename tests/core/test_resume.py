@@ -52,6 +52,14 @@ def test_killed_run_resumes_to_the_uninterrupted_record(tmp_path):
     assert after[: len(before)] == before  # nothing measured was lost or rewritten
     assert after == essential(full)  # and the resumed run measured exactly what the uninterrupted one did
     assert [r["step"] for r in after] == list(range(N))
+    # the recommendations average the minimisers of earlier estimates: the resumed run took over the recorded
+    # ones, so it recommends what the uninterrupted run did (the last row per step: a step may be re-estimated)
+    recommended = [{r["step"]: (r["controls"], r["n_effective"]) for r in read_jsonl(d / "estimates.jsonl")}
+                   for d in (full, killed)]
+    assert recommended[0].keys() == recommended[1].keys() and max(v[1] for v in recommended[0].values()) > 1
+    for step, (controls, n_effective) in recommended[0].items():
+        assert recommended[1][step][1] == pytest.approx(n_effective, rel=1e-12), step
+        assert recommended[1][step][0] == pytest.approx(controls, rel=0, abs=1e-12), step
 
 
 def test_a_torn_last_line_is_dropped_before_appending(tmp_path):

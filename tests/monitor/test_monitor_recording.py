@@ -38,7 +38,7 @@ def test_entity_paths(run):
     expected = {
         "/run/info", "/measurements/values/size", "/measurements/log",
         *(f"/measurements/point/{n}" for n in ("x1", "x2", "z")),
-        *(f"/controls/{c}/{k}" for c in ("x1", "x2") for k in ("measured", "estimate")),
+        *(f"/controls/{c}/{k}" for c in ("x1", "x2") for k in ("measured", "estimate", "argmin")),
         *(f"/estimate/objective/{k}" for k in ("mean", "plus_std", "minus_std", "at_posterior_mean", "samples", "true")),
         "/estimate/valid_samples",
         "/posterior_scan/size/data", "/posterior_scan/size/data/samples", "/posterior_scan/size/data/mean",
@@ -97,6 +97,8 @@ def test_estimates_equal_the_record(run):
     for c in ("x1", "x2"):
         est = dict(_series(rec, f"/controls/{c}/estimate"))
         assert all(est[e["step"]] == e["controls"][c] for e in per_step + final)
+        argmin = dict(_series(rec, f"/controls/{c}/argmin"))
+        assert all(argmin[e["step"]] == e["argmin"][c] for e in per_step + final)
     # the spread is over the posterior samples: one value per sample that succeeded
     samples = {s: row[SCALARS] for s, row in rec["/estimate/objective/samples"] if s is not None}
     valid = dict(_series(rec, "/estimate/valid_samples"))
