@@ -11,7 +11,8 @@ Runs are independent and go through Dask: a local cluster on 127.0.0.1 by defaul
 ``--scheduler ADDRESS``. Results are written as they arrive, so an interrupted benchmark keeps what it has:
 
 - ``<out>/<name>.json``: settings, every run's curve, and the summary;
-- ``<out>/<name>_table.md``: measurements needed to get within 10% and 5% of the optimum (median, quartiles);
+- ``<out>/<name>_table.md``: measurements needed to get within 10% and 5% of the optimum (median, quartiles),
+  and the same by the paper's plotting convention (the running best of the true objective, an oracle);
 - ``<out>/<name>_fig6_<problem>_noise<level>.png``: mean and 2-sigma standard error of all algorithms, and a
   magnified view of Multipoint-BAX (the paper's figure 6, without its beam-size-error axis);
 - ``<out>/<name>_fig7_<problem>.png``: the same curves per noise level (the paper's figure 7).
@@ -363,18 +364,19 @@ def _settings_line(settings: dict) -> str:
             + ", ".join(f"`{f}`" for f in files))
 
 
-def table_markdown(rows: list[dict], settings: dict) -> str:
-    """The markdown table of measurements needed to get within 10% / 5% of the optimum."""
-    lines = ["# Measurements to get within 10% / 5% of the true optimum", "",
-             "Per-seed 'stays within': the measurement count from which the true objective at the algorithm's",
-             "best controls stays within the tolerance until the end of its budget; shown as median [25%, 75%]",
-             "over seeds ('never' if the seed did not; quantiles by the inverted CDF, so with an even number of",
-             "seeds the median is the lower middle value). 'median curve': first measurement where the",
-             "median-over-seeds curve is within the tolerance. 'mean at N': the mean over seeds and its standard",
-             "error at N measurements (what the paper's figures 6 and 7 plot); the mean curve's own 'stays within'",
-             "is in the sentences below the table.", "",
-             _settings_line(settings), "",
-             "| problem | noise | algorithm | seeds | budget | within 10%: median [q25, q75] | seeds in | "
+def running_best(run: dict) -> dict:
+    """``run`` with its curve replaced by the running minimum of the true objective.
+
+    The paper's figures 6 and 7 plot "the best emittance up to that point" of the ground truth: an oracle
+    view (an operator sees no true objective during a run, and a minimum over many noisy recommendations
+    rewards their scatter). Shown next to this benchmark's own metric, the true objective at the current
+    recommendation, so the paper's figures can be compared like for like.
+    """
+    return {**run, "ratio": np.fmin.accumulate(np.asarray(run["ratio"], dtype=float)).tolist()}
+
+
+def _rows_table(rows: list[dict]) -> list[str]:
+    lines = ["| problem | noise | algorithm | seeds | budget | within 10%: median [q25, q75] | seeds in | "
              "median curve | within 5%: median [q25, q75] | seeds in | median curve | final ratio (median) | "
              + " | ".join(f"mean at {n}" for n in CHECKPOINTS) + " |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|" + "---|" * len(CHECKPOINTS)]
@@ -388,7 +390,28 @@ def table_markdown(rows: list[dict], settings: dict) -> str:
         cells.append(f"{r['final_ratio_median']:.4f}")
         cells += [_fmt_mean(*r[f"mean_at_{n}"]) for n in CHECKPOINTS]
         lines.append("| " + " | ".join(cells) + " |")
-    lines += ["", *comparisons(rows)]
+    return lines
+
+
+def table_markdown(rows: list[dict], settings: dict, best_rows: list[dict] | None = None) -> str:
+    """The markdown table of measurements needed to get within 10% / 5% of the optimum; with ``best_rows``
+    (the summary of the :func:`running_best` curves) the same for the paper's plotting convention."""
+    lines = ["# Measurements to get within 10% / 5% of the true optimum", "",
+             "Per-seed 'stays within': the measurement count from which the true objective at the algorithm's",
+             "best controls stays within the tolerance until the end of its budget; shown as median [25%, 75%]",
+             "over seeds ('never' if the seed did not; quantiles by the inverted CDF, so with an even number of",
+             "seeds the median is the lower middle value). 'median curve': first measurement where the",
+             "median-over-seeds curve is within the tolerance. 'mean at N': the mean over seeds and its standard",
+             "error at N measurements (what the paper's figures 6 and 7 plot); the mean curve's own 'stays within'",
+             "is in the sentences below the table.", "",
+             _settings_line(settings), "", *_rows_table(rows), "", *comparisons(rows)]
+    if best_rows:
+        lines += ["", "## The paper's plotting convention: the best true objective so far", "",
+                  "The paper's figures plot the running minimum of the ground truth at the best controls found",
+                  "so far. That is an oracle (no true objective is seen during a run) and it rewards scatter",
+                  "between recommendations; the table above, the true objective at the current best controls,",
+                  "is this benchmark's metric. The same runs, by the paper's convention:", "",
+                  *_rows_table(best_rows), "", *comparisons(best_rows)]
     return "\n".join(lines) + "\n"
 
 
@@ -516,12 +539,14 @@ def write_outputs(runs: list[dict], settings: dict, out: str, name: str, figures
     """Write the JSON (runs and summary), the table and (optionally) the figures; returns the file paths."""
     os.makedirs(out, exist_ok=True)
     rows = summarise(runs) if runs else []
+    best_rows = summarise([running_best(r) for r in runs]) if runs else []
     paths = dict(json=os.path.join(out, f"{name}.json"), table=os.path.join(out, f"{name}_table.md"))
     with open(paths["table"], "w") as fh:
-        fh.write(table_markdown(rows, settings))
+        fh.write(table_markdown(rows, settings, best_rows))
     paths["figures"] = plot(runs, out, name) if (figures and runs) else []
     with open(paths["json"], "w") as fh:
-        json.dump(dict(settings=settings, summary=rows, runs=sorted(runs, key=lambda r: r["key"]),
+        json.dump(dict(settings=settings, summary=rows, summary_running_best=best_rows,
+                       runs=sorted(runs, key=lambda r: r["key"]),
                        files=paths), fh, allow_nan=True)
     return paths
 

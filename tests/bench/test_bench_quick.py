@@ -31,9 +31,10 @@ def test_every_run_is_there_with_its_files(quick):
         "quick_fig6_toy-parabola_noise0.05.png", "quick_fig7_toy-parabola.png"]
     for p in data["files"]["figures"]:
         assert Path(p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # one row per algorithm in the benchmark's own table and one in the paper's plotting convention
     table = (out / "quick_table.md").read_text()
     for label in ("Multipoint-BAX", "BO (GP-UCB)", "Nelder-Mead"):
-        assert sum(line.startswith("| toy-parabola") and label in line for line in table.splitlines()) == 1
+        assert sum(line.startswith("| toy-parabola") and label in line for line in table.splitlines()) == 2
 
 
 def test_curves_are_consistent_with_the_known_optimum(quick):
@@ -176,3 +177,20 @@ def test_reaverage_needs_its_halflife():
     proc = subprocess.run([sys.executable, str(ROOT / "bench" / "paper.py"), "--reaverage", "x.json"],
                           capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert proc.returncode == 2 and "--reaverage and --halflife go together" in proc.stderr
+
+
+def test_running_best_is_the_prefix_minimum_and_gets_its_own_table(quick):
+    # the paper's plotting convention: the best true objective so far; never above the run's own curve
+    out, data = quick
+    paper = _paper_module()
+    for run in data["runs"]:
+        best = paper.running_best(run)["ratio"]
+        assert best == [min(run["ratio"][: i + 1]) for i in range(len(run["ratio"]))]
+    by = {r["algorithm"]: r for r in data["summary"]}
+    for r in data["summary_running_best"]:
+        for n in paper.CHECKPOINTS:
+            if math.isfinite(r[f"mean_at_{n}"][0]):
+                assert r[f"mean_at_{n}"][0] <= by[r["algorithm"]][f"mean_at_{n}"][0] + 1e-12
+    table = (out / "quick_table.md").read_text()
+    head, paper_view = table.split("## The paper's plotting convention: the best true objective so far")
+    assert sum(line.startswith("| toy-parabola") for line in paper_view.splitlines()) == 3
