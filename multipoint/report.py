@@ -223,10 +223,12 @@ def summary_markdown(data: RunData) -> str:
     if fin is None:
         lines += ["No estimate: too few valid measurements to fit the model.", ""]
     else:
-        head = "| control | estimate |" + (" known optimum |" if data.optimum else "")
-        lines += [head, "|---|---|" + ("---|" if data.optimum else "")]
+        own = fin.get("argmin")  # the last estimate's own minimiser, which the recommendation averages
+        head = ("| control | estimate |" + (" its latest argmin |" if own else "")
+                + (" known optimum |" if data.optimum else ""))
+        lines += [head, "|---|---|" + ("---|" if own else "") + ("---|" if data.optimum else "")]
         for k, c in enumerate(data.controls):
-            row = f"| {data.label(c)} | {fin['controls'][c]:.6g} |"
+            row = f"| {data.label(c)} | {fin['controls'][c]:.6g} |" + (f" {own[c]:.6g} |" if own else "")
             if data.optimum:
                 row += f" {data.optimum['controls'][k]:.6g} |"
             lines.append(row)

@@ -78,7 +78,7 @@ def test_report_writes_its_files_from_the_record(cli_run, tmp_path, capsys):
     summary = (dest / "summary.md").read_text()
     final = [json.loads(x) for x in (out / "estimates.jsonl").read_text().splitlines()][-1]
     assert "# Run report: toy-parabola" in summary
-    assert f"| x1 | {final['controls']['x1']:.6g} |" in summary
+    assert f"| x1 | {final['controls']['x1']:.6g} | {final['argmin']['x1']:.6g} |" in summary  # with its argmin
     assert "measurements: 4 of 4 (0 failed)" in summary
     assert "× the known optimum 0.316228" in summary
     for png in names - {"summary.md"}:
