@@ -109,7 +109,7 @@ def bax_curve(problem, estimates: list, X, Y) -> tuple[list, list, dict]:
     steps = [s for s, _ in estimates]
     controls = torch.stack([e.controls for _, e in estimates]) if steps else torch.empty(0, problem.domain.dc)
     true = problem.true_objective(controls).tolist() if steps else []
-    argmins = [(e.controls if e.argmin is None else e.argmin).tolist() for _, e in estimates]
+    argmins = [e.argmin.tolist() for _, e in estimates]
     extra = dict(n_failed_measurements=int((~torch.isfinite(Y).all(-1)).sum()), estimate_controls=controls.tolist(),
                  estimate_argmin=argmins,  # each estimate's own minimiser: what the recommendations average
                  estimate_objective_mean=[e.objective_mean / opt for _, e in estimates],

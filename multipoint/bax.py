@@ -76,7 +76,7 @@ class Estimate:
             (failed samples left out; ``n_valid`` of ``n_samples`` succeeded).
         objective_at_mean: the virtual objective at ``controls`` on the posterior mean function.
         samples: ``(S,)`` the objective at ``controls`` on each posterior sample (NaN where it failed).
-        argmin: ``(dc,)`` this estimate's own minimiser of the expected objective (``controls`` if None).
+        argmin: ``(dc,)`` this estimate's own minimiser of the expected objective (``controls`` if not given).
     """
 
     controls: Tensor
@@ -88,12 +88,15 @@ class Estimate:
     argmin: Tensor | None = None
     n_effective: float = 1.0
 
+    def __post_init__(self) -> None:
+        if self.argmin is None:  # an estimate that averages nothing recommends its own minimiser
+            self.argmin = self.controls
+
     def as_dict(self, control_names: Sequence[str]) -> dict:
-        argmin = self.controls if self.argmin is None else self.argmin
         return dict(controls=dict(zip(control_names, self.controls.tolist())),
                     objective_mean=self.objective_mean, objective_std=self.objective_std,
                     objective_at_mean=self.objective_at_mean, n_valid=self.n_valid,
-                    argmin=dict(zip(control_names, argmin.tolist())), n_effective=self.n_effective)
+                    argmin=dict(zip(control_names, self.argmin.tolist())), n_effective=self.n_effective)
 
 
 @dataclass

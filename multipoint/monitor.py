@@ -149,8 +149,7 @@ class RerunMonitor:
         self._t = time.perf_counter()
 
     def _log_estimate_controls(self, est) -> None:
-        argmin = est.controls if est.argmin is None else est.argmin
-        for c, v, a in zip(self.bax.domain.control_names, est.controls.tolist(), argmin.tolist()):
+        for c, v, a in zip(self.bax.domain.control_names, est.controls.tolist(), est.argmin.tolist()):
             self.rec.log(f"controls/{c}/estimate", self.rr.Scalars(v))
             self.rec.log(f"controls/{c}/argmin", self.rr.Scalars(a))
 
