@@ -7,7 +7,7 @@ it was measured). Entity paths (``<obs>``: an observable, ``<var>``: a joint var
   ``measurements/log``: one text line per measurement, failures at WARN level with the reason;
 - ``controls/<c>/measured``: the control trajectory; ``controls/<c>/estimate``: the estimated optimum (the
   recommended controls); ``controls/<c>/argmin``: each estimate's own minimiser, which the recommendation
-  averages over recent measurements (its scatter is the noise the average removes);
+  averages with recency weights (its scatter is the noise the average removes);
 - ``estimate/objective/{mean,plus_std,minus_std,at_posterior_mean,samples,true}``: its virtual objective with
   the spread over posterior samples (``true`` only for benchmarks with a ground truth);
   ``estimate/valid_samples``: on how many samples the procedure succeeded there (few: a vague model);

@@ -177,7 +177,7 @@ def plot_scans(data: RunData, path: Path) -> None:
 
 def plot_controls(data: RunData, path: Path) -> None:
     """Per control: the measured controls (initial design and model-chosen), the estimate per step and each
-    estimate's own minimiser (which the estimate averages over recent measurements)."""
+    estimate's own minimiser (which the estimate averages with recency weights)."""
     plt = _pyplot()
     nc = len(data.controls)
     fig, axes = plt.subplots(nc, 1, figsize=(8, 2.2 * nc + 0.6), sharex=True, squeeze=False)

@@ -9,7 +9,8 @@ Layout of ``RUN_DIR``:
   minimiser ``argmin`` that later recommendations average, the objective's statistics);
 - ``steps.jsonl``: per step, how the point was chosen and how long each part took.
 
-The record is a sink of the run loop (:mod:`multipoint.loop`); :func:`load_measurements` and :func:`load_argmins` read it back.
+The record is a sink of the run loop (:mod:`multipoint.loop`); :func:`load_measurements` and
+:func:`load_argmins` read it back.
 """
 
 from __future__ import annotations
