@@ -11,3 +11,12 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+def pytest_collection_modifyitems(items):
+    """Run the tests marked ``slow`` first (a stable sort: the rest keep their order).
+
+    With pytest-xdist's default ``load`` scheduling the first tests are dealt to the workers one at a time,
+    so the long tests start at once on different workers instead of queueing behind each other on one.
+    """
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)

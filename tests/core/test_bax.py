@@ -22,6 +22,7 @@ def true_ratio(problem, controls):
     return float(problem.true_objective(controls.reshape(1, -1))[0] / problem.optimum.value)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["toy-parabola", "toy-resonance"])
 def test_bax_within_5_percent_of_the_known_optimum_and_beats_a_full_scan_optimiser(name, one_thread):
     """Over five seeds (one run's final estimate varies with its noise draw and, in the last bits, with the

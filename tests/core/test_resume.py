@@ -28,6 +28,7 @@ def essential(run_dir: Path) -> list[dict]:
     return [{k: r.get(k) for k in KEYS} for r in read_jsonl(run_dir / "measurements.jsonl")]
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_to_the_uninterrupted_record(tmp_path):
     cfg = tmp_path / "config.json"
     cfg.write_text(json.dumps(CONFIG))
