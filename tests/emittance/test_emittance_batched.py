@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import BEAM_X, BEAM_Y, ExactBatch, beam_matrix, exact_sizes
+from emittance_helpers import BEAM_X, BEAM_Y, ExactBatch, beam_matrix, exact_sizes
 from multipoint.domain import JointDomain, control, measurement
 from multipoint_emittance.analytic import AnalyticBeam
 from multipoint_emittance.batched_fit import fit_batched

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from conftest import BEAM_X, BEAM_Y, beam_matrix, exact_sizes
+from emittance_helpers import BEAM_X, BEAM_Y, beam_matrix, exact_sizes
 from multipoint_emittance import twiss as tw
 from multipoint_emittance.fit import fit_emittance, fit_plane_arrays
 from multipoint_emittance.optics import integrated_strength

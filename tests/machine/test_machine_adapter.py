@@ -9,7 +9,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from conftest import caget, caput, fast_config
+from ioc_helpers import caget, caput, fast_config
 from multipoint_emittance.machine.adapter import MachineAdapter
 from multipoint_emittance.machine.backend import analytic_backend, true_sizes
 from multipoint_emittance.machine.errors import MachineUnsafe

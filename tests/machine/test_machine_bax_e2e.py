@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from conftest import caget, fast_config
+from ioc_helpers import caget, fast_config
 
 bax_mod = pytest.importorskip("multipoint.bax")
 problem_mod = pytest.importorskip("multipoint_emittance.problem")

@@ -6,7 +6,7 @@ import argparse
 
 import pytest
 
-from conftest import caget, fast_config, start_ioc, stop_ioc
+from ioc_helpers import caget, fast_config, start_ioc, stop_ioc
 from multipoint_emittance.machine.ioc_cli import add_ioc_command, main, run
 
 

@@ -7,7 +7,7 @@ import json
 
 import yaml
 
-from conftest import caget, fast_config
+from ioc_helpers import caget, fast_config
 from multipoint.cli import main
 
 SMALL = {"bax": {"n_initial": 4, "n_samples": 4, "n_features": 128, "seed": 1,

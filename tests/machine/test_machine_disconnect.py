@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import pytest
 
-from conftest import caput, fast_config
+from ioc_helpers import caput, fast_config
 from multipoint_emittance.machine.adapter import MachineAdapter
 from multipoint_emittance.machine.errors import MachineUnsafe
 from test_machine_adapter import FAULT, _assert_no_put_outside_limits, _assert_restored, _rows

@@ -8,7 +8,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from conftest import fast_config, start_ioc, stop_ioc
+from ioc_helpers import fast_config, start_ioc, stop_ioc
 from multipoint_emittance.machine.adapter import MachineAdapter
 from multipoint_emittance.machine.backend import make_backend, true_sizes
 
