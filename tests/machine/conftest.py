@@ -1,5 +1,9 @@
 """Fixtures of the machine tests: simulated IOCs (see ``ioc_helpers``), and a client environment that
 never touches the default Channel Access ports.
+
+No CA repeater runs on the tests' private repeater ports, so libca may print "unable to contact CA
+repeater after 50 tries" (outside a test's captured output when the suite runs in parallel). It is
+harmless here: the repeater only relays server beacons, and no test depends on them.
 """
 
 import pytest
