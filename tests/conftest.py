@@ -16,7 +16,8 @@ def one_thread():
 def pytest_collection_modifyitems(items):
     """Run the tests marked ``slow`` first (a stable sort: the rest keep their order).
 
-    With pytest-xdist's default ``load`` scheduling the first tests are dealt to the workers one at a time,
-    so the long tests start at once on different workers instead of queueing behind each other on one.
+    ``scripts/test.sh`` runs pytest-xdist with ``--dist loadgroup``, which deals the (ungrouped) tests to the
+    workers one at a time, so the long tests start at once on different workers. (The default ``load``
+    scheduling first sends each worker a chunk of consecutive tests, which would queue them on one.)
     """
     items.sort(key=lambda item: item.get_closest_marker("slow") is None)
