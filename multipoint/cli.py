@@ -190,12 +190,13 @@ def _execute(problem, bax, n_measurements: int, out: Path, metadata: dict, args)
         return 1
     ctl = ", ".join(f"{n}={v:.6g}" for n, v in zip(problem.domain.control_names, est.controls.tolist()))
     print(f"estimate: {ctl}")
-    print(f"objective: {est.objective_mean:.6g} ± {est.objective_std:.3g} over {est.n_valid} posterior samples "
-          f"(posterior mean: {est.objective_at_mean:.6g})")
+    show = problem.objective_display
+    print(f"{show.name}: {show.format(est.objective_mean, est.objective_std, 6, 3)} over {est.n_valid} posterior "
+          f"samples (posterior mean: {show.format(est.objective_at_mean, digits=6)})")
     if problem.optimum is not None:
         true = float(problem.true_objective(est.controls.unsqueeze(0))[0])
-        print(f"true objective there: {true:.6g} = {true / problem.optimum.value:.4f} x the known optimum "
-              f"{problem.optimum.value:.6g}")
+        print(f"true {show.name} there: {show.format(true, digits=6)} = {true / problem.optimum.value:.4f} x the "
+              f"known optimum {show.format(problem.optimum.value, digits=6)}")
     return 0
 
 

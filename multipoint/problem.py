@@ -8,6 +8,7 @@ Plugins subclass :class:`MultipointProblem` and register a factory under the ent
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Callable, Sequence
@@ -52,6 +53,50 @@ class KnownOptimum:
     value: float
 
 
+@dataclass(frozen=True)
+class ObjectiveDisplay:
+    """How people read the objective: ``value * scale`` in ``unit``, called ``name`` (e.g. an emittance in
+    m rad shown as ``"emittance", "µm", 1e6``).
+
+    Display only (the console, the final summary, the report): records, recordings, the API and the
+    benchmarks keep the problem's own units.
+    """
+
+    name: str = "objective"
+    unit: str = ""
+    scale: float = 1.0
+
+    def __post_init__(self):
+        if not self.name.strip():
+            raise ValueError("ObjectiveDisplay.name: empty, expected what the objective is called (e.g. 'emittance')")
+        if not (math.isfinite(self.scale) and self.scale > 0):
+            raise ValueError(f"ObjectiveDisplay.scale: {self.scale!r}, expected a finite number > 0")
+
+    def value(self, v: float) -> float:
+        """``v`` (problem units) in display units."""
+        return v * self.scale
+
+    def number(self, v: float, digits: int = 4) -> str:
+        """``v`` (problem units) in display units to ``digits`` significant digits, without the unit."""
+        return "nan" if v != v else f"{self.value(v):.{digits}g}"
+
+    def format(self, mean: float, std: float | None = None, digits: int = 4, std_digits: int | None = None) -> str:
+        """``"0.4567 ± 0.0177 µm"`` (``std`` optional), from values in problem units; NaN as ``nan``."""
+        text = self.number(mean, digits)
+        if std is not None:
+            text += f" ± {self.number(std, std_digits or digits)}"
+        return f"{text} {self.unit}" if self.unit else text
+
+    def describe(self) -> dict:
+        """JSON-ready, for the run record (:meth:`from_description` reads it back)."""
+        return dict(name=self.name, unit=self.unit, scale=self.scale)
+
+    @classmethod
+    def from_description(cls, d: dict | None) -> "ObjectiveDisplay":
+        """From :meth:`describe`'s dict; the default display for ``None`` (records made before it existed)."""
+        return cls(**d) if d else cls()
+
+
 @dataclass
 class ObjectiveQuery:
     """One full multipoint query on the real (or simulated) system, as a black-box optimiser pays for it.
@@ -81,6 +126,7 @@ class MultipointProblem(ABC):
     ``measurement_features``, when known, maps physical measurement settings ``(..., dm)`` to features
     ``(..., m, F)`` such that each observable is ``sum_i phi_i(z) g_i(controls)`` for unknown ``g_i``; a model
     with ``measurement_kernel="features"`` uses it.
+    ``objective_display`` says how people read the objective (name, unit, scale; display only).
     """
 
     name: str = "unnamed"
@@ -91,6 +137,7 @@ class MultipointProblem(ABC):
     relative_noise_std: Tensor | None = None
     measurement_features: "Callable[[Tensor], Tensor] | None" = None
     optimum: KnownOptimum | None = None
+    objective_display: ObjectiveDisplay = ObjectiveDisplay()
 
     @property
     def m(self) -> int:
@@ -132,7 +179,8 @@ class MultipointProblem(ABC):
 
     def describe(self) -> dict:
         """A JSON-ready description (for the run record)."""
-        return dict(name=self.name, domain=self.domain.describe(), observables=list(self.observable_names))
+        return dict(name=self.name, domain=self.domain.describe(), observables=list(self.observable_names),
+                    objective_display=self.objective_display.describe())
 
     def bind_run_dir(self, run_dir) -> None:
         """Called with the run directory before a recorded run starts: a problem may keep its own logs there

@@ -14,9 +14,7 @@ import sys
 import time
 from typing import TextIO
 
-
-def _fmt(v: float) -> str:
-    return "nan" if v != v else f"{v:.4g}"
+from .problem import ObjectiveDisplay
 
 
 def _duration(seconds: float) -> str:
@@ -52,6 +50,7 @@ class ProgressPrinter:
         self._model_seconds = 0.0
         self._model_steps = 0
         self._bar_shown = False
+        self.display = ObjectiveDisplay()  # the problem's, from on_start
 
     def _print(self, text: str) -> None:
         if self._bar_shown:  # wipe the bar before a normal line
@@ -62,6 +61,7 @@ class ProgressPrinter:
     def on_start(self, info: dict) -> None:
         done = info.get("resumed_from", 0)
         self._start_step = done
+        self.display = ObjectiveDisplay.from_description(info["problem"].get("objective_display"))
         where = f", resuming after {done} measurements" if done else ""
         self._print(f"multipoint: {info['problem']['name']}: {self.total} measurements{where}")
         self._t = time.perf_counter()
@@ -73,7 +73,7 @@ class ProgressPrinter:
         est = report.estimate
         if est is not None:
             ctl = " ".join(f"{n}={v:.4g}" for n, v in zip(self.control_names, est.controls.tolist()))
-            line += f" objective {_fmt(est.objective_mean)} ± {_fmt(est.objective_std)}"
+            line += f" {self.display.name} {self.display.format(est.objective_mean, est.objective_std)}"
             if est.n_valid < est.samples.numel():  # a vague model: the procedure failed on some samples there
                 line += f" (on {est.n_valid} of {est.samples.numel()} samples)"
             line += f"  at {ctl}"

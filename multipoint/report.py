@@ -20,6 +20,7 @@ import statistics
 from collections import Counter
 from pathlib import Path
 
+from .problem import ObjectiveDisplay
 from .store import read_jsonl
 
 FIGURES = ("convergence.png", "posterior_scans.png", "controls.png")
@@ -59,6 +60,7 @@ class RunData:
         self.trajectory = self.estimates + ([finals[-1]] if finals else [])
         self.diagnostics = read_jsonl(self.dir / "diagnostics.jsonl")
         self.unit = {v["name"]: v.get("unit", "") for v in self.variables}
+        self.display = ObjectiveDisplay.from_description(self.problem.get("objective_display"))
         self.optimum = self.meta.get("known_optimum")
 
     def label(self, name: str) -> str:
@@ -103,21 +105,23 @@ def plot_convergence(data: RunData, path: Path) -> None:
     n_obs = len(data.observables)
     fig, axes = plt.subplots(1 + n_obs, 1, figsize=(8, 3 + 2.2 * n_obs), sharex=True, squeeze=False)
     ax = axes[0, 0]
+    show = data.display
     if data.trajectory:
         st = [r["step"] for r in data.trajectory]
-        mean = [_num(r["objective_mean"]) for r in data.trajectory]
-        sd = [_num(r["objective_std"]) for r in data.trajectory]
+        mean = [show.value(_num(r["objective_mean"])) for r in data.trajectory]
+        sd = [show.value(_num(r["objective_std"])) for r in data.trajectory]
         ax.plot(st, mean, color="C0", label="estimate: mean over posterior samples")
         ax.fill_between(st, [m - s for m, s in zip(mean, sd)], [m + s for m, s in zip(mean, sd)], color="C0",
                         alpha=0.25, label="± 1 std over samples")
-        ax.plot(st, [_num(r.get("objective_at_mean")) for r in data.trajectory], color="C0", ls="--", lw=1,
-                label="on the posterior mean")
+        ax.plot(st, [show.value(_num(r.get("objective_at_mean"))) for r in data.trajectory], color="C0", ls="--",
+                lw=1, label="on the posterior mean")
     true = data.true_objectives()
     if true:
-        ax.plot(*zip(*true), color="C2", marker=".", label="true objective at the estimate")
+        ax.plot([n for n, _ in true], [show.value(t) for _, t in true], color="C2", marker=".",
+                label=f"true {show.name} at the estimate")
     if data.optimum:
-        ax.axhline(data.optimum["value"], color="k", ls=":", lw=1, label="known optimum")
-    ax.set_ylabel("objective")
+        ax.axhline(show.value(data.optimum["value"]), color="k", ls=":", lw=1, label="known optimum")
+    ax.set_ylabel(f"{show.name} [{show.unit}]" if show.unit else show.name)
     ax.set_title(f"{data.meta.get('problem_name', data.problem['name'])}: estimated optimum")
     ax.legend(fontsize=7, loc="best")
     errors = data.prediction_errors()
@@ -232,15 +236,19 @@ def summary_markdown(data: RunData) -> str:
             if data.optimum:
                 row += f" {data.optimum['controls'][k]:.6g} |"
             lines.append(row)
-        lines += ["", f"Objective at the estimate: {_num(fin['objective_mean']):.6g} ± "
-                      f"{_num(fin['objective_std']):.3g} over {fin['n_valid']} posterior samples (on the posterior "
-                      f"mean: {_num(fin.get('objective_at_mean')):.6g}) after {fin['step']} measurements."]
+        show = data.display
+        name = show.name[:1].upper() + show.name[1:]
+        spread = show.format(_num(fin["objective_mean"]), _num(fin["objective_std"]), 6, 3)
+        at_mean = show.format(_num(fin.get("objective_at_mean")), digits=6)
+        lines += ["", f"{name} at the estimate: {spread} over {fin['n_valid']} posterior samples (on the posterior "
+                      f"mean: {at_mean}) after {fin['step']} measurements."]
         true = data.true_objectives()
         if true:
             t = true[-1][1]
-            line = f"True objective there: {t:.6g}"
+            line = f"True {show.name} there: {show.format(t, digits=6)}"
             if data.optimum:
-                line += f", {t / data.optimum['value']:.4f} × the known optimum {data.optimum['value']:.6g}"
+                opt = data.optimum["value"]
+                line += f", {t / opt:.4f} × the known optimum {show.format(opt, digits=6)}"
             lines += ["", line + "."]
         lines.append("")
     errors = data.prediction_errors()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -83,3 +84,24 @@ def test_report_writes_its_files_from_the_record(cli_run, tmp_path, capsys):
     assert "× the known optimum 0.316228" in summary
     for png in names - {"summary.md"}:
         assert f"]({png})" in summary
+
+
+def test_report_shows_the_objective_as_the_record_says(cli_run, tmp_path, capsys):
+    """A record whose problem reads its objective in mm (x 1000): the report scales what the record holds."""
+    import shutil
+
+    from multipoint.cli import main
+
+    out = tmp_path / "run"
+    shutil.copytree(cli_run[0], out)
+    meta = json.loads((out / "run.json").read_text())
+    meta["problem"]["objective_display"] = dict(name="width", unit="mm", scale=1000.0)
+    (out / "run.json").write_text(json.dumps(meta))
+    assert main(["report", str(out), "--out", str(tmp_path / "rep")]) == 0
+    capsys.readouterr()
+    summary = (tmp_path / "rep" / "summary.md").read_text()
+    final = [json.loads(x) for x in (out / "estimates.jsonl").read_text().splitlines()][-1]
+    # a spread of None (too few valid samples) is shown as nan
+    mean, std = (1000 * final[k] if final[k] is not None else math.nan for k in ("objective_mean", "objective_std"))
+    assert f"Width at the estimate: {mean:.6g} ± {std:.3g} mm over" in summary
+    assert f"× the known optimum {1000 * 0.1 ** 0.5:.6g} mm" in summary

@@ -25,7 +25,7 @@ import torch
 from torch import Tensor
 
 from multipoint.domain import JointDomain, Variable, control, measurement
-from multipoint.problem import KnownOptimum, Measurements, MultipointProblem, ObjectiveQuery
+from multipoint.problem import KnownOptimum, Measurements, MultipointProblem, ObjectiveDisplay, ObjectiveQuery
 from multipoint.virtual import MinimiserConfig
 
 from .adaptive_scan import AdaptiveScanConfig, adaptive_scan
@@ -116,6 +116,9 @@ class EmittanceProblem(MultipointProblem):
                 self.relative_noise_std = torch.full((2,), factor * relative_noise, dtype=torch.float64)
         # sigma^2 at the screen is linear in the beam matrix at the scan quad: a model can use that exactly
         self.measurement_features = self.beam_matrix_features if observable == "sigma2" else None
+        # normalised emittances (m rad) read in µm (mm mrad), as at the console
+        self.objective_display = ObjectiveDisplay(
+            "emittance" if objective == "emittance" else "emittance x bmag", "µm", 1e6)
         # a source's optimum is that of the emittance objective
         self.optimum = optimum if optimum is not None else (
             getattr(source, "optimum", None) if objective == "emittance" else None)
