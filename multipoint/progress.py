@@ -27,7 +27,8 @@ def _duration(seconds: float) -> str:
 
 
 class ProgressPrinter:
-    """Sink of the run loop printing progress to ``stream`` (default stderr).
+    """Sink of the run loop printing progress to ``stream`` (default stderr), the objective as the problem's
+    ``objective_display`` says (read from the run information at ``on_start``).
 
     Args:
         total: the measurement budget of the run.
