@@ -72,6 +72,11 @@ class ObjectiveDisplay:
         if not (math.isfinite(self.scale) and self.scale > 0):
             raise ValueError(f"ObjectiveDisplay.scale: {self.scale!r}, expected a finite number > 0")
 
+    @property
+    def label(self) -> str:
+        """An axis label: ``"emittance [µm]"``, or the name alone without a unit."""
+        return f"{self.name} [{self.unit}]" if self.unit else self.name
+
     def value(self, v: float) -> float:
         """``v`` (problem units) in display units."""
         return v * self.scale

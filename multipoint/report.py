@@ -121,7 +121,7 @@ def plot_convergence(data: RunData, path: Path) -> None:
                 label=f"true {show.name} at the estimate")
     if data.optimum:
         ax.axhline(show.value(data.optimum["value"]), color="k", ls=":", lw=1, label="known optimum")
-    ax.set_ylabel(f"{show.name} [{show.unit}]" if show.unit else show.name)
+    ax.set_ylabel(show.label)
     ax.set_title(f"{data.meta.get('problem_name', data.problem['name'])}: estimated optimum")
     ax.legend(fontsize=7, loc="best")
     errors = data.prediction_errors()

@@ -14,7 +14,9 @@ def test_format_scales_the_value_and_appends_the_unit():
     assert show.format(4.567e-7, 1.77e-8) == "0.4567 ± 0.0177 µm"
     assert show.format(4.51461e-7, 1.234e-8, 6, 3) == "0.451461 ± 0.0123 µm"
     assert show.format(float("nan")) == "nan µm"
+    assert show.label == "emittance [µm]"
     assert ObjectiveDisplay().format(0.4, 0.05) == "0.4 ± 0.05"  # the default: no unit, no scaling
+    assert ObjectiveDisplay().label == "objective"
 
 
 def test_the_description_round_trips_and_old_records_get_the_default():
