@@ -518,8 +518,7 @@ def plot(runs: list[dict], out: str, name: str) -> list[str]:
             for algo, rs in sorted(groups[(prob, noise)].items()):
                 if "/" in algo:  # variants are compared in figure 6; here each algorithm's default per noise
                     continue
-                base = algo.split("/")[0]
-                band(ax, rs, COLOURS.get(base, "C4"), f"{LABELS.get(base, base)}{algo[len(base):]}, noise {noise:g}",
+                band(ax, rs, COLOURS.get(algo, "C4"), f"{LABELS.get(algo, algo)}, noise {noise:g}",
                      styles[j % len(styles)])
         ax.axhline(1.0, color="k", lw=0.8, ls=":")
         ax.set_xscale("log")
