@@ -123,16 +123,30 @@ class AcquisitionResult:
 
 
 def optimize_acquisition(acq, domain: JointDomain, config: AcquisitionConfig | None = None,
-                         extra_candidates: Tensor | None = None, seed: int = 0) -> AcquisitionResult:
+                         extra_candidates: Tensor | None = None, seed: int = 0,
+                         fixed_controls: Tensor | None = None) -> AcquisitionResult:
     """Maximise ``acq`` (maps ``(q, d)`` physical points to ``(q,)``) over the joint domain.
 
     Sobol candidates (plus ``extra_candidates (r, d)``, e.g. the path points), then batched Adam refinement of
-    the best ``n_starts`` in the unit cube, clamped to the bounds.
+    the best ``n_starts`` in the unit cube, clamped to the bounds. With ``fixed_controls (dc,)`` only the
+    measurement settings are optimised: every point, candidates included, has those controls.
     """
     cfg = config or AcquisitionConfig()
     cand = domain.sobol(cfg.n_candidates, seed=seed)
     if extra_candidates is not None and extra_candidates.numel():
         cand = torch.cat([cand, extra_candidates.reshape(-1, domain.d).clamp(domain.bounds[0], domain.bounds[1])])
+    if fixed_controls is not None:
+        fixed = torch.as_tensor(fixed_controls, dtype=torch.float64).reshape(-1)
+        lo, hi = domain.control_bounds
+        if fixed.shape[0] != domain.dc or not bool(((fixed >= lo) & (fixed <= hi)).all()):
+            raise ValueError(f"fixed_controls: {fixed.tolist()}; expected {domain.dc} values within "
+                             f"{lo.tolist()} .. {hi.tolist()} ({', '.join(domain.control_names)})")
+        free_acq = acq
+
+        def acq(X: Tensor) -> Tensor:  # the controls carry no gradient, so refinement leaves them alone
+            return free_acq(domain.join(fixed, domain.split(X)[1]))
+
+        cand = domain.join(fixed, domain.split(cand)[1])
     with torch.no_grad():
         vals = acq(cand)
     vals = torch.where(torch.isfinite(vals), vals, torch.full_like(vals, -float("inf")))
@@ -144,4 +158,7 @@ def optimize_acquisition(acq, domain: JointDomain, config: AcquisitionConfig | N
                                      cfg.steps, cfg.lr)
         best_x, best_v = domain.from_unit(u), -neg
     i = int(best_v.argmax())
-    return AcquisitionResult(best_x[i:i + 1].detach(), float(best_v[i]))
+    point = best_x[i:i + 1].detach()
+    if fixed_controls is not None:
+        point = domain.join(fixed, domain.split(point)[1])
+    return AcquisitionResult(point, float(best_v[i]))

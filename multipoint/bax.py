@@ -56,6 +56,12 @@ class BAXConfig(BaseModel):
                                      "every estimate_halflife measurements since it was made (0: the latest "
                                      "minimiser alone); each noisy measurement moves the minimiser, and the "
                                      "average keeps the part of the movement that persists")
+    explore_every: int = Field(0, ge=0, description="every explore_every-th measurement (0: never) is taken at "
+                               "the recommended controls with one control, chosen at random, redrawn uniformly "
+                               "over its range, at the measurement settings of most EIG there. InfoBAX measures "
+                               "where the samples' minimisers are; when early noise put them all at one place "
+                               "(a bound), the data stay there and the rest of a control's range near the "
+                               "optimum is never seen again")
     grid_precision: Literal["double", "single"] = Field(
         "single", description="precision of the posterior samples' feature sums on scan grids (the virtual "
         "objective's largest cost): 'single' sums in float32, about 2x faster, within ~1e-7 of the sample's "
@@ -105,7 +111,7 @@ class StepInfo:
 
     step: int
     point: Tensor
-    kind: str  # "initial" or "eig" or "entropy"
+    kind: str  # "initial", "eig", "explore" (EIG at fixed controls, BAXConfig.explore_every) or "entropy"
     acquisition_value: float = float("nan")
     timings: dict[str, float] = field(default_factory=dict)
     execution: Execution | None = None
@@ -252,7 +258,11 @@ class MultipointBAX:
             kind = "eig"
         else:  # no sample produced a usable path: learn about the observables themselves
             acq, extra, kind = PredictiveEntropy(self.model), None, "entropy"
-        res = optimize_acquisition(acq, self.domain, self.config.acquisition, extra, seed=self._step_seed(5))
+        explore_at = self._exploration_controls()
+        if explore_at is not None:  # the path points are candidates at other controls: not this step's
+            extra, kind = None, "explore"
+        res = optimize_acquisition(acq, self.domain, self.config.acquisition, extra, seed=self._step_seed(5),
+                                   fixed_controls=explore_at)
         t["acquisition"] = time.perf_counter() - t0
         t["total"] = sum(t.values())
         with torch.no_grad():
@@ -260,6 +270,21 @@ class MultipointBAX:
         pred_std = (var[0] + self.model.noise_variance(res.point)[0]).sqrt()
         self.last_step = StepInfo(step, res.point, kind, res.value, t, ex, mu[0], pred_std)
         return res.point
+
+    def _exploration_controls(self) -> Tensor | None:
+        """The controls ``(dc,)`` this step explores at (``BAXConfig.explore_every``), or ``None``: the
+        recommendation of the latest estimate with one control redrawn uniformly over its range."""
+        every = self.config.explore_every
+        if not every or self.n_observations % every or not self.argmin_history:
+            return None
+        latest = max(k for k, _ in self.argmin_history)
+        controls, _ = recency_weighted_mean(self.argmin_history, latest, self.config.estimate_halflife)
+        gen = torch.Generator().manual_seed(self._step_seed(8))
+        i = int(torch.randint(self.domain.dc, (1,), generator=gen))
+        lo, hi = self.domain.control_bounds
+        controls = torch.minimum(torch.maximum(controls.clone(), lo), hi)
+        controls[i] = lo[i] + (hi[i] - lo[i]) * torch.rand((), generator=gen, dtype=torch.float64)
+        return controls
 
     # -- estimate ------------------------------------------------------------------------------------
     def estimate(self) -> Estimate | None:

@@ -90,6 +90,21 @@ def test_optimizer_finds_the_best_candidate_and_refines():
     assert math.isclose(res.value, float(acq(res.point)[0]), rel_tol=1e-9)
 
 
+def test_fixed_controls_optimise_the_measurement_setting_alone():
+    dom, model, paths, X = hand_model()
+    acq = PathEIG(model, paths)
+    res = optimize_acquisition(acq, dom, AcquisitionConfig(n_candidates=64, n_starts=4, steps=25),
+                               extra_candidates=paths, seed=0, fixed_controls=torch.tensor([0.3], dtype=torch.float64))
+    assert res.point[0, 0] == 0.3  # exactly: neither the candidates nor the refinement move the control
+    line = dom.join(torch.tensor([0.3], dtype=torch.float64), torch.linspace(0, 1, 2001, dtype=torch.float64)[:, None])
+    on_line = acq(line)
+    assert res.value >= torch.quantile(on_line, 0.995) - 1e-9
+    assert math.isclose(res.value, float(acq(res.point)[0]), rel_tol=1e-9)
+    assert res.value < acq(dom.sobol(4096, seed=1)).max()  # the free optimum lies elsewhere: the control held
+    with pytest.raises(ValueError, match=r"fixed_controls: \[1.5\]; expected 1 values within \[0.0\] .. \[1.0\] \(c\)"):
+        optimize_acquisition(acq, dom, fixed_controls=torch.tensor([1.5]))
+
+
 def test_bad_paths():
     dom, model, paths, X = hand_model()
     with pytest.raises(ValueError, match=r"path_x: shape \(4, 2\), expected \(K >= 1, N, 2\)"):

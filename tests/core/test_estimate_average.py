@@ -91,3 +91,28 @@ def test_halflife_zero_recommends_the_latest_minimiser_and_restore_checks_its_in
         plain.restore_argmins([(7, torch.tensor([0.1], dtype=torch.float64))])
     with pytest.raises(ValueError, match="estimate_halflife"):
         BAXConfig(estimate_halflife=-1.0)
+
+
+def test_exploring_steps_redraw_one_control_of_the_latest_recommendation():
+    torch.set_num_threads(1)
+    every = 3
+    problem = make_problem("toy-parabola", seed=4)
+    bax = MultipointBAX.for_problem(problem, BAXConfig(seed=4, explore_every=every, **CHEAP))
+    reports = []
+    result = bax.run(problem, 18, sinks=[type("Keep", (), {"on_step": lambda self, r: reports.append(r)})()])
+    lo, hi = problem.domain.control_bounds
+    explored = []
+    for r in reports:
+        if r.info.kind == "initial":
+            continue
+        earlier = [e for k, e in result.estimates if k < r.step]
+        if r.step % every or not earlier:
+            assert r.info.kind == "eig"
+            continue
+        assert r.info.kind == "explore"
+        controls = problem.domain.split(r.point)[0]
+        changed = (controls - earlier[-1].controls).abs() > 1e-12
+        assert int(changed.sum()) == 1  # the latest recommendation with one control redrawn in its range
+        assert bool(((controls >= lo) & (controls <= hi)).all())
+        explored.append(int(changed.nonzero()))
+    assert len(explored) == 3  # steps 9, 12 and 15; step 6 comes before the first estimate
