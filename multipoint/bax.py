@@ -282,7 +282,7 @@ class MultipointBAX:
         gen = torch.Generator().manual_seed(self._step_seed(8))
         i = int(torch.randint(self.domain.dc, (1,), generator=gen))
         lo, hi = self.domain.control_bounds
-        controls = torch.minimum(torch.maximum(controls.clone(), lo), hi)
+        controls = torch.minimum(torch.maximum(controls, lo), hi)  # a new tensor: the history is not touched
         controls[i] = lo[i] + (hi[i] - lo[i]) * torch.rand((), generator=gen, dtype=torch.float64)
         return controls
 
