@@ -62,6 +62,9 @@ class BAXConfig(BaseModel):
                                "where the samples' minimisers are; when early noise put them all at one place "
                                "(a bound), the data stay there and the rest of a control's range near the "
                                "optimum is never seen again")
+    explore_after: int = Field(0, ge=0, description="exploration steps (explore_every) begin once this many "
+                               "measurements are in: the early estimate moves most and needs every measurement "
+                               "at its samples' minimisers; 0 explores from the first estimate on")
     grid_precision: Literal["double", "single"] = Field(
         "single", description="precision of the posterior samples' feature sums on scan grids (the virtual "
         "objective's largest cost): 'single' sums in float32, about 2x faster, within ~1e-7 of the sample's "
@@ -272,10 +275,10 @@ class MultipointBAX:
         return res.point
 
     def _exploration_controls(self) -> Tensor | None:
-        """The controls ``(dc,)`` this step explores at (``BAXConfig.explore_every``), or ``None``: the
-        recommendation of the latest estimate with one control redrawn uniformly over its range."""
-        every = self.config.explore_every
-        if not every or self.n_observations % every or not self.argmin_history:
+        """The controls ``(dc,)`` this step explores at (``BAXConfig.explore_every``, ``explore_after``), or
+        ``None``: the recommendation of the latest estimate with one control redrawn uniformly over its range."""
+        every, n = self.config.explore_every, self.n_observations
+        if not every or n % every or n < self.config.explore_after or not self.argmin_history:
             return None
         latest = max(k for k, _ in self.argmin_history)
         controls, _ = recency_weighted_mean(self.argmin_history, latest, self.config.estimate_halflife)

@@ -93,11 +93,13 @@ def test_halflife_zero_recommends_the_latest_minimiser_and_restore_checks_its_in
         BAXConfig(estimate_halflife=-1.0)
 
 
-def test_exploring_steps_redraw_one_control_of_the_latest_recommendation():
+@pytest.mark.parametrize("after, n_explored", [(0, 3), (11, 2)])  # steps 9, 12, 15; then 12, 15
+def test_exploring_steps_redraw_one_control_of_the_latest_recommendation(after, n_explored):
     torch.set_num_threads(1)
     every = 3
     problem = make_problem("toy-parabola", seed=4)
-    bax = MultipointBAX.for_problem(problem, BAXConfig(seed=4, explore_every=every, **CHEAP))
+    config = BAXConfig(seed=4, explore_every=every, explore_after=after, **CHEAP)
+    bax = MultipointBAX.for_problem(problem, config)
     reports = []
     result = bax.run(problem, 18, sinks=[type("Keep", (), {"on_step": lambda self, r: reports.append(r)})()])
     lo, hi = problem.domain.control_bounds
@@ -106,7 +108,7 @@ def test_exploring_steps_redraw_one_control_of_the_latest_recommendation():
         if r.info.kind == "initial":
             continue
         earlier = [e for k, e in result.estimates if k < r.step]
-        if r.step % every or not earlier:
+        if r.step % every or r.step < after or not earlier:
             assert r.info.kind == "eig"
             continue
         assert r.info.kind == "explore"
@@ -115,4 +117,4 @@ def test_exploring_steps_redraw_one_control_of_the_latest_recommendation():
         assert int(changed.sum()) == 1  # the latest recommendation with one control redrawn in its range
         assert bool(((controls >= lo) & (controls <= hi)).all())
         explored.append(int(changed.nonzero()))
-    assert len(explored) == 3  # steps 9, 12 and 15; step 6 comes before the first estimate
+    assert len(explored) == n_explored  # step 6 comes before the first estimate
