@@ -63,8 +63,8 @@ class BAXConfig(BaseModel):
                                "(a bound), the data stay there and the rest of a control's range near the "
                                "optimum is never seen again")
     explore_after: int = Field(0, ge=0, description="exploration steps (explore_every) begin once this many "
-                               "measurements are in: the early estimate moves most and needs every measurement "
-                               "at its samples' minimisers; 0 explores from the first estimate on")
+                               "measurements are in (0: from the first estimate on); neither option has shown a "
+                               "gain yet (bench/results/NOTES.md, session 19)")
     grid_precision: Literal["double", "single"] = Field(
         "single", description="precision of the posterior samples' feature sums on scan grids (the virtual "
         "objective's largest cost): 'single' sums in float32, about 2x faster, within ~1e-7 of the sample's "
