@@ -28,6 +28,8 @@ Examples::
     python bench/paper.py --reestimate bench/results/lcls-sim_noise0.1_bax200_seeds6-9.json \
         --bax-config '{"estimate_samples": 128}' --variant est128 --name est128  # same measurements
     python bench/paper.py --reaverage bench/results/paper.json --halflife 0 --variant argmin --name argmin
+    python bench/paper.py --merge bench/results/paper.json redo.json --relabel redo=default --name paper
+        # a re-run made with --variant redo takes the place of the default runs with the same seeds
 """
 
 from __future__ import annotations
@@ -356,12 +358,19 @@ def _run_files(settings: dict) -> list[str]:
     return out
 
 
+def _relabels(settings: dict) -> list[list[str]]:
+    """The variant renames of a merged output and of the merges it was made from, in merge order."""
+    out = [r for entry in settings.get("merged", []) for r in _relabels(entry)]
+    return out + settings.get("relabel", [])
+
+
 def _settings_line(settings: dict) -> str:
     if "merged" not in settings:
         return f"Settings: `{json.dumps(settings, sort_keys=True)}`"
     files = list(dict.fromkeys(_run_files(settings)))
+    renames = "".join(f"; variant `{old}` relabelled `{new}`" for old, new in _relabels(settings))
     return (f"Merged from {len(files)} output files (each one's settings are in the JSON's `settings`): "
-            + ", ".join(f"`{f}`" for f in files))
+            + ", ".join(f"`{f}`" for f in files) + renames)
 
 
 def running_best(run: dict) -> dict:
@@ -612,6 +621,9 @@ def parse(argv=None):
                    help="estimate_halflife for --reaverage (measurements; 0: the latest minimiser)")
     p.add_argument("--merge", nargs="+", default=None, metavar="JSON",
                    help="run nothing: combine the runs of earlier output files into one set of outputs")
+    p.add_argument("--relabel", nargs="+", default=[], metavar="OLD=NEW",
+                   help="with --merge: rename variants ('default' for none), e.g. a re-run's name to default so its "
+                        "runs replace the ones of earlier files with the same keys")
     args = p.parse_args(argv)
     if (args.reaverage is None) != (args.halflife is None):
         p.error(f"--reaverage and --halflife go together (got --reaverage {args.reaverage}, --halflife {args.halflife})")
@@ -626,21 +638,64 @@ def parse(argv=None):
     return args
 
 
-def merge(files: list[str], out: str, name: str, figures: bool) -> dict:
-    """Combine the runs of several output JSONs (e.g. runs made on different machines) into one output."""
+def relabelled(run: dict, relabel: dict[str, str | None]) -> dict:
+    """``run`` under another variant name when ``relabel`` maps its variant (None: the default) to one.
+
+    This is how a re-run replaces the runs it re-does: run under a variant name, relabelled to the default
+    in a merge, its keys are the old runs' keys and the later file's runs win. The old key is kept in
+    ``relabelled_from``.
+    """
+    old = run["spec"].get("variant")
+    if old not in relabel:
+        return run
+    spec = RunSpec(**{**run["spec"], "variant": relabel[old]})
+    return {**run, "spec": asdict(spec), "key": spec.key, "relabelled_from": run["key"]}
+
+
+def parse_relabel(pairs: list[str]) -> dict[str, str | None]:
+    """``OLD=NEW`` pairs of variant names into a mapping; ``default`` (or nothing) names the default."""
+    mapping = {}
+    for pair in pairs:
+        old, sep, new = pair.partition("=")
+        if not sep or not old:
+            raise ValueError(f"--relabel {pair!r}: expected OLD=NEW variant names ('default' for no variant)")
+        mapping[_variant_name(old)] = _variant_name(new)
+    return mapping
+
+
+def _variant_name(name: str) -> str | None:
+    return None if name in ("", "default") else name
+
+
+def merge(files: list[str], out: str, name: str, figures: bool,
+          relabel: dict[str, str | None] | None = None) -> dict:
+    """Combine the runs of several output JSONs (e.g. runs made on different machines) into one output.
+
+    A run in several files counts once, the one in the latest file; ``relabel`` renames variants first
+    (see ``relabelled``), so a re-run can take the place of the runs it re-did.
+    """
     runs, settings = {}, []
     for f in files:
         with open(f) as fh:
             data = json.load(fh)
         settings.append(dict(file=os.path.basename(f), **data["settings"]))
-        runs.update({r["key"]: r for r in data["runs"]})  # the same run twice counts once
-    return write_outputs(list(runs.values()), dict(merged=settings), out, name, figures)
+        for r in data["runs"]:
+            r = relabelled(r, relabel or {})
+            runs[r["key"]] = r
+    renames = [[old or "default", new or "default"] for old, new in (relabel or {}).items()]
+    merged = dict(merged=settings, **({"relabel": renames} if renames else {}))
+    return write_outputs(list(runs.values()), merged, out, name, figures)
 
 
 def main(argv=None) -> int:
     args = parse(argv)
     if args.merge:
-        paths = merge(args.merge, args.out, args.name, not args.no_figures)
+        try:
+            relabel = parse_relabel(args.relabel)
+        except ValueError as e:
+            print(e, file=sys.stderr)
+            return 2
+        paths = merge(args.merge, args.out, args.name, not args.no_figures, relabel)
         print(open(paths["table"]).read())
         return 0
     if args.reaverage:

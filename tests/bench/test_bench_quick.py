@@ -153,6 +153,35 @@ def test_merge_unites_runs_once_each_and_names_its_sources(quick, tmp_path):
     assert "Merged from 3 output files" in table and "`a.json`, `b.json`, `c.json`" in table
 
 
+def test_a_relabelled_rerun_takes_the_place_of_the_runs_it_redid(quick, tmp_path):
+    # a re-run of the BAX runs under a variant name, relabelled to the default in a merge after the old
+    # file: same keys as the old runs, so each key counts once and it is the re-run's curve that stays
+    _, data = quick
+    paper = _paper_module()
+    old = data["runs"]
+    redo = [dict(r, spec=dict(r["spec"], variant="redo"), ratio=[1.0 + 0.5 * r["spec"]["seed"]] * len(r["ratio"]))
+            for r in old if r["spec"]["algorithm"] == "bax"]
+    for r in redo:
+        r["key"] = paper.RunSpec(**r["spec"]).key
+    (tmp_path / "old.json").write_text(json.dumps(dict(settings={"seeds": 2}, runs=old)))
+    (tmp_path / "redo.json").write_text(json.dumps(dict(settings={"seeds": 2}, runs=redo)))
+    relabel = paper.parse_relabel(["redo=default"])
+    assert relabel == {"redo": None}
+    paths = paper.merge([str(tmp_path / "old.json"), str(tmp_path / "redo.json")], str(tmp_path), "m", False,
+                        relabel)
+    merged = {r["key"]: r for r in json.loads(Path(paths["json"]).read_text())["runs"]}
+    assert sorted(merged) == sorted(r["key"] for r in old)
+    for key, run in merged.items():
+        if run["spec"]["algorithm"] == "bax":
+            assert run["spec"]["variant"] is None and run["relabelled_from"] == key.replace("bax/", "bax/redo/")
+            assert run["ratio"][0] == 1.0 + 0.5 * run["spec"]["seed"]
+        else:
+            assert "relabelled_from" not in run
+    assert "variant `redo` relabelled `default`" in Path(paths["table"]).read_text()
+    with pytest.raises(ValueError, match="'redo'.*expected OLD=NEW"):
+        paper.parse_relabel(["redo"])
+
+
 def test_reaverage_with_the_runs_own_halflife_reproduces_its_curve(quick):
     # the recommendation averages recorded minimisers: derived offline with the half-life the run used (the
     # default), it must give the run's own curve; with half-life 0 it recommends each estimate's minimiser
