@@ -69,35 +69,43 @@ def test_summary_matches_the_curves(quick):
         assert row["reached_10"] == reached
 
 
-def _paper_module():
+def _bench_module(stem: str):
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("paper_bench", ROOT / "bench" / "paper.py")
+    spec = importlib.util.spec_from_file_location(f"{stem}_bench", ROOT / "bench" / f"{stem}.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # its dataclasses look their module up
     spec.loader.exec_module(module)
     return module
 
 
+def _paper_module():
+    return _bench_module("paper")
+
+
+def _outputs_module():
+    return _bench_module("paper_outputs")
+
+
 def test_mean_curve_checkpoints_by_hand():
     # two held curves whose mean is known by hand: A is 1.3 until 60 then 1.02, B 1.2 until 120 then 1.04
-    paper = _paper_module()
+    outputs = _outputs_module()
     spec = dict(problem="p", noise=0.1, algorithm="bax", budget=200, observable=None, bax={}, variant=None)
     runs = [dict(spec=dict(spec, seed=0), measurements=[10, 60], ratio=[1.3, 1.02], wall_time=1.0),
             dict(spec=dict(spec, seed=1), measurements=[10, 120], ratio=[1.2, 1.04], wall_time=1.0)]
-    (row,) = paper.summarise(runs)
+    (row,) = outputs.summarise(runs)
     assert row["mean_at_50"] == pytest.approx([1.25, 0.05])  # std (ddof 1) 0.0707 / sqrt(2)
     assert row["mean_at_100"] == pytest.approx([1.11, 0.09])
     assert row["mean_at_200"] == pytest.approx([1.03, 0.01])
     assert row["mean_curve_5"] == row["mean_curve_10"] == 120  # at 119 the mean is still 1.11
-    assert "1.030 ± 0.010" in paper.table_markdown([row], {})
+    assert "1.030 ± 0.010" in outputs.table_markdown([row], {})
     # with a BO run that is at 1.03 from 100 to the end of its 3000: BAX's mean curve gets there at 120
     bo = dict(spec=dict(spec, algorithm="bo", budget=3000, seed=0), measurements=[18, 100], ratio=[1.2, 1.03],
               wall_time=1.0)
-    rows = {r["algorithm"]: r for r in paper.summarise(runs + [bo])}
+    rows = {r["algorithm"]: r for r in outputs.summarise(runs + [bo])}
     assert rows["bax"]["bo_final_mean"] == pytest.approx(1.03)
     assert (rows["bax"]["bo_final_mean_from"], rows["bax"]["bax_to_bo_final_mean"]) == (100, 120)
-    assert "is there from 100; BAX's mean curve from 120" in paper.table_markdown(list(rows.values()), {})
+    assert "is there from 100; BAX's mean curve from 120" in outputs.table_markdown(list(rows.values()), {})
 
 
 def test_a_replay_with_the_runs_own_settings_reproduces_its_curve(quick):
@@ -211,13 +219,13 @@ def test_reaverage_needs_its_halflife():
 def test_running_best_is_the_prefix_minimum_and_gets_its_own_table(quick):
     # the paper's plotting convention: the best true objective so far; never above the run's own curve
     out, data = quick
-    paper = _paper_module()
+    outputs = _outputs_module()
     for run in data["runs"]:
-        best = paper.running_best(run)["ratio"]
+        best = outputs.running_best(run)["ratio"]
         assert best == [min(run["ratio"][: i + 1]) for i in range(len(run["ratio"]))]
     by = {r["algorithm"]: r for r in data["summary"]}
     for r in data["summary_running_best"]:
-        for n in paper.CHECKPOINTS:
+        for n in outputs.CHECKPOINTS:
             if math.isfinite(r[f"mean_at_{n}"][0]):
                 assert r[f"mean_at_{n}"][0] <= by[r["algorithm"]][f"mean_at_{n}"][0] + 1e-12
     table = (out / "quick_table.md").read_text()

@@ -1,0 +1,333 @@
+"""The outputs of the paper benchmark (``bench/paper.py``): per-cell summaries, the markdown table, the
+figure-6/7 style plots and the JSON that holds every run.
+
+A run is a dict (see ``paper.run_record``): its ``spec`` (algorithm, problem, noise, seed, budget,
+observable, variant), ``measurements`` (beam-size measurements spent, increasing) and ``ratio`` (the true
+objective at the algorithm's best controls over the true optimum, held between updates). Everything here
+is a function of those records alone, so outputs can be recomputed, merged and relabelled without a run.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import warnings
+
+import numpy as np
+
+TOLERANCES = (0.10, 0.05)
+CHECKPOINTS = (50, 100, 200)  # measurements at which the mean curve (the paper's figures) is tabulated
+LABELS = {"bax": "Multipoint-BAX", "bo": "BO (GP-UCB)", "nm": "Nelder-Mead"}
+COLOURS = {"bax": "tab:blue", "bo": "tab:orange", "nm": "tab:green"}
+
+
+def variant_label(spec: dict) -> str | None:
+    """What tells runs of one algorithm apart in tables and figures: the observable and the variant name."""
+    parts = [p for p in (spec.get("observable"), spec.get("variant")) if p]
+    return "+".join(parts) or None
+
+
+def on_grid(run: dict, n_max: int) -> np.ndarray:
+    """The run's ratio held constant between updates, on measurements ``1..n_max`` (NaN before the first)."""
+    out = np.full(n_max, np.nan)
+    m = np.asarray(run["measurements"], dtype=int)
+    r = np.asarray(run["ratio"], dtype=float)
+    for i, (n, v) in enumerate(zip(m, r)):
+        end = m[i + 1] if i + 1 < len(m) else n_max + 1
+        out[max(n, 1) - 1:max(min(end, n_max + 1) - 1, 0)] = v
+    # a run that stopped early (Nelder-Mead converged) keeps its last value to the end of its budget
+    last = min(int(run["spec"]["budget"]), n_max)
+    if len(m) and m[-1] < last:
+        out[m[-1] - 1:last] = r[-1]
+    return out
+
+
+def measurements_to(run: dict, tol: float) -> dict:
+    """Measurements needed to get within ``tol`` of the optimum: ``first`` reached, and ``stay``: from when on
+    the curve stays within ``tol`` to the end of the run. ``inf`` if never."""
+    m = np.asarray(run["measurements"], dtype=float)
+    ok = np.asarray(run["ratio"], dtype=float) <= 1 + tol
+    first = float(m[ok][0]) if ok.any() else math.inf
+    stay = math.inf
+    if ok.any() and ok[-1]:
+        bad = np.nonzero(~ok)[0]
+        stay = float(m[bad[-1] + 1]) if len(bad) else float(m[0])
+    return dict(first=first, stay=stay)
+
+
+def quartiles(x: list[float]) -> list[float]:
+    """25%, 50%, 75% quantiles (inverted CDF: ``inf`` for 'never' is ordered, not averaged)."""
+    return [float(np.quantile(np.asarray(x, dtype=float), q, method="inverted_cdf")) for q in (0.25, 0.5, 0.75)]
+
+
+def summarise(runs: list[dict]) -> list[dict]:
+    """One row per (problem, noise, algorithm/observable): the table numbers and the median curve's crossing."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in runs:
+        s = r["spec"]
+        groups.setdefault((s["problem"], s["noise"], s["algorithm"], variant_label(s)), []).append(r)
+    rows, mean_curves = [], {}
+    for (prob, noise, algo, obs), rs in sorted(groups.items(), key=lambda kv: tuple(str(k) for k in kv[0])):
+        budget = max(int(r["spec"]["budget"]) for r in rs)
+        grid = np.stack([on_grid(r, budget) for r in rs])
+        with np.errstate(all="ignore"):
+            median = np.where(np.isnan(grid).all(0), np.nan, np.nanmedian(np.where(np.isnan(grid), np.inf, grid), 0))
+            with warnings.catch_warnings():  # columns before a run's first estimate are all NaN
+                warnings.simplefilter("ignore", RuntimeWarning)
+                mean = np.nanmean(grid, 0)
+        row = dict(problem=prob, noise=noise, algorithm=algo, observable=obs, n_seeds=len(rs), budget=budget,
+                   final_ratio_median=float(np.median([r["ratio"][-1] for r in rs if r["ratio"]] or [np.nan])),
+                   wall_time_median_s=float(np.median([r["wall_time"] for r in rs])))
+        for n in CHECKPOINTS:  # the paper's figures: mean and standard error over seeds of the held curve
+            at = grid[:, n - 1] if n <= budget else np.full(len(rs), np.nan)
+            at = at[np.isfinite(at)]
+            row[f"mean_at_{n}"] = ([float(at.mean()), float(at.std(ddof=1) / math.sqrt(len(at))) if len(at) > 1
+                                    else math.nan] if len(at) else [math.nan, math.nan])
+        for tol in TOLERANCES:
+            per = [measurements_to(r, tol) for r in rs]
+            pct = int(round(tol * 100))
+            row[f"stay_{pct}"] = quartiles([p["stay"] for p in per])
+            row[f"first_{pct}"] = quartiles([p["first"] for p in per])
+            row[f"reached_{pct}"] = sum(p["stay"] < math.inf for p in per)
+            hit = np.nonzero(median <= 1 + tol)[0]
+            row[f"median_curve_{pct}"] = float(hit[0] + 1) if len(hit) else math.inf
+            row[f"mean_curve_{pct}"] = stays_below(mean, 1 + tol)
+        rows.append(row)
+        mean_curves[(prob, noise, algo, obs)] = mean
+    for row in rows:  # the paper's comparison: BAX to the level BO's mean curve ends at
+        bo = mean_curves.get((row["problem"], row["noise"], "bo", None))
+        if row["algorithm"] == "bax" and bo is not None and np.isfinite(bo[-1]):
+            level = float(bo[-1]) * (1 + 1e-12)  # the end of BO's curve counts as reaching it
+            row["bo_final_mean"] = float(bo[-1])
+            row["bo_final_mean_from"] = stays_below(bo, level)
+            row["bax_to_bo_final_mean"] = stays_below(mean_curves[(row["problem"], row["noise"], "bax",
+                                                                   row["observable"])], level)
+    return rows
+
+
+def stays_below(curve: np.ndarray, level: float) -> float:
+    """The measurement (1-based) from which ``curve`` stays at or below ``level`` to its end (``inf``: never)."""
+    miss = np.nonzero(~(curve <= level))[0]
+    if len(miss) and miss[-1] == len(curve) - 1:
+        return math.inf
+    return float(miss[-1] + 2) if len(miss) else 1.0
+
+
+def _fmt(x: float) -> str:
+    return "never" if x == math.inf else f"{x:.0f}"
+
+
+def _fmt_mean(mean: float, se: float) -> str:
+    if math.isnan(mean):
+        return "-"
+    return f"{mean:.3f}" + ("" if math.isnan(se) else f" ± {se:.3f}")
+
+
+def _run_files(settings: dict) -> list[str]:
+    """The output files a merged output was made from, nested merges flattened, in merge order."""
+    out: list[str] = []
+    for entry in settings["merged"]:
+        out.extend(_run_files(entry) if "merged" in entry else [entry["file"]])
+    return out
+
+
+def _relabels(settings: dict) -> list[list[str]]:
+    """The variant renames of a merged output and of the merges it was made from, in merge order."""
+    out = [r for entry in settings.get("merged", []) for r in _relabels(entry)]
+    return out + settings.get("relabel", [])
+
+
+def _settings_line(settings: dict) -> str:
+    if "merged" not in settings:
+        return f"Settings: `{json.dumps(settings, sort_keys=True)}`"
+    files = list(dict.fromkeys(_run_files(settings)))
+    renames = "".join(f"; variant `{old}` relabelled `{new}`" for old, new in _relabels(settings))
+    return (f"Merged from {len(files)} output files (each one's settings are in the JSON's `settings`): "
+            + ", ".join(f"`{f}`" for f in files) + renames)
+
+
+def running_best(run: dict) -> dict:
+    """``run`` with its curve replaced by the running minimum of the true objective.
+
+    The paper's figures 6 and 7 plot "the best emittance up to that point" of the ground truth: an oracle
+    view (an operator sees no true objective during a run, and a minimum over many noisy recommendations
+    rewards their scatter). Shown next to this benchmark's own metric, the true objective at the current
+    recommendation, so the paper's figures can be compared like for like.
+    """
+    return {**run, "ratio": np.fmin.accumulate(np.asarray(run["ratio"], dtype=float)).tolist()}
+
+
+def _rows_table(rows: list[dict]) -> list[str]:
+    lines = ["| problem | noise | algorithm | seeds | budget | within 10%: median [q25, q75] | seeds in | "
+             "median curve | within 5%: median [q25, q75] | seeds in | median curve | final ratio (median) | "
+             + " | ".join(f"mean at {n}" for n in CHECKPOINTS) + " |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|" + "---|" * len(CHECKPOINTS)]
+    for r in rows:
+        name = LABELS.get(r["algorithm"], r["algorithm"]) + (f" ({r['observable']})" if r["observable"] else "")
+        cells = [r["problem"], f"{r['noise']:g}", name, str(r["n_seeds"]), str(r["budget"])]
+        for pct in (10, 5):
+            q1, med, q3 = r[f"stay_{pct}"]
+            cells += [f"{_fmt(med)} [{_fmt(q1)}, {_fmt(q3)}]", f"{r[f'reached_{pct}']}/{r['n_seeds']}",
+                      _fmt(r[f"median_curve_{pct}"])]
+        cells.append(f"{r['final_ratio_median']:.4f}")
+        cells += [_fmt_mean(*r[f"mean_at_{n}"]) for n in CHECKPOINTS]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def table_markdown(rows: list[dict], settings: dict, best_rows: list[dict] | None = None) -> str:
+    """The markdown table of measurements needed to get within 10% / 5% of the optimum; with ``best_rows``
+    (the summary of the :func:`running_best` curves) the same for the paper's plotting convention."""
+    lines = ["# Measurements to get within 10% / 5% of the true optimum", "",
+             "Per-seed 'stays within': the measurement count from which the true objective at the algorithm's",
+             "best controls stays within the tolerance until the end of its budget; shown as median [25%, 75%]",
+             "over seeds ('never' if the seed did not; quantiles by the inverted CDF, so with an even number of",
+             "seeds the median is the lower middle value). 'median curve': first measurement where the",
+             "median-over-seeds curve is within the tolerance. 'mean at N': the mean over seeds and its standard",
+             "error at N measurements (what the paper's figures 6 and 7 plot); the mean curve's own 'stays within'",
+             "is in the sentences below the table.", "",
+             _settings_line(settings), "", *_rows_table(rows), "", *comparisons(rows)]
+    if best_rows:
+        lines += ["", "## The paper's plotting convention: the best true objective so far", "",
+                  "The paper's figures plot the running minimum of the ground truth at the best controls found",
+                  "so far. That is an oracle (no true objective is seen during a run) and it rewards scatter",
+                  "between recommendations; the table above, the true objective at the current best controls,",
+                  "is this benchmark's metric. The same runs, by the paper's convention:", "",
+                  *_rows_table(best_rows), "", *comparisons(best_rows)]
+    return "\n".join(lines) + "\n"
+
+
+def comparisons(rows: list[dict]) -> list[str]:
+    """Sentences comparing BAX with BO (median measurements to 5%), each across noise levels (the mean curve
+    at the largest checkpoint every run reached) and, if run, sigma with sigma^2."""
+    out = []
+    by = {(r["problem"], r["noise"], r["algorithm"], r["observable"]): r for r in rows}
+    for (prob, noise, algo, obs), r in by.items():
+        if algo != "bax":
+            continue
+        bo = by.get((prob, noise, "bo", None))
+        if bo is None or obs is not None:
+            continue
+        a, b = r["stay_5"][1], bo["stay_5"][1]
+        if a < math.inf and b < math.inf:
+            txt = f"{b / a:.1f}x fewer"
+        elif a < math.inf:
+            txt = f"more than {bo['budget'] / a:.1f}x fewer (BO's median never got within 5% in {bo['budget']})"
+        else:
+            txt = "not measured (BAX's median did not get within 5%)"
+        out.append(f"- {prob}, noise {noise:g}: BAX median {_fmt(a)} vs BO {_fmt(b)} measurements to 5%: {txt}.")
+        a, b = r["mean_curve_5"], bo["mean_curve_5"]
+        if a < math.inf:
+            out.append(f"  Mean curves (the paper's figures) stay within 5% from {_fmt(a)} (BAX) and {_fmt(b)} (BO)"
+                       + (f": {b / a:.1f}x fewer." if b < math.inf else "."))
+        if "bo_final_mean" in r:
+            a, b = r["bax_to_bo_final_mean"], r["bo_final_mean_from"]
+            bax_part = (f"BAX's mean curve from {_fmt(a)}: {b / a:.1f}x fewer." if a < math.inf else
+                        f"BAX's mean curve does not get there in its {r['budget']}.")
+            out.append(f"  BO's mean curve ends at {r['bo_final_mean']:.3f} ({bo['budget']}) and is there from "
+                       f"{_fmt(b)}; {bax_part}")
+    for prob in sorted({k[0] for k in by}):  # the paper's figure 7: the mean curve against the noise level
+        for algo in ("bax", "bo"):
+            cell = sorted((r for (p_, _, a, obs), r in by.items() if p_ == prob and a == algo and obs is None),
+                          key=lambda r: r["noise"])
+            n_at = max((c for c in CHECKPOINTS if all(c <= r["budget"] for r in cell)), default=None)
+            if len(cell) > 1 and n_at is not None:
+                vals = ", ".join(f"noise {r['noise']:g}: {_fmt_mean(*r[f'mean_at_{n_at}'])}" for r in cell)
+                out.append(f"- {prob}, {LABELS[algo]}, mean ratio at {n_at} measurements by noise: {vals}.")
+    for (prob, noise, algo, obs), r in by.items():
+        # the emittance problems' default observable is sigma^2: a run without one counts as sigma^2
+        s2 = by.get((prob, noise, "bax", "sigma2")) or by.get((prob, noise, "bax", None))
+        if algo == "bax" and obs == "sigma" and s2 is not None:
+            out.append(f"- {prob}, noise {noise:g}: observable sigma vs sigma^2, median to 10%: "
+                       f"{_fmt(r['stay_10'][1])} vs {_fmt(s2['stay_10'][1])}; to 5%: {_fmt(r['stay_5'][1])} vs "
+                       f"{_fmt(s2['stay_5'][1])}; final median ratio {r['final_ratio_median']:.4f} vs "
+                       f"{s2['final_ratio_median']:.4f}.")
+    return out
+
+
+def plot(runs: list[dict], out: str, name: str) -> list[str]:
+    """The figure-6 and figure-7 style PNGs; returns their paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    def band(ax, rs, colour, label, ls="-"):
+        budget = max(int(r["spec"]["budget"]) for r in rs)
+        g = np.stack([on_grid(r, budget) for r in rs])
+        n = np.arange(1, budget + 1)
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            cnt = np.sum(~np.isnan(g), 0)
+            mean = np.nanmean(g, 0)
+            se = np.nanstd(g, 0) / np.sqrt(np.maximum(cnt, 1))
+        ax.plot(n, mean, ls, color=colour, label=f"{label} ({len(rs)} runs)")
+        ax.fill_between(n, mean - 2 * se, mean + 2 * se, color=colour, alpha=0.2, lw=0)
+
+    paths = []
+    groups: dict[tuple, dict[str, list[dict]]] = {}
+    for r in runs:
+        s = r["spec"]
+        algo = s["algorithm"] + (f"/{variant_label(s)}" if variant_label(s) else "")
+        groups.setdefault((s["problem"], s["noise"]), {}).setdefault(algo, []).append(r)
+    for (prob, noise), algos in sorted(groups.items()):
+        fig, (top, bottom) = plt.subplots(2, 1, figsize=(7, 7.5))
+        for i, (algo, rs) in enumerate(sorted(algos.items())):
+            base = algo.split("/")[0]
+            colour = COLOURS.get(base, f"C{i}") if "/" not in algo else f"C{i + 3}"
+            label = LABELS.get(base, base) + (f" ({algo.split('/')[1]})" if "/" in algo else "")
+            band(top, rs, colour, label)
+            if base == "bax":
+                band(bottom, rs, colour, label)
+        for ax in (top, bottom):
+            ax.axhline(1.0, color="k", lw=0.8, ls=":")
+            ax.set_xlabel("observable (beam-size) measurements")
+            ax.set_ylabel("true objective / true optimum")
+            ax.legend(fontsize=8)
+        top.set_xscale("log")
+        top.set_title(f"{prob}, noise {noise:g}: at the current best controls (mean, 2 s.e.)")
+        bottom.set_title("Multipoint-BAX, magnified")
+        fig.tight_layout()
+        p = os.path.join(out, f"{name}_fig6_{prob}_noise{noise:g}.png")
+        fig.savefig(p, dpi=90)
+        plt.close(fig)
+        paths.append(p)
+    for prob in sorted({k[0] for k in groups}):
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        noises = sorted(k[1] for k in groups if k[0] == prob)
+        styles = ["-", "--", ":", "-."]
+        for j, noise in enumerate(noises):
+            for algo, rs in sorted(groups[(prob, noise)].items()):
+                if "/" in algo:  # variants are compared in figure 6; here each algorithm's default per noise
+                    continue
+                band(ax, rs, COLOURS.get(algo, "C4"), f"{LABELS.get(algo, algo)}, noise {noise:g}",
+                     styles[j % len(styles)])
+        ax.axhline(1.0, color="k", lw=0.8, ls=":")
+        ax.set_xscale("log")
+        ax.set_xlabel("observable (beam-size) measurements")
+        ax.set_ylabel("true objective / true optimum")
+        ax.set_title(f"{prob}: robustness to noise")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        p = os.path.join(out, f"{name}_fig7_{prob}.png")
+        fig.savefig(p, dpi=90)
+        plt.close(fig)
+        paths.append(p)
+    return paths
+
+
+def write_outputs(runs: list[dict], settings: dict, out: str, name: str, figures: bool = True) -> dict:
+    """Write the JSON (runs and summary), the table and (optionally) the figures; returns the file paths."""
+    os.makedirs(out, exist_ok=True)
+    rows = summarise(runs) if runs else []
+    best_rows = summarise([running_best(r) for r in runs]) if runs else []
+    paths = dict(json=os.path.join(out, f"{name}.json"), table=os.path.join(out, f"{name}_table.md"))
+    with open(paths["table"], "w") as fh:
+        fh.write(table_markdown(rows, settings, best_rows))
+    paths["figures"] = plot(runs, out, name) if (figures and runs) else []
+    with open(paths["json"], "w") as fh:
+        json.dump(dict(settings=settings, summary=rows, summary_running_best=best_rows,
+                       runs=sorted(runs, key=lambda r: r["key"]),
+                       files=paths), fh, allow_nan=True)
+    return paths
