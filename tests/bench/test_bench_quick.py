@@ -185,7 +185,10 @@ def test_a_relabelled_rerun_takes_the_place_of_the_runs_it_redid(quick, tmp_path
             assert run["ratio"][0] == 1.0 + 0.5 * run["spec"]["seed"]
         else:
             assert "relabelled_from" not in run
-    assert "variant `redo` relabelled `default`" in Path(paths["table"]).read_text()
+    assert Path(paths["table"]).read_text().count("variant `redo` relabelled `default`") == 1
+    # a re-run completed in a second merge with the same rename names it once
+    again = paper.merge([paths["json"], str(tmp_path / "redo.json")], str(tmp_path), "m2", False, relabel)
+    assert Path(again["table"]).read_text().count("variant `redo` relabelled `default`") == 1
     with pytest.raises(ValueError, match="'redo'.*expected OLD=NEW"):
         paper.parse_relabel(["redo"])
 
