@@ -143,8 +143,8 @@ def _settings_line(settings: dict) -> str:
         return f"Settings: `{json.dumps(settings, sort_keys=True)}`"
     files = list(dict.fromkeys(_run_files(settings)))
     # a rename repeated by a later merge (a re-run completed in two steps) is named once
-    renames = dict.fromkeys(tuple(r) for r in _relabels(settings))
-    renames = "".join(f"; variant `{old}` relabelled `{new}`" for old, new in renames)
+    distinct = dict.fromkeys(tuple(r) for r in _relabels(settings))
+    renames = "".join(f"; variant `{old}` relabelled `{new}`" for old, new in distinct)
     return (f"Merged from {len(files)} output files (each one's settings are in the JSON's `settings`): "
             + ", ".join(f"`{f}`" for f in files) + renames)
 
