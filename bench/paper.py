@@ -245,11 +245,36 @@ def run_one(spec: RunSpec) -> dict:
 
 
 # -- driver ------------------------------------------------------------------------------------------------
+# BAXConfig fields that the run spec sets from their own flags: in --bax-config they would be overridden
+FLAG_OF_BAX_FIELD = {"n_samples": "--bax-samples", "n_initial": "--bax-initial", "seed": "--seeds/--seed-offset"}
+
+
+def parse_bax_config(text: str) -> dict:
+    """The ``--bax-config`` JSON object, checked against :class:`BAXConfig` before any run starts."""
+    from multipoint.bax import BAXConfig
+
+    try:
+        config = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise SystemExit(f"--bax-config={text!r}: not JSON ({e})") from None
+    if not isinstance(config, dict):
+        raise SystemExit(f"--bax-config={text!r}: expected a JSON object of BAXConfig fields")
+    for key, flag in FLAG_OF_BAX_FIELD.items():
+        if key in config:
+            raise SystemExit(f"--bax-config sets {key}={config[key]!r}, which the benchmark takes from {flag}; "
+                             f"use {flag} instead")
+    try:
+        BAXConfig.model_validate(config)
+    except ValueError as e:
+        raise SystemExit(f"--bax-config={text!r}: {e}") from None
+    return config
+
+
 def build_specs(args) -> list[RunSpec]:
     """Every run of the requested grid, cheapest first within each seed so early results cover all algorithms."""
     bax = dict(n_samples=args.bax_samples, n_initial=args.bax_initial, estimate_every=args.bax_estimate_every)
     if args.bax_config:
-        bax["config"] = json.loads(args.bax_config)
+        bax["config"] = parse_bax_config(args.bax_config)
     if args.bax_minimiser:
         c, s, st = (int(v) for v in args.bax_minimiser.split(","))
         bax["minimiser"] = dict(n_candidates=c, n_starts=s, steps=st)

@@ -127,6 +127,20 @@ def test_a_replay_with_the_runs_own_settings_reproduces_its_curve(quick):
         paper.replay_one(bax_runs[0], {"n_samples": 8}, None)  # would change the measurements
 
 
+def test_bax_config_flag_refuses_fields_the_benchmark_sets_itself():
+    # n_samples in --bax-config used to be silently replaced by --bax-samples' default (32)
+    paper = _paper_module()
+    assert paper.parse_bax_config('{"initial_design": "sobol"}') == {"initial_design": "sobol"}
+    with pytest.raises(SystemExit, match="n_samples=64.*--bax-samples"):
+        paper.parse_bax_config('{"n_samples": 64}')
+    with pytest.raises(SystemExit, match="n_initial.*--bax-initial"):
+        paper.parse_bax_config('{"n_initial": 5}')
+    with pytest.raises(SystemExit, match="estimate_halflif"):
+        paper.parse_bax_config('{"estimate_halflif": 5}')  # a misspelt field, refused before any run
+    with pytest.raises(SystemExit, match="JSON object"):
+        paper.parse_bax_config('[1, 2]')
+
+
 def test_reestimate_from_the_command_line(quick, tmp_path):
     out, data = quick
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
