@@ -43,11 +43,6 @@ class BAXConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     n_initial: int = Field(10, ge=2)
-    initial_design: Literal["uniform", "sobol"] = Field(
-        "uniform", description="how the n_initial points are drawn: 'uniform' (the paper: independent uniform "
-        "random joint points) or 'sobol' (the first n_initial points of a scrambled Sobol sequence, which spreads "
-        "them more evenly over every variable); points beyond n_initial, when failed measurements extend the "
-        "initial design, are uniform either way")
     n_samples: int = Field(32, ge=1)
     n_features: int = Field(1024, ge=16)
     estimate_risk: float = Field(0.0, ge=0.0, description="the estimate minimises the mean plus estimate_risk "
@@ -243,7 +238,8 @@ class MultipointBAX:
         """The next joint point to measure, ``(1, d)`` in physical units."""
         step = self.n_observations
         if not self.model_ready:
-            x = self._initial_point()
+            gen = torch.Generator().manual_seed(self._step_seed(3))
+            x = self.domain.random(1, generator=gen)
             self.last_step = StepInfo(step, x, "initial")
             return x
         t = {}
@@ -277,16 +273,6 @@ class MultipointBAX:
         pred_std = (var[0] + self.model.noise_variance(res.point)[0]).sqrt()
         self.last_step = StepInfo(step, res.point, kind, res.value, t, ex, mu[0], pred_std)
         return res.point
-
-    def _initial_point(self) -> Tensor:
-        """The next point of the initial design ``(1, d)``: a function of the seed and the step alone, so a
-        resumed run draws the same design."""
-        step = self.n_observations
-        if self.config.initial_design == "sobol" and step < self.config.n_initial:
-            design = self.domain.sobol(self.config.n_initial, seed=step_seed(self.config.seed, 0, 9))
-            return design[step:step + 1]
-        gen = torch.Generator().manual_seed(self._step_seed(3))
-        return self.domain.random(1, generator=gen)
 
     def _exploration_controls(self) -> Tensor | None:
         """The controls ``(dc,)`` this step explores at (``BAXConfig.explore_every``, ``explore_after``), or
