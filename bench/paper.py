@@ -311,7 +311,8 @@ def parse(argv=None):
     p.add_argument("--bax-minimiser", default=None, metavar="CANDIDATES,STARTS,STEPS",
                    help="cheaper virtual-objective minimiser, e.g. 128,2,10 (default: the problem's)")
     p.add_argument("--bax-config", default=None, metavar="JSON",
-                   help='further BAXConfig fields, e.g. \'{"estimate_risk": 2, "model": {"noise": "relative"}}\'')
+                   help='further BAXConfig fields, e.g. \'{"estimate_risk": 2, "model": {"noise": "relative"}}\' '
+                   '(not n_samples, n_initial or seed: --bax-samples, --bax-initial and --seeds set those)')
     p.add_argument("--variant", default=None, help="name of the --bax-config settings in keys, tables, figures")
     p.add_argument("--compare-observable", action="store_true", help="BAX with sigma vs sigma^2 observables")
     p.add_argument("--observable", choices=("sigma", "sigma2", "log_sigma"), default=None,
@@ -419,7 +420,10 @@ def main(argv=None) -> int:
     from dask.distributed import Client, LocalCluster, as_completed
 
     if args.reestimate:  # replays of recorded BAX runs with other estimate settings
-        update = json.loads(args.bax_config) if args.bax_config else {}
+        update = parse_bax_config(args.bax_config) if args.bax_config else {}
+        bad = sorted(set(update) - set(ESTIMATE_ONLY))
+        if bad:  # refused here too, before a worker starts (replay_one checks for callers of its own)
+            raise SystemExit(f"--bax-config {bad}: a replay can only change {list(ESTIMATE_ONLY)}")
         recorded = [r for f in args.reestimate for r in json.load(open(f))["runs"] if r["spec"]["algorithm"] == "bax"]
         tasks = [(replay_one, (r, update, args.variant), f"replay-{r['key']}") for r in recorded]
     else:

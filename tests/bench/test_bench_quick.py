@@ -130,7 +130,7 @@ def test_a_replay_with_the_runs_own_settings_reproduces_its_curve(quick):
 def test_bax_config_flag_refuses_fields_the_benchmark_sets_itself():
     # n_samples in --bax-config used to be silently replaced by --bax-samples' default (32)
     paper = _paper_module()
-    assert paper.parse_bax_config('{"initial_design": "sobol"}') == {"initial_design": "sobol"}
+    assert paper.parse_bax_config('{"estimate_halflife": 40}') == {"estimate_halflife": 40}
     with pytest.raises(SystemExit, match="n_samples=64.*--bax-samples"):
         paper.parse_bax_config('{"n_samples": 64}')
     with pytest.raises(SystemExit, match="n_initial.*--bax-initial"):
@@ -139,6 +139,15 @@ def test_bax_config_flag_refuses_fields_the_benchmark_sets_itself():
         paper.parse_bax_config('{"estimate_halflif": 5}')  # a misspelt field, refused before any run
     with pytest.raises(SystemExit, match="JSON object"):
         paper.parse_bax_config('[1, 2]')
+
+
+def test_a_replay_refuses_settings_that_would_change_the_measurements_before_any_worker(quick, tmp_path):
+    out, _ = quick
+    paper = _paper_module()
+    with pytest.raises(SystemExit, match=r"\['n_features'\]: a replay can only change"):
+        paper.main(["--reestimate", str(out / "quick.json"), "--bax-config", '{"n_features": 64}',
+                    "--out", str(tmp_path)])
+    assert not list(tmp_path.iterdir())  # nothing started, nothing written
 
 
 def test_reestimate_from_the_command_line(quick, tmp_path):
