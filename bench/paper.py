@@ -129,6 +129,14 @@ def recorded_measurements(run: dict):
     return torch.tensor(run["points"], dtype=torch.float64), torch.tensor(run["values"], dtype=torch.float64)
 
 
+def check_replay_update(update: dict) -> None:
+    """Refuse replay settings beyond the estimate's (:data:`ESTIMATE_ONLY`): they would change the measurements."""
+    bad = sorted(set(update) - set(ESTIMATE_ONLY))
+    if bad:
+        raise ValueError(f"--bax-config {bad}: a replay can only change {list(ESTIMATE_ONLY)} (the rest changes "
+                         "the measurements: run the benchmark instead)")
+
+
 def replay_one(run: dict, update: dict, variant: str | None) -> dict:
     """A recorded BAX run's curve with other estimate settings ``update``, on the run's own measurements.
 
@@ -145,10 +153,7 @@ def replay_one(run: dict, update: dict, variant: str | None) -> dict:
     torch.set_num_threads(1)
     keep_freed_memory()
     t0 = time.perf_counter()
-    bad = sorted(set(update) - set(ESTIMATE_ONLY))
-    if bad:
-        raise ValueError(f"--bax-config {bad}: a replay can only change {list(ESTIMATE_ONLY)} (the rest changes "
-                         "the measurements: run the benchmark instead)")
+    check_replay_update(update)
     X, Y = recorded_measurements(run)
     spec = RunSpec(**run["spec"])
     spec.bax = {**spec.bax, "config": {**spec.bax.get("config", {}), **update}}
@@ -421,9 +426,10 @@ def main(argv=None) -> int:
 
     if args.reestimate:  # replays of recorded BAX runs with other estimate settings
         update = parse_bax_config(args.bax_config) if args.bax_config else {}
-        bad = sorted(set(update) - set(ESTIMATE_ONLY))
-        if bad:  # refused here too, before a worker starts (replay_one checks for callers of its own)
-            raise SystemExit(f"--bax-config {bad}: a replay can only change {list(ESTIMATE_ONLY)}")
+        try:  # before any worker starts
+            check_replay_update(update)
+        except ValueError as e:
+            raise SystemExit(str(e)) from None
         recorded = [r for f in args.reestimate for r in json.load(open(f))["runs"] if r["spec"]["algorithm"] == "bax"]
         tasks = [(replay_one, (r, update, args.variant), f"replay-{r['key']}") for r in recorded]
     else:
