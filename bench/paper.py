@@ -48,7 +48,8 @@ from paper_outputs import variant_label, write_outputs  # noqa: E402
 
 # problems whose noise option is an absolute std rather than the emittance problems' relative beam-size noise
 ABSOLUTE_NOISE_OPTION = {"toy-parabola": "noise_std", "toy-resonance": "noise_std"}
-ALGORITHMS = ("bax", "bo", "nm")
+# "bo-package": BO with the near-noiseless GP of the package the paper used (BOConfig.surrogate="package")
+ALGORITHMS = ("bax", "bo", "bo-package", "nm")
 
 
 @dataclass
@@ -233,11 +234,12 @@ def run_one(spec: RunSpec) -> dict:
         bax = MultipointBAX.for_problem(problem, bax_config(spec))
         res = bax.run(problem, spec.budget, estimate_every=spec.bax.get("estimate_every", 1))
         measurements, values, extra = bax_curve(problem, res.estimates, res.X, res.Y)
-    elif spec.algorithm in ("bo", "nm"):
+    elif spec.algorithm in ("bo", "bo-package", "nm"):
         from multipoint.baselines import BOConfig, NelderMeadConfig, run_bo, run_nelder_mead
 
-        if spec.algorithm == "bo":
-            curve = run_bo(problem, spec.budget, BOConfig(seed=spec.seed))
+        if spec.algorithm in ("bo", "bo-package"):
+            surrogate = "package" if spec.algorithm == "bo-package" else "fitted"
+            curve = run_bo(problem, spec.budget, BOConfig(seed=spec.seed, surrogate=surrogate))
         else:
             curve = run_nelder_mead(problem, spec.budget, NelderMeadConfig(seed=spec.seed))
         measurements, values = curve.measurements.int().tolist(), curve.best_true.tolist()

@@ -18,8 +18,11 @@ import numpy as np
 
 TOLERANCES = (0.10, 0.05)
 CHECKPOINTS = (50, 100, 200)  # measurements at which the mean curve (the paper's figures) is tabulated
-LABELS = {"bax": "Multipoint-BAX", "bo": "BO (GP-UCB)", "nm": "Nelder-Mead"}
-COLOURS = {"bax": "tab:blue", "bo": "tab:orange", "nm": "tab:green"}
+LABELS = {"bax": "Multipoint-BAX", "bo": "BO (GP-UCB)", "bo-package": "BO (the paper's package GP)",
+          "nm": "Nelder-Mead"}
+COLOURS = {"bax": "tab:blue", "bo": "tab:orange", "bo-package": "tab:red", "nm": "tab:green"}
+# the BO baselines BAX is compared with, and the prefix of their keys in a summary row
+BO_BASELINES = {"bo": "bo", "bo-package": "bo_package"}
 
 
 def variant_label(spec: dict) -> str | None:
@@ -96,13 +99,14 @@ def summarise(runs: list[dict]) -> list[dict]:
         rows.append(row)
         mean_curves[(prob, noise, algo, obs)] = mean
     for row in rows:  # the paper's comparison: BAX to the level BO's mean curve ends at
-        bo = mean_curves.get((row["problem"], row["noise"], "bo", None))
-        if row["algorithm"] == "bax" and bo is not None and np.isfinite(bo[-1]):
-            level = float(bo[-1]) * (1 + 1e-12)  # the end of BO's curve counts as reaching it
-            row["bo_final_mean"] = float(bo[-1])
-            row["bo_final_mean_from"] = stays_below(bo, level)
-            row["bax_to_bo_final_mean"] = stays_below(mean_curves[(row["problem"], row["noise"], "bax",
-                                                                   row["observable"])], level)
+        for algo, key in BO_BASELINES.items():
+            bo = mean_curves.get((row["problem"], row["noise"], algo, None))
+            if row["algorithm"] == "bax" and bo is not None and np.isfinite(bo[-1]):
+                level = float(bo[-1]) * (1 + 1e-12)  # the end of BO's curve counts as reaching it
+                row[f"{key}_final_mean"] = float(bo[-1])
+                row[f"{key}_final_mean_from"] = stays_below(bo, level)
+                row[f"bax_to_{key}_final_mean"] = stays_below(mean_curves[(row["problem"], row["noise"], "bax",
+                                                                           row["observable"])], level)
     return rows
 
 
@@ -200,37 +204,46 @@ def table_markdown(rows: list[dict], settings: dict, best_rows: list[dict] | Non
     return "\n".join(lines) + "\n"
 
 
+def _against_bo(r: dict, bo: dict, name: str, key: str) -> list[str]:
+    """Sentences comparing the BAX row ``r`` with the BO row ``bo`` (``name`` in the text; ``key``: the
+    prefix of its final-mean fields in ``r``): per-seed medians to 5%, mean curves, BO's final mean level."""
+    out = []
+    a, b = r["stay_5"][1], bo["stay_5"][1]
+    if a < math.inf and b < math.inf:
+        txt = f"{b / a:.1f}x fewer"
+    elif a < math.inf:
+        txt = f"more than {bo['budget'] / a:.1f}x fewer (its median never got within 5% in {bo['budget']})"
+    else:
+        txt = "not measured (BAX's median did not get within 5%)"
+    out.append(f"- {r['problem']}, noise {r['noise']:g}: BAX median {_fmt(a)} vs {name} {_fmt(b)} measurements "
+               f"to 5%: {txt}.")
+    a, b = r["mean_curve_5"], bo["mean_curve_5"]
+    if a < math.inf:
+        out.append(f"  Mean curves (the paper's figures) stay within 5% from {_fmt(a)} (BAX) and {_fmt(b)} ({name})"
+                   + (f": {b / a:.1f}x fewer." if b < math.inf else "."))
+    if f"{key}_final_mean" in r:
+        a, b = r[f"bax_to_{key}_final_mean"], r[f"{key}_final_mean_from"]
+        bax_part = (f"BAX's mean curve from {_fmt(a)}: {b / a:.1f}x fewer." if a < math.inf else
+                    f"BAX's mean curve does not get there in its {r['budget']}.")
+        out.append(f"  {name}'s mean curve ends at {r[f'{key}_final_mean']:.3f} ({bo['budget']}) and is there "
+                   f"from {_fmt(b)}; {bax_part}")
+    return out
+
+
 def comparisons(rows: list[dict]) -> list[str]:
     """Sentences comparing BAX with BO (median measurements to 5%), each across noise levels (the mean curve
     at the largest checkpoint every run reached) and, if run, sigma with sigma^2."""
     out = []
     by = {(r["problem"], r["noise"], r["algorithm"], r["observable"]): r for r in rows}
     for (prob, noise, algo, obs), r in by.items():
-        if algo != "bax":
+        if algo != "bax" or obs is not None:
             continue
-        bo = by.get((prob, noise, "bo", None))
-        if bo is None or obs is not None:
-            continue
-        a, b = r["stay_5"][1], bo["stay_5"][1]
-        if a < math.inf and b < math.inf:
-            txt = f"{b / a:.1f}x fewer"
-        elif a < math.inf:
-            txt = f"more than {bo['budget'] / a:.1f}x fewer (BO's median never got within 5% in {bo['budget']})"
-        else:
-            txt = "not measured (BAX's median did not get within 5%)"
-        out.append(f"- {prob}, noise {noise:g}: BAX median {_fmt(a)} vs BO {_fmt(b)} measurements to 5%: {txt}.")
-        a, b = r["mean_curve_5"], bo["mean_curve_5"]
-        if a < math.inf:
-            out.append(f"  Mean curves (the paper's figures) stay within 5% from {_fmt(a)} (BAX) and {_fmt(b)} (BO)"
-                       + (f": {b / a:.1f}x fewer." if b < math.inf else "."))
-        if "bo_final_mean" in r:
-            a, b = r["bax_to_bo_final_mean"], r["bo_final_mean_from"]
-            bax_part = (f"BAX's mean curve from {_fmt(a)}: {b / a:.1f}x fewer." if a < math.inf else
-                        f"BAX's mean curve does not get there in its {r['budget']}.")
-            out.append(f"  BO's mean curve ends at {r['bo_final_mean']:.3f} ({bo['budget']}) and is there from "
-                       f"{_fmt(b)}; {bax_part}")
+        for base, key in BO_BASELINES.items():
+            bo = by.get((prob, noise, base, None))
+            if bo is not None:
+                out.extend(_against_bo(r, bo, LABELS[base], key))
     for prob in sorted({k[0] for k in by}):  # the paper's figure 7: the mean curve against the noise level
-        for algo in ("bax", "bo"):
+        for algo in ("bax", *BO_BASELINES):
             cell = sorted((r for (p_, _, a, obs), r in by.items() if p_ == prob and a == algo and obs is None),
                           key=lambda r: r["noise"])
             n_at = max((c for c in CHECKPOINTS if all(c <= r["budget"] for r in cell)), default=None)

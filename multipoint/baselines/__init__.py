@@ -1,4 +1,5 @@
-"""Black-box baselines on the full multipoint objective: BO (GP-UCB) and Nelder-Mead (paper appendix G).
+"""Black-box baselines on the full multipoint objective: BO (GP-UCB, with a fitted GP or the near-noiseless GP
+of the package the paper used) and Nelder-Mead (paper appendix G).
 
 Both are generic over any :class:`~multipoint.problem.MultipointProblem`: each step calls
 ``problem.query_objective(controls)`` (a whole scan, many observable measurements) and they count their cost

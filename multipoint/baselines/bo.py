@@ -10,6 +10,18 @@ Exploration weight. The paper used the ``BayesianOptimization`` package, whose U
 ``mu + sqrt(beta) * sigma``, so ``beta = kappa ** 2 = 4.0``. With ``maximize=False`` botorch scores
 ``-mu + sqrt(beta) * sigma``: the same bound, for minimising.
 
+Two surrogates (``BOConfig.surrogate``):
+
+- ``"fitted"`` (default): the model above, every hyperparameter fitted, noise included. This is a strong,
+  modern GP-UCB and the baseline the benchmark's ratios are quoted against.
+- ``"package"``: the GP the paper's package builds (scikit-learn's ``GaussianProcessRegressor`` as
+  ``BayesianOptimization`` configures it), with the RBF kernel the paper names: outcomes normalised to
+  zero mean and unit variance, a unit-amplitude kernel with one isotropic lengthscale over the controls in
+  their physical units, a fixed diagonal ``alpha = 1e-6`` (in normalised units: practically noiseless) and
+  the lengthscale fitted by L-BFGS-B on its log from 1.0 and five log-uniform restarts in ``[1e-5, 1e5]``.
+  It interpolates the noisy objective values instead of smoothing them, which is what made the paper's
+  BO slow. The acquisition optimiser is the same for both.
+
 Failed queries (NaN objective) and, if the query reports an ``uncertainty``, values more than 70% uncertain
 are not given to the GP (their cost still counts); the next point is then the best acquisition candidate
 that is not at a refused point, as the paper's "move to the next optimal point".
@@ -17,7 +29,9 @@ that is not at a refused point, as the paper's "move to the next optimal point".
 
 from __future__ import annotations
 
+import math
 import warnings
+from typing import Literal
 
 import torch
 from pydantic import BaseModel, ConfigDict, Field
@@ -34,6 +48,8 @@ class BOConfig(BaseModel):
     ``BayesianOptimization`` convention (botorch ``beta = kappa**2``). num_restarts, raw_samples: botorch
     ``optimize_acqf`` settings. max_relative_uncertainty: refuse values reported as more uncertain than
     this fraction. refused_radius: unit-cube distance within which a candidate counts as a refused point.
+    surrogate: ``"fitted"`` (a botorch GP with every hyperparameter and the noise fitted) or ``"package"``
+    (the paper's package's near-noiseless GP; see the module docstring).
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -44,7 +60,14 @@ class BOConfig(BaseModel):
     raw_samples: int = Field(256, ge=1)
     max_relative_uncertainty: float | None = 0.7
     refused_radius: float = Field(1e-3, ge=0)
+    surrogate: Literal["fitted", "package"] = "fitted"
     seed: int = 0
+
+
+# the scikit-learn GP as the BayesianOptimization package sets it up (its defaults, kept here by name)
+PACKAGE_ALPHA = 1e-6  # diagonal added to the kernel matrix, in normalised outcome units
+PACKAGE_LENGTHSCALE_BOUNDS = (1e-5, 1e5)  # scikit-learn's default bounds, physical control units
+PACKAGE_RESTARTS = 5  # n_restarts_optimizer: log-uniform starts after the first, from lengthscale 1.0
 
 
 def _fit_gp(U: Tensor, y: Tensor):
@@ -65,6 +88,55 @@ def _fit_gp(U: Tensor, y: Tensor):
         except Exception:  # noqa: BLE001 - a failed fit keeps the prior hyperparameters; BO goes on
             pass
     return model
+
+
+def _package_lengthscale(Z: Tensor, y: Tensor, generator: torch.Generator) -> float:
+    """The isotropic RBF lengthscale that maximises the package GP's log marginal likelihood.
+
+    ``Z (n, dc)``: controls in physical units; ``y (n,)``: normalised outcomes. As scikit-learn does it:
+    L-BFGS-B on the log lengthscale within :data:`PACKAGE_LENGTHSCALE_BOUNDS`, from 1.0 and from
+    :data:`PACKAGE_RESTARTS` log-uniform draws, keeping the best.
+    """
+    from scipy.optimize import minimize
+
+    sq = torch.cdist(Z, Z).square()
+    eye = PACKAGE_ALPHA * torch.eye(Z.shape[0], dtype=Z.dtype)
+
+    def neg_lml(theta):
+        t = torch.tensor(theta[0], dtype=Z.dtype, requires_grad=True)
+        K = torch.exp(-0.5 * sq * torch.exp(-2 * t)) + eye
+        L, info = torch.linalg.cholesky_ex(K)
+        if int(info) != 0:
+            return 1e25, [0.0]  # scikit-learn scores a failed factorisation as -inf likelihood
+        a = torch.cholesky_solve(y[:, None], L)[:, 0]
+        val = 0.5 * (y @ a) + torch.log(torch.diagonal(L)).sum() + 0.5 * Z.shape[0] * math.log(2 * math.pi)
+        val.backward()
+        return float(val.detach()), [float(t.grad)]
+
+    lo, hi = (math.log(b) for b in PACKAGE_LENGTHSCALE_BOUNDS)
+    starts = [0.0] + (lo + (hi - lo) * torch.rand(PACKAGE_RESTARTS, generator=generator, dtype=Z.dtype)).tolist()
+    best = min((minimize(neg_lml, [s], jac=True, method="L-BFGS-B", bounds=[(lo, hi)]) for s in starts),
+               key=lambda r: r.fun)
+    return math.exp(float(best.x[0]))
+
+
+def _package_gp(U: Tensor, y: Tensor, ranges: Tensor, generator: torch.Generator):
+    """The package's GP on unit-cube controls ``U (n, dc)`` (``ranges (dc,)``: their physical widths), ``y (n,)``.
+
+    UCB's argmax does not change under the outcome normalisation (a positive affine map), so the model is
+    left in normalised units. The isotropic physical lengthscale ``l`` is the unit-cube ARD ``l / ranges``.
+    """
+    from botorch.models import SingleTaskGP
+    from gpytorch.kernels import RBFKernel
+    from gpytorch.means import ZeroMean
+
+    y_n = (y - y.mean()) / (y.std(correction=0) if y.numel() > 1 and y.std(correction=0) > 0 else 1.0)
+    length = _package_lengthscale(U * ranges, y_n, generator)
+    kernel = RBFKernel(ard_num_dims=U.shape[-1])
+    kernel.lengthscale = (length / ranges).to(U)
+    model = SingleTaskGP(U, y_n.unsqueeze(-1), train_Yvar=torch.full_like(y_n, PACKAGE_ALPHA).unsqueeze(-1),
+                         covar_module=kernel, mean_module=ZeroMean(), outcome_transform=None)
+    return model.eval()
 
 
 def _next_point(model, dc: int, config: BOConfig, refused: Tensor, seed: int) -> Tensor | None:
@@ -105,6 +177,8 @@ def run_bo(problem: MultipointProblem, budget: int, config: BOConfig | None = No
     dc = dom.dc
     rec = CurveRecorder(problem)
     gen = torch.Generator().manual_seed(config.seed)
+    fit_gen = torch.Generator().manual_seed(config.seed + 1)  # the package GP's lengthscale restarts
+    ranges = (dom.control_bounds[1] - dom.control_bounds[0]).to(torch.float64)
     U_ok: list[Tensor] = []
     y_ok: list[float] = []
     refused: list[Tensor] = []
@@ -114,7 +188,9 @@ def run_bo(problem: MultipointProblem, budget: int, config: BOConfig | None = No
         while rec.used < budget:
             u = None
             if len(y_ok) >= max(config.n_initial, 2) and step >= config.n_initial:
-                model = _fit_gp(torch.stack(U_ok), torch.tensor(y_ok, dtype=torch.float64))
+                U_fit, y_fit = torch.stack(U_ok), torch.tensor(y_ok, dtype=torch.float64)
+                model = (_fit_gp(U_fit, y_fit) if config.surrogate == "fitted"
+                         else _package_gp(U_fit, y_fit, ranges, fit_gen))
                 R = torch.stack(refused) if refused else torch.empty(0, dc, dtype=torch.float64)
                 u = _next_point(model, dc, config, R, seed=config.seed * 100_003 + step)
             if u is None:  # initial design, too few accepted values, or every candidate refused

@@ -26,14 +26,15 @@ def quick(tmp_path_factory):
 def test_every_run_is_there_with_its_files(quick):
     out, data = quick
     keys = {r["key"] for r in data["runs"]}
-    assert keys == {f"{a}/toy-parabola/noise=0.05/seed={s}" for a in ("bax", "bo", "nm") for s in (0, 1)}
+    assert keys == {f"{a}/toy-parabola/noise=0.05/seed={s}" for a in ("bax", "bo", "bo-package", "nm")
+                    for s in (0, 1)}
     assert sorted(Path(p).name for p in data["files"]["figures"]) == [
         "quick_fig6_toy-parabola_noise0.05.png", "quick_fig7_toy-parabola.png"]
     for p in data["files"]["figures"]:
         assert Path(p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # one row per algorithm in the benchmark's own table and one in the paper's plotting convention
     table = (out / "quick_table.md").read_text()
-    for label in ("Multipoint-BAX", "BO (GP-UCB)", "Nelder-Mead"):
+    for label in ("Multipoint-BAX", "BO (GP-UCB)", "BO (the paper's package GP)", "Nelder-Mead"):
         assert sum(line.startswith("| toy-parabola") and label in line for line in table.splitlines()) == 2
 
 
@@ -46,7 +47,7 @@ def test_curves_are_consistent_with_the_known_optimum(quick):
         assert finite, r["key"]
         # the optimum is the true minimum: no setting can be below it
         assert min(finite) >= 1 - 1e-9, r["key"]
-        if r["spec"]["algorithm"] in ("bo", "nm"):
+        if r["spec"]["algorithm"] in ("bo", "bo-package", "nm"):
             best = [x for x in r["best_measured"] if not math.isnan(x)]
             assert all(b <= a for a, b in zip(best, best[1:])), r["key"]  # best so far never gets worse
             assert m[-1] >= budget
@@ -57,7 +58,7 @@ def test_curves_are_consistent_with_the_known_optimum(quick):
 def test_summary_matches_the_curves(quick):
     _, data = quick
     rows = {r["algorithm"]: r for r in data["summary"]}
-    assert set(rows) == {"bax", "bo", "nm"}
+    assert set(rows) == {"bax", "bo", "bo-package", "nm"}
     for algo, row in rows.items():
         runs = [r for r in data["runs"] if r["spec"]["algorithm"] == algo]
         assert row["n_seeds"] == 2
@@ -106,6 +107,13 @@ def test_mean_curve_checkpoints_by_hand():
     assert rows["bax"]["bo_final_mean"] == pytest.approx(1.03)
     assert (rows["bax"]["bo_final_mean_from"], rows["bax"]["bax_to_bo_final_mean"]) == (100, 120)
     assert "is there from 100; BAX's mean curve from 120" in outputs.table_markdown(list(rows.values()), {})
+    # a second BO baseline is compared on its own keys: at 1.2 from 100, BAX's mean (1.11) is below it from 60
+    bop = dict(bo, spec=dict(bo["spec"], algorithm="bo-package"), ratio=[1.3, 1.2])
+    rows = {r["algorithm"]: r for r in outputs.summarise(runs + [bo, bop])}
+    assert rows["bax"]["bo_final_mean"] == pytest.approx(1.03)
+    assert rows["bax"]["bo_package_final_mean"] == pytest.approx(1.2)
+    assert (rows["bax"]["bo_package_final_mean_from"], rows["bax"]["bax_to_bo_package_final_mean"]) == (100, 60)
+    assert "BO (the paper's package GP)'s mean curve ends at 1.200" in outputs.table_markdown(list(rows.values()), {})
 
 
 def test_a_replay_with_the_runs_own_settings_reproduces_its_curve(quick):
@@ -179,7 +187,7 @@ def test_merge_unites_runs_once_each_and_names_its_sources(quick, tmp_path):
     paths = paper.merge([first["json"], str(tmp_path / "c.json")], str(tmp_path), "abc", False)
     merged = json.loads(Path(paths["json"]).read_text())
     assert sorted(r["key"] for r in merged["runs"]) == sorted(r["key"] for r in runs)
-    assert {r["algorithm"]: r["n_seeds"] for r in merged["summary"]} == {"bax": 2, "bo": 2, "nm": 2}
+    assert {r["algorithm"]: r["n_seeds"] for r in merged["summary"]} == {"bax": 2, "bo": 2, "bo-package": 2, "nm": 2}
     table = Path(paths["table"]).read_text()
     assert "Merged from 3 output files" in table and "`a.json`, `b.json`, `c.json`" in table
 
@@ -256,4 +264,4 @@ def test_running_best_is_the_prefix_minimum_and_gets_its_own_table(quick):
                 assert r[f"mean_at_{n}"][0] <= by[r["algorithm"]][f"mean_at_{n}"][0] + 1e-12
     table = (out / "quick_table.md").read_text()
     head, paper_view = table.split("## The paper's plotting convention: the best true objective so far")
-    assert sum(line.startswith("| toy-parabola") for line in paper_view.splitlines()) == 3
+    assert sum(line.startswith("| toy-parabola") for line in paper_view.splitlines()) == 4  # one row per algorithm
