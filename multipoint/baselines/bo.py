@@ -20,7 +20,8 @@ Two surrogates (``BOConfig.surrogate``):
   their physical units, a fixed diagonal ``alpha = 1e-6`` (in normalised units: practically noiseless) and
   the lengthscale fitted by L-BFGS-B on its log from 1.0 and five log-uniform restarts in ``[1e-5, 1e5]``.
   It interpolates the noisy objective values instead of smoothing them, which is what made the paper's
-  BO slow. The acquisition optimiser is the same for both.
+  BO slow. The acquisition is searched as that package does: the best of 10000 uniform points, and
+  L-BFGS-B from 10 uniform starts. (``"fitted"`` uses botorch's ``optimize_acqf``.)
 
 Failed queries (NaN objective) and, if the query reports an ``uncertainty``, values more than 70% uncertain
 are not given to the GP (their cost still counts); the next point is then the best acquisition candidate
@@ -46,7 +47,7 @@ class BOConfig(BaseModel):
 
     n_initial: uniform random queries before the GP (the paper: 3). kappa: UCB exploration weight in the
     ``BayesianOptimization`` convention (botorch ``beta = kappa**2``). num_restarts, raw_samples: botorch
-    ``optimize_acqf`` settings. max_relative_uncertainty: refuse values reported as more uncertain than
+    ``optimize_acqf`` settings (the fitted surrogate's acquisition search). max_relative_uncertainty: refuse values reported as more uncertain than
     this fraction. refused_radius: unit-cube distance within which a candidate counts as a refused point.
     surrogate: ``"fitted"`` (a botorch GP with every hyperparameter and the noise fitted) or ``"package"``
     (the paper's package's near-noiseless GP; see the module docstring).
@@ -68,6 +69,8 @@ class BOConfig(BaseModel):
 PACKAGE_ALPHA = 1e-6  # diagonal added to the kernel matrix, in normalised outcome units
 PACKAGE_LENGTHSCALE_BOUNDS = (1e-5, 1e5)  # scikit-learn's default bounds, physical control units
 PACKAGE_RESTARTS = 5  # n_restarts_optimizer: log-uniform starts after the first, from lengthscale 1.0
+PACKAGE_WARMUP = 10_000  # the package's acquisition search: uniform points scored first ...
+PACKAGE_ACQ_STARTS = 10  # ... then L-BFGS-B from this many uniform starts
 
 
 def _fit_gp(U: Tensor, y: Tensor):
@@ -139,6 +142,23 @@ def _package_gp(U: Tensor, y: Tensor, ranges: Tensor, generator: torch.Generator
     return model.eval()
 
 
+def _package_candidates(acq, dc: int, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+    """The package's acquisition search: candidates ``(1 + PACKAGE_ACQ_STARTS, dc)`` and their values.
+
+    The best of :data:`PACKAGE_WARMUP` uniform points, and L-BFGS-B (botorch's scipy wrapper) from
+    :data:`PACKAGE_ACQ_STARTS` uniform starts in the unit cube.
+    """
+    from botorch.generation.gen import gen_candidates_scipy
+
+    X = torch.rand(PACKAGE_WARMUP, 1, dc, generator=generator, dtype=torch.float64)
+    with torch.no_grad():
+        v = acq(X)
+    starts = torch.rand(PACKAGE_ACQ_STARTS, 1, dc, generator=generator, dtype=torch.float64)
+    cand, vals = gen_candidates_scipy(starts, acq, lower_bounds=0.0, upper_bounds=1.0)
+    best = int(v.argmax())
+    return torch.cat([X[best], cand.reshape(-1, dc)]), torch.cat([v[best:best + 1], vals.reshape(-1)])
+
+
 def _next_point(model, dc: int, config: BOConfig, refused: Tensor, seed: int) -> Tensor | None:
     """The best UCB candidate ``(dc,)`` in the unit cube away from ``refused (r, dc)``, or None."""
     from botorch.acquisition import UpperConfidenceBound
@@ -148,9 +168,12 @@ def _next_point(model, dc: int, config: BOConfig, refused: Tensor, seed: int) ->
     bounds = torch.stack([torch.zeros(dc), torch.ones(dc)]).to(torch.float64)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        cand, vals = optimize_acqf(acq, bounds, q=1, num_restarts=config.num_restarts,
-                                   raw_samples=config.raw_samples, return_best_only=False,
-                                   options={"seed": seed})
+        if config.surrogate == "package":
+            cand, vals = _package_candidates(acq, dc, torch.Generator().manual_seed(seed))
+        else:
+            cand, vals = optimize_acqf(acq, bounds, q=1, num_restarts=config.num_restarts,
+                                       raw_samples=config.raw_samples, return_best_only=False,
+                                       options={"seed": seed})
     cand = cand.reshape(-1, dc).detach()
     order = torch.argsort(vals.reshape(-1).detach(), descending=True)
     for i in order.tolist():

@@ -66,3 +66,23 @@ def test_bo_with_the_package_gp_improves_over_its_random_start(one_thread):
 def test_an_unknown_surrogate_is_refused_by_name():
     with pytest.raises(ValueError, match="surrogate"):
         BOConfig(surrogate="sklearn")
+
+
+def test_the_package_acquisition_search_finds_the_ucb_maximum_of_a_dense_grid(one_thread):
+    from botorch.acquisition import UpperConfidenceBound
+
+    from multipoint.baselines.bo import _package_candidates
+
+    g = torch.Generator().manual_seed(2)
+    U = torch.rand(12, 2, generator=g, dtype=torch.float64)
+    y = torch.cos(5 * U[:, 0]) * torch.sin(4 * U[:, 1])
+    model = _package_gp(U, y, torch.tensor([1.0, 1.0], dtype=torch.float64), torch.Generator().manual_seed(0))
+    acq = UpperConfidenceBound(model, beta=4.0, maximize=False)
+    cand, vals = _package_candidates(acq, 2, torch.Generator().manual_seed(3))
+    assert cand.shape == (11, 2) and ((cand >= 0) & (cand <= 1)).all()
+    with torch.no_grad():
+        assert torch.allclose(acq(cand[:, None, :]), vals, atol=1e-9)  # the values are the candidates' own
+        t = torch.linspace(0, 1, 301, dtype=torch.float64)
+        grid = torch.cartesian_prod(t, t)[:, None, :]
+        best_on_grid = acq(grid).max()
+    assert vals.max() >= best_on_grid - 1e-3
