@@ -47,8 +47,8 @@ class BOConfig(BaseModel):
 
     n_initial: uniform random queries before the GP (the paper: 3). kappa: UCB exploration weight in the
     ``BayesianOptimization`` convention (botorch ``beta = kappa**2``). num_restarts, raw_samples: botorch
-    ``optimize_acqf`` settings (the fitted surrogate's acquisition search). max_relative_uncertainty: refuse values reported as more uncertain than
-    this fraction. refused_radius: unit-cube distance within which a candidate counts as a refused point.
+    ``optimize_acqf`` settings (the fitted surrogate's acquisition search). max_relative_uncertainty:
+    refuse values reported as more uncertain than this fraction. refused_radius: unit-cube distance within which a candidate counts as a refused point.
     surrogate: ``"fitted"`` (a botorch GP with every hyperparameter and the noise fitted) or ``"package"``
     (the paper's package's near-noiseless GP; see the module docstring).
     """
@@ -133,7 +133,8 @@ def _package_gp(U: Tensor, y: Tensor, ranges: Tensor, generator: torch.Generator
     from gpytorch.kernels import RBFKernel
     from gpytorch.means import ZeroMean
 
-    y_n = (y - y.mean()) / (y.std(correction=0) if y.numel() > 1 and y.std(correction=0) > 0 else 1.0)
+    sd = y.std(correction=0)  # scikit-learn's normalize_y: population std, 1 for constant values
+    y_n = (y - y.mean()) / (sd if sd > 0 else 1.0)
     length = _package_lengthscale(U * ranges, y_n, generator)
     kernel = RBFKernel(ard_num_dims=U.shape[-1])
     kernel.lengthscale = (length / ranges).to(U)
@@ -165,12 +166,12 @@ def _next_point(model, dc: int, config: BOConfig, refused: Tensor, seed: int) ->
     from botorch.optim import optimize_acqf
 
     acq = UpperConfidenceBound(model, beta=config.kappa**2, maximize=False)
-    bounds = torch.stack([torch.zeros(dc), torch.ones(dc)]).to(torch.float64)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         if config.surrogate == "package":
             cand, vals = _package_candidates(acq, dc, torch.Generator().manual_seed(seed))
         else:
+            bounds = torch.stack([torch.zeros(dc), torch.ones(dc)]).to(torch.float64)
             cand, vals = optimize_acqf(acq, bounds, q=1, num_restarts=config.num_restarts,
                                        raw_samples=config.raw_samples, return_best_only=False,
                                        options={"seed": seed})
