@@ -8,7 +8,10 @@ measurements: a recency-weighted mean of the argmins found so far, ``estimate_ha
 baselines' are the best *measured* so far (:mod:`multipoint.baselines`).
 
 Runs are independent and go through Dask: a local cluster on 127.0.0.1 by default, or an existing one with
-``--scheduler ADDRESS``. Results are written as they arrive, so an interrupted benchmark keeps what it has:
+``--scheduler ADDRESS`` (``dask scheduler`` and ``dask worker ADDRESS --nthreads 1`` started in an environment
+with this project installed, as ``scripts/setup.sh`` makes; ``bench/`` itself is sent with the tasks). Each run
+records the host and worker it ran on (``ran_on``). Results are written as they arrive, so an interrupted
+benchmark keeps what it has:
 
 - ``<out>/<name>.json``: settings, every run's curve, and the summary;
 - ``<out>/<name>_table.md``: measurements needed to get within 10% and 5% of the optimum (median, quartiles),
@@ -213,7 +216,23 @@ def run_record(spec: RunSpec, optimum: float, measurements, values, t0: float, /
     Positional-only: a BAX run's ``extra`` has ``values`` of its own (the measured observables).
     """
     return dict(key=spec.key, spec=asdict(spec), optimum=optimum, measurements=list(measurements),
-                ratio=[v / optimum for v in values], wall_time=time.perf_counter() - t0, **extra)
+                ratio=[v / optimum for v in values], wall_time=time.perf_counter() - t0, ran_on=ran_on(), **extra)
+
+
+def ran_on() -> dict:
+    """Where this run ran: the host name and the Dask worker's address (None outside a worker).
+
+    Merged files may hold runs from several machines or clusters; this says which made each.
+    """
+    import socket
+
+    from distributed import get_worker
+
+    try:
+        worker = get_worker().address
+    except ValueError:  # not in a worker (a test calling run_one directly)
+        worker = None
+    return dict(host=socket.gethostname(), worker=worker)
 
 
 def run_one(spec: RunSpec) -> dict:
@@ -405,6 +424,19 @@ def merge(files: list[str], out: str, name: str, figures: bool,
     return write_outputs(list(runs.values()), merged, out, name, figures)
 
 
+def ship_bench_modules_by_value() -> None:
+    """Pickle this file's task functions and the outputs module they use by value, not by module name.
+
+    An existing cluster's scheduler and workers (``--scheduler``) import only installed packages, not this
+    directory, so a task referring to ``paper_outputs`` by name could not be unpickled there. ``__main__`` is
+    pickled by value already; this module is named otherwise when loaded by path (the tests).
+    """
+    import cloudpickle
+
+    for name in {__name__, "paper_outputs"} - {"__main__"}:
+        cloudpickle.register_pickle_by_value(sys.modules[name])
+
+
 def main(argv=None) -> int:
     args = parse(argv)
     if args.merge:
@@ -438,6 +470,7 @@ def main(argv=None) -> int:
         tasks = [(run_one, (s,), f"run-{s.key}") for s in build_specs(args)]
     settings = {k: v for k, v in vars(args).items() if k not in ("out", "scheduler")}
     cluster = None
+    ship_bench_modules_by_value()
     if args.scheduler:
         client = Client(args.scheduler)
     else:

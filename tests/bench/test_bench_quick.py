@@ -28,6 +28,8 @@ def test_every_run_is_there_with_its_files(quick):
     keys = {r["key"] for r in data["runs"]}
     assert keys == {f"{a}/toy-parabola/noise=0.05/seed={s}" for a in ("bax", "bo", "bo-package", "nm")
                     for s in (0, 1)}
+    # by default the runs go to worker processes of a local cluster on loopback
+    assert all(r["ran_on"]["worker"].startswith("tcp://127.0.0.1:") for r in data["runs"])
     assert sorted(Path(p).name for p in data["files"]["figures"]) == [
         "quick_fig6_toy-parabola_noise0.05.png", "quick_fig7_toy-parabola.png"]
     for p in data["files"]["figures"]:

@@ -1,0 +1,88 @@
+"""``bench/paper.py --scheduler ADDRESS``: the benchmark on an existing Dask cluster.
+
+The scheduler and its worker are started with Dask's own command line, as separate processes outside the
+repository: like a cluster on other machines, they can import the installed packages but not ``bench/``.
+"""
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "bench"))
+
+import paper  # noqa: E402
+
+# the runs: one seed of Multipoint-BAX and Nelder-Mead on toy-parabola, small budgets
+RUN_ARGS = ["--problems", "toy-parabola", "--noise", "0.05", "--seeds", "1", "--seed-offset", "1",
+            "--algorithms", "bax", "nm", "--bax-budget", "12", "--bax-initial", "6", "--bax-samples", "8",
+            "--baseline-budget", "60"]
+
+
+def _wait_for(path: Path, proc: subprocess.Popen, what: str, timeout: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not path.exists():
+        assert proc.poll() is None, f"the {what} exited with {proc.returncode}"
+        assert time.monotonic() < deadline, f"the {what} wrote no {path.name} in {timeout} s"
+        time.sleep(0.2)
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    """A Dask scheduler on loopback and one single-threaded worker process; yields (address, worker address)."""
+    from distributed import Client
+
+    where = tmp_path_factory.mktemp("cluster")
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    scheduler_file = where / "scheduler.json"
+    common = dict(cwd=where, env=env, stdout=subprocess.DEVNULL, stderr=(where / "log").open("w"))
+    scheduler = subprocess.Popen([sys.executable, "-m", "dask", "scheduler", "--host", "127.0.0.1", "--port", "0",
+                                  "--no-dashboard", "--scheduler-file", str(scheduler_file)], **common)
+    processes = [scheduler]
+    try:
+        _wait_for(scheduler_file, scheduler, "scheduler")
+        processes.append(subprocess.Popen([sys.executable, "-m", "dask", "worker", "--scheduler-file",
+                                           str(scheduler_file), "--nworkers", "1", "--nthreads", "1",
+                                           "--no-dashboard"], **common))
+        address = json.loads(scheduler_file.read_text())["address"]
+        with Client(address, timeout=60) as client:
+            client.wait_for_workers(1, timeout=120)
+            (worker,) = client.scheduler_info()["workers"]
+        yield address, worker
+    finally:
+        for proc in reversed(processes):
+            proc.terminate()
+            proc.wait(timeout=60)
+
+
+def test_runs_go_to_the_existing_cluster_and_match_runs_made_here(cluster, tmp_path):
+    address, worker = cluster
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "paper.py"), *RUN_ARGS, "--scheduler", address,
+                           "--out", str(tmp_path), "--name", "ext", "--no-figures"],
+                          capture_output=True, text=True, env=env, timeout=600, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    runs = {r["key"]: r for r in json.loads((tmp_path / "ext.json").read_text())["runs"]}
+    assert set(runs) == {f"{a}/toy-parabola/noise=0.05/seed=1" for a in ("bax", "nm")}
+    # every run ran on the cluster's worker, not on a local cluster of the benchmark's own
+    assert {r["ran_on"]["worker"] for r in runs.values()} == {worker}
+
+    # a seeded run is the same wherever it runs: the same specs run in this process give the same curves
+    import torch
+
+    threads = torch.get_num_threads()
+    try:
+        here = [paper.run_one(spec) for spec in paper.build_specs(paper.parse(RUN_ARGS))]
+    finally:
+        torch.set_num_threads(threads)  # run_one sets one thread, as in a worker
+    assert {r["key"] for r in here} == set(runs)
+    for r in here:
+        remote = runs[r["key"]]
+        assert r["ran_on"]["worker"] is None
+        assert r["measurements"] == remote["measurements"], r["key"]
+        assert r["ratio"] == pytest.approx(remote["ratio"], rel=1e-9, abs=0), r["key"]
