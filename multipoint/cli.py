@@ -7,6 +7,10 @@
                                                      continue a run from its durable record
     multipoint report RUN_DIR [--out DIR]            figures and a summary from a run record
 
+A run that ends early (the problem gave up, e.g. a machine that became unsafe, or Ctrl-C) prints why and
+how to continue, keeps every measurement made, says why in ``stops.jsonl`` (and the traceback in
+``error.log``) and exits with 1 (130 for Ctrl-C); a problem that cannot be set up exits with 2.
+
 ``--rerun`` writes a rerun recording of the run, ``--rerun-serve`` serves it live to a viewer (on 127.0.0.1
 unless ``--rerun-bind`` says otherwise); see :mod:`multipoint.monitor`.
 
@@ -22,6 +26,7 @@ import json
 import socket
 import sys
 import time
+import traceback
 from pathlib import Path
 from typing import Sequence
 
@@ -177,12 +182,24 @@ def _execute(problem, bax, n_measurements: int, out: Path, metadata: dict, args)
     sinks.extend(monitors)
     if not args.quiet:
         sinks.append(ProgressPrinter(n_measurements, problem.domain.control_names))
+    stopped = None  # the exit code of a run that ended early
     try:
         result = bax.run(problem, n_measurements, sinks=sinks)
+    except KeyboardInterrupt:
+        stopped, why = 130, "interrupted (Ctrl-C)"
+    except Exception as exc:  # the problem gave up (e.g. the machine was unsafe): say why, keep the traceback
+        (out / "error.log").write_text(traceback.format_exc())
+        stopped, why = 1, f"{type(exc).__name__}: {exc}"
     finally:
         problem.close()
         for m in monitors:  # also on error or Ctrl-C: flush what was recorded, stop serving
             m.close()
+    if stopped is not None:
+        print(f"stopped after {bax.n_observations} of {n_measurements} measurements: {why}", file=sys.stderr)
+        print(f"record: {out} (every measurement made is in it; why it stopped: stops.jsonl"
+              + (", traceback: error.log)" if stopped == 1 else ")"), file=sys.stderr)
+        print(f"continue with: multipoint resume {out}", file=sys.stderr)
+        return stopped
     est = result.estimate
     print(f"record: {out}")
     if est is None:
@@ -206,8 +223,10 @@ def _build_problem(name: str, options: dict):
         return registry.make_problem(name, **options)
     except registry.UnknownProblemError as exc:
         print(f"error: {exc}", file=sys.stderr)
-    except (TypeError, ValueError) as exc:  # bad options: the factory's message names field and value
+    except (TypeError, ValueError, OSError) as exc:  # bad options or missing files: the message names them
         print(f"error: problem {name!r} options {options}: {exc}", file=sys.stderr)
+    except Exception as exc:  # noqa: BLE001 - e.g. a machine that does not answer: a line, not a traceback
+        print(f"error: problem {name!r} could not be set up: {type(exc).__name__}: {exc}", file=sys.stderr)
     return None
 
 

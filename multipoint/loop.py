@@ -1,13 +1,15 @@
 """The run loop: suggest, measure, observe, report; sinks watch it.
 
-A *sink* is any object with optional methods ``on_start(info: dict)``, ``on_step(report: StepReport)`` and
-``on_end(result: RunResult)``: the durable record (:mod:`multipoint.store`), a progress printer
-(:mod:`multipoint.progress`), a live monitor. The core calls them; it depends on none of them.
+A *sink* is any object with optional methods ``on_start(info: dict)``, ``on_step(report: StepReport)``,
+``on_end(result: RunResult)`` and ``on_stop(stop: RunStop)`` (the run ended early: an error or Ctrl-C): the
+durable record (:mod:`multipoint.store`), a progress printer (:mod:`multipoint.progress`), a live monitor. The
+core calls them; it depends on none of them.
 """
 
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Sequence
 
@@ -53,6 +55,21 @@ class RunResult:
     estimates: list[tuple[int, "Estimate"]]
 
 
+@dataclass
+class RunStop:
+    """Why a run ended before its last measurement; every measurement made so far was already reported.
+
+    Attributes:
+        n_measured: measurements that exist (earlier runs' included); n_measurements: the run's target.
+        reason: the exception's type and message; interrupted: it was Ctrl-C (KeyboardInterrupt).
+    """
+
+    n_measured: int
+    n_measurements: int
+    reason: str
+    interrupted: bool
+
+
 def _call(sinks: Sequence, method: str, arg) -> None:
     for s in sinks:
         fn = getattr(s, method, None)
@@ -69,6 +86,28 @@ def run_loop(bax: "MultipointBAX", problem: "MultipointProblem", n_measurements:
         raise ValueError(f"estimate_every={estimate_every}: expected at least 1")
     _call(sinks, "on_start", dict(problem=problem.describe(), config=bax.config.model_dump(),
                                   n_measurements=n_measurements, resumed_from=bax.n_observations))
+    try:
+        return _measure(bax, problem, n_measurements, sinks, estimate_every)
+    except BaseException as exc:  # also Ctrl-C: the sinks say why the run stopped, then the caller decides
+        interrupted = isinstance(exc, KeyboardInterrupt)
+        reason = "interrupted (Ctrl-C)" if interrupted else f"{type(exc).__name__}: {exc}"
+        _stop(sinks, RunStop(bax.n_observations, n_measurements, reason, interrupted))
+        raise
+
+
+def _stop(sinks: Sequence, stop: RunStop) -> None:
+    """Tell every sink; a sink failing here must neither hide the original error nor skip the others."""
+    for s in sinks:
+        fn = getattr(s, "on_stop", None)
+        try:
+            if fn is not None:
+                fn(stop)
+        except Exception as exc:  # noqa: BLE001
+            warnings.warn(f"{type(s).__name__}.on_stop failed: {type(exc).__name__}: {exc}", stacklevel=2)
+
+
+def _measure(bax: "MultipointBAX", problem: "MultipointProblem", n_measurements: int, sinks: Sequence,
+             estimate_every: int) -> RunResult:
     estimates: list[tuple[int, Estimate]] = []
     est = None
     while bax.n_observations < n_measurements:

@@ -4,7 +4,8 @@ Every step is logged on the ``step`` timeline (the measurement index) and the ``
 it was measured). Entity paths (``<obs>``: an observable, ``<var>``: a joint variable, ``<c>``: a control):
 
 - ``measurements/values/<obs>``, ``measurements/point/<var>``: every measurement (NaN where it failed);
-  ``measurements/log``: one text line per measurement, failures at WARN level with the reason;
+  ``measurements/log``: one text line per measurement, failures at WARN level with the reason, and why the
+  run stopped if it ended early (an error or Ctrl-C) at ERROR level;
 - ``controls/<c>/measured``: the control trajectory; ``controls/<c>/estimate``: the estimated optimum (the
   recommended controls); ``controls/<c>/argmin``: each estimate's own minimiser, which the recommendation
   averages with recency weights (its scatter is the noise the average removes);
@@ -40,7 +41,7 @@ from .diagnostics import Diagnostics, EIGSlice, PosteriorScan
 
 if TYPE_CHECKING:  # pragma: no cover
     from .bax import MultipointBAX
-    from .loop import RunResult, StepReport
+    from .loop import RunResult, RunStop, StepReport
 
 # canvas of the posterior-scan plots (2-D view units; y grows downwards in a 2-D view)
 _W, _H = 100.0, 60.0
@@ -221,6 +222,16 @@ class RerunMonitor:
                 rec.log("estimate/objective/true", rr.Scalars(final.true_objective))
             if final.scan is not None:
                 self._log_scan(final.scan)
+        self.close()
+
+    def on_stop(self, stop: "RunStop") -> None:
+        if self._closed:
+            return
+        self.rec.set_time("step", sequence=stop.n_measured)  # the measurement that was not made
+        self.rec.set_time("wall_time", timestamp=time.time())
+        self.rec.log("measurements/log", self.rr.TextLog(
+            f"run stopped after {stop.n_measured} of {stop.n_measurements} measurements: {stop.reason}",
+            level=self.rr.TextLogLevel.ERROR))
         self.close()
 
     def close(self) -> None:

@@ -112,6 +112,12 @@ class ProgressPrinter:
         self._bar_shown = True
 
     def on_end(self, result) -> None:
+        self._end_bar()
+
+    def on_stop(self, stop) -> None:
+        self._end_bar()  # the bar stays, showing the last step; the caller says why the run stopped
+
+    def _end_bar(self) -> None:
         if self._bar_shown:
             self.stream.write("\n")
             self.stream.flush()

@@ -59,6 +59,7 @@ class RunData:
         # an estimate at step s is based on s measurements: plot it at s, with the final one at the end
         self.trajectory = self.estimates + ([finals[-1]] if finals else [])
         self.diagnostics = read_jsonl(self.dir / "diagnostics.jsonl")
+        self.stops = read_jsonl(self.dir / "stops.jsonl")  # each time the run ended early, and why
         self.unit = {v["name"]: v.get("unit", "") for v in self.variables}
         self.display = ObjectiveDisplay.from_description(self.problem.get("objective_display"))
         self.optimum = self.meta.get("known_optimum")
@@ -221,7 +222,10 @@ def summary_markdown(data: RunData) -> str:
              f"- record: `{data.dir}`",
              f"- measurements: {n} of {data.meta.get('n_measurements', n)} ({sum(reasons.values())} failed)",
              f"- optimiser: {cfg.get('n_initial', '?')} initial points, {cfg.get('n_samples', '?')} posterior "
-             f"samples, seed {cfg.get('seed', '?')}", ""]
+             f"samples, seed {cfg.get('seed', '?')}"]
+    lines += [f"- stopped early after {st['n_measured']} of {st['n_measurements']} measurements: {st['reason']}"
+              for st in data.stops]
+    lines += [""]
     fin = data.final
     lines += ["## Estimated optimum", ""]
     if fin is None:

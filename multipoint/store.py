@@ -7,7 +7,9 @@ Layout of ``RUN_DIR``:
   wall time), appended, flushed and fsynced before the run goes on, so nothing measured is ever lost;
 - ``estimates.jsonl``: the estimate of the optimum after each step (recommended controls, the estimate's own
   minimiser ``argmin`` that later recommendations average, the objective's statistics);
-- ``steps.jsonl``: per step, how the point was chosen and how long each part took.
+- ``steps.jsonl``: per step, how the point was chosen and how long each part took;
+- ``stops.jsonl``: one line each time a run ended early (an error or Ctrl-C): how many measurements existed,
+  the target, and why (a resumed run appends its own).
 
 The record is a sink of the run loop (:mod:`multipoint.loop`); :func:`load_measurements` and
 :func:`load_argmins` read it back.
@@ -140,6 +142,17 @@ class RunRecord:
         if result.estimate is not None:
             self.estimates.append(dict(step=int(result.X.shape[0]), final=True,
                                        **result.estimate.as_dict(self._controls)))
+        self._close()
+
+    def on_stop(self, stop) -> None:
+        """The run ended early (:class:`multipoint.loop.RunStop`): say why in ``stops.jsonl``."""
+        stops = JsonLines(self.dir / "stops.jsonl")
+        stops.append(dict(n_measured=stop.n_measured, n_measurements=stop.n_measurements, reason=stop.reason,
+                          interrupted=stop.interrupted, time=time.time()))
+        stops.close()
+        self._close()
+
+    def _close(self) -> None:
         for f in (self.measurements, self.estimates, self.steps):
             f.close()
 

@@ -30,6 +30,8 @@ def _fails(capsys, argv, *expected):
      ["--rerun-bind", "'localhost:9'", "expected an IP address"]),
     (["run", "toy-parabola", "--rerun-bind", "127.0.0.1"], ["--rerun-bind 127.0.0.1", "only used with --rerun-serve"]),
     (["run", "no-such-problem"], ["'no-such-problem'", "installed problems: ", "toy-parabola"]),
+    (["run", "emittance-lcls-nn-files", "-o", "directory=/nonexistent/nn"],
+     ["'emittance-lcls-nn-files'", "'/nonexistent/nn'", "missing", "model.pt"]),
     (["run", "toy-parabola", "--config", "/nonexistent.yaml"], ["--config", "'/nonexistent.yaml'", "no such file"]),
     (["report", "/nonexistent/run"], ["'/nonexistent/run'", "not a run directory", "run.json"]),
     (["resume", "/nonexistent/run"], ["'/nonexistent/run'", "not a run directory"]),

@@ -1,13 +1,18 @@
 """`multipoint run emittance-lcls-machine` at the console: dry run by default, then a real run that restores
-the magnets and logs every get and put into the run directory (against the real IOC on loopback)."""
+the magnets and logs every get and put into the run directory, and a run that loses the beam midway and is
+resumed (against the real IOC on loopback)."""
 
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
+import time
 
 import yaml
 
-from ioc_helpers import caget, fast_config
+from ioc_helpers import caget, caput, fast_config
 from multipoint.cli import main
 
 SMALL = {"bax": {"n_initial": 4, "n_samples": 4, "n_features": 128, "seed": 1,
@@ -16,8 +21,8 @@ SMALL = {"bax": {"n_initial": 4, "n_samples": 4, "n_features": 128, "seed": 1,
          "problem": {"minimiser": None}}
 
 
-def write_inputs(tmp_path):
-    cfg = fast_config("lcls")
+def write_inputs(tmp_path, **machine):
+    cfg = fast_config("lcls", **machine)
     machine_yaml = tmp_path / "lcls-fast.yaml"
     machine_yaml.write_text(yaml.safe_dump(json.loads(cfg.model_dump_json())))
     run_yaml = tmp_path / "run.yaml"
@@ -63,3 +68,39 @@ def test_a_real_run_measures_restores_and_logs_every_put(lcls_ioc, tmp_path, one
 
 def test_bad_machine_options_are_named(tmp_path):
     assert main(["run", "emittance-lcls-machine", "-o", "dry_run=maybe", "--out", str(tmp_path / "x")]) == 2
+
+
+def test_beam_lost_midway_stops_the_run_restores_the_magnets_keeps_the_record_and_resumes(own_lcls_ioc, tmp_path,
+                                                                                       one_thread):
+    cfg, machine_yaml, run_yaml = write_inputs(tmp_path, safety={"max_consecutive_failures": 2})
+    out, n = tmp_path / "live", 8
+    args = ["run", "emittance-lcls-machine", "-n", str(n), "--out", str(out), "--config", str(run_yaml),
+            "-o", f"config={machine_yaml}", "-o", "dry_run=false", "--quiet"]
+    run = subprocess.Popen([sys.executable, "-m", "multipoint.cli", *args], env={**os.environ, "OMP_NUM_THREADS": "1"},
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    record = out / "measurements.jsonl"
+    deadline = time.monotonic() + 300
+    while not (record.exists() and len(record.read_text().splitlines()) >= 3):
+        assert run.poll() is None and time.monotonic() < deadline, run.stderr.read() if run.poll() else "no rows"
+        time.sleep(0.02)
+    caput("SIM:LCLS:FAULT:NO_BEAM", 1)  # the beam is lost
+    try:
+        _, err = run.communicate(timeout=300)
+    finally:
+        caput("SIM:LCLS:FAULT:NO_BEAM", 0)
+    assert run.returncode == 1, err
+    assert "MachineUnsafe: 2 measurements failed in a row; last: no beam" in err, err
+    assert f"continue with: multipoint resume {out}" in err
+    rows = [json.loads(line) for line in record.read_text().splitlines()]
+    assert 3 <= len(rows) < n and all(r["reason"] is None for r in rows[:3])
+    (stop,) = [json.loads(line) for line in (out / "stops.jsonl").read_text().splitlines()]
+    assert stop["n_measured"] == len(rows) and "2 measurements failed in a row" in stop["reason"]
+    for m in cfg.magnets:  # the adapter put every magnet back before the run ended
+        assert caget(m.setpoint_pv) == cfg.simulation.initial[m.name]
+
+    assert main(["resume", str(out), "--quiet"]) == 0  # the beam is back: the run goes on from its record
+    after = [json.loads(line) for line in record.read_text().splitlines()]
+    assert after[: len(rows)] == rows and [r["step"] for r in after] == list(range(n))
+    assert all(r["reason"] is None for r in after[len(rows):])
+    for m in cfg.magnets:
+        assert caget(m.setpoint_pv) == cfg.simulation.initial[m.name]
