@@ -344,6 +344,7 @@ def parse(argv=None):
     p.add_argument("--observable", choices=("sigma", "sigma2", "log_sigma"), default=None,
                    help="observable of the emittance problems for every BAX run (default: the problem's, sigma2)")
     p.add_argument("--scheduler", default=None, help="address of an existing Dask scheduler")
+    p.add_argument("--scheduler-timeout", type=float, default=30.0, help="seconds to wait for it to answer")
     p.add_argument("--workers", type=int, default=2, help="local cluster worker processes")
     p.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
     p.add_argument("--name", default=None, help="file name stem (default: 'quick' or 'paper')")
@@ -468,11 +469,16 @@ def main(argv=None) -> int:
         tasks = [(replay_one, (r, update, args.variant), f"replay-{r['key']}") for r in recorded]
     else:
         tasks = [(run_one, (s,), f"run-{s.key}") for s in build_specs(args)]
-    settings = {k: v for k, v in vars(args).items() if k not in ("out", "scheduler")}
+    settings = {k: v for k, v in vars(args).items() if k not in ("out", "scheduler", "scheduler_timeout")}
     cluster = None
     ship_bench_modules_by_value()
     if args.scheduler:
-        client = Client(args.scheduler)
+        try:
+            client = Client(args.scheduler, timeout=args.scheduler_timeout)
+        except (OSError, ValueError, TypeError) as e:  # no answer, or not an address
+            raise SystemExit(f"--scheduler {args.scheduler!r}: no Dask scheduler answered within "
+                             f"{args.scheduler_timeout:g} s ({e}); expected the address a running 'dask scheduler' "
+                             "prints, e.g. tcp://10.0.0.5:8786") from None
     else:
         cluster = LocalCluster(host="127.0.0.1", n_workers=args.workers, threads_per_worker=1,
                                dashboard_address=None, processes=True)

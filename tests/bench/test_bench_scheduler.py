@@ -86,3 +86,17 @@ def test_runs_go_to_the_existing_cluster_and_match_runs_made_here(cluster, tmp_p
         assert r["ran_on"]["worker"] is None
         assert r["measurements"] == remote["measurements"], r["key"]
         assert r["ratio"] == pytest.approx(remote["ratio"], rel=1e-9, abs=0), r["key"]
+
+
+def test_a_scheduler_that_does_not_answer_is_a_clear_error(tmp_path):
+    import socket
+
+    with socket.socket() as s:  # a loopback port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        address = f"tcp://127.0.0.1:{s.getsockname()[1]}"
+    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "paper.py"), *RUN_ARGS, "--scheduler", address,
+                           "--scheduler-timeout", "2", "--out", str(tmp_path), "--name", "none"],
+                          capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert proc.returncode == 1
+    assert proc.stderr.startswith(f"--scheduler '{address}': no Dask scheduler answered within 2 s"), proc.stderr
+    assert "Traceback" not in proc.stderr and not list(tmp_path.iterdir())  # nothing ran, nothing written
