@@ -61,3 +61,44 @@ def test_start_up_faults_a_pv_never_served_stops_the_adapter_before_any_write(tm
         assert ioc.puts() == []
     finally:
         stop_ioc(ioc)
+
+
+def test_the_printed_client_line_reaches_the_ioc_and_undelivered_beacons_are_one_note(tmp_path):
+    """What a user at the console sees: the IOC says how to reach it, and no traceback per beacon when no CA
+    repeater runs (none does here: nothing listens on the repeater port)."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    from multipoint_emittance.machine import ca_env
+
+    port, repeater = ca_env.free_port(), ca_env.free_port()
+    err_path = tmp_path / "ioc.err"
+    with err_path.open("w") as err:
+        ioc = subprocess.Popen([sys.executable, "-m", "multipoint.cli", "emittance", "ioc", "--machine", "lcls",
+                                "--port", str(port), "--repeater-port", str(repeater), "--backend", "analytic"],
+                               stdout=subprocess.PIPE, stderr=err, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        assert ioc.stdout.readline() == f"READY {port}\n"
+        deadline = time.monotonic() + 60
+        while "note: no CA repeater" not in err_path.read_text():
+            assert time.monotonic() < deadline and ioc.poll() is None, err_path.read_text()
+            time.sleep(0.1)
+        (hint,) = [line for line in err_path.read_text().splitlines() if line.startswith("clients: ")]
+        assert hint.endswith(" multipoint run emittance-lcls-machine ...")
+        client_env = dict(kv.split("=", 1) for kv in hint.removeprefix("clients: ").split() if "=" in kv)
+        assert client_env["EPICS_CA_SERVER_PORT"] == str(port) and client_env["EPICS_CA_ADDR_LIST"] == "127.0.0.1"
+        # a fresh client with only those variables (none of this test's CA settings) reads the solenoid
+        sol = fast_config("lcls").magnets[0]
+        env = {k: v for k, v in os.environ.items() if not k.startswith("EPICS_")} | client_env
+        read = subprocess.run([sys.executable, "-c", f"import epics; print(epics.caget({sol.readback_pv!r}, timeout=10))"],
+                              capture_output=True, text=True, env=env, timeout=120)
+        assert float(read.stdout.split()[-1]) == fast_config("lcls").simulation.initial[sol.name], read.stderr
+        time.sleep(1.0)  # let more beacons go undelivered
+        text = err_path.read_text()
+        assert text.count("note: no CA repeater") == 1 and "Traceback" not in text, text
+    finally:
+        ioc.terminate()
+        ioc.wait(timeout=30)
+        ioc.stdout.close()

@@ -1,13 +1,15 @@
 """Command line of the simulated injector IOC: ``multipoint emittance ioc --machine lcls [--port P]``.
 
 Also runs as ``python -m multipoint_emittance.machine.ioc_cli``. Serves on 127.0.0.1 unless ``--bind``
-names another address together with ``--allow-remote``. Prints ``READY <port>`` on stdout once listening.
+names another address together with ``--allow-remote``. Prints ``READY <port>`` on stdout once listening,
+and on stderr the Channel Access variables a client in another terminal needs to reach it.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import logging
 import sys
 
 from . import ca_env
@@ -100,6 +102,32 @@ def build(args: argparse.Namespace):
     return SimulatedInjector(config, backends, faults, put_log=args.put_log, seed=args.seed)
 
 
+class BeaconNotice(logging.Filter):
+    """caproto logs a traceback for each beacon that no CA repeater receives, as on a rehearsal machine where
+    none runs: say so once, in one line, and drop the rest. Clients find the PVs by search without beacons."""
+
+    def __init__(self, repeater_port: int):
+        super().__init__()
+        self.repeater_port, self.told = repeater_port, False
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if not str(record.msg).startswith("Failed to send beacon"):
+            return True
+        if not self.told:
+            print(f"note: no CA repeater listens on port {self.repeater_port}, so beacons are dropped "
+                  "(harmless: clients find the PVs by search)", file=sys.stderr, flush=True)
+            self.told = True
+        return False
+
+
+def client_hint(port: int, repeater_port: int, address: str, machine: str) -> str:
+    """The line that tells a user how to point a CA client (``multipoint run``, caget) at this IOC."""
+    env = " ".join(f"{k}={v}" for k, v in ca_env.client_env(port, repeater_port, address).items())
+    problem = (f"emittance-{machine}-machine" if machine in available_machines()
+               else f"emittance-<lcls|facet2>-machine --option config={machine}")
+    return f"clients: {env} multipoint run {problem} ..."
+
+
 def run(args: argparse.Namespace) -> int:
     """Entry point of the ``ioc`` command; returns the exit status."""
     try:
@@ -109,9 +137,11 @@ def run(args: argparse.Namespace) -> int:
         return 2
     repeater = args.repeater_port or args.port + 1
     ca_env.apply(ca_env.server_env(args.port, repeater, args.bind))
+    logging.getLogger("caproto.ctx").addFilter(BeaconNotice(repeater))
 
     def ready(port: int) -> None:
         print(f"READY {port}", flush=True)
+        print(client_hint(port, repeater, args.bind, args.machine), file=sys.stderr, flush=True)
 
     try:
         asyncio.run(injector.serve([args.bind], on_ready=ready))
