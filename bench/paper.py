@@ -11,7 +11,8 @@ Runs are independent and go through Dask: a local cluster on 127.0.0.1 by defaul
 ``--scheduler ADDRESS`` (``dask scheduler`` and ``dask worker ADDRESS --nthreads 1`` started in an environment
 with this project installed, as ``scripts/setup.sh`` makes; ``bench/`` itself is sent with the tasks). Each run
 records the host and worker it ran on (``ran_on``). Results are written as they arrive, so an interrupted
-benchmark keeps what it has:
+benchmark keeps what it has, and ``--resume`` (the same command again) runs only what is missing. An output that
+already holds runs is never replaced unless ``--overwrite`` says so:
 
 - ``<out>/<name>.json``: settings, every run's curve, and the summary;
 - ``<out>/<name>_table.md``: measurements needed to get within 10% and 5% of the optimum (median, quartiles),
@@ -141,6 +142,14 @@ def check_replay_update(update: dict) -> None:
                          "the measurements: run the benchmark instead)")
 
 
+def replay_spec(run: dict, update: dict, variant: str | None) -> RunSpec:
+    """The spec of a replay of recorded ``run`` with estimate settings ``update``, named ``variant``."""
+    spec = RunSpec(**run["spec"])
+    spec.bax = {**spec.bax, "config": {**spec.bax.get("config", {}), **update}}
+    spec.variant = variant
+    return spec
+
+
 def replay_one(run: dict, update: dict, variant: str | None) -> dict:
     """A recorded BAX run's curve with other estimate settings ``update``, on the run's own measurements.
 
@@ -159,9 +168,7 @@ def replay_one(run: dict, update: dict, variant: str | None) -> dict:
     t0 = time.perf_counter()
     check_replay_update(update)
     X, Y = recorded_measurements(run)
-    spec = RunSpec(**run["spec"])
-    spec.bax = {**spec.bax, "config": {**spec.bax.get("config", {}), **update}}
-    spec.variant = variant
+    spec = replay_spec(run, update, variant)
     problem = make_benchmark_problem(spec)
     bax = MultipointBAX.for_problem(problem, bax_config(spec))
     every, estimates = spec.bax.get("estimate_every", 1), []
@@ -349,6 +356,10 @@ def parse(argv=None):
     p.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
     p.add_argument("--name", default=None, help="file name stem (default: 'quick' or 'paper')")
     p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--resume", action="store_true",
+                   help="keep the runs already in <out>/<name>.json and run only the missing ones (an interrupted "
+                        "benchmark, the same command)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing <out>/<name>.json")
     p.add_argument("--reestimate", nargs="+", default=None, metavar="JSON",
                    help="replay the BAX runs of earlier output files with other estimate settings (--bax-config "
                         f"with only {', '.join(ESTIMATE_ONLY)}; name them with --variant): same measurements")
@@ -425,6 +436,33 @@ def merge(files: list[str], out: str, name: str, figures: bool,
     return write_outputs(list(runs.values()), merged, out, name, figures)
 
 
+def runs_to_keep(path: str, specs: list[RunSpec], resume: bool, overwrite: bool) -> list[dict]:
+    """The runs of an earlier output at ``path`` that this benchmark keeps: all of them with ``resume``.
+
+    Hours of runs are never replaced by accident: an output that holds runs is refused unless ``resume`` (run
+    only the specs it lacks) or ``overwrite`` says what to do. A resumed spec whose recorded run was made with
+    other settings is refused too, since the two could not be told apart by their keys.
+    """
+    if not os.path.exists(path) or overwrite:
+        return []
+    with open(path) as fh:
+        earlier = json.load(fh)["runs"]
+    if not earlier:
+        return []
+    if not resume:
+        raise ValueError(f"{path} already holds {len(earlier)} runs: pass --resume to run only the missing ones, "
+                         "--overwrite to replace the file, or another --name")
+    recorded = {r["key"]: r["spec"] for r in earlier}
+    for spec in specs:
+        wanted = json.loads(json.dumps(asdict(spec)))
+        if spec.key in recorded and recorded[spec.key] != wanted:
+            differ = sorted(k for k in wanted if recorded[spec.key].get(k) != wanted[k])
+            raise ValueError(f"--resume: run {spec.key} in {path} was made with other settings ({', '.join(differ)}: "
+                             f"{[recorded[spec.key].get(k) for k in differ]} there, {[wanted[k] for k in differ]} "
+                             "now); expected the same command as the interrupted benchmark")
+    return earlier
+
+
 def ship_bench_modules_by_value() -> None:
     """Pickle this file's task functions and the outputs module they use by value, not by module name.
 
@@ -466,10 +504,18 @@ def main(argv=None) -> int:
         except ValueError as e:
             raise SystemExit(str(e)) from None
         recorded = [r for f in args.reestimate for r in json.load(open(f))["runs"] if r["spec"]["algorithm"] == "bax"]
-        tasks = [(replay_one, (r, update, args.variant), f"replay-{r['key']}") for r in recorded]
+        tasks = [(replay_one, (r, update, args.variant), f"replay-{r['key']}", replay_spec(r, update, args.variant))
+                 for r in recorded]
     else:
-        tasks = [(run_one, (s,), f"run-{s.key}") for s in build_specs(args)]
-    settings = {k: v for k, v in vars(args).items() if k not in ("out", "scheduler", "scheduler_timeout")}
+        tasks = [(run_one, (s,), f"run-{s.key}", s) for s in build_specs(args)]
+    try:
+        kept = runs_to_keep(os.path.join(args.out, f"{args.name}.json"), [t[3] for t in tasks], args.resume,
+                            args.overwrite)
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
+    tasks = [t for t in tasks if t[3].key not in {r["key"] for r in kept}]
+    settings = {k: v for k, v in vars(args).items()
+                if k not in ("out", "scheduler", "scheduler_timeout", "resume", "overwrite")}
     cluster = None
     ship_bench_modules_by_value()
     if args.scheduler:
@@ -483,16 +529,17 @@ def main(argv=None) -> int:
         cluster = LocalCluster(host="127.0.0.1", n_workers=args.workers, threads_per_worker=1,
                                dashboard_address=None, processes=True)
         client = Client(cluster)
-    print(f"{len(tasks)} runs on {client}", flush=True)
-    runs: list[dict] = []
+    print(f"{len(tasks)} runs on {client}" + (f" ({len(kept)} kept from the earlier output)" if kept else ""),
+          flush=True)
+    runs: list[dict] = list(kept)
     t0 = time.perf_counter()
     try:
-        futures = [client.submit(fn, *a, pure=False, key=key) for fn, a, key in tasks]
-        for fut in as_completed(futures):
+        futures = [client.submit(fn, *a, pure=False, key=key) for fn, a, key, _ in tasks]
+        for done, fut in enumerate(as_completed(futures), 1):
             run = fut.result()
             runs.append(run)
             r = run["ratio"][-1] if run["ratio"] else float("nan")
-            print(f"[{len(runs)}/{len(tasks)} {time.perf_counter() - t0:7.1f}s] {run['key']}: final ratio {r:.4f}, "
+            print(f"[{done}/{len(tasks)} {time.perf_counter() - t0:7.1f}s] {run['key']}: final ratio {r:.4f}, "
                   f"{run['wall_time']:.1f}s", flush=True)
             write_outputs(runs, settings, args.out, args.name, figures=False)  # keep partial results
     finally:
