@@ -250,6 +250,9 @@ def cmd_run(args) -> int:
     except Exception as exc:  # pydantic ValidationError names field, value and expectation
         print(f"error: bax configuration: {exc}", file=sys.stderr)
         return 2
+    if args.measurements <= config.n_initial:  # allowed (a short look at the machine), but say what it means
+        print(f"note: --measurements {args.measurements} is within the initial design of {config.n_initial} random "
+              "points (bax.n_initial): no model-based step and no estimate", file=sys.stderr)
     out = Path(args.out or f"runs/{args.problem}-{time.strftime('%Y%m%d-%H%M%S')}")
     if (out / "measurements.jsonl").exists():
         print(f"error: --out {str(out)!r} already holds a run; use 'multipoint resume {out}'", file=sys.stderr)

@@ -50,7 +50,7 @@ def test_run_prints_progress_and_estimate(cli_run):
     lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("[")]
     # stderr is a pipe here: one line per measurement, no bar redrawing
     assert [ln.split("]")[0] for ln in lines] == ["[1/4", "[2/4", "[3/4", "[4/4"]
-    assert "\r" not in proc.stderr
+    assert "\r" not in proc.stderr and "note:" not in proc.stderr  # 4 measurements: one past the initial design
     assert "objective" in lines[-1] and "±" in lines[-1]
     final = [json.loads(x) for x in (out / "estimates.jsonl").read_text().splitlines()][-1]
     assert final["final"] and f"x1={final['controls']['x1']:.6g}" in proc.stdout
@@ -105,3 +105,14 @@ def test_report_shows_the_objective_as_the_record_says(cli_run, tmp_path, capsys
     mean, std = (1000 * final[k] if final[k] is not None else math.nan for k in ("objective_mean", "objective_std"))
     assert f"Width at the estimate: {mean:.6g} ± {std:.3g} mm over" in summary
     assert f"× the known optimum {1000 * 0.1 ** 0.5:.6g} mm" in summary
+
+
+def test_a_run_within_the_initial_design_says_so_before_it_starts(tmp_path, capsys):
+    from multipoint.cli import main
+
+    assert main(["run", "toy-parabola", "-n", "3", "--out", str(tmp_path / "run"), "--quiet"]) == 1
+    printed = capsys.readouterr()
+    assert printed.err.startswith("note: --measurements 3 is within the initial design of 10 random points "
+                                  "(bax.n_initial): no model-based step and no estimate")
+    assert "no estimate" in printed.out
+    assert len((tmp_path / "run" / "measurements.jsonl").read_text().splitlines()) == 3
