@@ -11,8 +11,10 @@ Runs are independent and go through Dask: a local cluster on 127.0.0.1 by defaul
 ``--scheduler ADDRESS`` (``dask scheduler`` and ``dask worker ADDRESS --nthreads 1`` started in an environment
 with this project installed, as ``scripts/setup.sh`` makes; ``bench/`` itself is sent with the tasks). Each run
 records the host and worker it ran on (``ran_on``). Results are written as they arrive, so an interrupted
-benchmark keeps what it has, and ``--resume`` (the same command again) runs only what is missing. An output that
-already holds runs is never replaced unless ``--overwrite`` says so:
+benchmark keeps what it has, and ``--resume`` (the same command again) runs only what is missing. A run that
+raises (or whose worker dies) is listed under ``failed`` while the others go on, and the exit status is 1; the
+problems are built once before any worker starts, so a bad one is refused at once. An output that already holds
+runs is never replaced unless ``--overwrite`` says so:
 
 - ``<out>/<name>.json``: settings, every run's curve, and the summary;
 - ``<out>/<name>_table.md``: measurements needed to get within 10% and 5% of the optimum (median, quartiles),
@@ -88,6 +90,22 @@ def make_benchmark_problem(spec: RunSpec):
 
         options["minimiser"] = MinimiserConfig(**mc)
     return make_problem(spec.problem, **options)
+
+
+def check_problems(specs: list[RunSpec]) -> None:
+    """Build each problem of ``specs`` once, here, before any worker starts: an unknown problem, a bad option or
+    one without a known optimum (the metric divides by it) is a ``ValueError`` naming it, not a failure per run."""
+    for spec in {s.problem: s for s in specs}.values():
+        try:
+            problem = make_benchmark_problem(spec)
+        except Exception as e:  # noqa: BLE001 - whatever the factory raises, said in one line
+            raise ValueError(f"--problems {spec.problem}: could not be built ({type(e).__name__}: {e})") from None
+        try:
+            if problem.optimum is None:
+                raise ValueError(f"--problems {spec.problem}: no known optimum; the benchmark's metric (true "
+                                 "objective over the optimum) needs one, as the simulated and toy problems have")
+        finally:
+            problem.close()
 
 
 def bax_config(spec: RunSpec):
@@ -509,6 +527,7 @@ def main(argv=None) -> int:
     else:
         tasks = [(run_one, (s,), f"run-{s.key}", s) for s in build_specs(args)]
     try:
+        check_problems([t[3] for t in tasks])
         kept = runs_to_keep(os.path.join(args.out, f"{args.name}.json"), [t[3] for t in tasks], args.resume,
                             args.overwrite)
     except ValueError as e:
@@ -532,23 +551,33 @@ def main(argv=None) -> int:
     print(f"{len(tasks)} runs on {client}" + (f" ({len(kept)} kept from the earlier output)" if kept else ""),
           flush=True)
     runs: list[dict] = list(kept)
+    failed: list[dict] = []  # runs that raised: the others go on; --resume runs them again
     t0 = time.perf_counter()
     try:
-        futures = [client.submit(fn, *a, pure=False, key=key) for fn, a, key, _ in tasks]
+        futures = {client.submit(fn, *a, pure=False, key=key): spec for fn, a, key, spec in tasks}
         for done, fut in enumerate(as_completed(futures), 1):
-            run = fut.result()
+            progress = f"[{done}/{len(tasks)} {time.perf_counter() - t0:7.1f}s]"
+            try:
+                run = fut.result()
+            except Exception as e:  # noqa: BLE001 - one bad run must not throw away the others' hours
+                failed.append(dict(key=futures[fut].key, error=f"{type(e).__name__}: {e}"))
+                print(f"{progress} {futures[fut].key}: FAILED: {failed[-1]['error']}", flush=True)
+                continue
             runs.append(run)
             r = run["ratio"][-1] if run["ratio"] else float("nan")
-            print(f"[{done}/{len(tasks)} {time.perf_counter() - t0:7.1f}s] {run['key']}: final ratio {r:.4f}, "
-                  f"{run['wall_time']:.1f}s", flush=True)
-            write_outputs(runs, settings, args.out, args.name, figures=False)  # keep partial results
+            print(f"{progress} {run['key']}: final ratio {r:.4f}, {run['wall_time']:.1f}s", flush=True)
+            write_outputs(runs, settings, args.out, args.name, figures=False, failed=failed)  # keep partial results
     finally:
-        paths = write_outputs(runs, settings, args.out, args.name, figures=not args.no_figures)
+        paths = write_outputs(runs, settings, args.out, args.name, figures=not args.no_figures, failed=failed)
         client.close()
         if cluster is not None:
             cluster.close()
     print(open(paths["table"]).read())
     print("wrote", paths["json"], paths["table"], *paths["figures"])
+    if failed:
+        print(f"{len(failed)} of {len(tasks)} runs failed (listed under 'failed' in {paths['json']}); the same command "
+              "with --resume runs them again", file=sys.stderr)
+        return 1
     return 0
 
 

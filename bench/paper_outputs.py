@@ -332,17 +332,25 @@ def plot(runs: list[dict], out: str, name: str) -> list[str]:
     return paths
 
 
-def write_outputs(runs: list[dict], settings: dict, out: str, name: str, figures: bool = True) -> dict:
-    """Write the JSON (runs and summary), the table and (optionally) the figures; returns the file paths."""
+def write_outputs(runs: list[dict], settings: dict, out: str, name: str, figures: bool = True,
+                  failed: list[dict] | None = None) -> dict:
+    """Write the JSON (runs and summary), the table and (optionally) the figures; returns the file paths.
+
+    ``failed``: runs that raised, ``{"key", "error"}`` each, listed in the JSON and the table (not in the summary).
+    """
     os.makedirs(out, exist_ok=True)
     rows = summarise(runs) if runs else []
     best_rows = summarise([running_best(r) for r in runs]) if runs else []
     paths = dict(json=os.path.join(out, f"{name}.json"), table=os.path.join(out, f"{name}_table.md"))
+    table = table_markdown(rows, settings, best_rows)
+    if failed:
+        table += f"\n{len(failed)} runs failed and are not in the tables:\n\n" + "".join(
+            f"- `{f['key']}`: {f['error']}\n" for f in failed)
     with open(paths["table"], "w") as fh:
-        fh.write(table_markdown(rows, settings, best_rows))
+        fh.write(table)
     paths["figures"] = plot(runs, out, name) if (figures and runs) else []
     with open(paths["json"], "w") as fh:
         json.dump(dict(settings=settings, summary=rows, summary_running_best=best_rows,
-                       runs=sorted(runs, key=lambda r: r["key"]),
+                       runs=sorted(runs, key=lambda r: r["key"]), **({"failed": failed} if failed else {}),
                        files=paths), fh, allow_nan=True)
     return paths

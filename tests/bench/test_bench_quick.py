@@ -267,3 +267,25 @@ def test_running_best_is_the_prefix_minimum_and_gets_its_own_table(quick):
     table = (out / "quick_table.md").read_text()
     head, paper_view = table.split("## The paper's plotting convention: the best true objective so far")
     assert sum(line.startswith("| toy-parabola") for line in paper_view.splitlines()) == 4  # one row per algorithm
+
+
+def test_problems_that_cannot_be_benchmarked_are_refused_before_any_worker(tmp_path, monkeypatch):
+    paper = _paper_module()
+    monkeypatch.delenv("MULTIPOINT_LCLS_NN_DIR", raising=False)
+    common = ["--noise", "0.05", "--seeds", "1", "--algorithms", "nm", "--out", str(tmp_path)]
+    with pytest.raises(SystemExit, match=r"--problems no-such-problem: could not be built \(UnknownProblemError: "):
+        paper.main(["--problems", "toy-parabola", "no-such-problem", *common])
+    with pytest.raises(SystemExit, match=r"--problems emittance-lcls-nn-files: could not be built \(FileNotFoundError: "
+                                         r"LCLS NN directory: none given"):
+        paper.main(["--problems", "emittance-lcls-nn-files", *common])
+    # the user's NN files (here a random network in their format) have no known optimum to divide by
+    sys.path.insert(0, str(ROOT / "tests" / "simulator"))
+    from test_lcls_nn_loader import write_files
+
+    nn = tmp_path.parent / f"{tmp_path.name}-nn"
+    nn.mkdir()
+    write_files(nn)
+    monkeypatch.setenv("MULTIPOINT_LCLS_NN_DIR", str(nn))
+    with pytest.raises(SystemExit, match=r"--problems emittance-lcls-nn-files: no known optimum"):
+        paper.main(["--problems", "emittance-lcls-nn-files", *common])
+    assert not list(tmp_path.iterdir())  # nothing started, nothing written
