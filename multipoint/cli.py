@@ -169,6 +169,7 @@ def cmd_problems(args) -> int:
 
 def _execute(problem, bax, n_measurements: int, out: Path, metadata: dict, args) -> int:
     from .diagnostics import Diagnostics
+    from .loop import stop_reason
     from .progress import ProgressPrinter
     from .runtime import keep_freed_memory
     from .store import RunRecord
@@ -185,11 +186,11 @@ def _execute(problem, bax, n_measurements: int, out: Path, metadata: dict, args)
     stopped = None  # the exit code of a run that ended early
     try:
         result = bax.run(problem, n_measurements, sinks=sinks)
-    except KeyboardInterrupt:
-        stopped, why = 130, "interrupted (Ctrl-C)"
+    except KeyboardInterrupt as exc:
+        stopped, why = 130, stop_reason(exc)
     except Exception as exc:  # the problem gave up (e.g. the machine was unsafe): say why, keep the traceback
         (out / "error.log").write_text(traceback.format_exc())
-        stopped, why = 1, f"{type(exc).__name__}: {exc}"
+        stopped, why = 1, stop_reason(exc)
     finally:
         problem.close()
         for m in monitors:  # also on error or Ctrl-C: flush what was recorded, stop serving

@@ -70,11 +70,22 @@ class RunStop:
     interrupted: bool
 
 
-def _call(sinks: Sequence, method: str, arg) -> None:
+def stop_reason(exc: BaseException) -> str:
+    """How a run that ended with ``exc`` says why: ``"interrupted (Ctrl-C)"`` or ``"Type: message"``."""
+    return "interrupted (Ctrl-C)" if isinstance(exc, KeyboardInterrupt) else f"{type(exc).__name__}: {exc}"
+
+
+def _call(sinks: Sequence, method: str, arg, tolerant: bool = False) -> None:
+    """Call ``method(arg)`` on every sink that has it; ``tolerant``: a failing sink is a warning, the rest go on."""
     for s in sinks:
         fn = getattr(s, method, None)
-        if fn is not None:
-            fn(arg)
+        try:
+            if fn is not None:
+                fn(arg)
+        except Exception as exc:
+            if not tolerant:
+                raise
+            warnings.warn(f"{type(s).__name__}.{method} failed: {type(exc).__name__}: {exc}", stacklevel=2)
 
 
 def run_loop(bax: "MultipointBAX", problem: "MultipointProblem", n_measurements: int, sinks: Sequence = (),
@@ -89,21 +100,9 @@ def run_loop(bax: "MultipointBAX", problem: "MultipointProblem", n_measurements:
     try:
         return _measure(bax, problem, n_measurements, sinks, estimate_every)
     except BaseException as exc:  # also Ctrl-C: the sinks say why the run stopped, then the caller decides
-        interrupted = isinstance(exc, KeyboardInterrupt)
-        reason = "interrupted (Ctrl-C)" if interrupted else f"{type(exc).__name__}: {exc}"
-        _stop(sinks, RunStop(bax.n_observations, n_measurements, reason, interrupted))
+        stop = RunStop(bax.n_observations, n_measurements, stop_reason(exc), isinstance(exc, KeyboardInterrupt))
+        _call(sinks, "on_stop", stop, tolerant=True)  # a failing sink must not hide the error that stopped the run
         raise
-
-
-def _stop(sinks: Sequence, stop: RunStop) -> None:
-    """Tell every sink; a sink failing here must neither hide the original error nor skip the others."""
-    for s in sinks:
-        fn = getattr(s, "on_stop", None)
-        try:
-            if fn is not None:
-                fn(stop)
-        except Exception as exc:  # noqa: BLE001
-            warnings.warn(f"{type(s).__name__}.on_stop failed: {type(exc).__name__}: {exc}", stacklevel=2)
 
 
 def _measure(bax: "MultipointBAX", problem: "MultipointProblem", n_measurements: int, sinks: Sequence,
