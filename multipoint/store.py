@@ -21,6 +21,7 @@ import json
 import math
 import os
 import time
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -147,8 +148,7 @@ class RunRecord:
     def on_stop(self, stop) -> None:
         """The run ended early (:class:`multipoint.loop.RunStop`): say why in ``stops.jsonl``."""
         stops = JsonLines(self.dir / "stops.jsonl")
-        stops.append(dict(n_measured=stop.n_measured, n_measurements=stop.n_measurements, reason=stop.reason,
-                          interrupted=stop.interrupted, time=time.time()))
+        stops.append(dict(asdict(stop), time=time.time()))
         stops.close()
         self._close()
 
