@@ -9,7 +9,8 @@
 
 A run that ends early (the problem gave up, e.g. a machine that became unsafe, or Ctrl-C) prints why and
 how to continue, keeps every measurement made, says why in ``stops.jsonl`` (and the traceback in
-``error.log``) and exits with 1 (130 for Ctrl-C); a problem that cannot be set up exits with 2.
+``error.log``) and exits with 1 (128 + the signal's number for Ctrl-C, SIGTERM or SIGHUP, which stop it as
+cleanly as Ctrl-C does); a problem that cannot be set up exits with 2.
 
 ``--rerun`` writes a rerun recording of the run, ``--rerun-serve`` serves it live to a viewer (on 127.0.0.1
 unless ``--rerun-bind`` says otherwise); see :mod:`multipoint.monitor`.
@@ -21,10 +22,13 @@ argparse subparsers, e.g. ``multipoint emittance fit``).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import ipaddress
 import json
+import signal
 import socket
 import sys
+import threading
 import time
 import traceback
 from pathlib import Path
@@ -185,9 +189,10 @@ def _execute(problem, bax, n_measurements: int, out: Path, metadata: dict, args)
         sinks.append(ProgressPrinter(n_measurements, problem.domain.control_names))
     stopped = None  # the exit code of a run that ended early
     try:
-        result = bax.run(problem, n_measurements, sinks=sinks)
-    except KeyboardInterrupt as exc:
-        stopped, why = 130, stop_reason(exc)
+        with _stop_signals_interrupt():
+            result = bax.run(problem, n_measurements, sinks=sinks)
+    except KeyboardInterrupt as exc:  # Ctrl-C, kill, a closed terminal: 128 + the signal's number, as a shell says
+        stopped, why = 128 + getattr(signal, getattr(exc, "signame", "SIGINT")), stop_reason(exc)
     except Exception as exc:  # the problem gave up (e.g. the machine was unsafe): say why, keep the traceback
         (out / "error.log").write_text(traceback.format_exc())
         stopped, why = 1, stop_reason(exc)
@@ -216,6 +221,25 @@ def _execute(problem, bax, n_measurements: int, out: Path, metadata: dict, args)
         print(f"true {show.name} there: {show.format(true, digits=6)} = {true / problem.optimum.value:.4f} x the "
               f"known optimum {show.format(problem.optimum.value, digits=6)}")
     return 0
+
+
+@contextlib.contextmanager
+def _stop_signals_interrupt():
+    """SIGTERM and SIGHUP raise :class:`~multipoint.loop.Terminated` in the main thread inside the block, so that a
+    ``kill`` or a closed terminal stops the run as Ctrl-C does (record closed, machine restored), not abruptly."""
+    from .loop import Terminated
+
+    def stop(signum, frame):
+        raise Terminated(signal.Signals(signum).name)
+
+    main = threading.current_thread() is threading.main_thread()  # only there can handlers be set
+    names = [n for n in ("SIGTERM", "SIGHUP") if hasattr(signal, n)] if main else []
+    old = {n: signal.signal(getattr(signal, n), stop) for n in names}
+    try:
+        yield
+    finally:
+        for n, handler in old.items():
+            signal.signal(getattr(signal, n), handler)
 
 
 def _build_problem(name: str, options: dict):

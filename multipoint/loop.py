@@ -61,7 +61,7 @@ class RunStop:
 
     Attributes:
         n_measured: measurements that exist (earlier runs' included); n_measurements: the run's target.
-        reason: the exception's type and message; interrupted: it was Ctrl-C (KeyboardInterrupt).
+        reason: the exception's type and message; interrupted: it was Ctrl-C or a stop signal (SIGTERM, SIGHUP).
     """
 
     n_measured: int
@@ -70,8 +70,22 @@ class RunStop:
     interrupted: bool
 
 
+class Terminated(KeyboardInterrupt):
+    """The process was asked to stop by a signal other than Ctrl-C (``signame``: ``"SIGTERM"``, ``"SIGHUP"``).
+
+    A KeyboardInterrupt, so that every clean-up that Ctrl-C runs (a machine restoring its magnets) runs too.
+    """
+
+    def __init__(self, signame: str):
+        super().__init__(signame)
+        self.signame = signame
+
+
 def stop_reason(exc: BaseException) -> str:
-    """How a run that ended with ``exc`` says why: ``"interrupted (Ctrl-C)"`` or ``"Type: message"``."""
+    """How a run that ended with ``exc`` says why: ``"interrupted (Ctrl-C)"``, ``"terminated (SIGTERM)"`` or
+    ``"Type: message"``."""
+    if isinstance(exc, Terminated):
+        return f"terminated ({exc.signame})"
     return "interrupted (Ctrl-C)" if isinstance(exc, KeyboardInterrupt) else f"{type(exc).__name__}: {exc}"
 
 

@@ -229,24 +229,36 @@ def test_events_go_to_a_json_lines_file(lcls_ioc, cfg, tmp_path):
     assert any(e["op"] == "put" and e["pv"] == "QUAD:IN20:525:BCTRL" and e["value"] == -2.5 for e in events)
 
 
-def test_ctrl_c_during_the_restore_is_held_until_every_magnet_is_back(lcls_ioc, cfg):
+@pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM", "SIGHUP"])
+def test_a_stop_signal_during_the_restore_is_held_until_every_magnet_is_back(lcls_ioc, cfg, signame):
     import os
     import signal
 
+    from multipoint.loop import Terminated
+
     sol1 = cfg.controls[0]
     sent = []
+    signum = getattr(signal, signame)
 
     def interrupt_at_first_restore_put(event):
         # The first put of SOL1's starting value is the restore's first write.
         if (event["op"] == "put" and event["pv"] == sol1.setpoint_pv
                 and event["value"] == cfg.simulation.initial["SOL1"] and not sent):
             sent.append(True)
-            os.kill(os.getpid(), signal.SIGINT)
+            os.kill(os.getpid(), signum)
 
-    with pytest.raises(KeyboardInterrupt):
-        with MachineAdapter(cfg, event_log=interrupt_at_first_restore_put) as machine:
-            machine.beam_sizes(*_rows(-2.0))
-    assert sent
+    def terminate(num, frame):  # what `multipoint run` installs for SIGTERM and SIGHUP
+        raise Terminated(signal.Signals(num).name)
+
+    old = signal.signal(signum, terminate) if signame != "SIGINT" else None  # SIGINT: Python's own handler
+    try:
+        with pytest.raises(KeyboardInterrupt) as stopped:
+            with MachineAdapter(cfg, event_log=interrupt_at_first_restore_put) as machine:
+                machine.beam_sizes(*_rows(-2.0))
+    finally:
+        if old is not None:
+            signal.signal(signum, old)
+    assert sent and getattr(stopped.value, "signame", "SIGINT") == signame  # delivered once the restore was done
     _assert_restored(lcls_ioc, cfg)
 
 

@@ -6,10 +6,12 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
 
+import pytest
 import yaml
 
 from ioc_helpers import caget, caput, fast_config
@@ -70,10 +72,8 @@ def test_bad_machine_options_are_named(tmp_path):
     assert main(["run", "emittance-lcls-machine", "-o", "dry_run=maybe", "--out", str(tmp_path / "x")]) == 2
 
 
-def test_beam_lost_midway_stops_the_run_restores_the_magnets_keeps_the_record_and_resumes(own_lcls_ioc, tmp_path,
-                                                                                       one_thread):
-    cfg, machine_yaml, run_yaml = write_inputs(tmp_path, safety={"max_consecutive_failures": 2})
-    out, n = tmp_path / "live", 8
+def _live_run_past_three_rows(out, n: int, machine_yaml, run_yaml):
+    """``multipoint run`` of n live measurements in its own process, once it has recorded three of them."""
     args = ["run", "emittance-lcls-machine", "-n", str(n), "--out", str(out), "--config", str(run_yaml),
             "-o", f"config={machine_yaml}", "-o", "dry_run=false", "--quiet"]
     run = subprocess.Popen([sys.executable, "-m", "multipoint.cli", *args], env={**os.environ, "OMP_NUM_THREADS": "1"},
@@ -83,6 +83,14 @@ def test_beam_lost_midway_stops_the_run_restores_the_magnets_keeps_the_record_an
     while not (record.exists() and len(record.read_text().splitlines()) >= 3):
         assert run.poll() is None and time.monotonic() < deadline, run.stderr.read() if run.poll() else "no rows"
         time.sleep(0.02)
+    return run, record
+
+
+def test_beam_lost_midway_stops_the_run_restores_the_magnets_keeps_the_record_and_resumes(own_lcls_ioc, tmp_path,
+                                                                                       one_thread):
+    cfg, machine_yaml, run_yaml = write_inputs(tmp_path, safety={"max_consecutive_failures": 2})
+    out, n = tmp_path / "live", 8
+    run, record = _live_run_past_three_rows(out, n, machine_yaml, run_yaml)
     caput("SIM:LCLS:FAULT:NO_BEAM", 1)  # the beam is lost
     try:
         _, err = run.communicate(timeout=300)
@@ -103,4 +111,21 @@ def test_beam_lost_midway_stops_the_run_restores_the_magnets_keeps_the_record_an
     assert after[: len(rows)] == rows and [r["step"] for r in after] == list(range(n))
     assert all(r["reason"] is None for r in after[len(rows):])
     for m in cfg.magnets:
+        assert caget(m.setpoint_pv) == cfg.simulation.initial[m.name]
+
+
+@pytest.mark.parametrize("signame", ["SIGTERM", "SIGHUP"])
+def test_kill_or_a_closed_terminal_stops_the_run_as_ctrl_c_does(own_lcls_ioc, tmp_path, one_thread, signame):
+    cfg, machine_yaml, run_yaml = write_inputs(tmp_path)
+    out, n = tmp_path / "live", 12
+    run, record = _live_run_past_three_rows(out, n, machine_yaml, run_yaml)
+    run.send_signal(getattr(signal, signame))
+    _, err = run.communicate(timeout=300)
+    assert run.returncode == 128 + getattr(signal, signame), err
+    rows = [json.loads(line) for line in record.read_text().splitlines()]
+    assert f"stopped after {len(rows)} of {n} measurements: terminated ({signame})" in err, err
+    (stop,) = [json.loads(line) for line in (out / "stops.jsonl").read_text().splitlines()]
+    assert stop["reason"] == f"terminated ({signame})" and stop["interrupted"] is True
+    assert not (out / "error.log").exists()
+    for m in cfg.magnets:  # restored on the way out, as after Ctrl-C
         assert caget(m.setpoint_pv) == cfg.simulation.initial[m.name]

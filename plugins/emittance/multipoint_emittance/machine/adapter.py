@@ -141,13 +141,13 @@ class MachineAdapter:
     def restore(self) -> bool:
         """Write the starting setpoints (BCTRL, never BACT) back and wait for the readbacks.
 
-        Ctrl-C is held off until the restore is done. Returns ``True`` if every magnet was verified back
+        Ctrl-C (and SIGTERM, SIGHUP) is held off until the restore is done. Returns ``True`` if every magnet was verified back
         within tolerance; failures are logged, not raised.
         """
         if not self._dirty or self.dry_run:
             return True
         targets = [(m, self.start_setpoints[m.name]) for m in self.config.magnets]
-        with _defer_sigint():
+        with _defer_stop_signals():
             ok = True
             try:
                 # The start may lie outside the scan bounds; the drive limits are still checked.
@@ -262,20 +262,25 @@ class MachineAdapter:
         return all(within(rb[m.name], self.start_setpoints[m.name], m.atol, m.rtol) for m in self.config.magnets)
 
 
-class _defer_sigint:
-    """Hold off SIGINT inside the block (re-raised as KeyboardInterrupt at the end); main thread only."""
+# the signals that ask a run to stop: Ctrl-C, ``kill``, a closed terminal
+STOP_SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n))
+
+
+class _defer_stop_signals:
+    """Hold off :data:`STOP_SIGNALS` inside the block; the first one held is delivered again at the end, to
+    whatever handler was installed before (Ctrl-C: KeyboardInterrupt). Main thread only."""
 
     def __enter__(self) -> None:
-        self._pending = False
-        self._old: Any = None
+        self._pending: list[int] = []
+        self._old: dict[int, Any] = {}
         if threading.current_thread() is threading.main_thread():
-            self._old = signal.signal(signal.SIGINT, self._hold)
+            self._old = {s: signal.signal(s, self._hold) for s in STOP_SIGNALS}
 
     def _hold(self, signum, frame) -> None:
-        self._pending = True
+        self._pending.append(signum)
 
     def __exit__(self, *exc) -> None:
-        if self._old is not None:
-            signal.signal(signal.SIGINT, self._old)
-            if self._pending and exc[0] is None:
-                raise KeyboardInterrupt
+        for s, old in self._old.items():
+            signal.signal(s, old)
+        if self._pending and exc[0] is None:
+            signal.raise_signal(self._pending[0])
