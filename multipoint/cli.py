@@ -22,13 +22,11 @@ argparse subparsers, e.g. ``multipoint emittance fit``).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import ipaddress
 import json
 import signal
 import socket
 import sys
-import threading
 import time
 import traceback
 from pathlib import Path
@@ -175,7 +173,7 @@ def _execute(problem, bax, n_measurements: int, out: Path, metadata: dict, args)
     from .diagnostics import Diagnostics
     from .loop import stop_reason
     from .progress import ProgressPrinter
-    from .runtime import keep_freed_memory
+    from .runtime import keep_freed_memory, stop_on_signals
     from .store import RunRecord
 
     keep_freed_memory()  # a long run: reuse freed tensor memory instead of faulting fresh pages in each step
@@ -189,7 +187,7 @@ def _execute(problem, bax, n_measurements: int, out: Path, metadata: dict, args)
         sinks.append(ProgressPrinter(n_measurements, problem.domain.control_names))
     stopped = None  # the exit code of a run that ended early
     try:
-        with _stop_signals_interrupt():
+        with stop_on_signals():
             result = bax.run(problem, n_measurements, sinks=sinks)
     except KeyboardInterrupt as exc:  # Ctrl-C, kill, a closed terminal: 128 + the signal's number, as a shell says
         stopped, why = 128 + getattr(signal, getattr(exc, "signame", "SIGINT")), stop_reason(exc)
@@ -221,25 +219,6 @@ def _execute(problem, bax, n_measurements: int, out: Path, metadata: dict, args)
         print(f"true {show.name} there: {show.format(true, digits=6)} = {true / problem.optimum.value:.4f} x the "
               f"known optimum {show.format(problem.optimum.value, digits=6)}")
     return 0
-
-
-@contextlib.contextmanager
-def _stop_signals_interrupt():
-    """SIGTERM and SIGHUP raise :class:`~multipoint.loop.Terminated` in the main thread inside the block, so that a
-    ``kill`` or a closed terminal stops the run as Ctrl-C does (record closed, machine restored), not abruptly."""
-    from .loop import Terminated
-
-    def stop(signum, frame):
-        raise Terminated(signal.Signals(signum).name)
-
-    main = threading.current_thread() is threading.main_thread()  # only there can handlers be set
-    names = [n for n in ("SIGTERM", "SIGHUP") if hasattr(signal, n)] if main else []
-    old = {n: signal.signal(getattr(signal, n), stop) for n in names}
-    try:
-        yield
-    finally:
-        for n, handler in old.items():
-            signal.signal(getattr(signal, n), handler)
 
 
 def _build_problem(name: str, options: dict):

@@ -1,6 +1,9 @@
-"""Process-level settings for long optimisation runs: faster, with every result unchanged.
+"""Process-level settings for long optimisation runs.
 
-A Multipoint-BAX step allocates and frees tensors of tens of MB hundreds of times (the virtual objective's
+:func:`stop_on_signals`: a ``kill`` (SIGTERM) or a closed terminal (SIGHUP) stops a run as Ctrl-C does, so that
+its clean-up (the record, a machine restoring its magnets) runs instead of the process ending at once.
+
+:func:`keep_freed_memory`: faster, with every result unchanged. A Multipoint-BAX step allocates and frees tensors of tens of MB hundreds of times (the virtual objective's
 sample x candidate x setting grids, their gradients). glibc serves every block above its mmap threshold
 (at most 32 MiB) with fresh pages from the kernel and unmaps it on free, and trims the heap top back to the
 kernel as soon as more than ``M_TRIM_THRESHOLD`` is free; each fresh 4 KiB page then costs a page fault and
@@ -12,9 +15,13 @@ defaults 0.7 million, 3.6 s and 8.4 s; with freed memory kept 0.1 million, 1.0 s
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
+import signal
 import sys
+import threading
+from typing import Iterator
 
 # mallopt parameters (glibc <malloc.h>)
 _M_TRIM_THRESHOLD = -1
@@ -47,3 +54,27 @@ def keep_freed_memory(top_pad_bytes: int = 1 << 30) -> bool:
     ok &= mallopt(_M_TRIM_THRESHOLD, 2**31 - 1) == 1
     ok &= mallopt(_M_TOP_PAD, top_pad) == 1
     return bool(ok)
+
+
+@contextlib.contextmanager
+def stop_on_signals() -> Iterator[None]:
+    """Inside the block, SIGTERM and SIGHUP raise :class:`~multipoint.loop.Terminated` (a KeyboardInterrupt).
+
+    By default either signal ends the process at once, and no ``finally`` or ``with`` exit runs: a machine
+    run would leave its magnets where the last measurement put them. With this, the run stops as after
+    Ctrl-C. The previous handlers come back at the end. Outside the main thread (where Python cannot set
+    handlers) it does nothing.
+    """
+    from .loop import Terminated
+
+    def stop(signum, frame):
+        raise Terminated(signal.Signals(signum).name)
+
+    main = threading.current_thread() is threading.main_thread()
+    numbers = [getattr(signal, n) for n in ("SIGTERM", "SIGHUP") if hasattr(signal, n)] if main else []
+    old = {s: signal.signal(s, stop) for s in numbers}
+    try:
+        yield
+    finally:
+        for s, handler in old.items():
+            signal.signal(s, handler)

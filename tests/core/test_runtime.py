@@ -1,4 +1,5 @@
-"""keep_freed_memory, checked with glibc's own accounting of the heap (mallinfo2), no timings."""
+"""keep_freed_memory, checked with glibc's own accounting of the heap (mallinfo2), no timings; stop_on_signals
+with real signals sent to this process."""
 
 import os
 import subprocess
@@ -51,3 +52,42 @@ def test_freed_blocks_stay_in_the_heap_for_reuse():
 def test_negative_top_pad_is_refused():
     with pytest.raises(ValueError, match="top_pad_bytes=-1"):
         keep_freed_memory(-1)
+
+
+@pytest.mark.parametrize("signame", ["SIGTERM", "SIGHUP"])
+def test_stop_signals_raise_terminated_inside_the_block_and_the_old_handler_comes_back(signame):
+    import os
+    import signal
+
+    from multipoint.loop import Terminated, stop_reason
+    from multipoint.runtime import stop_on_signals
+
+    signum = getattr(signal, signame)
+    before = signal.getsignal(signum)
+    with pytest.raises(Terminated) as stopped:
+        with stop_on_signals():
+            os.kill(os.getpid(), signum)  # Python runs the handler right after this call returns
+    assert isinstance(stopped.value, KeyboardInterrupt) and stopped.value.signame == signame
+    assert stop_reason(stopped.value) == f"terminated ({signame})"
+    assert signal.getsignal(signum) is before
+
+
+def test_stop_on_signals_outside_the_main_thread_changes_nothing():
+    import signal
+    import threading
+
+    from multipoint.runtime import stop_on_signals
+
+    before, errors = signal.getsignal(signal.SIGTERM), []
+
+    def body():
+        try:
+            with stop_on_signals():
+                errors.append(signal.getsignal(signal.SIGTERM) is before)
+        except Exception as e:  # noqa: BLE001 - a ValueError here would be the failure
+            errors.append(e)
+
+    t = threading.Thread(target=body)
+    t.start()
+    t.join()
+    assert errors == [True]

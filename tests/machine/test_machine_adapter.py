@@ -234,7 +234,7 @@ def test_a_stop_signal_during_the_restore_is_held_until_every_magnet_is_back(lcl
     import os
     import signal
 
-    from multipoint.loop import Terminated
+    from multipoint.runtime import stop_on_signals
 
     sol1 = cfg.controls[0]
     sent = []
@@ -247,17 +247,9 @@ def test_a_stop_signal_during_the_restore_is_held_until_every_magnet_is_back(lcl
             sent.append(True)
             os.kill(os.getpid(), signum)
 
-    def terminate(num, frame):  # what `multipoint run` installs for SIGTERM and SIGHUP
-        raise Terminated(signal.Signals(num).name)
-
-    old = signal.signal(signum, terminate) if signame != "SIGINT" else None  # SIGINT: Python's own handler
-    try:
-        with pytest.raises(KeyboardInterrupt) as stopped:
-            with MachineAdapter(cfg, event_log=interrupt_at_first_restore_put) as machine:
-                machine.beam_sizes(*_rows(-2.0))
-    finally:
-        if old is not None:
-            signal.signal(signum, old)
+    with pytest.raises(KeyboardInterrupt) as stopped:  # SIGINT: Python's own handler; the others: Terminated
+        with stop_on_signals(), MachineAdapter(cfg, event_log=interrupt_at_first_restore_put) as machine:
+            machine.beam_sizes(*_rows(-2.0))
     assert sent and getattr(stopped.value, "signame", "SIGINT") == signame  # delivered once the restore was done
     _assert_restored(lcls_ioc, cfg)
 
