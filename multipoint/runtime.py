@@ -3,14 +3,15 @@
 :func:`stop_on_signals`: a ``kill`` (SIGTERM) or a closed terminal (SIGHUP) stops a run as Ctrl-C does, so that
 its clean-up (the record, a machine restoring its magnets) runs instead of the process ending at once.
 
-:func:`keep_freed_memory`: faster, with every result unchanged. A Multipoint-BAX step allocates and frees tensors of tens of MB hundreds of times (the virtual objective's
-sample x candidate x setting grids, their gradients). glibc serves every block above its mmap threshold
-(at most 32 MiB) with fresh pages from the kernel and unmaps it on free, and trims the heap top back to the
-kernel as soon as more than ``M_TRIM_THRESHOLD`` is free; each fresh 4 KiB page then costs a page fault and
-its zeroing. Dask's worker processes make it worse (their nanny sets ``MALLOC_TRIM_THRESHOLD_=65536``).
-Measured (three emittance steps and estimates at 150 observations, one thread, on this project's 2-core
-VMs): with Dask's setting 4.7 million minor faults, 20 s of system time and 15.7 s per step; with glibc's
-defaults 0.7 million, 3.6 s and 8.4 s; with freed memory kept 0.1 million, 1.0 s and 8.1-8.5 s.
+:func:`keep_freed_memory`: faster, with every result unchanged. A Multipoint-BAX step allocates and frees
+tensors of tens of MB hundreds of times (the virtual objective's sample x candidate x setting grids, their
+gradients). glibc serves every block above its mmap threshold (at most 32 MiB) with fresh pages from the
+kernel and unmaps it on free, and trims the heap top back to the kernel as soon as more than
+``M_TRIM_THRESHOLD`` is free; each fresh 4 KiB page then costs a page fault and its zeroing. Dask's worker
+processes make it worse (their nanny sets ``MALLOC_TRIM_THRESHOLD_=65536``). Measured (three emittance steps
+and estimates at 150 observations, one thread, on this project's 2-core VMs): with Dask's setting 4.7 million
+minor faults, 20 s of system time and 15.7 s per step; with glibc's defaults 0.7 million, 3.6 s and 8.4 s;
+with freed memory kept 0.1 million, 1.0 s and 8.1-8.5 s.
 """
 
 from __future__ import annotations

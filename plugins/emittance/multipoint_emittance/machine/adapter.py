@@ -141,8 +141,8 @@ class MachineAdapter:
     def restore(self) -> bool:
         """Write the starting setpoints (BCTRL, never BACT) back and wait for the readbacks.
 
-        Ctrl-C (and SIGTERM, SIGHUP) is held off until the restore is done. Returns ``True`` if every magnet was verified back
-        within tolerance; failures are logged, not raised.
+        Ctrl-C (and SIGTERM, SIGHUP) is held off until the restore is done. Returns ``True`` if every magnet was
+        verified back within tolerance; failures are logged, not raised.
         """
         if not self._dirty or self.dry_run:
             return True
