@@ -526,13 +526,14 @@ def main(argv=None) -> int:
                  for r in recorded]
     else:
         tasks = [(run_one, (s,), f"run-{s.key}", s) for s in build_specs(args)]
+    specs = [spec for *_, spec in tasks]  # the run spec each task's record will have
     try:
-        check_problems([t[3] for t in tasks])
-        kept = runs_to_keep(os.path.join(args.out, f"{args.name}.json"), [t[3] for t in tasks], args.resume,
-                            args.overwrite)
+        check_problems(specs)
+        kept = runs_to_keep(os.path.join(args.out, f"{args.name}.json"), specs, args.resume, args.overwrite)
     except ValueError as e:
         raise SystemExit(str(e)) from None
-    tasks = [t for t in tasks if t[3].key not in {r["key"] for r in kept}]
+    kept_keys = {r["key"] for r in kept}
+    tasks = [t for t in tasks if t[-1].key not in kept_keys]
     settings = {k: v for k, v in vars(args).items()
                 if k not in ("out", "scheduler", "scheduler_timeout", "resume", "overwrite")}
     cluster = None
