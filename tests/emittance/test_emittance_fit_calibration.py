@@ -3,7 +3,8 @@
 The oracle: the beam matrix is known, its sizes are M Sigma0 M^T multiplied out (thick quad), its bmag the
 best over the quad range from the Twiss at the screen on a fine grid. Scans get relative Gaussian noise
 (seeded); the test asserts what the fit promises (docs/emittance.md): eps_n within 1% on average and
-|estimate - truth| < error in 64-72% of the scans for eps_n, beta, alpha, bmag and the geometric mean.
+|estimate - truth| < error in 64-72% of the scans for eps_n, beta, alpha and the geometric mean, and
+bmag_lo <= truth <= bmag_hi as often for bmag (a matched beam included).
 bench/fit_calibration.py runs the full grid of beams, noise levels and point counts.
 """
 
@@ -37,7 +38,10 @@ def _calibration(optics, beams, n_points, noise, errors_from, seed, **fit_kwargs
         for k, t in truth[p].items():
             est, err = out[p][k], out[p][k + "_err"]
             ok = np.isfinite(est)
-            stats[p, k] = (est[ok].mean() / t - 1, (np.abs(est[ok] - t) < err[ok]).mean())
+            covered = np.abs(est[ok] - t) < err[ok]
+            if k == "bmag":  # bmag's calibrated statement is its interval (bmag >= 1: not a symmetric +- error)
+                covered = (out[p]["bmag_lo"][ok] <= t) & (t <= out[p]["bmag_hi"][ok])
+            stats[p, k] = (est[ok].mean() / t - 1, covered.mean())
         stats[p, "failed"] = np.mean([r is not None for r in out[p]["reason"]])
     g, g_err = combine_arrays(out["x"], out["y"])
     g_true = np.sqrt(truth["x"]["norm_emittance"] * truth["y"]["norm_emittance"])
@@ -67,10 +71,8 @@ def test_waist_inside_15_points_10_percent_errors_quoted_from_measured_sizes(opt
 
 
 def test_waist_near_the_edge_10_points_10_percent_errors_quoted_from_true_sizes(optics):
+    # C's y beam is matched at -6.05 kG (bmag 1.0001): bmag's interval keeps its coverage at the bound
     stats = _calibration(optics, BEAM_C, 10, 0.10, "true", seed=12)
-    # C's y beam is matched at -6.05 kG (bmag 1.0002): at its bound bmag's error is conservative (see the docs)
-    assert stats["y", "bmag"][1] >= 0.64
-    stats["y", "bmag"] = (0.0, 0.68)
     _assert_calibrated(stats)
 
 
@@ -86,3 +88,21 @@ def test_waist_inside_15_points_20_percent_coverage(optics):
 def test_the_fit_before_was_biased_on_the_same_scans(optics):
     stats = _calibration(optics, BEAM_A, 15, 0.10, "measured", seed=11, weights="measured", errors="linear")
     assert stats["x", "norm_emittance"][0] < -0.03 and stats["y", "norm_emittance"][0] < -0.03
+
+
+@pytest.mark.parametrize("noise, n_points", [(0.05, 15), (0.10, 10), (0.20, 10), (0.20, 15)])
+def test_bmag_interval_covers_at_and_near_the_bound(optics, noise, n_points):
+    # C y: best bmag 1.0001 (matched); B x: 1.013 (nearly). The symmetric bmag +- bmag_err covered these
+    # 0.91-0.97 (C y) and up to 0.79 (B x); the interval needs no bootstrap (it uses the linearised error)
+    q = np.linspace(-7, 1.5, n_points)
+    rng = np.random.default_rng(int(noise * 100) + n_points)
+    for p, twiss in (("y", BEAM_C["y"]), ("x", (1.0e-6, 5.0, 2.0))):
+        s = _beam(optics, *twiss)
+        mu = exact_sizes(optics, s, q, p)
+        t = true_bmag(optics, s, p)
+        sig = mu * (1 + noise * rng.standard_normal((4000, n_points)))
+        out = fit_plane_arrays(q, np.where(sig > 0, sig, np.nan), noise * sig, optics, p, errors="linear")
+        ok = np.isfinite(out["bmag"])
+        lo, hi = out["bmag_lo"][ok], out["bmag_hi"][ok]
+        assert (lo >= 1.0).all() and (lo <= out["bmag"][ok]).all() and (out["bmag"][ok] <= hi).all()
+        assert 0.64 <= ((lo <= t) & (t <= hi)).mean() <= 0.72, (p, t, ((lo <= t) & (t <= hi)).mean())

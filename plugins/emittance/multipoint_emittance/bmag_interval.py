@@ -8,12 +8,12 @@ fit's *signed* distance is normal about the truth, and the reported D is its abs
 D -> 0, where the error of bmag itself vanishes).
 
 A symmetric bmag +- error is not a 68.3% interval near a matched beam: bmag is biased up (the fold) and the
-error falls to 0 there, so it covers a matched beam's truth in 94-97% of the scans of bench/fit_calibration.py.
+error falls to 0 there, so it covers a matched beam's truth in 91-97% of the scans of bench/fit_calibration.py.
 The interval here is Feldman and Cousins' unified construction (G. J. Feldman and R. D. Cousins, Phys. Rev. D
 57, 3873 (1998)) for the folded normal: for each true D the 68.3% of outcomes with the highest likelihood ratio
 against the best D >= 0, then every D whose set holds the observation. Its coverage is 68.3% for every true
-D >= 0, the bound included; near the bound it is [1, upper] (or, for a fit measured unusually close to match,
-a short interval above 1, as the construction requires to keep its coverage exact).
+D >= 0, the bound included; near the bound it is [1, upper], shorter the closer the fit is to the match (as
+the construction requires to keep its coverage exact), and it leaves 1 out once D exceeds sigma_D.
 
 The construction depends only on x = D / sigma_D; it is tabulated once (a 2-D grid, vectorised, step 0.005,
 about a second) and read by linear interpolation (coverage within 0.003 of 68.3%). Beyond x = :data:`_X_TABLE` it is D +- sigma_D.

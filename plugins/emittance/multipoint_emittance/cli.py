@@ -234,7 +234,8 @@ def format_fit(fit: EmittanceFit) -> str:
         lines.append(
             f"{p}: eps_n = {f.norm_emittance * 1e6:.4f} +- {f.norm_emittance_err * 1e6:.4f} mm mrad   "
             f"beta = {f.beta:.4g} +- {f.beta_err:.2g} m   alpha = {f.alpha:.4g} +- {f.alpha_err:.2g}   "
-            f"bmag = {f.bmag:.4f} +- {f.bmag_err:.4f} (at {f.bmag_quad_kg:.3g} kG)   [{f.n_points} points]"
+            f"bmag = {f.bmag:.4f} (68% interval {f.bmag_lo:.4f} to {f.bmag_hi:.4f}, at {f.bmag_quad_kg:.3g} kG)   "
+            f"[{f.n_points} points]"
         )
     if fit.ok:
         lines.append(f"geometric mean eps_n = {fit.geometric_mean * 1e6:.4f} +- {fit.geometric_mean_err * 1e6:.4f} mm mrad")

@@ -26,10 +26,27 @@ noise; the table is in docs/emittance.md and ``bench/results/fit_calibration_sum
    sqrt(det Sigma0) (multiplicatively: eps^2 / mean of the refits, which stays positive), and every error is
    the half-width that holds 68.3% of the refits around the reported value. After step 1 alone eps_n is
    still -2.0 to -5.1% low at 20% noise and the linearised errors of beta and alpha cover 0.66-0.82 (skewed,
-   heavy-tailed estimates); with the bootstrap: -1.7 to +0.6% and 0.67-0.73 (15 points). bmag keeps its
-   linearised error within one error of its bound of 1, where the bootstrap is known to fail (a minimum at
-   a boundary): near a matched beam that error is conservative (coverage 0.73-0.97 for the benchmark's
-   beams whose best match is 1.013 and 1.0002).
+   heavy-tailed estimates); with the bootstrap: -1.7 to +0.6% and 0.67-0.73 (15 points). ``bmag_err`` is
+   the refits' half-width too, but the linearised error within one error of bmag's bound of 1, where the
+   bootstrap fails (a minimum at a boundary); neither is a 68.3% interval near the bound (next point).
+3. **bmag's interval** ``[bmag_lo, bmag_hi]`` (:mod:`~multipoint_emittance.bmag_interval`): bmag >= 1 is a
+   minimum at a bound; near a matched beam bmag is biased up and its error vanishes, so bmag +- bmag_err
+   covered the benchmark's matched beam (C y, best bmag 1.0001) in 91-97% of the scans. The interval is
+   Feldman and Cousins' unified interval for the distance D = arccosh(bmag) to the match, a folded normal to
+   first order, from the linearised error; its coverage is 68.3% for any true bmag, 1 included, so
+   "coverage" means the same for this one-sided figure as for the others: P(bmag_lo <= truth <= bmag_hi).
+   Chosen over the bootstrap's percentile interval (it never holds a matched beam's 1.0001: every refit is
+   above it) and its reflection (0.83-0.87 there, 0.42-0.79 elsewhere; a one-off comparison on 1000 scans a
+   cell at 10 and 20% noise, 2026-12-22, not in the recorded benchmark). The best bmag over the quad range
+   is refined between the 201 grid settings: on the grid alone a nearly matched bmag is biased up by the
+   step (the matched beam's interval covered 0.724 at 5% noise and 15 points, 4000 scans; refined, 0.70).
+
+Where the target (eps_n within 1%, coverage 0.64-0.72) is not met, and why, is in docs/emittance.md: mainly a
+scan whose waist falls between two settings (beam B y, 10 settings, 20% noise: 22% of the scans have no
+positive-definite beam matrix at their best fit, the rest measured the waist large, eps_n +11.6%). A
+physical parametrisation does not cure it: a likelihood fit of the sizes with Sigma0 = L L^T (eps >= 0) puts
+those scans at eps_n ~ 0 (median 6e-6 of the truth, 400 scans) and the mean over all scans at -18%; the cure
+is in the scan (the adaptive scan's fine points around the waist).
 
 Scans with more than :data:`BOOTSTRAP_MAX_POINTS` points in a plane use the linearised errors (the bootstrap's
 corrections fall as 1/N; its cost grows as N). With no errors given, the fit is unweighted and its covariance
@@ -53,11 +70,13 @@ import numpy as np
 import torch
 
 from . import twiss as tw
+from .bmag_interval import bmag_interval
 from .optics import ScanOptics, plane_sign
 
 PLANES = ("x", "y")
 _WAIST_GRID = 201
 _BMAG_GRID = 201
+_BMAG_FINE = 41  # settings between a best grid setting's neighbours (bmag's minimum to 1/20 of a grid step)
 N_BOOTSTRAP = 200
 """Default number of simulated scans of the bootstrap."""
 BOOTSTRAP_MAX_POINTS = 200
@@ -86,7 +105,9 @@ class PlaneFit:
     ``reason`` is ``None`` for a good fit, else why the numbers are NaN. ``norm_emittance_fitted`` is the
     fit's own value before the bootstrap's bias correction (equal to ``norm_emittance`` without one);
     ``norm_emittance_draws`` ``(n_bootstrap,)`` the refits of the bootstrap (NaN where a refit failed) and
-    ``bootstrap_failed`` their failed fraction (NaN without a bootstrap).
+    ``bootstrap_failed`` their failed fraction (NaN without a bootstrap). ``[bmag_lo, bmag_hi]`` is bmag's 68.3%
+    confidence interval (:mod:`~multipoint_emittance.bmag_interval`: calibrated at the bound bmag = 1 too, where
+    the symmetric ``bmag +- bmag_err`` is not).
     """
 
     plane: str
@@ -109,6 +130,8 @@ class PlaneFit:
     errors_from_residuals: bool = False
     norm_emittance_fitted: float = float("nan")
     bootstrap_failed: float = float("nan")
+    bmag_lo: float = float("nan")
+    bmag_hi: float = float("nan")
     norm_emittance_draws: np.ndarray | None = None
 
     @property
@@ -306,19 +329,32 @@ def _bmag_arrays(s: np.ndarray, cov: np.ndarray | None, optics: ScanOptics, plan
     if grid is None:
         return dict(bmag=nan, bmag_err=nan, bmag_quad_kg=nan)
     beta0, alpha0 = optics.design_twiss[plane]
-    T = tw.propagation_matrix(optics.matrices(torch.as_tensor(grid), plane).numpy())  # (G, 3, 3)
-    s_screen = np.einsum("gij,...j->...gi", T, s)
-    b = tw.bmag(s_screen, beta0, alpha0)  # (..., G)
-    b_filled = np.where(np.isfinite(b), b, np.inf)
-    i = b_filled.argmin(-1)
-    best = np.take_along_axis(b, i[..., None], -1)[..., 0]
+
+    def best_on(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The best bmag over settings ``q (G,)`` or ``(..., G)``: its index, value and screen matrix."""
+        T = tw.propagation_matrix(optics.matrices(torch.as_tensor(q), plane).numpy())  # (..., G, 3, 3)
+        s_screen = np.einsum("...gij,...j->...gi", T, s)
+        b = tw.bmag(s_screen, beta0, alpha0)  # (..., G)
+        i = np.where(np.isfinite(b), b, np.inf).argmin(-1)
+        return i, np.take_along_axis(b, i[..., None], -1)[..., 0], T
+
+    i, best, T = best_on(grid)
+    q_best = grid[i]
+    if grid.size > 1:  # refine between the neighbouring grid settings: the grid's step would bias bmag up
+        h = np.diff(grid).max()
+        fine = np.clip(q_best[..., None] + np.linspace(-h, h, _BMAG_FINE), grid[0], grid[-1])
+        j, best, T = best_on(fine)
+        q_best = np.take_along_axis(fine, j[..., None], -1)[..., 0]
+        T = np.take_along_axis(T, j[..., None, None, None], -3)[..., 0, :, :]
+    else:
+        T = T[i]
     if cov is None:
-        return dict(bmag=best, bmag_err=nan, bmag_quad_kg=grid[i])
+        return dict(bmag=best, bmag_err=nan, bmag_quad_kg=q_best)
     # the minimum's gradient is the gradient at the minimiser (envelope theorem)
-    g_screen = tw.bmag_gradient(np.take_along_axis(s_screen, i[..., None, None], -2)[..., 0, :], beta0, alpha0)
-    g = np.einsum("...i,...ij->...j", g_screen, T[i])
+    g_screen = tw.bmag_gradient(np.einsum("...ij,...j->...i", T, s), beta0, alpha0)
+    g = np.einsum("...i,...ij->...j", g_screen, T)
     err = np.sqrt(np.einsum("...i,...ij,...j->...", g, cov, g))
-    return dict(bmag=best, bmag_err=err, bmag_quad_kg=grid[i])
+    return dict(bmag=best, bmag_err=err, bmag_quad_kg=q_best)
 
 
 def _bmag_values(s: np.ndarray, optics: ScanOptics, plane: str, stride: int = 4) -> np.ndarray:
@@ -353,6 +389,7 @@ def _quantities(s: np.ndarray, cov: np.ndarray | None, optics: ScanOptics, plane
         out["norm_emittance_err"] = bg * out["emittance_err"]
     out["norm_emittance"] = bg * out["emittance"]
     out.update(_bmag_arrays(s, cov, optics, plane))
+    out["bmag_lo"], out["bmag_hi"] = bmag_interval(out["bmag"], out["bmag_err"])  # from the linearised error
     return out
 
 
