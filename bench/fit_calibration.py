@@ -18,10 +18,15 @@ Error conventions: ``measured`` (the error handed to the fit is r x the measured
 quotes it) and ``true`` (r x the true size, as the analytic test beam quotes it).
 
 Per cell: ``failed`` (fraction of fits that returned NaN with a reason), and for eps_n, beta, alpha, bmag and
-the geometric mean sqrt(eps_nx eps_ny) over the successful fits: ``bias`` (mean / truth - 1), ``median_bias``,
+the geometric mean sqrt(eps_nx eps_ny) over the successful fits: ``bias`` (mean / truth - 1), ``bias_se`` (its Monte Carlo standard error), ``median_bias``,
 ``coverage`` (fraction with |estimate - truth| < reported error; 0.683 is calibrated) and ``spread`` (std of
 the estimates / median reported error). bmag's truth is the best match over the quad range, computed from the
 true beam on a 2001-point grid through explicit 2x2 transport.
+``bmag_interval``: the same for bmag's 68.3% interval ``[bmag_lo, bmag_hi]`` (coverage = fraction with
+bmag_lo <= truth <= bmag_hi; ``above`` / ``below``: the interval lies above / below the truth). bmag >= 1 is
+one-sided: an interval that always included 1 would cover a matched beam every time, so coverage there means
+what it means elsewhere, P(truth in interval) = 0.683, which the unified interval keeps by sometimes lying above
+1 (the summary's "cov bmag" column is the symmetric bmag +- bmag_err, kept for comparison).
 
     python bench/fit_calibration.py                  # all cells, 2000 scans each (about 40 min on one core)
     python bench/fit_calibration.py --scans 500 --points 15 --noise 0.1
@@ -88,9 +93,18 @@ def true_bmag(optics: ScanOptics, s: np.ndarray, plane: str) -> float:
 def _summary(est: np.ndarray, err: np.ndarray, truth: float) -> dict:
     ok = np.isfinite(est) & np.isfinite(err)
     e, s = est[ok], err[ok]
-    return dict(bias=round(float(e.mean() / truth - 1), 5), median_bias=round(float(np.median(e) / truth - 1), 5),
+    return dict(bias=round(float(e.mean() / truth - 1), 5), bias_se=round(float(e.std() / np.sqrt(e.size) / truth), 5),
+                median_bias=round(float(np.median(e) / truth - 1), 5),
                 coverage=round(float((np.abs(e - truth) < s).mean()), 4),
                 spread=round(float(e.std() / np.median(s)), 3))
+
+
+def _interval_summary(lo: np.ndarray, hi: np.ndarray, truth: float) -> dict:
+    """Coverage of an interval ``[lo, hi]`` over the successful fits, and how often it lies above / below the truth."""
+    ok = np.isfinite(lo) & np.isfinite(hi)
+    lo, hi = lo[ok], hi[ok]
+    return dict(coverage=round(float(((lo <= truth) & (truth <= hi)).mean()), 4),
+                above=round(float((lo > truth).mean()), 4), below=round(float((hi < truth).mean()), 4))
 
 
 def run_cell(optics: ScanOptics, beam: str, noise: float, n_points: int, errors_from: str, n_scans: int,
@@ -119,6 +133,7 @@ def run_cell(optics: ScanOptics, beam: str, noise: float, n_points: int, errors_
             failed = np.array([r is not None for r in o["reason"]])
             row = base | dict(plane=p, failed=round(float(failed.mean()), 4), seconds=round(seconds, 1))
             row |= {k: _summary(o[k], o[k + "_err"], truth[k]) for k in QUANTITIES}
+            row["bmag_interval"] = _interval_summary(o["bmag_lo"], o["bmag_hi"], truth["bmag"])
             row["truth"] = truth
             rows.append(row)
         g, g_err = combine_arrays(out["x"], out["y"])
@@ -131,8 +146,8 @@ def run_cell(optics: ScanOptics, beam: str, noise: float, n_points: int, errors_
 def table(rows: list[dict]) -> str:
     """A markdown table: per cell and method, eps_n bias and the coverage of each figure."""
     lines = ["| method | noise | points | errors | beam-plane | failed | eps_n bias | cov eps_n | cov beta | "
-             "cov alpha | cov bmag | spread eps_n |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "cov alpha | cov bmag | cov bmag interval | spread eps_n |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         cell = f"| {r['method']} | {r['noise']:.0%} | {r['n_points']} | {r['errors_from']} | {r['beam']}{r['plane']} "
         if r["plane"] == "gm":
@@ -142,14 +157,14 @@ def table(rows: list[dict]) -> str:
             e = r["norm_emittance"]
             lines.append(cell + f"| {r['failed']:.3f} | {e['bias']:+.2%} | {e['coverage']:.3f} | "
                          f"{r['beta']['coverage']:.3f} | {r['alpha']['coverage']:.3f} | {r['bmag']['coverage']:.3f} "
-                         f"| {e['spread']} |")
+                         f"| {r['bmag_interval']['coverage']:.3f} | {e['spread']} |")
     return "\n".join(lines) + "\n"
 
 
 def summary(rows: list[dict]) -> str:
     """A markdown table: per method, noise and point count, the range over beams, planes and error conventions
-    of the eps_n bias and of each figure's coverage (the calibrated value is 0.683), and the worst failed
-    fraction."""
+    of the eps_n bias and of each figure's coverage (the calibrated value is 0.683), the worst failed
+    fraction and the largest Monte Carlo standard error of an eps_n bias."""
     cells: dict[tuple, list[dict]] = {}
     for r in rows:
         cells.setdefault((r["method"], r["noise"], r["n_points"]), []).append(r)
@@ -157,15 +172,16 @@ def summary(rows: list[dict]) -> str:
     def span(values, fmt):
         return f"{fmt.format(min(values))} to {fmt.format(max(values))}"
 
-    lines = ["| method | noise | points | eps_n bias | gm bias | cov eps_n | cov beta | cov alpha | cov bmag | cov gm "
-             "| failed |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| method | noise | points | eps_n bias | gm bias | cov eps_n | cov beta | cov alpha | cov bmag "
+             "| cov bmag interval | cov gm | failed | bias s.e. |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for (m, noise, n), rs in cells.items():
         planes = [r for r in rs if r["plane"] != "gm"]
         gm = [r["geometric_mean"] for r in rs if r["plane"] == "gm"]
-        cov = [span([r[k]["coverage"] for r in planes], "{:.2f}") for k in QUANTITIES]
+        cov = [span([r[k]["coverage"] for r in planes], "{:.2f}") for k in (*QUANTITIES, "bmag_interval")]
         lines.append(f"| {m} | {noise:.0%} | {n} | {span([r['norm_emittance']['bias'] for r in planes], '{:+.1%}')} "
                      f"| {span([g['bias'] for g in gm], '{:+.1%}')} | " + " | ".join(cov)
-                     + f" | {span([g['coverage'] for g in gm], '{:.2f}')} | {max(r['failed'] for r in planes):.3f} |")
+                     + f" | {span([g['coverage'] for g in gm], '{:.2f}')} | {max(r['failed'] for r in planes):.3f} "
+                     f"| {max(r['norm_emittance']['bias_se'] for r in planes):.1%} |")
     return "\n".join(lines) + "\n"
 
 
