@@ -18,9 +18,9 @@ Error conventions: ``measured`` (the error handed to the fit is r x the measured
 quotes it) and ``true`` (r x the true size, as the analytic test beam quotes it).
 
 Per cell: ``failed`` (fraction of fits that returned NaN with a reason), and for eps_n, beta, alpha, bmag and
-the geometric mean sqrt(eps_nx eps_ny) over the successful fits: ``bias`` (mean / truth - 1), ``bias_se`` (its Monte Carlo standard error), ``median_bias``,
-``coverage`` (fraction with |estimate - truth| < reported error; 0.683 is calibrated) and ``spread`` (std of
-the estimates / median reported error). bmag's truth is the best match over the quad range, computed from the
+the geometric mean sqrt(eps_nx eps_ny) over the successful fits: ``bias`` (mean / truth - 1), ``bias_se`` (its
+Monte Carlo standard error), ``median_bias``, ``coverage`` (fraction with |estimate - truth| < reported error;
+0.683 is calibrated) and ``spread`` (std of the estimates / median reported error). bmag's truth is the best match over the quad range, computed from the
 true beam on a 2001-point grid through explicit 2x2 transport.
 ``bmag_interval``: the same for bmag's 68.3% interval ``[bmag_lo, bmag_hi]`` (coverage = fraction with
 bmag_lo <= truth <= bmag_hi; ``above`` / ``below``: the interval lies above / below the truth). bmag >= 1 is
@@ -173,7 +173,7 @@ def summary(rows: list[dict]) -> str:
         return f"{fmt.format(min(values))} to {fmt.format(max(values))}"
 
     lines = ["| method | noise | points | eps_n bias | gm bias | cov eps_n | cov beta | cov alpha | cov bmag "
-             "| cov bmag interval | cov gm | failed | bias s.e. |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| cov bmag interval | cov gm | failed | bias s.e. |", "|" + "---|" * 13]
     for (m, noise, n), rs in cells.items():
         planes = [r for r in rs if r["plane"] != "gm"]
         gm = [r["geometric_mean"] for r in rs if r["plane"] == "gm"]

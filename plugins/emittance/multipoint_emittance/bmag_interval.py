@@ -16,7 +16,8 @@ D >= 0, the bound included; near the bound it is [1, upper], shorter the closer 
 the construction requires to keep its coverage exact), and it leaves 1 out once D exceeds sigma_D.
 
 The construction depends only on x = D / sigma_D; it is tabulated once (a 2-D grid, vectorised, step 0.005,
-about a second) and read by linear interpolation (coverage within 0.003 of 68.3%). Beyond x = :data:`_X_TABLE` it is D +- sigma_D.
+about a second) and read by linear interpolation (coverage within 0.003 of 68.3%). Beyond
+x = :data:`_X_TABLE` it is D +- sigma_D.
 """
 
 from __future__ import annotations
