@@ -20,6 +20,7 @@ triangular solves batched over samples and candidates.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from pydantic import Field
@@ -29,22 +30,26 @@ from .config import StrictConfig
 from .domain import JointDomain
 from .gp_state import ExactGPState
 from .model import ObservableModel
-from .optim import refine_in_unit_cube
+from .optim import quadratic_search, refine_in_unit_cube
 
 
 class AcquisitionConfig(StrictConfig):
     """Settings of the EIG optimiser.
 
     n_candidates: Sobol points over the joint domain; path points of every sample are added as candidates
-    too. n_starts: best candidates refined by Adam in the unit cube for ``steps`` steps of size ``lr``.
+    too. n_starts: best candidates refined, by Adam in the unit cube for ``steps`` steps of size ``lr``
+    (``method="adam"``) or by ``iterations`` trust-region steps on local quadratic models
+    (``method="quadratic"``, :func:`~multipoint.optim.quadratic_search`).
     jitter: added to the path covariance (standardised units) for the noise-free conditioning.
     """
 
-
     n_candidates: int = Field(512, ge=1)
     n_starts: int = Field(8, ge=1)
+    method: Literal["adam", "quadratic"] = "quadratic"
     steps: int = Field(30, ge=0)
     lr: float = Field(0.02, gt=0)
+    iterations: int = Field(4, ge=0)
+    radius: float = Field(0.05, gt=0, le=0.5)
     include_path_points: bool = True
     jitter: float = Field(1e-6, gt=0)
 
@@ -162,7 +167,11 @@ def optimize_acquisition(acq, domain: JointDomain, config: AcquisitionConfig | N
     k = min(cfg.n_starts, cand.shape[0])
     top_v, top_i = vals.topk(k)
     best_x, best_v = cand[top_i], top_v
-    if cfg.steps > 0:  # refinement minimises the negative acquisition
+    if cfg.method == "quadratic" and cfg.iterations > 0:
+        u, neg = quadratic_search(lambda u: -acq(domain.from_unit(u)), domain.to_unit(best_x), -best_v,
+                                  cfg.iterations, cfg.radius)
+        best_x, best_v = domain.from_unit(u), -neg
+    elif cfg.method == "adam" and cfg.steps > 0:  # refinement minimises the negative acquisition
         u, neg = refine_in_unit_cube(lambda u: -acq(domain.from_unit(u)), domain.to_unit(best_x), -best_v,
                                      cfg.steps, cfg.lr)
         best_x, best_v = domain.from_unit(u), -neg

@@ -1,5 +1,6 @@
-"""Batched projected Adam in the unit cube: the local refinement shared by the virtual objective's minimiser
-and the acquisition optimiser.
+"""Batched local refinement in the unit cube, shared by the virtual objective's minimiser and the acquisition
+optimiser: projected Adam on the gradient (:func:`refine_in_unit_cube`), or trust-region steps on local
+quadratic models without gradients (:func:`quadratic_search`, the default of both).
 
 Every start is refined independently and at once (the starts are a batch, not a loop); the best point seen
 per start is kept, so refinement never returns anything worse than where it started.
@@ -52,3 +53,98 @@ def refine_in_unit_cube(loss: Callable[[Tensor], Tensor], u0: Tensor, v0: Tensor
     with torch.no_grad():  # the last update is evaluated too
         keep(loss(u), u.detach().clone())
     return best_u, best_v
+
+
+def stencil_offsets(p: int, dtype=torch.float64, device=None) -> Tensor:
+    """The ``2 p + p (p - 1) / 2`` unit offsets ``(P, p)`` that with the centre determine a quadratic in ``p``
+    variables: ``+e_i``, ``-e_i`` and ``e_i + e_j`` for ``i < j``."""
+    eye = torch.eye(p, dtype=dtype, device=device)
+    i, j = torch.triu_indices(p, p, offset=1, device=device)
+    return torch.cat([eye, -eye, eye[i] + eye[j]])
+
+
+def _quadratic_design(D: Tensor) -> Tensor:
+    """Columns of a quadratic without constant term at displacements ``D (..., P, p)``: the ``p`` linear terms,
+    then ``d_i d_j / 2`` (``i == j``) and ``d_i d_j`` (``i < j``), ``(..., P, p + p (p + 1) / 2)``."""
+    p = D.shape[-1]
+    i, j = torch.triu_indices(p, p, device=D.device)
+    half = torch.where(i == j, 0.5, 1.0).to(D)
+    return torch.cat([D, D[..., i] * D[..., j] * half], -1)
+
+
+def quadratic_search(loss: Callable[[Tensor], Tensor], u0: Tensor, v0: Tensor, iterations: int,
+                     radius: float = 0.05, max_step: float = 0.25) -> tuple[Tensor, Tensor]:
+    """Minimise ``loss`` from starts ``u0 (..., k, p)`` in ``[0, 1]^p`` with trust-region steps on local quadratic
+    models, without gradients.
+
+    Each iteration evaluates, for every start at once, a stencil of ``2 p + p (p - 1) / 2`` points at distance
+    ``radius`` around it (one call of ``loss``), fits a quadratic to them (weighted least squares: a failed
+    point has no weight), and evaluates its minimiser within ``max_step`` (a second call; a Newton step,
+    regularised where the model is not convex). The start moves to the best point seen; its radius doubles
+    (at most ``max_step``) when the model's step improved and halves otherwise. For smooth objectives of a
+    few variables this converges in a handful of iterations where projected Adam takes tens of steps, and it
+    needs no autograd through the objective (on the emittance virtual objective at 200 measurements, 3 controls,
+    32 samples x 4 starts: 4 iterations found lower minima than 30 Adam steps on 60% of the samples at under
+    half the CPU time; bench/results/NOTES.md, 2026-12-22).
+
+    Args:
+        loss: maps points ``(..., N, p)`` to values ``(..., N)`` for any ``N`` (the starts' axis is reused for
+            the stencils); non-finite values mark failed points (never kept as best).
+        u0: starting points ``(..., k, p)``; v0: their values ``(..., k)`` (``inf`` for a failed start).
+        iterations: stencil-and-step rounds (each calls ``loss`` twice).
+        radius: initial stencil radius (unit cube); max_step: the largest step and radius.
+
+    Returns:
+        the best point ``(..., k, p)`` and value ``(..., k)`` seen for each start (detached).
+    """
+    *batch, k, p = u0.shape
+    best_u = u0.detach().clone()
+    best_v = torch.where(torch.isfinite(v0), v0, torch.full_like(v0, float("inf"))).detach().clone()
+    E = stencil_offsets(p, u0.dtype, u0.device)  # (P, p)
+    P = E.shape[0]
+    r = torch.full(best_v.shape, float(radius), dtype=u0.dtype, device=u0.device)  # (..., k)
+    n_coef = p + p * (p + 1) // 2
+    ridge = 1e-9 * torch.eye(n_coef, dtype=u0.dtype, device=u0.device)
+    iu, ju = torch.triu_indices(p, p, device=u0.device)
+
+    def finite(v: Tensor) -> Tensor:
+        return torch.where(torch.isfinite(v), v, torch.full_like(v, float("inf")))
+
+    for _ in range(iterations):
+        pts = (best_u.unsqueeze(-2) + r[..., None, None] * E).clamp(0.0, 1.0)  # (..., k, P, p)
+        with torch.no_grad():
+            fv = finite(loss(pts.reshape(*batch, k * P, p)).reshape(*batch, k, P))
+        # the model in units of the radius: f(u + r d) - f(u) = g.d + d'Hd/2 from the (possibly clamped) stencil
+        D = (pts - best_u.unsqueeze(-2)) / r[..., None, None]
+        A = _quadratic_design(D)  # (..., k, P, n_coef)
+        ok = torch.isfinite(fv) & torch.isfinite(best_v).unsqueeze(-1)
+        w = ok.to(A.dtype).unsqueeze(-1)
+        b = torch.where(ok, fv - best_v.unsqueeze(-1), torch.zeros_like(fv)).unsqueeze(-1)
+        AtA = (A * w).transpose(-1, -2) @ A + ridge * (1 + (A * w).square().sum((-1, -2), keepdim=True))
+        coef = torch.linalg.solve(AtA, (A * w).transpose(-1, -2) @ b).squeeze(-1)  # (..., k, n_coef)
+        g = coef[..., :p]
+        H = torch.zeros(*batch, k, p, p, dtype=u0.dtype, device=u0.device)
+        H[..., iu, ju] = coef[..., p:]
+        H = H + H.transpose(-1, -2) - torch.diag_embed(torch.diagonal(H, dim1=-2, dim2=-1))
+        # a Newton step where the model is convex, shifted to be so where not; then capped at max_step
+        lam_min = torch.linalg.eigvalsh(H)[..., 0]
+        shift = (1e-3 * H.diagonal(dim1=-2, dim2=-1).abs().amax(-1) - lam_min).clamp_min(0.0)
+        shift = shift + 1e-12 * (1 + g.abs().amax(-1))
+        step = -torch.linalg.solve(H + shift[..., None, None] * torch.eye(p, dtype=H.dtype, device=H.device),
+                                   g.unsqueeze(-1)).squeeze(-1) * r.unsqueeze(-1)
+        norm = step.norm(dim=-1, keepdim=True)
+        step = torch.where(norm > max_step, step * (max_step / norm.clamp_min(1e-300)), step)
+        u_new = (best_u + step).clamp(0.0, 1.0)
+        with torch.no_grad():
+            v_new = finite(loss(u_new))
+        # the best of centre, stencil and step
+        sv, si = fv.min(-1)
+        s_u = torch.gather(pts, -2, si[..., None, None].expand(*batch, k, 1, p)).squeeze(-2)
+        improved = v_new < torch.minimum(best_v, sv)
+        r = torch.where(improved, (2 * r).clamp(max=max_step), 0.5 * r)
+        cand_v = torch.where(improved, v_new, sv)
+        cand_u = torch.where(improved.unsqueeze(-1), u_new, s_u)
+        better = cand_v < best_v
+        best_v = torch.where(better, cand_v, best_v)
+        best_u = torch.where(better.unsqueeze(-1), cand_u, best_u)
+    return best_u.detach(), best_v.detach()

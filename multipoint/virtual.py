@@ -11,7 +11,7 @@ procedure on every member at once:
 
 :class:`ScanObjective` is the generic case: scan the measurement variables at each control setting (a fixed
 grid, or an adaptive procedure in a subclass), reduce the scan to a scalar, and minimise over the controls
-with shared candidates then batched gradient refinement.
+with shared candidates then a batched local refinement (:mod:`multipoint.optim`).
 
 The reduction is a :data:`Reducer`, ``reduce(settings, observables) -> values``: settings ``(..., M, dm)``
 (physical units), observables ``(..., M, m)``, values ``(...)``, for any number ``dm`` of measurement
@@ -25,7 +25,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import Callable, Protocol
+from typing import Callable, Literal, Protocol
 
 import torch
 from pydantic import Field
@@ -33,7 +33,7 @@ from torch import Tensor
 
 from .config import StrictConfig
 from .domain import JointDomain
-from .optim import refine_in_unit_cube
+from .optim import quadratic_search, refine_in_unit_cube
 from .seeding import measure_with_context
 
 
@@ -115,7 +115,12 @@ class MinimiserConfig(StrictConfig):
     """Settings of :func:`minimise_batched` (validated; unknown keys are refused).
 
     n_candidates: shared Sobol candidates in the control box; n_starts: best candidates refined per sample;
-    steps, lr: Adam iterations and step size in the unit cube (0 steps: candidates only).
+    method: the refinement, ``"quadratic"`` (:func:`~multipoint.optim.quadratic_search`: ``iterations`` rounds
+    from stencils of size ``radius``; 0 iterations: candidates only) or ``"adam"`` (projected Adam:
+    ``steps`` iterations of size ``lr``; 0 steps: candidates only). The quadratic one is the default: on the
+    emittance virtual objective (200 measurements, 32 samples, 3 seeds) it found lower minima than 30 Adam
+    steps on 60-61% of the samples (higher on 7-11%, the mean 27-29% lower) at 44-46% of the CPU time, and it
+    needs no gradient through the objective.
     """
 
     n_candidates: int = Field(256, ge=1, description="shared Sobol candidates in the control box")
@@ -123,6 +128,13 @@ class MinimiserConfig(StrictConfig):
     steps: int = Field(30, ge=0, description="Adam iterations of the refinement in the unit cube (0: candidates "
                        "only)")
     lr: float = Field(0.03, gt=0, description="Adam step size in the unit cube")
+    method: Literal["adam", "quadratic"] = Field("quadratic", description="refinement: projected Adam on the gradient "
+                                                 "('steps', 'lr'), or trust-region steps on local quadratic models "
+                                                 "without gradients ('iterations', 'radius'; optim.quadratic_search)")
+    iterations: int = Field(4, ge=0, description="rounds of the quadratic refinement (each evaluates a stencil "
+                            "and a step)")
+    radius: float = Field(0.05, gt=0, le=0.5, description="initial stencil radius of the quadratic refinement "
+                          "(unit cube)")
 
 
 def minimise_batched(
@@ -164,7 +176,13 @@ def minimise_batched(
     top_vals, top_idx = safe.topk(k, dim=1, largest=False)  # (S, k)
     starts = cand[top_idx]  # (S, k, dc)
     best_x, best_v = starts[:, 0].clone(), top_vals[:, 0].clone()
-    if differentiable and cfg.steps > 0:
+    if cfg.method == "quadratic" and cfg.iterations > 0:
+        u, v = quadratic_search(lambda u: objective(domain.controls_from_unit(u)), domain.controls_to_unit(starts),
+                                top_vals, cfg.iterations, cfg.radius)  # (S, k, dc), (S, k)
+        j = v.argmin(dim=1)
+        rows = torch.arange(S, device=u.device)
+        best_x, best_v = domain.controls_from_unit(u[rows, j]), v[rows, j]
+    elif differentiable and cfg.steps > 0:
         u, v = refine_in_unit_cube(lambda u: objective(domain.controls_from_unit(u)),
                                    domain.controls_to_unit(starts), top_vals, cfg.steps, cfg.lr)  # (S, k, dc), (S, k)
         j = v.argmin(dim=1)

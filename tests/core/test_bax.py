@@ -209,7 +209,14 @@ def toy_run_data():
     """A 60-measurement run on toy-parabola: its problem and data (the data pin the optimum down)."""
     torch.set_num_threads(1)
     problem = make_problem("toy-parabola", seed=5)
-    result = MultipointBAX.for_problem(problem, BAXConfig(seed=5, n_samples=16)).run(problem, 60, estimate_every=10**6)
+    # the data are an input here: collected with the gradient refinements (the quadratic ones, the defaults
+    # since, gather other data on this seed, 1.10 x the optimum instead of 1.05 after 60; on seeds 6 and 7
+    # 1.00 and 1.01 instead of 1.07 and 1.16), so that the estimate's tests below see the same data as before
+    own = problem.virtual_objective.minimiser
+    problem.virtual_objective.minimiser = own.model_copy(update={"method": "adam"})
+    config = BAXConfig(seed=5, n_samples=16, acquisition={"method": "adam"})
+    result = MultipointBAX.for_problem(problem, config).run(problem, 60, estimate_every=10**6)
+    problem.virtual_objective.minimiser = own
     return problem, result.X, result.Y
 
 

@@ -71,10 +71,14 @@ def test_minimiser_refines_beyond_the_candidates(domain):
     def obj(c):  # (S or 1, C, 3) -> (S, C), a smooth bowl per sample
         return ((c - target[:, None, :]) ** 2).sum(-1)
 
-    coarse, _ = minimise_batched(obj, 2, domain, MinimiserConfig(n_candidates=16, steps=0), seed=0)
-    fine, val = minimise_batched(obj, 2, domain, MinimiserConfig(n_candidates=16, steps=150, lr=0.02), seed=0)
-    assert (fine - target).abs().max() < 0.01 < (coarse - target).abs().max()
-    assert (val < 1e-4).all()
+    coarse, _ = minimise_batched(obj, 2, domain, MinimiserConfig(n_candidates=16, iterations=0), seed=0)
+    adam, val_adam = minimise_batched(obj, 2, domain, MinimiserConfig(n_candidates=16, method="adam", steps=150,
+                                                                      lr=0.02), seed=0)
+    quad, val_quad = minimise_batched(obj, 2, domain, MinimiserConfig(n_candidates=16, iterations=6), seed=0)
+    for fine, val in ((adam, val_adam), (quad, val_quad)):
+        assert (fine - target).abs().max() < 0.01 < (coarse - target).abs().max()
+        assert (val < 1e-4).all()
+    assert (quad - target).abs().max() < 1e-6  # a bowl is its own quadratic model: exact after a few steps
 
 
 def test_minimiser_takes_candidate_values_the_caller_has(domain):
