@@ -55,6 +55,17 @@ def refine_in_unit_cube(loss: Callable[[Tensor], Tensor], u0: Tensor, v0: Tensor
     return best_u, best_v
 
 
+QUADRATIC_MAX_DIM = 4
+"""``method="auto"`` refines by :func:`quadratic_search` in up to this many variables, by Adam beyond."""
+
+
+def resolved_method(method: str, dim: int) -> str:
+    """``"quadratic"`` or ``"adam"`` for a refinement ``method`` (``"auto"`` resolved by the dimension ``dim``)."""
+    if method == "auto":
+        return "quadratic" if dim <= QUADRATIC_MAX_DIM else "adam"
+    return method
+
+
 def stencil_offsets(p: int, dtype=torch.float64, device=None) -> Tensor:
     """The ``2 p + p (p - 1) / 2`` unit offsets ``(P, p)`` that with the centre determine a quadratic in ``p``
     variables: ``+e_i``, ``-e_i`` and ``e_i + e_j`` for ``i < j``."""

@@ -33,7 +33,7 @@ from torch import Tensor
 
 from .config import StrictConfig
 from .domain import JointDomain
-from .optim import quadratic_search, refine_in_unit_cube
+from .optim import QUADRATIC_MAX_DIM, quadratic_search, refine_in_unit_cube, resolved_method
 from .seeding import measure_with_context
 
 
@@ -116,11 +116,14 @@ class MinimiserConfig(StrictConfig):
 
     n_candidates: shared Sobol candidates in the control box; n_starts: best candidates refined per sample;
     method: the refinement, ``"quadratic"`` (:func:`~multipoint.optim.quadratic_search`: ``iterations`` rounds
-    from stencils of size ``radius``; 0 iterations: candidates only) or ``"adam"`` (projected Adam:
-    ``steps`` iterations of size ``lr``; 0 steps: candidates only). The quadratic one is the default: on the
+    from stencils of size ``radius``; 0 iterations: candidates only), ``"adam"`` (projected Adam:
+    ``steps`` iterations of size ``lr``; 0 steps: candidates only), or ``"auto"`` (the default: quadratic
+    up to ``QUADRATIC_MAX_DIM`` controls, Adam beyond). The quadratic one is chosen where it can: on the
     emittance virtual objective (200 measurements, 32 samples, 3 seeds) it found lower minima than 30 Adam
     steps on 60-61% of the samples (higher on 7-11%, the mean 27-29% lower) at 44-46% of the CPU time, and it
-    needs no gradient through the objective.
+    needs no gradient through the objective. Its stencil has ``p (p + 3) / 2`` points in ``p`` controls, so it
+    costs more than Adam beyond a few: on toy-parabola at 200 measurements 0.45 / 1.11 / 1.86 CPU s per step
+    with 3 / 6 / 10 controls against Adam's 0.68 / 0.96 / 0.91.
     """
 
     n_candidates: int = Field(256, ge=1, description="shared Sobol candidates in the control box")
@@ -128,9 +131,10 @@ class MinimiserConfig(StrictConfig):
     steps: int = Field(30, ge=0, description="Adam iterations of the refinement in the unit cube (0: candidates "
                        "only)")
     lr: float = Field(0.03, gt=0, description="Adam step size in the unit cube")
-    method: Literal["adam", "quadratic"] = Field("quadratic", description="refinement: projected Adam on the gradient "
-                                                 "('steps', 'lr'), or trust-region steps on local quadratic models "
-                                                 "without gradients ('iterations', 'radius'; optim.quadratic_search)")
+    method: Literal["auto", "adam", "quadratic"] = Field(
+        "auto", description="refinement: 'quadratic' (trust-region steps on local quadratic models, no gradients: "
+        "'iterations', 'radius'), 'adam' (projected Adam: 'steps', 'lr'), or 'auto': quadratic up to "
+        f"{QUADRATIC_MAX_DIM} controls, Adam beyond (the quadratic stencil grows as the square of the dimension)")
     iterations: int = Field(4, ge=0, description="rounds of the quadratic refinement (each evaluates a stencil "
                             "and a step)")
     radius: float = Field(0.05, gt=0, le=0.5, description="initial stencil radius of the quadratic refinement "
@@ -176,13 +180,14 @@ def minimise_batched(
     top_vals, top_idx = safe.topk(k, dim=1, largest=False)  # (S, k)
     starts = cand[top_idx]  # (S, k, dc)
     best_x, best_v = starts[:, 0].clone(), top_vals[:, 0].clone()
-    if cfg.method == "quadratic" and cfg.iterations > 0:
+    method = resolved_method(cfg.method, domain.dc)
+    if method == "quadratic" and cfg.iterations > 0:
         u, v = quadratic_search(lambda u: objective(domain.controls_from_unit(u)), domain.controls_to_unit(starts),
                                 top_vals, cfg.iterations, cfg.radius)  # (S, k, dc), (S, k)
         j = v.argmin(dim=1)
         rows = torch.arange(S, device=u.device)
         best_x, best_v = domain.controls_from_unit(u[rows, j]), v[rows, j]
-    elif differentiable and cfg.steps > 0:
+    elif method == "adam" and differentiable and cfg.steps > 0:
         u, v = refine_in_unit_cube(lambda u: objective(domain.controls_from_unit(u)),
                                    domain.controls_to_unit(starts), top_vals, cfg.steps, cfg.lr)  # (S, k, dc), (S, k)
         j = v.argmin(dim=1)

@@ -67,3 +67,11 @@ def test_every_start_failed_stays_failed():
                             torch.full((4,), math.inf, dtype=torch.float64), iterations=3)
     assert torch.isinf(v).all()
     torch.testing.assert_close(u, u0)
+
+
+def test_auto_is_quadratic_in_few_variables_and_adam_beyond():
+    from multipoint.optim import QUADRATIC_MAX_DIM, resolved_method
+
+    assert resolved_method("auto", QUADRATIC_MAX_DIM) == "quadratic"
+    assert resolved_method("auto", QUADRATIC_MAX_DIM + 1) == "adam"
+    assert resolved_method("adam", 1) == "adam" and resolved_method("quadratic", 10) == "quadratic"
