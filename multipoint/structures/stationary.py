@@ -132,10 +132,13 @@ class StationaryPaths(ObservablePaths):
         return cos_z, sin_z
 
     def prior_on_grid(self, Uc: Tensor, Uz: Tensor, ci: list[int], mi: list[int]) -> Tensor:
-        a = Uc @ self.W[:, ci].T + self.b  # (S', C, F)
-        lo = self.grid_dtype  # .to() is a no-op in double precision
+        # the phases are formed in double, then rounded to grid_dtype before cos/sin: float32 trigonometry is
+        # ~4x faster, and on the emittance samples (phases up to 8 rad) the prior's error stays at the float32
+        # sums' own: at most 1.5e-6 of its std (1.35e-6 with double cos/sin), median 1.7e-7
+        a = (Uc @ self.W[:, ci].T + self.b).to(self.grid_dtype)  # (S', C, F); .to() is a no-op in double
+        lo = self.grid_dtype
         w = self.w.to(lo).unsqueeze(1)  # (S, 1, F)
-        cos_a, sin_a = torch.cos(a).to(lo), torch.sin(a).to(lo)
+        cos_a, sin_a = torch.cos(a), torch.sin(a)
         cos_z, sin_z = self._setting_features(Uz, mi)
         S, C, M, F = self.w.shape[0], a.shape[1], cos_z.shape[0], cos_z.shape[1]
         if a.shape[0] == 1 and M < C:
