@@ -70,8 +70,8 @@ class BAXConfig(StrictConfig):
                                "gain yet (bench/results/NOTES.md, commit 3fc4a5e)")
     grid_precision: Literal["double", "single"] = Field(
         "single", description="precision of the posterior samples' feature sums on scan grids (the virtual "
-        "objective's largest cost): 'single' sums in float32, about 2x faster, within ~1e-7 of the sample's "
-        "scale of double (see PathwiseSamples)")
+        "objective's largest cost): 'single' takes the controls' cos/sin and sums in float32, about 2x faster, "
+        "within ~1e-7 (median; 1.5e-6 at most) of the sample's scale of double (see PathwiseSamples)")
     device: str = Field("cpu", description="torch device of the step: the model, the posterior samples, the virtual "
                         "objective and the acquisition ('cpu', 'cuda', 'cuda:1'); the measurements, the suggested "
                         "points and the estimates stay on the CPU. Random draws use a generator on this device, so a "
