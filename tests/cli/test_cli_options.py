@@ -37,7 +37,8 @@ def test_a_nested_option_from_the_command_line_is_a_config_not_a_dict(tmp_path, 
     assert kinds[:3] == ["initial"] * 3 and set(kinds[3:]) <= {"eig", "entropy"} and len(kinds) == 5
     options = json.loads((out / "run.json").read_text())["problem_options"]
     # the record keeps every option, the defaults filled in
-    assert options["minimiser"] == {"n_candidates": 64, "n_starts": 1, "steps": 2, "lr": 0.03}
+    assert options["minimiser"] == {"n_candidates": 64, "n_starts": 1, "steps": 2, "lr": 0.03, "method": "auto",
+                                    "iterations": 4, "radius": 0.05}
     assert options["virtual"]["mode"] == "adaptive" and options["seed"] == 0 and options["relative_noise"] == 0.1
 
 
