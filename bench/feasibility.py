@@ -52,7 +52,8 @@ def run_one(problem_name: str, seed: int, arm: str, n: int, options: dict, bax: 
     from multipoint.registry import make_problem
 
     problem = make_problem(problem_name, **{**options, "seed": seed})
-    cfg = BAXConfig.model_validate({**bax, "seed": seed, "feasibility": {"enabled": arm == "on"}})
+    cfg = BAXConfig.model_validate({**bax, "seed": seed, "feasibility": {**bax.get("feasibility", {}),
+                                                                      "enabled": arm == "on"}})
     solver = MultipointBAX.for_problem(problem, cfg)
     kinds, p_success = [], []
 
