@@ -70,7 +70,7 @@ def run_one(problem_name: str, seed: int, arm: str, n: int, options: dict, bax: 
     opt = float(problem.optimum.value)
     steps = [s for s, _ in res.estimates]
     ratios = (problem.true_objective(torch.stack([e.controls for _, e in res.estimates])) / opt).tolist()
-    return dict(problem=problem_name, seed=seed, arm=arm, n=n, seconds=seconds, kinds=kinds, failed=failed,
+    return dict(problem=problem_name, seed=seed, arm=arm, n=n, feasibility=cfg.feasibility.model_dump(), seconds=seconds, kinds=kinds, failed=failed,
                 p_success=p_success, n_model_based=len(model_based), n_model_based_failed=int(sum(model_based)),
                 share_model_based_failed=sum(model_based) / max(len(model_based), 1), steps=steps, ratios=ratios,
                 to_5pct=stays_within(steps, ratios, 0.05), final_ratio=ratios[-1],

@@ -62,14 +62,14 @@ class FeasibilityConfig(StrictConfig):
                                     "succeed on less than this share of the measurement range are not "
                                     "recommended, and posterior samples whose minimiser lies there do not "
                                     "steer the information gain")
-    min_measure_success: float = Field(0.8, ge=0.0, le=1.0, description="the information gain is weighed by "
+    min_measure_success: float = Field(0.85, ge=0.0, le=1.0, description="the information gain is weighed by "
                                        "P(success), and by a further 1e-3 where P(success) is below this: the "
                                        "information gain stays high where measurements failed (a failure teaches "
-                                       "the observable model nothing), so the chosen point lies on this level of "
-                                       "P(success) whenever the failing region is informative; 0.8 rather than 0.7 "
-                                       "because 38% of the points chosen at P 0.70-0.75 failed on the emittance "
-                                       "preset, 0.9 kept the toy-cutoff runs too far from the boundary "
-                                       "(bench/results/NOTES.md, 2026-12-22)")
+                                       "the observable model nothing), so the chosen point mostly lies on this "
+                                       "level of P(success) and about 1 - this share of such points fails; 0.85 "
+                                       "because at 0.7 and 0.8 too many failed on the emittance preset and 0.9 kept "
+                                       "the toy-cutoff runs too far from the boundary (bench/results/NOTES.md, "
+                                       "2026-12-22)")
     min_point_success: float = Field(0.5, ge=0.0, le=1.0, description="execution-path points where P(success) "
                                      "is below this are masked in the information gain: the experiment cannot "
                                      "learn a sample's values there, so they tell nothing about its path")
