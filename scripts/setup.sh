@@ -5,7 +5,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV="${VENV:-.venv}"
 PY="${PYTHON:-python3}"
-if [ ! -x "$VENV/bin/python" ]; then
+# (also when an interrupted setup left a venv without pip: venv completes an existing directory)
+if [ ! -x "$VENV/bin/python" ] || [ ! -x "$VENV/bin/pip" ]; then
     "$PY" -m venv "$VENV"
 fi
 # torch first and pinned: an unpinned torch would pull a multi-GB CUDA build
