@@ -271,9 +271,16 @@ def test_a_stop_signal_during_the_restore_is_held_until_every_magnet_is_back(lcl
             sent.append(True)
             os.kill(os.getpid(), signum)
 
-    with pytest.raises(KeyboardInterrupt) as stopped:  # SIGINT: Python's own handler; the others: Terminated
-        with stop_on_signals(), MachineAdapter(cfg, event_log=interrupt_at_first_restore_put) as machine:
-            machine.beam_sizes(*_rows(-2.0))
+    # SIGINT goes to Python's own handler (KeyboardInterrupt), the others to stop_on_signals (Terminated). The
+    # handler a test process inherits for SIGINT depends on what ran before it in the same worker (a library
+    # may leave its own), so this test installs Python's default for its duration.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt) as stopped:
+            with stop_on_signals(), MachineAdapter(cfg, event_log=interrupt_at_first_restore_put) as machine:
+                machine.beam_sizes(*_rows(-2.0))
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert sent and getattr(stopped.value, "signame", "SIGINT") == signame  # delivered once the restore was done
     _assert_restored(lcls_ioc, cfg)
 
