@@ -30,7 +30,7 @@ from .config import StrictConfig
 from .domain import JointDomain
 from .gp_state import ExactGPState
 from .model import ObservableModel
-from .optim import quadratic_search, refine_in_unit_cube, resolved_method
+from .optim import refine
 
 
 class AcquisitionConfig(StrictConfig):
@@ -169,14 +169,10 @@ def optimize_acquisition(acq, domain: JointDomain, config: AcquisitionConfig | N
     k = min(cfg.n_starts, cand.shape[0])
     top_v, top_i = vals.topk(k)
     best_x, best_v = cand[top_i], top_v
-    method = resolved_method(cfg.method, domain.d)
-    if method == "quadratic" and cfg.iterations > 0:
-        u, neg = quadratic_search(lambda u: -acq(domain.from_unit(u)), domain.to_unit(best_x), -best_v,
-                                  cfg.iterations, cfg.radius)
-        best_x, best_v = domain.from_unit(u), -neg
-    elif method == "adam" and cfg.steps > 0:  # refinement minimises the negative acquisition
-        u, neg = refine_in_unit_cube(lambda u: -acq(domain.from_unit(u)), domain.to_unit(best_x), -best_v,
-                                     cfg.steps, cfg.lr)
+    # refinement minimises the negative acquisition
+    refined = refine(lambda u: -acq(domain.from_unit(u)), domain.to_unit(best_x), -best_v, domain.d, cfg)
+    if refined is not None:
+        u, neg = refined
         best_x, best_v = domain.from_unit(u), -neg
     i = int(best_v.argmax())
     point = best_x[i:i + 1].detach()

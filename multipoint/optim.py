@@ -8,7 +8,7 @@ per start is kept, so refinement never returns anything worse than where it star
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Callable, Protocol
 
 import torch
 from torch import Tensor
@@ -64,6 +64,30 @@ def resolved_method(method: str, dim: int) -> str:
     if method == "auto":
         return "quadratic" if dim <= QUADRATIC_MAX_DIM else "adam"
     return method
+
+
+class RefinementSettings(Protocol):
+    """The refinement fields shared by :class:`~multipoint.virtual.MinimiserConfig` and
+    :class:`~multipoint.acquisition.AcquisitionConfig`."""
+
+    method: str
+    steps: int
+    lr: float
+    iterations: int
+    radius: float
+
+
+def refine(loss: Callable[[Tensor], Tensor], u0: Tensor, v0: Tensor, dim: int, settings: RefinementSettings,
+           differentiable: bool = True) -> tuple[Tensor, Tensor] | None:
+    """Refine starts ``u0 (..., k, p)`` with values ``v0 (..., k)`` by the method ``settings`` name (``"auto"``
+    resolved for ``dim`` variables): :func:`quadratic_search` or, for a ``differentiable`` loss,
+    :func:`refine_in_unit_cube`. ``None`` where nothing is refined (0 iterations or steps)."""
+    method = resolved_method(settings.method, dim)
+    if method == "quadratic" and settings.iterations > 0:
+        return quadratic_search(loss, u0, v0, settings.iterations, settings.radius)
+    if method == "adam" and differentiable and settings.steps > 0:
+        return refine_in_unit_cube(loss, u0, v0, settings.steps, settings.lr)
+    return None
 
 
 def stencil_offsets(p: int, dtype=torch.float64, device=None) -> Tensor:

@@ -33,7 +33,7 @@ from torch import Tensor
 
 from .config import StrictConfig
 from .domain import JointDomain
-from .optim import QUADRATIC_MAX_DIM, quadratic_search, refine_in_unit_cube, resolved_method
+from .optim import QUADRATIC_MAX_DIM, refine
 from .seeding import measure_with_context
 
 
@@ -180,16 +180,10 @@ def minimise_batched(
     top_vals, top_idx = safe.topk(k, dim=1, largest=False)  # (S, k)
     starts = cand[top_idx]  # (S, k, dc)
     best_x, best_v = starts[:, 0].clone(), top_vals[:, 0].clone()
-    method = resolved_method(cfg.method, domain.dc)
-    if method == "quadratic" and cfg.iterations > 0:
-        u, v = quadratic_search(lambda u: objective(domain.controls_from_unit(u)), domain.controls_to_unit(starts),
-                                top_vals, cfg.iterations, cfg.radius)  # (S, k, dc), (S, k)
-        j = v.argmin(dim=1)
-        rows = torch.arange(S, device=u.device)
-        best_x, best_v = domain.controls_from_unit(u[rows, j]), v[rows, j]
-    elif method == "adam" and differentiable and cfg.steps > 0:
-        u, v = refine_in_unit_cube(lambda u: objective(domain.controls_from_unit(u)),
-                                   domain.controls_to_unit(starts), top_vals, cfg.steps, cfg.lr)  # (S, k, dc), (S, k)
+    refined = refine(lambda u: objective(domain.controls_from_unit(u)), domain.controls_to_unit(starts), top_vals,
+                     domain.dc, cfg, differentiable)
+    if refined is not None:
+        u, v = refined  # (S, k, dc), (S, k)
         j = v.argmin(dim=1)
         rows = torch.arange(S, device=u.device)
         best_x, best_v = domain.controls_from_unit(u[rows, j]), v[rows, j]
