@@ -165,6 +165,11 @@ class ObjectiveDisplay:
             text += f" ± {self.number(std, std_digits or digits)}"
         return f"{text} {self.unit}" if self.unit else text
 
+    def format_interval(self, interval: tuple[float, float], digits: int = 4) -> str:
+        """``"[0.4312, 0.52] µm"`` from ``(lo, hi)`` in problem units."""
+        text = f"[{self.number(interval[0], digits)}, {self.number(interval[1], digits)}]"
+        return f"{text} {self.unit}" if self.unit else text
+
     def describe(self) -> dict:
         """JSON-ready, for the run record (:meth:`from_description` reads it back)."""
         return dict(name=self.name, unit=self.unit, scale=self.scale)
@@ -184,6 +189,9 @@ class ObjectiveQuery:
         n_measurements: how many observable measurements it cost.
         points: ``(N, d)`` joint points measured; values: ``(N, m)`` what came back.
         reason: why the value is NaN, if it is.
+        interval: ``(lo, hi)``, a 95% interval of the value from the measurement noise (the procedure's own,
+            e.g. a fit's error, or :func:`multipoint.query_interval.scan_bootstrap_interval`); ``None`` where the
+            problem cannot say.
     """
 
     value: float
@@ -191,6 +199,7 @@ class ObjectiveQuery:
     points: Tensor
     values: Tensor
     reason: str | None = None
+    interval: tuple[float, float] | None = None
 
 
 class MultipointProblem(ABC):
@@ -252,8 +261,11 @@ class MultipointProblem(ABC):
         """Run the full multipoint query at one control setting ``(dc,)`` by measuring for real.
 
         The default runs the virtual objective's scan procedure on :meth:`measure` instead of on a model
-        sample; problems whose machine-side procedure differs (e.g. an adaptive quad scan) override it.
+        sample, with the bootstrap interval of :func:`~multipoint.query_interval.scan_bootstrap_interval` where
+        the noise is declared; problems whose machine-side procedure differs (e.g. an adaptive quad scan)
+        override it.
         """
+        from .query_interval import scan_bootstrap_interval
         from .virtual import measured_function
 
         f, log = measured_function(self)
@@ -261,7 +273,8 @@ class MultipointProblem(ABC):
         value = self.virtual_objective.evaluate(f, controls)[0, 0].item()
         points, values, reasons = log.concatenated()
         reason = None if value == value else "objective could not be computed from the scan"
-        return ObjectiveQuery(value, points.shape[0], points, values, reason)
+        interval = scan_bootstrap_interval(self, points, values, value) if reason is None else None
+        return ObjectiveQuery(value, points.shape[0], points, values, reason, interval)
 
     def describe(self) -> dict:
         """A JSON-ready description (for the run record)."""

@@ -245,15 +245,21 @@ class EmittanceProblem(MultipointProblem):
         c = torch.as_tensor(controls, dtype=torch.float64).reshape(self.domain.dc)
         scan = self.adaptive_scan_at(c)
         fit = scan.fit
+        interval = None
         if self.virtual_objective.objective == "emittance":
             value = fit.geometric_mean
-        else:
+            # the fit's 1-sigma error of the geometric mean: at 10% noise, at the controls Multipoint-BAX
+            # recommended, +-2 sigma covered the true emittance in 96.8% of the scans on emittance-lcls-sim and
+            # 90.5% on emittance-lcls-nn (bench/results/verification_coverage.md)
+            if fit.ok and math.isfinite(fit.geometric_mean_err):
+                interval = (value - 2 * fit.geometric_mean_err, value + 2 * fit.geometric_mean_err)
+        else:  # no error of bmag's product is propagated: no interval
             value = float(np.sqrt(fit.x.norm_emittance * fit.x.bmag * fit.y.norm_emittance * fit.y.bmag))
         n = scan.n_measurements
         q = torch.as_tensor(scan.q, dtype=torch.float64).reshape(n, 1)
         points = self.domain.join(c.expand(n, -1), q)
         values = self._to_observable(torch.as_tensor(scan.sigma, dtype=torch.float64))
-        return ObjectiveQuery(value, n, points, values, fit.reason)
+        return ObjectiveQuery(value, n, points, values, fit.reason, interval)
 
     # -- ground truth --------------------------------------------------------------------------------------
     def true_objective(self, controls: Tensor) -> Tensor:
