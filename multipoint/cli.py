@@ -295,9 +295,12 @@ def _execute(problem, bax, n_measurements: int, out: Path, metadata: dict, args)
     if not args.quiet:
         sinks.append(ProgressPrinter(n_measurements, problem.domain.control_names, dry_run=dry))
     stopped, why, result = None, None, None  # the exit code of a run that ended early, and why
+    verification = None
     try:
         with stop_on_signals():
             result = bax.run(problem, n_measurements, sinks=sinks)
+            if getattr(args, "verify", False) and result.estimate is not None and not dry:
+                verification = _verify(problem, result.estimate, out)  # measured while the problem is open
     except KeyboardInterrupt as exc:  # Ctrl-C, kill, a closed terminal: 128 + the signal's number, as a shell says
         stopped, why = 128 + getattr(signal, getattr(exc, "signame", "SIGINT")), stop_reason(exc)
     except Exception as exc:  # the problem gave up (e.g. the machine was unsafe): say why, keep the traceback
@@ -324,6 +327,10 @@ def _execute(problem, bax, n_measurements: int, out: Path, metadata: dict, args)
             warnings = run_warnings(bax.reasons, est)
         if est is not None:
             _print_estimate(problem, est)
+        if verification is not None:
+            _print_verification(problem, verification)
+            if verification["reason"]:
+                warnings.append(f"the verification query at the estimate failed: {verification['reason']}")
         for w in warnings:
             print(f"warning: {w}", file=sys.stderr)
         code = ExitCode.WARNINGS if warnings else ExitCode.OK
@@ -344,6 +351,40 @@ def _report_left(left: dict[str, str] | None) -> int | None:
     for name, why in left.items():
         print(f"  {name}: {why}", file=sys.stderr)
     return ExitCode.NOT_RESTORED
+
+
+def _verify(problem, est, out: Path) -> dict:
+    """Measure the objective at the recommended controls by one full query (``--verify``) and append it, with
+    every point measured, to ``verification.jsonl`` in the run directory. A query that raises is recorded with
+    its reason (the run's own record is complete either way)."""
+    from .store import JsonLines
+
+    names = problem.domain.control_names
+    row = dict(controls=dict(zip(names, est.controls.tolist())), model_mean=est.objective_mean,
+               model_std=est.objective_std, time=time.time())
+    try:
+        q = problem.query_objective(est.controls)
+        row.update(value=q.value, interval=None if q.interval is None else list(q.interval), reason=q.reason,
+                   n_measurements=q.n_measurements, points=q.points.tolist(), values=q.values.tolist())
+    except Exception as exc:  # noqa: BLE001 - e.g. the machine refused: say so, keep the run's result
+        row.update(value=float("nan"), interval=None, reason=f"{type(exc).__name__}: {exc}", n_measurements=0,
+                   points=[], values=[])
+    record = JsonLines(out / "verification.jsonl")
+    record.append(row)
+    record.close()
+    return row
+
+
+def _print_verification(problem, row: dict) -> None:
+    show = problem.objective_display
+    if row["reason"]:
+        print(f"verification at the estimate: failed after {row['n_measurements']} measurements: {row['reason']}")
+        return
+    interval = row["interval"]
+    within = f", interval {show.format_interval(tuple(interval), 4)}" if interval else " (no interval: the problem " \
+        "declares no noise)"
+    print(f"verification at the estimate: measured {show.name} {show.format(row['value'], digits=6)}{within} from "
+          f"{row['n_measurements']} measurements")
 
 
 def _print_estimate(problem, est) -> None:
@@ -549,6 +590,12 @@ def _add_monitor_args(p: argparse.ArgumentParser) -> None:
                    help="allow a --rerun-bind address other hosts can reach (e.g. 0.0.0.0: every interface)")
 
 
+VERIFY_HELP = ("after the run, measure the objective at the recommended controls by one full query (the problem's "
+               "machine-side procedure, e.g. an adaptive quad scan and its fit) and report it with its interval; "
+               "written to verification.jsonl. The model's own spread can be too sure where the model is "
+               "misspecified; a measurement's interval comes from the noise (docs/concepts.md)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="multipoint", description="Multipoint-BAX optimisation")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -565,12 +612,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="YAML/JSON with 'bax' and 'problem' sections")
     p.add_argument("--option", "-o", action="append", default=[], metavar="KEY=VALUE", help="problem option")
     p.add_argument("--quiet", "-q", action="store_true")
+    p.add_argument("--verify", action="store_true", help=VERIFY_HELP)
     _add_monitor_args(p)
     p.set_defaults(func=cmd_run)
     p = sub.add_parser("resume", help="continue a run from its record")
     p.add_argument("run_dir")
     p.add_argument("--measurements", "-n", type=_positive("--measurements"), default=None)
     p.add_argument("--quiet", "-q", action="store_true")
+    p.add_argument("--verify", action="store_true", help=VERIFY_HELP)
     _add_monitor_args(p)
     p.set_defaults(func=cmd_resume)
     p = sub.add_parser("report", help="figures and a markdown summary from a run record")

@@ -65,6 +65,7 @@ class RunData:
         self.trajectory = self.estimates + ([finals[-1]] if finals else [])
         self.diagnostics = read_jsonl(self.dir / "diagnostics.jsonl")
         self.stops = read_jsonl(self.dir / "stops.jsonl")  # each time the run ended early, and why
+        self.verifications = read_jsonl(self.dir / "verification.jsonl")  # `multipoint run --verify`
         self.unit = {v["name"]: v.get("unit", "") for v in self.variables}
         self.display = ObjectiveDisplay.from_description(self.problem.get("objective_display"))
         self.optimum = self.meta.get("known_optimum")
@@ -329,6 +330,15 @@ def summary_markdown(data: RunData, feasibility_figure: bool = False) -> str:
                 opt = data.optimum["value"]
                 line += f", {t / opt:.4f} × the known optimum {show.format(opt, digits=6)}"
             lines += ["", line + "."]
+        for v in data.verifications:  # `multipoint run --verify`: measured at the estimate after the run
+            if v.get("reason"):
+                lines += ["", f"Verification at the estimate failed after {v['n_measurements']} measurements: "
+                              f"{v['reason']}."]
+            else:
+                within = (f", interval {show.format_interval((_num(v['interval'][0]), _num(v['interval'][1])))}"
+                          if v.get("interval") else " (no interval)")
+                lines += ["", f"Verified at the estimate: measured {show.name} {show.format(_num(v['value']), digits=6)}"
+                              f"{within}, from {v['n_measurements']} measurements."]
         lines.append("")
     errors = data.prediction_errors()
     if any(errors.values()):
