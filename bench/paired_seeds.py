@@ -1,0 +1,102 @@
+"""Did a change move the benchmark? Paired per-seed comparison of two bench/paper.py outputs.
+
+A re-run of a benchmark cell on changed code (the same problems, noise and seeds; the same seed draws the same
+initial design and noise) is compared with the recorded runs seed by seed: for each cell, the measurements
+until the true objective at the recommended controls stays within ``--tol`` of the optimum (``stay``, as the
+paper tables count it; ``inf`` for a run that never does), their medians and quartiles on both sides, how
+many seeds got sooner, later or equal, and the two-sided Wilcoxon signed-rank test of the paired differences
+(scipy; ``inf`` counted as one more than the budget). A p-value well above 0.05 says the change is within the
+benchmark's seed-to-seed noise; it does not say the two are equal.
+
+    python bench/paired_seeds.py --recorded bench/results/paper.json --new RUN.json [RUN2.json ...]
+        [--noise 0.1] [--tol 0.05] [--out FILE.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import statistics
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from paper_outputs import measurements_to, quartiles  # noqa: E402
+
+
+def bax_runs(paths: list[str], noise: float) -> dict[tuple[str, int], dict]:
+    """The default-variant BAX runs at ``noise`` of the files, by (problem, seed); a later file wins."""
+    out = {}
+    for p in paths:
+        with open(p) as fh:
+            for r in json.load(fh)["runs"]:
+                s = r["spec"]
+                if s["algorithm"] == "bax" and s.get("variant") is None and math.isclose(s["noise"], noise):
+                    out[(s["problem"], int(s["seed"]))] = r
+    return out
+
+
+def compare(recorded: dict, new: dict, tol: float) -> list[dict]:
+    """One row per problem: the paired ``stay`` counts of the seeds both hold."""
+    rows = []
+    for problem in sorted({p for p, _ in new}):
+        seeds = sorted(s for p, s in new if p == problem and (p, s) in recorded)
+        if not seeds:
+            continue
+        budget = int(new[(problem, seeds[0])]["spec"]["budget"])
+        a = [measurements_to(recorded[(problem, s)], tol)["stay"] for s in seeds]
+        b = [measurements_to(new[(problem, s)], tol)["stay"] for s in seeds]
+        finite = lambda x: [budget + 1 if math.isinf(v) else v for v in x]  # noqa: E731
+        diff = [y - x for x, y in zip(finite(a), finite(b))]
+        p = float("nan")
+        if any(d != 0 for d in diff):
+            from scipy.stats import wilcoxon
+
+            p = float(wilcoxon(diff, zero_method="wilcox").pvalue)
+        rows.append(dict(problem=problem, seeds=seeds, recorded=a, new=b,
+                         recorded_median=statistics.median(finite(a)), recorded_quartiles=quartiles(finite(a)),
+                         new_median=statistics.median(finite(b)), new_quartiles=quartiles(finite(b)),
+                         sooner=sum(d < 0 for d in diff), later=sum(d > 0 for d in diff),
+                         equal=sum(d == 0 for d in diff), median_difference=statistics.median(diff),
+                         wilcoxon_p=p, never_recorded=sum(map(math.isinf, a)), never_new=sum(map(math.isinf, b))))
+    return rows
+
+
+def table(rows: list[dict], tol: float) -> str:
+    pct = f"{100 * tol:g}%"
+    lines = [f"| problem | seeds | recorded: to {pct} median [q25, q75] | new: median [q25, q75] | sooner / later / equal "
+             "| median difference | Wilcoxon p | never (recorded, new) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        rq, nq = r["recorded_quartiles"], r["new_quartiles"]
+        lines.append(f"| {r['problem']} | {len(r['seeds'])} | {r['recorded_median']:g} [{rq[0]:g}, {rq[1]:g}] | "
+                     f"{r['new_median']:g} [{nq[0]:g}, {nq[1]:g}] | {r['sooner']} / {r['later']} / {r['equal']} | "
+                     f"{r['median_difference']:+g} | {r['wilcoxon_p']:.2f} | {r['never_recorded']}, {r['never_new']} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--recorded", nargs="+", required=True, help="bench/paper.py outputs of the reference code")
+    p.add_argument("--new", nargs="+", required=True, help="bench/paper.py outputs of the changed code")
+    p.add_argument("--noise", type=float, default=0.1)
+    p.add_argument("--tol", type=float, default=0.05)
+    p.add_argument("--out", default=None, help="also write the table (and FILE.json with the per-seed counts)")
+    args = p.parse_args(argv)
+    rows = compare(bax_runs(args.recorded, args.noise), bax_runs(args.new, args.noise), args.tol)
+    md = table(rows, args.tol)
+    print(md)
+    if args.out:
+        with open(args.out, "w") as fh:
+            fh.write(md + "\n")
+        with open(os.path.splitext(args.out)[0] + ".json", "w") as fh:
+            clean = [{k: [None if math.isinf(x) else x for x in v] if k in ("recorded", "new") else v
+                      for k, v in r.items()} for r in rows]  # never: null (JSON has no infinity)
+            json.dump(dict(recorded=args.recorded, new=args.new, noise=args.noise, tol=args.tol, rows=clean), fh,
+                      indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,44 @@
+"""bench/paired_seeds.py: the per-seed 'stays within' counts and their paired test, on runs built by hand."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "bench"))
+import paired_seeds  # noqa: E402
+
+
+def _run(problem: str, seed: int, ratios: list[float], variant=None) -> dict:
+    """A BAX run whose estimate every 10 measurements has these ratios to the optimum."""
+    spec = dict(algorithm="bax", problem=problem, noise=0.1, seed=seed, budget=10 * len(ratios), variant=variant)
+    return dict(spec=spec, measurements=[10 * (i + 1) for i in range(len(ratios))], ratio=ratios)
+
+
+def test_the_counts_and_the_sign_test_of_hand_made_runs(tmp_path):
+    # recorded: every seed within 5% from 30 on; new: seeds 0-5 from 20 (sooner), seed 6 from 40, seed 7 never
+    recorded = [_run("p", s, [1.3, 1.1, 1.04, 1.02, 1.01]) for s in range(8)]
+    new = [_run("p", s, [1.3, 1.03, 1.02, 1.01, 1.0]) for s in range(6)]
+    new += [_run("p", 6, [1.3, 1.1, 1.06, 1.03, 1.01]), _run("p", 7, [1.3, 1.1, 1.2, 1.2, 1.2])]
+    new += [_run("p", 8, [1.0] * 5), _run("p", 1, [1.0] * 5, variant="other")]  # no pair / not the default variant
+    (tmp_path / "rec.json").write_text(json.dumps(dict(runs=recorded)))
+    (tmp_path / "new.json").write_text(json.dumps(dict(runs=new)))
+    rec = paired_seeds.bax_runs([str(tmp_path / "rec.json")], 0.1)
+    got = paired_seeds.bax_runs([str(tmp_path / "new.json")], 0.1)
+    (row,) = paired_seeds.compare(rec, got, 0.05)
+    assert row["seeds"] == list(range(8))
+    assert row["recorded"] == [30.0] * 8 and row["new"][:6] == [20.0] * 6 and row["new"][6] == 40.0
+    assert math.isinf(row["new"][7]) and row["never_new"] == 1 and row["never_recorded"] == 0
+    assert (row["sooner"], row["later"], row["equal"]) == (6, 2, 0)
+    assert row["recorded_median"] == 30 and row["new_median"] == 20  # "never" counted as budget + 1 = 51
+    # the oracle: scipy's exact Wilcoxon signed-rank test on the differences -10 (x6), +10, +21
+    from scipy.stats import wilcoxon
+
+    assert row["wilcoxon_p"] == pytest.approx(wilcoxon([-10] * 6 + [10, 21]).pvalue)
+    line = paired_seeds.table([row], 0.05).splitlines()[-1]
+    assert line.startswith("| p | 8 | 30 [30, 30] | 20 [") and "| 6 / 2 / 0 | -10 |" in line and line.endswith("| 0, 1 |")
