@@ -154,3 +154,30 @@ def test_kill_or_a_closed_terminal_stops_the_run_as_ctrl_c_does(own_lcls_ioc, tm
     assert not (out / "error.log").exists()
     for m in cfg.magnets:  # restored on the way out, as after Ctrl-C
         assert caget(m.setpoint_pv) == cfg.simulation.initial[m.name]
+
+
+def test_a_verified_run_measures_a_whole_quad_scan_at_the_estimate_and_still_restores(lcls_ioc, tmp_path, one_thread,
+                                                                                   capsys):
+    cfg, machine_yaml, run_yaml = write_inputs(tmp_path)
+    n_puts = len(lcls_ioc.puts())
+    out = tmp_path / "verified"
+    code = main(["run", "emittance-lcls-machine", "-n", "6", "--out", str(out), "--config", str(run_yaml),
+                 "-o", f"config={machine_yaml}", "-o", "dry_run=false", "--quiet", "--verify"])
+    assert code in (0, 3)
+    (row,) = [json.loads(line) for line in (out / "verification.jsonl").read_text().splitlines()]
+    final = [json.loads(line) for line in (out / "estimates.jsonl").read_text().splitlines()][-1]
+    assert row["controls"] == final["controls"]
+    # a whole adaptive scan went over the wire: its points were put to the IOC and are in the record
+    assert row["n_measurements"] == len(row["points"]) == len(row["values"]) >= 5
+    if row["reason"] is None:
+        lo, hi = row["interval"]
+        assert lo < row["value"] < hi
+        assert "verification at the estimate: measured emittance" in capsys.readouterr().out
+    (end,) = [json.loads(line) for line in (out / "exits.jsonl").read_text().splitlines()]
+    assert end["restored"] is True and end["not_restored"] == {}
+    received = [(p["pv"], p["value"]) for p in lcls_ioc.puts()[n_puts:]]
+    events = [json.loads(line) for line in (out / "machine-events.jsonl").read_text().splitlines()]
+    assert [(e["pv"], e["value"]) for e in events if e["op"] == "put" and not e.get("skipped")] == received
+    for m in cfg.magnets:  # back where they started, never outside their bounds, the verification's puts included
+        assert caget(m.setpoint_pv) == cfg.simulation.initial[m.name]
+        assert all(m.bounds[0] <= v <= m.bounds[1] for pv, v in received if pv == m.setpoint_pv)
