@@ -10,7 +10,7 @@ import importlib
 import inspect
 import sys
 
-MODULES = ("multipoint.domain", "multipoint.problem", "multipoint.virtual", "multipoint.model",
+MODULES = ("multipoint.domain", "multipoint.problem", "multipoint.query_interval", "multipoint.virtual", "multipoint.model",
            "multipoint.model_config", "multipoint.gp_fit", "multipoint.gp_state", "multipoint.structures",
            "multipoint.structures.base", "multipoint.structures.stationary", "multipoint.structures.polynomial",
            "multipoint.structures.features", "multipoint.samples", "multipoint.feasibility", "multipoint.acquisition", "multipoint.bax",
