@@ -3,7 +3,8 @@
 A re-run of a benchmark cell on changed code (the same problems, noise and seeds; the same seed draws the same
 initial design and noise) is compared with the recorded runs seed by seed: for each cell, the measurements
 until the true objective at the recommended controls stays within ``--tol`` of the optimum (``stay``, as the
-paper tables count it; ``inf`` for a run that never does), their medians and quartiles on both sides, how
+paper tables count it; ``inf`` for a run that never does), their medians and quartiles on both sides (by the
+inverted CDF, as the paper tables: with an even number of seeds the median is the lower middle value), how
 many seeds got sooner, later or equal, and the two-sided Wilcoxon signed-rank test of the paired differences
 (scipy; ``inf`` counted as one more than the budget). A p-value well above 0.05 says the change is within the
 benchmark's seed-to-seed noise; it does not say the two are equal.
@@ -54,13 +55,18 @@ def compare(recorded: dict, new: dict, tol: float) -> list[dict]:
             from scipy.stats import wilcoxon
 
             p = float(wilcoxon(diff, zero_method="wilcox").pvalue)
+        qa, qb = quartiles(a), quartiles(b)  # as the paper tables: inverted CDF, 'never' ordered last
         rows.append(dict(problem=problem, seeds=seeds, recorded=a, new=b,
-                         recorded_median=statistics.median(finite(a)), recorded_quartiles=quartiles(finite(a)),
-                         new_median=statistics.median(finite(b)), new_quartiles=quartiles(finite(b)),
+                         recorded_median=qa[1], recorded_quartiles=[qa[0], qa[2]],
+                         new_median=qb[1], new_quartiles=[qb[0], qb[2]],
                          sooner=sum(d < 0 for d in diff), later=sum(d > 0 for d in diff),
                          equal=sum(d == 0 for d in diff), median_difference=statistics.median(diff),
                          wilcoxon_p=p, never_recorded=sum(map(math.isinf, a)), never_new=sum(map(math.isinf, b))))
     return rows
+
+
+def _count(v: float) -> str:
+    return "never" if math.isinf(v) else f"{v:g}"
 
 
 def table(rows: list[dict], tol: float) -> str:
@@ -70,8 +76,9 @@ def table(rows: list[dict], tol: float) -> str:
              "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         rq, nq = r["recorded_quartiles"], r["new_quartiles"]
-        lines.append(f"| {r['problem']} | {len(r['seeds'])} | {r['recorded_median']:g} [{rq[0]:g}, {rq[1]:g}] | "
-                     f"{r['new_median']:g} [{nq[0]:g}, {nq[1]:g}] | {r['sooner']} / {r['later']} / {r['equal']} | "
+        lines.append(f"| {r['problem']} | {len(r['seeds'])} | {_count(r['recorded_median'])} [{_count(rq[0])}, "
+                     f"{_count(rq[1])}] | {_count(r['new_median'])} [{_count(nq[0])}, {_count(nq[1])}] | "
+                     f"{r['sooner']} / {r['later']} / {r['equal']} | "
                      f"{r['median_difference']:+g} | {r['wilcoxon_p']:.2f} | {r['never_recorded']}, {r['never_new']} |")
     return "\n".join(lines)
 

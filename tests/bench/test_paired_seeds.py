@@ -35,10 +35,11 @@ def test_the_counts_and_the_sign_test_of_hand_made_runs(tmp_path):
     assert row["recorded"] == [30.0] * 8 and row["new"][:6] == [20.0] * 6 and row["new"][6] == 40.0
     assert math.isinf(row["new"][7]) and row["never_new"] == 1 and row["never_recorded"] == 0
     assert (row["sooner"], row["later"], row["equal"]) == (6, 2, 0)
-    assert row["recorded_median"] == 30 and row["new_median"] == 20  # "never" counted as budget + 1 = 51
+    # medians and quartiles as the paper tables (inverted CDF); the test's "never" is counted as budget + 1 = 51
+    assert row["recorded_median"] == 30 and row["new_median"] == 20 and row["new_quartiles"] == [20, 20]
     # the oracle: scipy's exact Wilcoxon signed-rank test on the differences -10 (x6), +10, +21
     from scipy.stats import wilcoxon
 
     assert row["wilcoxon_p"] == pytest.approx(wilcoxon([-10] * 6 + [10, 21]).pvalue)
     line = paired_seeds.table([row], 0.05).splitlines()[-1]
-    assert line.startswith("| p | 8 | 30 [30, 30] | 20 [") and "| 6 / 2 / 0 | -10 |" in line and line.endswith("| 0, 1 |")
+    assert line.startswith("| p | 8 | 30 [30, 30] | 20 [20, 20] | 6 / 2 / 0 | -10 |") and line.endswith("| 0, 1 |")
