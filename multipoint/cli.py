@@ -381,8 +381,7 @@ def _print_verification(problem, row: dict) -> None:
         print(f"verification at the estimate: failed after {row['n_measurements']} measurements: {row['reason']}")
         return
     interval = row["interval"]
-    within = f", interval {show.format_interval(tuple(interval), 4)}" if interval else " (no interval: the problem " \
-        "declares no noise)"
+    within = f", interval {show.format_interval(tuple(interval), 4)}" if interval else " (the problem reports no interval)"
     print(f"verification at the estimate: measured {show.name} {show.format(row['value'], digits=6)}{within} from "
           f"{row['n_measurements']} measurements")
 
