@@ -376,14 +376,9 @@ def _verify(problem, est, out: Path) -> dict:
 
 
 def _print_verification(problem, row: dict) -> None:
-    show = problem.objective_display
-    if row["reason"]:
-        print(f"verification at the estimate: failed after {row['n_measurements']} measurements: {row['reason']}")
-        return
-    interval = row["interval"]
-    within = f", interval {show.format_interval(tuple(interval), 4)}" if interval else " (the problem reports no interval)"
-    print(f"verification at the estimate: measured {show.name} {show.format(row['value'], digits=6)}{within} from "
-          f"{row['n_measurements']} measurements")
+    from .report import verification_text
+
+    print(f"verification at the estimate: {verification_text(problem.objective_display, row)}")
 
 
 def _print_estimate(problem, est) -> None:

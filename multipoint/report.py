@@ -35,6 +35,18 @@ class ReportError(ValueError):
     """The directory is not a usable run record."""
 
 
+def verification_text(show: ObjectiveDisplay, row: dict) -> str:
+    """One ``verification.jsonl`` row (``multipoint run --verify``) in words, for the console and the report:
+    ``"measured emittance 0.44 µm, interval [0.415, 0.466] µm from 21 measurements"``, or why it failed."""
+    if row.get("reason"):
+        return f"failed after {row['n_measurements']} measurements: {row['reason']}"
+    interval = row.get("interval")
+    within = (f", interval {show.format_interval((_num(interval[0]), _num(interval[1])))}" if interval
+              else " (the problem reports no interval)")
+    return f"measured {show.name} {show.format(_num(row['value']), digits=6)}{within} from {row['n_measurements']} " \
+        "measurements"
+
+
 def _num(v) -> float:
     return float("nan") if v is None else float(v)
 
@@ -331,14 +343,7 @@ def summary_markdown(data: RunData, feasibility_figure: bool = False) -> str:
                 line += f", {t / opt:.4f} × the known optimum {show.format(opt, digits=6)}"
             lines += ["", line + "."]
         for v in data.verifications:  # `multipoint run --verify`: measured at the estimate after the run
-            if v.get("reason"):
-                lines += ["", f"Verification at the estimate failed after {v['n_measurements']} measurements: "
-                              f"{v['reason']}."]
-            else:
-                within = (f", interval {show.format_interval((_num(v['interval'][0]), _num(v['interval'][1])))}"
-                          if v.get("interval") else " (no interval)")
-                lines += ["", f"Verified at the estimate: measured {show.name} {show.format(_num(v['value']), digits=6)}"
-                              f"{within}, from {v['n_measurements']} measurements."]
+            lines += ["", f"Verified at the estimate: {verification_text(show, v)}."]
         lines.append("")
     errors = data.prediction_errors()
     if any(errors.values()):
