@@ -43,3 +43,24 @@ def test_the_counts_and_the_sign_test_of_hand_made_runs(tmp_path):
     assert row["wilcoxon_p"] == pytest.approx(wilcoxon([-10] * 6 + [10, 21]).pvalue)
     line = paired_seeds.table([row], 0.05).splitlines()[-1]
     assert line.startswith("| p | 8 | 30 [30, 30] | 20 [20, 20] | 6 / 2 / 0 | -10 |") and line.endswith("| 0, 1 |")
+
+
+def test_the_paired_ratios_are_the_held_curve_at_each_count(tmp_path):
+    # estimates at 10, 20, ..., 50: at 25 measurements the curve holds the estimate made at 20
+    recorded = [_run("p", s, [1.3, 1.10, 1.05, 1.02, 1.01]) for s in range(6)]
+    new = [_run("p", s, [1.3, 1.10 + 0.01 * (s + 1), 1.04, 1.02, 1.01 - 0.002 * s]) for s in range(6)]
+    rec = {("p", s): r for s, r in enumerate(recorded)}
+    got = {("p", s): r for s, r in enumerate(new)}
+    rows = paired_seeds.compare_ratios(rec, got, [25, 50, 60])
+    assert [r["at"] for r in rows] == [25, 50]  # 60 is past the budget of 50: no ratio there, so no row
+    at25, at50 = rows
+    assert at25["recorded"] == [1.10] * 6 and at25["new"] == pytest.approx([1.10 + 0.01 * (s + 1) for s in range(6)])
+    assert at25["new_worse"] == 6 and at25["median_difference"] == pytest.approx(0.035)
+    from scipy.stats import wilcoxon
+
+    assert at25["wilcoxon_p"] == pytest.approx(wilcoxon([0.01 * (s + 1) for s in range(6)]).pvalue)
+    # at 50: differences 0, -0.002, ..., -0.010; the zero is dropped by the test, as scipy's "wilcox" method does
+    assert at50["new_worse"] == 0 and at50["median_difference"] == pytest.approx(-0.005)
+    assert at50["wilcoxon_p"] == pytest.approx(wilcoxon([-0.002 * s for s in range(1, 6)]).pvalue)
+    line = paired_seeds.ratio_table([at25]).splitlines()[-1]
+    assert line.startswith("| p | 25 | 6 | 1.1000 | 1.1350 | +0.0350 | 6 |")
