@@ -131,6 +131,26 @@ def growth(results: list[dict]) -> list[dict]:
     return out
 
 
+def cpu_model() -> str | None:
+    """The processor as Linux reports it (``model name`` and ``cpu MHz`` of /proc/cpuinfo), None elsewhere.
+
+    Machines of one kind can differ by 2x in these timings (the warm emittance step of one commit measured
+    0.34-0.35 s on one 2-core machine, 0.89-1.13 s on another), so a file of timings says which processor made it.
+    """
+    fields = {}
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                key, _, value = line.partition(":")
+                if key.strip() in ("model name", "cpu MHz") and key.strip() not in fields:
+                    fields[key.strip()] = value.strip()
+    except OSError:
+        return None
+    if "model name" not in fields:
+        return None
+    return fields["model name"] + (f", {fields['cpu MHz']} MHz" if "cpu MHz" in fields else "")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="smoke run: n 50 200, one thread, 2 warm + 1 cold steps")
@@ -168,6 +188,7 @@ def main(argv=None) -> int:
                                      | {"warm_total": results[-1].get("warm", {}).get("median_seconds", {}).get("total"),
                                         "error": results[-1].get("error")}), file=sys.stderr)
     result = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "cpu_count": os.cpu_count(),
+              "cpu_model": cpu_model(),
               "loadavg_before": list(load_before), "loadavg_after": list(os.getloadavg()),
               "wall_seconds": time.perf_counter() - t0, "device": args.device,
               "settings": {"samples": args.samples, "repeats": args.repeats, "cold": args.cold,
