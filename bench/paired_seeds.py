@@ -43,14 +43,18 @@ def bax_runs(paths: list[str], noise: float) -> dict[tuple[str, int], dict]:
     return out
 
 
+def _cells(recorded: dict, new: dict):
+    """``(problem, seeds, budget)`` per problem of ``new``: the seeds both hold (problems with none skipped)."""
+    for problem in sorted({p for p, _ in new}):
+        seeds = sorted(s for p, s in new if p == problem and (p, s) in recorded)
+        if seeds:
+            yield problem, seeds, int(new[(problem, seeds[0])]["spec"]["budget"])
+
+
 def compare(recorded: dict, new: dict, tol: float) -> list[dict]:
     """One row per problem: the paired ``stay`` counts of the seeds both hold."""
     rows = []
-    for problem in sorted({p for p, _ in new}):
-        seeds = sorted(s for p, s in new if p == problem and (p, s) in recorded)
-        if not seeds:
-            continue
-        budget = int(new[(problem, seeds[0])]["spec"]["budget"])
+    for problem, seeds, budget in _cells(recorded, new):
         a = [measurements_to(recorded[(problem, s)], tol)["stay"] for s in seeds]
         b = [measurements_to(new[(problem, s)], tol)["stay"] for s in seeds]
         finite = lambda x: [budget + 1 if math.isinf(v) else v for v in x]  # noqa: E731
@@ -78,11 +82,7 @@ def _wilcoxon_p(diff: list[float]) -> float:
 def compare_ratios(recorded: dict, new: dict, at: list[int]) -> list[dict]:
     """One row per problem and count in ``at`` (up to the budget): the paired ratios at that many measurements."""
     rows = []
-    for problem in sorted({p for p, _ in new}):
-        seeds = sorted(s for p, s in new if p == problem and (p, s) in recorded)
-        if not seeds:
-            continue
-        budget = int(new[(problem, seeds[0])]["spec"]["budget"])
+    for problem, seeds, budget in _cells(recorded, new):
         for n in (n for n in at if n <= budget):
             a = [float(on_grid(recorded[(problem, s)], n)[n - 1]) for s in seeds]
             b = [float(on_grid(new[(problem, s)], n)[n - 1]) for s in seeds]
