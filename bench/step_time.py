@@ -134,7 +134,7 @@ def growth(results: list[dict]) -> list[dict]:
 def cpu_model() -> str | None:
     """The processor as Linux reports it (``model name`` and ``cpu MHz`` of /proc/cpuinfo), None elsewhere.
 
-    Machines of one kind can differ by 2x in these timings (the warm emittance step of one commit measured
+    Machines of one kind can differ by 2-3x in these timings (the warm emittance step of one commit measured
     0.34-0.35 s on one 2-core machine, 0.89-1.13 s on another), so a file of timings says which processor made it.
     """
     fields = {}

@@ -45,7 +45,7 @@ def test_the_counts_and_the_sign_test_of_hand_made_runs(tmp_path):
     assert line.startswith("| p | 8 | 30 [30, 30] | 20 [20, 20] | 6 / 2 / 0 | -10 |") and line.endswith("| 0, 1 |")
 
 
-def test_the_paired_ratios_are_the_held_curve_at_each_count(tmp_path):
+def test_the_paired_ratios_are_the_held_curve_at_each_count():
     # estimates at 10, 20, ..., 50: at 25 measurements the curve holds the estimate made at 20
     recorded = [_run("p", s, [1.3, 1.10, 1.05, 1.02, 1.01]) for s in range(6)]
     new = [_run("p", s, [1.3, 1.10 + 0.01 * (s + 1), 1.04, 1.02, 1.01 - 0.002 * s]) for s in range(6)]
