@@ -72,7 +72,12 @@ class FeasibilityConfig(StrictConfig):
                                        "2026-12-22)")
     min_point_success: float = Field(0.5, ge=0.0, le=1.0, description="execution-path points where P(success) "
                                      "is below this are masked in the information gain: the experiment cannot "
-                                     "learn a sample's values there, so they tell nothing about its path")
+                                     "learn a sample's values there, so they tell nothing about its path; and "
+                                     "(mask_virtual) the virtual objective sees such settings as failed")
+    mask_virtual: bool = Field(True, description="the virtual objective runs on the posterior samples as the "
+                               "experiment would see them: a setting where P(success) < min_point_success is NaN "
+                               "(failed) on every sample, so a scan drops it as the real procedure drops a failed "
+                               "point, instead of reducing values the model only extrapolates into")
     scan_settings: int = Field(16, ge=2, description="measurement settings per measurement variable over which "
                                "a control's scan success is averaged")
     fit_steps: int = Field(40, ge=0, description="Adam steps of the hyperparameter fit")
@@ -259,6 +264,14 @@ class LaplaceGPClassifier:
         var = (prior_var - (v * v).sum(0)).clamp_min(1e-12)
         return mean.reshape(shape), var.reshape(shape)
 
+    def latent_mean(self, U: Tensor) -> Tensor:
+        """Latent predictive mean ``(...,)`` at ``U (..., d)`` alone (no variance: one kernel product)."""
+        if not self.fitted:
+            raise RuntimeError("LaplaceGPClassifier: fit() first")
+        Uf = U.reshape(-1, U.shape[-1])
+        ks = _kernel(self.U, Uf, self.lengthscale, self.outputscale, self.trend)  # (n, q)
+        return (self.prior_mean + self.grad @ ks).reshape(U.shape[:-1])
+
     def probability(self, U: Tensor) -> Tensor:
         """``P(y = 1)`` ``(...,)`` at ``U (..., d)``: ``Phi(mean / sqrt(1 + var))``, the exact probit average."""
         mean, var = self.latent(U)
@@ -322,6 +335,27 @@ class FeasibilityModel:
         p = self.classifier.probability(self.domain.to_unit(X.cpu())).to(X.device) if self._learned else torch.ones(
             X.shape[:-1], dtype=X.dtype, device=X.device)
         return p * self.known_feasible(X)
+
+    def measurable(self, X: Tensor, threshold: float = 0.5) -> Tensor:
+        """Whether a measurement at joint points ``X (..., d)`` (physical) is predicted to succeed: ``(...,)``
+        bool, ``P(success) >= threshold`` and the known constraint met; all ``True`` while inactive.
+
+        Not differentiable (a mask). At the default threshold 0.5 only the classifier's latent mean is needed
+        (``Phi(mean / sqrt(1 + var)) >= 1/2`` exactly when ``mean >= 0``), which skips the variance's triangular
+        solve: the virtual objective asks this of every setting of every scan it runs.
+        """
+        if not self.active:
+            return torch.ones(X.shape[:-1], dtype=torch.bool, device=X.device)
+        with torch.no_grad():
+            ok = self.known_feasible(X) > 0.5
+            if self._learned:
+                U = self.domain.to_unit(X.detach().cpu())
+                if threshold == 0.5:
+                    learned = self.classifier.latent_mean(U) >= 0.0
+                else:
+                    learned = self.classifier.probability(U) >= threshold
+                ok = ok & learned.to(X.device)
+        return ok
 
     def scan_settings(self) -> Tensor:
         """The measurement settings ``(G, dm)`` a scan's success is averaged over: an even grid."""

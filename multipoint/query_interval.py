@@ -55,7 +55,7 @@ def scan_bootstrap_interval(problem, points: Tensor, values: Tensor, value: floa
     replicas = values.to(torch.float64) + eps * scale  # (B, 1, M, m)
     settings = points[:, list(problem.domain.measurement_index)].to(torch.float64)  # (M, dm)
     with torch.no_grad():
-        boot = vo.reduce(settings.expand(n_replicas, 1, M, -1), replicas)[:, 0]  # (B,)
+        boot = vo.reduce_scan(settings.expand(n_replicas, 1, M, -1), replicas)[:, 0]  # (B,)
     boot = boot[torch.isfinite(boot)]
     if boot.numel() < n_replicas / 2:
         return None

@@ -23,6 +23,7 @@ differentiable (the minimiser refines by gradient), and returns NaN where a scan
 
 from __future__ import annotations
 
+import inspect
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Callable, Literal, Protocol
@@ -45,6 +46,46 @@ class FunctionBatch(Protocol):
     def __call__(self, X: Tensor) -> Tensor: ...
 
 
+class MeasurableFunctions:
+    """A function batch that answers as the experiment would: NaN where a measurement would fail.
+
+    Wraps ``f`` (over ``domain``) and a mask ``measurable(X (..., d)) -> (...) bool`` (physical units; the optimiser passes the
+    feasibility model's prediction, :meth:`multipoint.feasibility.FeasibilityModel.measurable`). Every
+    observable at a point the mask rejects is NaN, as a failed measurement is in
+    :class:`~multipoint.problem.Measurements`: a virtual objective then drops those settings exactly as the
+    real procedure drops failed points, instead of reducing values the model only extrapolates into. The
+    contract of a scan's reducer is the same on samples and on the instrument: NaN rows are settings that could
+    not be measured (see :data:`Reducer`).
+
+    ``scan_grid`` is offered when ``f`` offers it (the product-grid fast path of
+    :class:`~multipoint.samples.PathwiseSamples`), masked the same way.
+    """
+
+    def __init__(self, f: FunctionBatch, measurable: Callable[[Tensor], Tensor], domain: JointDomain):
+        self.f, self.measurable, self.domain = f, measurable, domain
+        self.n_samples = f.n_samples
+        self.device = getattr(f, "device", None)
+        if hasattr(f, "scan_grid"):
+            self.scan_grid = self._scan_grid
+
+    def __call__(self, X: Tensor) -> Tensor:
+        """Values ``(S, n, m)`` at ``X (S or 1, n, d)``, NaN at the points the mask rejects."""
+        values = self.f(X)
+        ok = self.measurable(X).expand(values.shape[:-1])
+        return torch.where(ok.unsqueeze(-1), values, torch.full_like(values, float("nan")))
+
+    def _scan_grid(self, controls: Tensor, settings: Tensor) -> Tensor:
+        """Values ``(S, C, M, m)`` on controls ``(S or 1, C, dc)`` x settings ``(M, dm)``, NaN where rejected."""
+        values = self.f.scan_grid(controls, settings)  # type: ignore[attr-defined]
+        S1, C, _ = controls.shape
+        M = settings.shape[0]
+        domain = self.domain
+        pts = domain.join(controls.unsqueeze(2).expand(S1, C, M, domain.dc),
+                          settings.to(controls).expand(S1, C, M, domain.dm))
+        ok = self.measurable(pts).expand(values.shape[:-1])
+        return torch.where(ok.unsqueeze(-1), values, torch.full_like(values, float("nan")))
+
+
 class ExecutionShapeError(ValueError):
     """A virtual objective returned arrays whose shapes do not match the contract."""
 
@@ -57,13 +98,28 @@ class Execution:
         best_controls: ``(S, dc)`` minimiser per sample (physical units).
         best_values: ``(S,)`` objective there (NaN: no valid setting found on that sample).
         path_x: ``(S, N, d)`` joint points of the execution path of each sample.
-        path_y: ``(S, N, m)`` the sample's values at those points.
+        path_y: ``(S, N, m)`` the sample's values at those points (NaN where the path could not be measured).
+        sample_failures: ``S`` entries, why the procedure found no valid setting on each sample whose
+            ``best_values`` is NaN (``None`` where it found one); ``None``: the objective does not say.
     """
 
     best_controls: Tensor
     best_values: Tensor
     path_x: Tensor
     path_y: Tensor
+    sample_failures: list[str | None] | None = None
+
+    def failure_counts(self) -> dict[str, int]:
+        """How many samples failed, by reason (``"unknown"`` where the objective gave none), largest first."""
+        failed = ~torch.isfinite(self.best_values)
+        if not bool(failed.any()):
+            return {}
+        reasons = self.sample_failures or [None] * int(self.best_values.shape[0])
+        counts: dict[str, int] = {}
+        for bad, reason in zip(failed.tolist(), reasons):
+            if bad:
+                counts[reason or "unknown"] = counts.get(reason or "unknown", 0) + 1
+        return dict(sorted(counts.items(), key=lambda kv: -kv[1]))
 
     def validate(self, n_samples: int, domain: JointDomain, m: int) -> "Execution":
         """Raise :class:`ExecutionShapeError` unless every array matches the contract."""
@@ -83,6 +139,8 @@ class Execution:
                 f"Execution.path_y: shape {tuple(self.path_y.shape)}, expected ({S}, {N}, {m}) to match "
                 f"path_x {tuple(self.path_x.shape)}"
             )
+        if self.sample_failures is not None and len(self.sample_failures) != S:
+            raise ExecutionShapeError(f"Execution.sample_failures: {len(self.sample_failures)} entries, expected {S}")
         return self
 
 
@@ -94,6 +152,9 @@ class VirtualObjective(ABC):
     """
 
     minimiser: "MinimiserConfig | None" = None
+    failure_reasons: tuple[str, ...] = ("", "no valid value")
+    """Why the procedure fails on a member, by code (0: it did not); a :class:`ScanResult`'s ``failures``
+    index into it."""
 
     @abstractmethod
     def evaluate(self, f: FunctionBatch, controls: Tensor) -> Tensor:
@@ -200,7 +261,21 @@ def _check_values(vals: Tensor, shape: tuple[int, ...], where: str) -> None:
 # the generic scan objective
 
 Reducer = Callable[[Tensor, Tensor], Tensor]
-"""``reduce(settings (..., M, dm), observables (..., M, m)) -> (...)``: one objective value per scan."""
+"""``reduce(settings (..., M, dm), observables (..., M, m)) -> (...)``: one objective value per scan.
+
+A row of ``observables`` that is NaN is a setting that could not be measured: on the instrument a failed
+measurement (:class:`~multipoint.problem.Measurements`), on a posterior sample a setting the feasibility model
+predicts unmeasurable (:class:`MeasurableFunctions`). Two forms, which :class:`ScanObjective` tells apart by
+the reducer's signature:
+
+- ``reduce(settings, observables, weights)``, a third parameter named ``weights``: it gets ``weights
+  (..., M)``, 1.0 for a measured setting and 0.0 for one that could not be measured, and the observables with
+  those rows set to 0 (finite, so a least-squares solve never sees a NaN); it fits with those weights;
+- ``reduce(settings, observables)``: it gets the NaN rows as they are and must leave them out itself (a NaN
+  that reaches a linear-algebra routine makes it fail: :class:`ScanObjective` then says which reducer and why).
+
+Either way it returns NaN where too few settings are left, as the real procedure does.
+"""
 
 
 class ScanResult:
@@ -208,13 +283,16 @@ class ScanResult:
 
     values: ``(S, C)`` objective; points: ``(S, C, M, d)`` joint points scanned (may be given as a zero-argument
     callable, built only if read: the minimiser never needs them); observations: ``(S, C, M, m)`` the
-    function's values there.
+    function's values there; failures: ``(S, C)`` int64, why each scan gave no value, an index into the
+    objective's ``failure_reasons`` (0 where it gave one; ``None``: not said).
     """
 
-    def __init__(self, values: Tensor, points: Tensor | Callable[[], Tensor], observations: Tensor):
+    def __init__(self, values: Tensor, points: Tensor | Callable[[], Tensor], observations: Tensor,
+                 failures: Tensor | None = None):
         self.values = values
         self._points = points
         self.observations = observations
+        self.failures = failures
 
     @property
     def points(self) -> Tensor:
@@ -252,6 +330,27 @@ class ScanObjective(VirtualObjective):
         if self.grid.ndim != 2 or self.grid.shape[1] != domain.dm:
             raise ValueError(f"grid: shape {tuple(self.grid.shape)}, expected (M, {domain.dm})")
         self.minimiser = MinimiserConfig.model_validate(minimiser or {})  # also from a dict
+        self._takes_weights = _takes_weights(reduce)
+
+    failure_reasons = ("", "no measurable setting in the scan", "the scan's reduction gave no value")
+
+    def reduce_scan(self, settings: Tensor, observations: Tensor) -> Tensor:
+        """The reducer on ``settings (..., M, dm)`` and ``observations (..., M, m)`` (NaN rows: settings that
+        could not be measured), called in its form (see :data:`Reducer`): ``(...)``."""
+        measured = torch.isfinite(observations).all(-1)  # (..., M)
+        if self._takes_weights:
+            filled = torch.where(measured.unsqueeze(-1), observations, torch.zeros_like(observations))
+            return self.reduce(settings, filled, weights=measured.to(observations.dtype))  # type: ignore[call-arg]
+        if bool(measured.all()):
+            return self.reduce(settings, observations)
+        try:
+            return self.reduce(settings, observations)
+        except RuntimeError as e:
+            raise RuntimeError(
+                f"ScanObjective: the reducer {getattr(self.reduce, '__qualname__', self.reduce)!r} failed on scans "
+                f"with settings that could not be measured (NaN rows): {e}. A reducer must leave NaN rows out, or "
+                "take a third argument 'weights' (1 measured, 0 not; see multipoint.virtual.Reducer); "
+                "feasibility.mask_virtual=false runs the samples' scans unmasked") from e
 
     def scan(self, f: FunctionBatch, controls: Tensor) -> ScanResult:
         """Run the scan at controls ``(S, C, dc)`` on every member of ``f``."""
@@ -266,8 +365,10 @@ class ScanObjective(VirtualObjective):
             obs = f.scan_grid(controls, grid)
         else:
             obs = f(points()[:S1].reshape(S1, C * M, self.domain.d)).reshape(S, C, M, -1)
-        values = self.reduce(grid.expand(S, C, M, -1), obs)
-        return ScanResult(values, points, obs)
+        values = self.reduce_scan(grid.expand(S, C, M, -1), obs)
+        unmeasured = ~torch.isfinite(obs).all(-1).any(-1)  # (S, C): no setting of the scan could be measured
+        failures = torch.where(torch.isfinite(values), 0, torch.where(unmeasured, 1, 2))
+        return ScanResult(values, points, obs, failures)
 
     def evaluate(self, f: FunctionBatch, controls: Tensor) -> Tensor:
         """As :meth:`VirtualObjective.evaluate`. Without autograd the values at shared controls ``(1, C, dc)`` are
@@ -288,16 +389,38 @@ class ScanObjective(VirtualObjective):
     def execute(self, f: FunctionBatch, domain: JointDomain | None = None, seed: int = 0) -> Execution:
         domain = domain or self.domain
         S = f.n_samples
-        with torch.no_grad():  # through evaluate: an estimate on the same samples and candidates reuses them
+        with torch.no_grad():  # kept for evaluate: an estimate on the same samples and candidates reuses them
             cand = domain.sobol_controls(self.minimiser.n_candidates, seed).to(getattr(f, "device", None))
-            at_candidates = self.evaluate(f, cand.unsqueeze(0))
+            shared = cand.unsqueeze(0)
+            at = self.scan(f, shared)
+            self._shared_memo = (f, shared.clone(), at.values)
         best_x, best_v = minimise_batched(lambda c: self.scan(f, c).values, S, domain, self.minimiser, seed,
-                                          candidate_values=at_candidates)
+                                          candidate_values=at.values)
         with torch.no_grad():
             res = self.scan(f, best_x.unsqueeze(1))
         m = res.observations.shape[-1]
-        ex = Execution(best_x, best_v, res.points[:, 0], res.observations[:, 0])
+        ex = Execution(best_x, best_v, res.points[:, 0], res.observations[:, 0],
+                       self._sample_failures(best_v, at.failures))
         return ex.validate(S, domain, m)
+
+    def _sample_failures(self, best_values: Tensor, failures: Tensor | None) -> list[str | None] | None:
+        """Per sample: ``None`` if it has a value, else the commonest reason over its candidates' scans."""
+        if failures is None:
+            return None
+        n = len(self.failure_reasons)
+        counts = torch.nn.functional.one_hot(failures.clamp(0, n - 1).long(), n).sum(1)  # (S, reasons)
+        counts[:, 0] = 0
+        commonest = counts.argmax(1).tolist()
+        return [None if ok else (self.failure_reasons[i] if i else None)
+                for ok, i in zip(torch.isfinite(best_values).tolist(), commonest)]
+
+
+def _takes_weights(reduce: Reducer) -> bool:
+    """Whether ``reduce`` has a parameter named ``weights`` (the weighted form of :data:`Reducer`)."""
+    try:
+        return "weights" in inspect.signature(reduce).parameters
+    except (TypeError, ValueError):  # a builtin or C callable without a signature: the two-argument form
+        return False
 
 
 def _batched_controls(controls: Tensor, S: int, dc: int) -> Tensor:

@@ -77,10 +77,12 @@ class ThroughFocus(MultipointProblem):
         self.failures = 0
 
     @staticmethod
-    def waist(z, w):
-        z, y = z[..., 0], w[..., 0] ** 2
-        design = torch.stack([z * z, z, torch.ones_like(z)], -1)
-        a, b, c = torch.linalg.lstsq(design, y.unsqueeze(-1)).solution[..., 0].unbind(-1)
+    def waist(z, w, weights):
+        # the weighted form of the reducer contract: a setting off the camera has weight 0, on the instrument
+        # (a failed measurement) and on a posterior sample (predicted to fail) alike
+        z, y, r = z[..., 0], w[..., 0] ** 2, weights.sqrt()
+        design = torch.stack([z * z, z, torch.ones_like(z)], -1) * r.unsqueeze(-1)
+        a, b, c = torch.linalg.lstsq(design, (y * r).unsqueeze(-1)).solution[..., 0].unbind(-1)
         disc = 4 * a * c - b * b
         return torch.where((a > 0) & (disc > 0), (disc.clamp_min(1e-30) / (4 * a.clamp_min(1e-30))).sqrt(),
                            torch.full_like(a, math.nan))

@@ -22,6 +22,13 @@ from .fit import _BMAG_GRID, PLANES
 from .optics import ScanOptics
 
 
+FIT_FAILURES = ("", "too few measurable points", "degenerate settings", "non-physical beam matrix",
+                "waist beyond the scan range")
+"""Why a plane's fit failed, by the code in :attr:`BatchedFit.failure` (0: it did not): fewer than three valid
+points; settings that do not determine the three beam-matrix elements; a fitted beam matrix that is not
+positive definite; (``require_waist``) a fitted sigma^2(q) that does not turn inside the data's range."""
+
+
 @dataclass
 class BatchedFit:
     """Fits of scans with leading shape ``B``; the last dimension of size 2 is the plane (x, y).
@@ -35,6 +42,7 @@ class BatchedFit:
         bmag: ``(*B, 2)`` match at the screen (NaN if not computed or no design Twiss).
         covariance: ``(*B, 2, 3, 3)`` covariance of the beam-matrix elements (only ``with_errors``).
         norm_emittance_err, geometric_mean_err: one-sigma errors (only ``with_errors``).
+        failure: ``(*B, 2)`` int64, why each plane failed, an index into :data:`FIT_FAILURES` (0: it did not).
     """
 
     beam_matrix: Tensor
@@ -48,6 +56,7 @@ class BatchedFit:
     covariance: Tensor | None = None
     norm_emittance_err: Tensor | None = None
     geometric_mean_err: Tensor | None = None
+    failure: Tensor | None = None
 
 
 def _plane_q(q_kg: Tensor, sig2: Tensor) -> Tensor:
@@ -124,9 +133,11 @@ def fit_batched(
     s = torch.linalg.solve(Gs_safe, (rhs / d).unsqueeze(-1)).squeeze(-1) / d  # (*B, 2, 3)
 
     det = s[..., 0] * s[..., 2] - s[..., 1] ** 2
-    ok = rank_ok & (det > 0) & (s[..., 0] > 0)
-    if require_waist:
-        ok = ok & _turns_inside(q, valid, s, optics)
+    physical = (det > 0) & (s[..., 0] > 0)
+    ok = rank_ok & physical
+    turns = _turns_inside(q, valid, s, optics) if require_waist else torch.ones_like(ok)
+    ok = ok & turns
+    code = torch.where(n_valid < 3, 1, torch.where(~rank_ok, 2, torch.where(~physical, 3, torch.where(~turns, 4, 0))))
     s_safe = torch.where(ok.unsqueeze(-1), s, torch.tensor([1.0, 0.0, 1.0], dtype=s.dtype, device=s.device))
     eps_safe = torch.sqrt(s_safe[..., 0] * s_safe[..., 2] - s_safe[..., 1] ** 2)
     nan = torch.full_like(eps_safe, float("nan"))
@@ -143,6 +154,7 @@ def fit_batched(
         ok=ok,
         geometric_mean=torch.where(both, gm_safe, torch.full_like(gm_safe, float("nan"))),
         bmag=torch.where(ok, _bmag(s_safe, optics), nan) if with_bmag else nan,
+        failure=code,
     )
     if with_errors:
         Ginv = torch.linalg.inv(Gs_safe) / (d.unsqueeze(-1) * d.unsqueeze(-2))

@@ -34,7 +34,7 @@ from multipoint.domain import JointDomain
 from multipoint.virtual import FunctionBatch, MinimiserConfig, ScanEvaluator, ScanObjective, ScanResult
 
 from .adaptive_scan import WindowConfig
-from .batched_fit import BatchedFit, fit_batched
+from .batched_fit import FIT_FAILURES, BatchedFit, fit_batched
 from .optics import ScanOptics
 
 Observable = Literal["sigma", "sigma2", "log_sigma"]
@@ -119,11 +119,24 @@ class VirtualEmittance(ScanObjective):
         mid, span = 0.5 * (lo_b + hi_b), 0.5 * (hi_b - lo_b)
         u = (q - mid) / span
         V = torch.stack([u * u, u, torch.ones_like(u)], -1)  # (M, 3)
-        coef = torch.einsum("km,scmp->scpk", torch.linalg.pinv(V), sig2)  # (S, C, 2, 3) = a, b, c
-        a, b, c = coef.unbind(-1)
         y = sig2.transpose(-1, -2)  # (S, C, 2, M)
+        finite = torch.isfinite(y)
+        if bool(finite.all()):
+            coef = torch.einsum("km,scmp->scpk", torch.linalg.pinv(V), sig2)  # (S, C, 2, 3) = a, b, c
+            enough = torch.ones(y.shape[:-1], dtype=torch.bool, device=y.device)
+        else:  # settings the experiment could not measure are left out, as adaptive_scan.fine_window does
+            w = finite.to(y.dtype)
+            y = torch.where(finite, y, torch.zeros_like(y))
+            G = torch.einsum("scpm,mk,ml->scpkl", w, V, V)
+            enough = w.sum(-1) >= 3
+            eye = torch.eye(3, dtype=y.dtype, device=y.device)
+            G = torch.where(enough[..., None, None], G, eye)
+            coef = torch.linalg.solve(G, torch.einsum("scpm,mk->scpk", w * y, V))
+            y = torch.where(finite, y, torch.full_like(y, float("inf")))  # for the smallest measured size
+        a, b, c = coef.unbind(-1)
         ymin, imin = y.min(-1)
-        convex = a > 1e-12 * y.abs().amax(-1)
+        ymin = torch.where(torch.isfinite(ymin), ymin, torch.ones_like(ymin))
+        convex = enough & (a > 1e-12 * torch.where(torch.isfinite(y), y.abs(), torch.zeros_like(y)).amax(-1))
         a_safe = torch.where(convex, a, torch.ones_like(a))
         vertex = -b / (2 * a_safe)
         m = c - b * b / (4 * a_safe)
@@ -192,7 +205,17 @@ class VirtualEmittance(ScanObjective):
         fit = fit_batched(q_fit, sig2_fit, self.optics, inv_std=inv_std, require_waist=cfg.require_waist,
                           with_bmag=self.objective == "emittance_bmag", with_errors=with_errors)
         values = self.values_from_fit(fit)
-        return values, fit, ScanResult(values, pts, obs)
+        return values, fit, ScanResult(values, pts, obs, self._failures(values, fit))
+
+    failure_reasons = ("",) + tuple(f"{p}: {r}" for p in "xy" for r in FIT_FAILURES[1:]) + (
+        "bmag not computed",)
+
+    def _failures(self, values: Tensor, fit: BatchedFit) -> Tensor:
+        """Why each scan ``(S, C)`` gave no value: an index into :attr:`failure_reasons` (x's reason first)."""
+        n = len(FIT_FAILURES) - 1
+        cx, cy = fit.failure.unbind(-1)
+        code = torch.where(cx > 0, cx, torch.where(cy > 0, n + cy, 2 * n + 1))
+        return torch.where(torch.isfinite(values), torch.zeros_like(code), code)
 
     def values_from_fit(self, fit: BatchedFit) -> Tensor:
         """The objective ``(S, C)`` from a fit, with the failure policy applied."""
