@@ -34,7 +34,7 @@ from .problem import MultipointProblem, as_points, validate_values
 from .samples import PathwiseSamples, PosteriorMean
 from .seeding import step_seed
 from .steps import Estimate, RunResult, StepInfo
-from .virtual import MinimiserConfig, VirtualObjective, minimise_batched
+from .virtual import FunctionBatch, MeasurableFunctions, MinimiserConfig, VirtualObjective, minimise_batched
 
 
 class BAXConfig(StrictConfig):
@@ -128,6 +128,7 @@ class MultipointBAX:
         self.last_step: StepInfo | None = None
         self._fitted_n = -1
         self._samples: PathwiseSamples | None = None
+        self._functions: FunctionBatch | None = None  # the samples as the virtual objective sees them
         # (measurements, (dc,) minimiser) of every estimate so far: what the recommended controls average
         self.argmin_history: list[tuple[int, Tensor]] = []
 
@@ -201,8 +202,18 @@ class MultipointBAX:
             self.feasibility.fit(self.X, self.Y)  # deterministic in the data: a resumed run fits the same
             self._samples = PathwiseSamples(self.model, self.config.n_samples, self.config.n_features,
                                             seed=self._step_seed(2), grid_precision=self.config.grid_precision)
+            self._functions = self._as_measured(self._samples)
             self._fitted_n = self.n_observations
         return self.model
+
+    def _as_measured(self, f: FunctionBatch) -> FunctionBatch:
+        """``f`` as the virtual objective should see it: NaN where a measurement is predicted to fail
+        (:class:`~multipoint.virtual.MeasurableFunctions`, once the feasibility model is active and
+        ``feasibility.mask_virtual``), else ``f`` itself."""
+        feas, cfg = self.feasibility, self.config.feasibility
+        if not (feas.active and cfg.mask_virtual):
+            return f
+        return MeasurableFunctions(f, lambda X: feas.measurable(X, cfg.min_point_success), self.domain)
 
     @property
     def samples(self) -> PathwiseSamples:
@@ -249,7 +260,8 @@ class MultipointBAX:
         samples = self.samples
         t["sampling"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        ex = self.virtual_objective.execute(samples, self.domain, seed=self._step_seed(4))
+        assert self._functions is not None
+        ex = self.virtual_objective.execute(self._functions, self.domain, seed=self._step_seed(4))
         ex.validate(samples.n_samples, self.domain, len(self.observable_names))
         t["virtual_objective"] = time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -284,7 +296,7 @@ class MultipointBAX:
         pred_std = (var[0] + self.model.noise_variance(res.point)[0]).sqrt()
         point = res.point.cpu()  # what the problem measures and the record keeps
         self.last_step = StepInfo(step, point, kind, res.value, t, ex, mu[0].cpu(), pred_std.cpu(), self.model.fit_report,
-                                  p_success, feas.describe_fit())
+                                  p_success, feas.describe_fit(), ex.failure_counts(), samples.n_samples)
         return point
 
     def _exploration_controls(self) -> Tensor | None:
@@ -328,12 +340,13 @@ class MultipointBAX:
             return None
         self.fit()
         k, vo = self.config.estimate_samples, self.virtual_objective
-        samples = self.samples if k is None or k == self.config.n_samples else PathwiseSamples(
-            self.model, k, self.config.n_features, seed=self._step_seed(7), grid_precision=self.config.grid_precision)
+        own = k is None or k == self.config.n_samples
+        samples = self._functions if own else self._as_measured(PathwiseSamples(
+            self.model, k, self.config.n_features, seed=self._step_seed(7), grid_precision=self.config.grid_precision))
+        assert samples is not None
 
         # on the step's own samples, the step's own candidates (salt 4, as in suggest): the virtual objective
         # then has their values already (ScanObjective.evaluate), and the estimate skips the costliest part
-        own = samples is self._samples
         risk, minimiser, seed = self.config.estimate_risk, _estimate_minimiser(vo), self._step_seed(4 if own else 6)
         candidates = self.domain.sobol_controls(minimiser.n_candidates, seed).to(self.device)  # the minimiser's own
         with torch.no_grad():
@@ -382,15 +395,36 @@ class MultipointBAX:
         controls, n_effective = recency_weighted_mean(self.argmin_history, n, self.config.estimate_halflife)
         lo, hi = self.domain.control_bounds
         controls = torch.minimum(torch.maximum(controls, lo), hi)  # a mean of in-box points, up to rounding
+        fallback = None
         with torch.no_grad():
+            vals = vo.evaluate(samples, controls.reshape(1, 1, -1).to(self.device))[:, 0].cpu()
+            if not bool(torch.isfinite(vals).any()):
+                # the average of the minimisers can fall where the objective is defined on no sample (between two
+                # regions where it is, or beyond a boundary the data moved): recommend this estimate's own
+                # minimiser, or else the candidate defined on the most samples, rather than no estimate at all
+                controls, vals, fallback = self._defined_fallback(vo, samples, argmin, candidates, at_candidates)
+                n_effective = 1.0
             at = controls.reshape(1, -1).to(self.device)
-            vals = vo.evaluate(samples, at)[:, 0].cpu()
-            at_mean = float(vo.evaluate(PosteriorMean(self.model), at)[0, 0])
+            at_mean = float(vo.evaluate(self._as_measured(PosteriorMean(self.model)), at)[0, 0])
         ok = torch.isfinite(vals)
         n_ok = int(ok.sum())
         mean = float(vals[ok].mean()) if n_ok else float("nan")
         std = float(vals[ok].std()) if n_ok > 1 else float("nan")
-        return Estimate(controls, mean, std, at_mean, vals, n_ok, argmin, n_effective)
+        return Estimate(controls, mean, std, at_mean, vals, n_ok, argmin, n_effective, fallback)
+
+    def _defined_fallback(self, vo: VirtualObjective, samples: FunctionBatch, argmin: Tensor, candidates: Tensor,
+                          at_candidates: Tensor) -> tuple[Tensor, Tensor, str]:
+        """Controls ``(dc,)`` where the objective is defined on some sample, their values ``(S,)`` and which
+        they are: the estimate's own minimiser if it is, else the candidate (of ``candidates (C, dc)``, values
+        ``at_candidates (S, C)``) defined on the most samples; the minimiser itself if none is."""
+        vals = vo.evaluate(samples, argmin.reshape(1, 1, -1).to(self.device))[:, 0].cpu()
+        if bool(torch.isfinite(vals).any()):
+            return argmin, vals, "minimiser"
+        share = torch.isfinite(at_candidates).double().mean(0)  # (C,)
+        if float(share.max()) == 0.0:
+            return argmin, vals, "none defined"
+        j = int(share.argmax())
+        return candidates[j].detach().cpu(), at_candidates[:, j].detach().cpu(), "most defined candidate"
 
     # -- run loop ------------------------------------------------------------------------------------
     def run(self, problem: MultipointProblem, n_measurements: int, sinks: Sequence = (),

@@ -82,7 +82,13 @@ class ProgressPrinter:
             line += f" {self.display.name} {self.display.format(est.objective_mean, est.objective_std)}"
             if est.n_valid < est.samples.numel():  # a vague model: the procedure failed on some samples there
                 line += f" (on {est.n_valid} of {est.samples.numel()} samples)"
+            if est.fallback is not None:  # the average of the minimisers is defined on no sample
+                line += f" [{est.fallback}: the averaged controls are defined on no sample]"
             line += f"  at {ctl}"
+        failures = report.info.sample_failures
+        if failures:  # the procedure found no valid setting on these samples: say why, not just how many
+            why = ", ".join(f"{reason} {count}" for reason, count in failures.items())
+            line += f"  {sum(failures.values())} of {report.info.n_samples} samples failed ({why})"
         if report.reason:
             line += f"  {'dry' if self.dry_run else 'FAILED'}: {report.reason}"
         for r in self._failed_fits(report):

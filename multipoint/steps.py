@@ -30,6 +30,10 @@ class Estimate:
         objective_at_mean: the virtual objective at ``controls`` on the posterior mean function.
         samples: ``(S,)`` the objective at ``controls`` on each posterior sample (NaN where it failed).
         argmin: ``(dc,)`` this estimate's own minimiser of the expected objective (``controls`` if not given).
+        fallback: ``None`` when ``controls`` is the recency-weighted average; where the objective is defined on no
+            sample at that average, what is recommended instead: ``"minimiser"`` (``argmin``), ``"most defined
+            candidate"`` (the minimiser's candidate defined on the most samples) or ``"none defined"`` (no
+            candidate is defined on any sample: ``argmin``, with NaN statistics).
     """
 
     controls: Tensor
@@ -40,6 +44,7 @@ class Estimate:
     n_valid: int
     argmin: Tensor | None = None
     n_effective: float = 1.0
+    fallback: str | None = None
 
     def __post_init__(self) -> None:
         if self.argmin is None:  # an estimate that averages nothing recommends its own minimiser
@@ -49,7 +54,8 @@ class Estimate:
         return dict(controls=dict(zip(control_names, self.controls.tolist())),
                     objective_mean=self.objective_mean, objective_std=self.objective_std,
                     objective_at_mean=self.objective_at_mean, n_valid=self.n_valid,
-                    argmin=dict(zip(control_names, self.argmin.tolist())), n_effective=self.n_effective)
+                    argmin=dict(zip(control_names, self.argmin.tolist())), n_effective=self.n_effective,
+                    fallback=self.fallback)
 
 
 @dataclass
@@ -67,6 +73,9 @@ class StepInfo:
     fit_report: list | None = None  # per observable, how the step's GP fit went (multipoint.gp_fit.FitReport)
     p_success: float = 1.0  # the feasibility model's P(success) at the point (multipoint.feasibility)
     feasibility_fit: dict | None = None  # how the feasibility classifier's fit went (None: nothing learned yet)
+    sample_failures: dict[str, int] = field(default_factory=dict)  # posterior samples the procedure failed on,
+    #   by reason (Execution.failure_counts); empty when it found a valid setting on every sample
+    n_samples: int = 0  # posterior samples the step ran the virtual objective on (0: none, an initial point)
 
 
 @dataclass

@@ -293,7 +293,8 @@ class RunRecord:
                                predicted_std=None if info.predicted_std is None else info.predicted_std.tolist(),
                                fit=None if info.fit_report is None else [
                                    dict(asdict(r), observable=self._obs[r.observable]) for r in info.fit_report],
-                               p_success=info.p_success, feasibility_fit=info.feasibility_fit))
+                               p_success=info.p_success, feasibility_fit=info.feasibility_fit,
+                               samples=info.n_samples, sample_failures=info.sample_failures))
 
     def on_end(self, result) -> None:
         if result.estimate is not None:

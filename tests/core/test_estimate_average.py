@@ -41,13 +41,19 @@ def test_each_recommendation_weights_the_minimisers_so_far_by_recency(run):
     steps = [n for n, _ in result.estimates]
     assert steps == list(range(6, 17))  # from the first fit on, and the final one at 16
     lo, hi = problem.domain.control_bounds
+    fallbacks = 0
     for n, est in result.estimates:
         own = [(k, e.argmin) for k, e in result.estimates if k <= n]
         w = torch.tensor([0.5 ** ((n - k) / HALFLIFE) for k, _ in own], dtype=torch.float64)
         expected = (w[:, None] * torch.stack([c for _, c in own])).sum(0) / w.sum()
+        if est.fallback is not None:  # the average is defined on no sample: a defined point is recommended
+            fallbacks += 1
+            assert est.fallback in ("minimiser", "most defined candidate") and est.n_valid >= 1
+            continue
         torch.testing.assert_close(est.controls, expected, rtol=0, atol=1e-12)
         assert est.n_effective == pytest.approx(float(w.sum() ** 2 / (w * w).sum()))
         assert bool(((est.controls >= lo) & (est.controls <= hi)).all())
+    assert fallbacks <= 2, f"{fallbacks} of {len(result.estimates)} estimates fell back: the average is rarely tested"
     # the minimisers do move between estimates, so the average is not the latest minimiser
     assert any(not torch.allclose(e.controls, e.argmin) for _, e in result.estimates[1:])
     assert [k for k, _ in bax.argmin_history] == steps
