@@ -1,7 +1,8 @@
-"""Logged Channel Access reads and writes through pyepics, with a dry-run switch.
+"""Logged Channel Access reads, writes and subscriptions through pyepics, with a dry-run switch.
 
 Every ``get`` and ``put`` goes to the event sink (see :mod:`.events`) with a timestamp, whether it worked
-or not. In dry-run mode a ``put`` is logged with ``"skipped": "dry-run"`` and nothing is sent.
+or not, and so does every update of a subscription (:meth:`EpicsIO.subscribe`) when the caller takes it. In
+dry-run mode a ``put`` is logged with ``"skipped": "dry-run"`` and nothing is sent.
 
 pyepics pitfalls handled here: ``get`` returns ``None`` for a PV that does not answer (raised as
 :class:`PVDisconnected`), a put timeout returns -1 instead of raising, and a put reported as done may have
@@ -10,6 +11,7 @@ been refused or clipped by the server, which is why callers read the setpoint ba
 
 from __future__ import annotations
 
+import queue
 import time
 from typing import Any
 
@@ -116,8 +118,89 @@ class EpicsIO:
             raise PVDisconnected(name, f"put did not complete within {self.put_timeout} s")
         self._log("put", name, value, True)
 
+    def subscribe(self, name: str) -> Subscription:
+        """Subscribe to the updates of ``name`` (a Channel Access monitor) and wait for the first one.
+
+        The server sends the PV's current value first, then every change in the order they happen, so a state
+        that lasts less than any poll interval is still seen. The first update is taken (and logged) here, as
+        ``Subscription.first``, so every update :meth:`Subscription.next` gives is a change made since this
+        call. Close the subscription when done (it is a context manager).
+
+        Raises:
+            PVDisconnected: not connected, or no first update within the connection timeout.
+        """
+        sub = Subscription(self, name)
+        try:
+            if not sub.pv.wait_for_connection(timeout=self.connection_timeout):
+                self._log("monitor", name, None, False, error="not connected")
+                raise PVDisconnected(name, "is not connected; no subscription")
+            first = sub.next(self.connection_timeout)
+            if first is None:
+                self._log("monitor", name, None, False, error="no first update")
+                raise PVDisconnected(name, f"sent no monitor update within {self.connection_timeout} s")
+        except BaseException:
+            sub.close()
+            raise
+        sub.first = first
+        return sub
+
     def disconnect(self) -> None:
         """Drop this object's channels (pyepics keeps its own global cache of connections)."""
         for pv in self._pvs.values():
             pv.disconnect()
         self._pvs.clear()
+
+
+_LOST = object()  # queued by the connection callback when the channel goes away
+
+
+class Subscription:
+    """The updates the server sends for one PV (see :meth:`EpicsIO.subscribe`), queued in arrival order.
+
+    pyepics calls back from its own thread; the updates wait in a queue until :meth:`next` takes them, and each
+    one taken is logged then (``"op": "monitor"``, with ``"received"``: the time it arrived).
+    """
+
+    def __init__(self, io: EpicsIO, name: str):
+        self.io, self.name = io, name
+        self.first: Any = None
+        self._updates: queue.SimpleQueue = queue.SimpleQueue()
+        # A PV object of its own: pyepics shares the channel with the unmonitored one that get() uses.
+        self.pv = io._epics.PV(name, auto_monitor=True, callback=self._on_update,
+                               connection_callback=self._on_connection, connection_timeout=io.connection_timeout)
+
+    def _on_update(self, value: Any = None, **_: Any) -> None:
+        self._updates.put((time.time(), value))
+
+    def _on_connection(self, conn: bool = True, **_: Any) -> None:
+        if not conn:
+            self._updates.put((time.time(), _LOST))
+
+    def next(self, timeout: float) -> Any:
+        """The next update's value, waiting up to ``timeout`` seconds (0: only one already queued); ``None``
+        when none came.
+
+        Raises:
+            PVDisconnected: the channel was lost (the updates after a reconnection would not say what was missed).
+        """
+        try:
+            received, value = self._updates.get(timeout=timeout) if timeout > 0 else self._updates.get_nowait()
+        except queue.Empty:
+            return None
+        if value is _LOST:
+            self.io._log("monitor", self.name, None, False, error="disconnected", received=received)
+            raise PVDisconnected(self.name, "disconnected while subscribed")
+        if isinstance(value, np.ndarray) and value.size == 1:
+            value = value.item()
+        self.io._log("monitor", self.name, value, True, received=received)
+        return value
+
+    def close(self) -> None:
+        """End the subscription (the channel stays, for the unmonitored reads)."""
+        self.pv.disconnect()
+
+    def __enter__(self) -> Subscription:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()

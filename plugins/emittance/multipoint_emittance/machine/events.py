@@ -1,8 +1,10 @@
 """The event log: every read and write the adapter makes, with a timestamp, for the run record.
 
-An event is a dict ``{"t": unix time (s), "op": "put" | "get", "pv": str, "value": ..., "ok": bool}``, with
-optional ``"error"`` (why it failed) and ``"skipped"`` (``"dry-run"`` for a put that was not made). Array
-values are summarised (length, min, max, mean) rather than stored whole.
+An event is a dict ``{"t": unix time (s), "op": "put" | "get" | "monitor", "pv": str, "value": ..., "ok": bool}``,
+with optional ``"error"`` (why it failed) and ``"skipped"`` (``"dry-run"`` for a put that was not made). A
+``"monitor"`` event is an update the server sent on a subscription (the wire scan's support PV), logged when the
+adapter takes it, with ``"received"``: the unix time it arrived. Array values are summarised (length, min, max,
+mean) rather than stored whole.
 """
 
 from __future__ import annotations
