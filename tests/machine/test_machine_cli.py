@@ -48,6 +48,15 @@ def test_the_command_plugs_into_a_subcommand_group():
     assert args.bind == "127.0.0.1" and not args.allow_remote
 
 
+def test_the_wire_fault_flags_reach_the_simulated_injector():
+    from multipoint_emittance.machine.ioc_cli import build, configure_parser
+
+    args = configure_parser(argparse.ArgumentParser()).parse_args(
+        ["--backend", "analytic", "--fault-wire-no-start", "--fault-wire-delay", "2.5"])
+    faults = build(args).faults
+    assert (faults.wire_no_start, faults.wire_delay) == (1, 2.5)
+
+
 def test_served_on_every_interface_the_client_hint_names_an_address_a_client_can_use():
     """With --allow-remote --bind 0.0.0.0 the hint must not say EPICS_CA_ADDR_LIST=0.0.0.0 (no client can search
     there): it names this host's own address, one a server here can listen on and a client connect to."""

@@ -245,7 +245,8 @@ class SimulationConfig(FrozenConfig):
     ramp_delay_s: float = Field(default=0.2, ge=0)
     ramp_rate: float = Field(default=5.0, gt=0, description="machine units per second")
     readback_noise: float = Field(default=0.0, ge=0, description="rms, machine units")
-    wire_scan_s: float = Field(default=18.0, ge=0)
+    wire_scan_s: float = Field(default=18.0, ge=0, description=(
+        "s a wire scan runs (plus its pickup, at most 0.05 s): a scan can be shorter than the adapter's poll_s"))
     wire_noise: float = Field(default=0.03, ge=0, description="relative rms size error")
     frame_period_s: float = Field(default=0.1, gt=0)
     image_width: int = Field(default=128, ge=16)

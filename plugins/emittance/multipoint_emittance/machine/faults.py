@@ -7,6 +7,8 @@ Each switch is the PV ``<simulation.fault_prefix>FAULT:<NAME>``:
 - ``NO_BEAM`` (0/1): rate and permit go to 0; screens show no beam; wire scans fail.
 - ``CORRUPT_IMAGES`` (int): the next N image reads by a client get garbage (-1: all of them).
 - ``WIRE_DELAY`` (s): extra duration of every wire scan.
+- ``WIRE_NO_START`` (0/1): a wire-scan request is taken (the support PV reads the request value) but no scan
+  starts, as when nothing picks requests up.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ class Faults:
     no_beam: int = 0
     corrupt_images: int = 0
     wire_delay: float = 0.0
+    wire_no_start: int = 0
 
     @staticmethod
     def pv_name(prefix: str, field: str) -> str:

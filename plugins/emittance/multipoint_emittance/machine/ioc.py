@@ -6,10 +6,10 @@ Served for one :class:`~.config.MachineConfig`:
   IOC, and a readback (``BACT``) that starts ramping after ``ramp_delay_s`` at ``ramp_rate`` per second;
 - beam-state PVs (rate, permit) as enum records with the simulation's state strings (``enum_states``);
 - every diagnostic of the configuration: wire scanners as PyEmittance drives them (a support PV, an ao
-  record: a put of ``request_value`` starts a scan, it reads ``running_value`` while the scan runs and
-  ``idle_value`` when the sizes are in; the rms sizes as ao records in the configured unit; the abort as a
-  motor record's ``STOP`` field) and OTR screens (image waveform at ``frame_period_s``, size, counter,
-  resolution, background image);
+  record: a put of ``request_value`` starts a scan, ``min(WIRE_PICKUP_S, wire_scan_s)`` later it reads
+  ``running_value``, and ``wire_scan_s`` after that ``idle_value``, the sizes in; the rms sizes as ao records
+  in the configured unit; the abort as a motor record's ``STOP`` field) and OTR screens (image waveform at
+  ``frame_period_s``, size, counter, resolution, background image);
 - fault switches (see :mod:`.faults`).
 
 Beam sizes come from the backend at the magnets' readbacks. Every put received over Channel Access is
@@ -36,6 +36,7 @@ from .config import SIZE_UNITS, MachineConfig, MagnetConfig, OtrConfig, WireConf
 from .faults import Faults
 
 RAMP_STEP_S = 0.02  # readback update period while ramping
+WIRE_PICKUP_S = 0.05  # from a wire-scan request to the running state (shortened to wire_scan_s if that is less)
 
 OnWrite = Callable[[Any], Any]
 
@@ -292,7 +293,7 @@ class SimulatedInjector:
         running = self._wire_tasks.get(name)
         if running is not None and not running.done():
             return w.running_value  # a scan in progress ignores new requests
-        if value == w.request_value:
+        if value == w.request_value and not self.faults.wire_no_start:
             self._wire_tasks[name] = asyncio.get_running_loop().create_task(self._wire_scan(name, w))
         return value
 
@@ -304,7 +305,7 @@ class SimulatedInjector:
 
     async def _wire_scan(self, name: str, w: WireConfig) -> None:
         scan = self._ch(w.scan_pv)
-        await asyncio.sleep(min(0.05, self.sim.wire_scan_s))  # the support script picks the request up
+        await asyncio.sleep(min(WIRE_PICKUP_S, self.sim.wire_scan_s))  # the support script picks the request up
         await scan.write(w.running_value)
         await asyncio.sleep(self.sim.wire_scan_s + self.faults.wire_delay)
         scale = SIZE_UNITS[w.size_unit]

@@ -71,6 +71,8 @@ def configure_parser(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
                    help="the next N image reads get garbage (-1: all)")
     f.add_argument("--fault-wire-delay", metavar="S", type=_positive("--fault-wire-delay"), default=0.0,
                    help="extra seconds per wire scan")
+    f.add_argument("--fault-wire-no-start", action="store_true",
+                   help="wire-scan requests are taken but no scan starts")
     return p
 
 
@@ -99,7 +101,8 @@ def build(args: argparse.Namespace):
     torch.set_num_threads(1)  # one small evaluation per readback change: threads only contend
 
     faults = Faults(disconnect=args.fault_disconnect, stuck=args.fault_stuck, no_beam=int(args.fault_no_beam),
-                    corrupt_images=args.fault_corrupt_images, wire_delay=args.fault_wire_delay)
+                    corrupt_images=args.fault_corrupt_images, wire_delay=args.fault_wire_delay,
+                    wire_no_start=int(args.fault_wire_no_start))
     backends = {name: make_backend(config, name, args.backend) for name in config.diagnostics}
     return SimulatedInjector(config, backends, faults, put_log=args.put_log, seed=args.seed)
 
