@@ -20,7 +20,9 @@ from multipoint_emittance.machine.config import MachineConfig, _merge, load_mach
 
 # Tiny waits so that the suite is fast; the logic is the same as with the real machine's seconds.
 # The analytic beam is the tests' oracle (a test that wants the simulator passes --backend simulator).
-FAST_IOC_ARGS = ["--backend", "analytic", "--ramp-delay", "0.01", "--ramp-rate", "200", "--wire-scan-time", "0.05", "--frame-period", "0.02"]
+WIRE_SCAN_S = 0.05  # s a simulated wire scan runs
+FAST_IOC_ARGS = ["--backend", "analytic", "--ramp-delay", "0.01", "--ramp-rate", "200",
+                 "--wire-scan-time", str(WIRE_SCAN_S), "--frame-period", "0.02"]
 FAST_OVERRIDES = {
     "timing": {"settle_s": 0.0, "magnet_timeout_s": 1.0, "poll_s": 0.01, "connection_timeout_s": 1.0,
                "put_timeout_s": 2.0},

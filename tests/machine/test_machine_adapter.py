@@ -9,9 +9,11 @@ from __future__ import annotations
 import pytest
 import torch
 
-from ioc_helpers import caget, caput, fast_config
+from ioc_helpers import WIRE_SCAN_S, caget, caput, fast_config
 from multipoint_emittance.machine.adapter import MachineAdapter
 from multipoint_emittance.machine.backend import analytic_backend, true_sizes
+from multipoint_emittance.machine.config import load_machine_config
+from multipoint_emittance.machine.ioc import WIRE_PICKUP_S
 from multipoint_emittance.machine.errors import MachineUnsafe
 from multipoint_emittance.machine.events import MemoryEventLog
 
@@ -166,6 +168,46 @@ def test_slow_wire_scan_times_out_is_aborted_and_the_next_scan_works(lcls_ioc):
     assert after.reasons == [None]
 
 
+def test_a_wire_scan_shorter_than_the_poll_interval_is_measured(lcls_ioc):
+    """The test IOC's scan (its pickup, then WIRE_SCAN_S running) is over well within LCLS's poll interval:
+    polls of the support PV would read the request, then idle, never the running state; the scan must count."""
+    poll_s = load_machine_config("lcls").diagnostics["WS02"].poll_s
+    assert min(WIRE_PICKUP_S, WIRE_SCAN_S) + WIRE_SCAN_S < poll_s  # the premise: the scan fits between two polls
+    cfg = fast_config("lcls", diagnostics={"WS02": {"poll_s": poll_s}})
+    wire = cfg.diagnostics["WS02"]
+    n_puts = len(lcls_ioc.puts())
+    with MachineAdapter(cfg) as machine:
+        out = machine.beam_sizes(*_rows(-3.0, -5.0))
+        last = [caget(wire.x_rms_pv), caget(wire.y_rms_pv)]  # what the IOC simulated for the last scan
+    assert out.reasons == [None, None]
+    torch.testing.assert_close(out.sigma[1], torch.tensor(last, dtype=torch.float64) * 1e-6, rtol=1e-12, atol=0)
+    truth = analytic_backend(cfg, "WS02")
+    for i, q in enumerate([-3.0, -5.0]):
+        sx, sy = true_sizes(truth, CONTROLS, q)
+        # 3% wire noise: 5 sigma bounds
+        assert abs(out.sigma[i, 0] - sx) < 0.15 * sx and abs(out.sigma[i, 1] - sy) < 0.15 * sy
+    puts = [p["pv"] for p in lcls_ioc.puts()[n_puts:]]
+    assert puts.count(wire.scan_pv) == 2 and wire.abort_pv not in puts  # one request per scan, none aborted
+    _assert_restored(lcls_ioc, cfg)
+
+
+def test_a_wire_scan_that_never_starts_fails_naming_the_pv_and_the_value_read(lcls_ioc, cfg):
+    wire = cfg.diagnostics["WS02"]
+    with MachineAdapter(cfg) as machine:
+        caput(FAULT + "WIRE_NO_START", 1)
+        try:
+            out = machine.beam_sizes(*_rows(-3.0))
+        finally:
+            caput(FAULT + "WIRE_NO_START", 0)
+            caput(wire.scan_pv, wire.idle_value)  # the request left pending: as the shared IOC was before
+        after = machine.beam_sizes(*_rows(-3.0))
+    reason = ("wire scan did not start: SIOC:SYS0:ML01:AO020 never read 2 (running) within 1 s of the request; "
+              "SIOC:SYS0:ML01:AO020 reads 1")
+    assert out.reasons == [reason] and torch.isnan(out.sigma).all()  # a start failure is not retried (not bad beam)
+    assert after.reasons == [None]
+    _assert_restored(lcls_ioc, cfg)
+
+
 def test_otr_sizes_match_the_beam(lcls_ioc, cfg):
     # OTR2's size and counter PVs are unverified: a live run on the simulated IOC needs the override
     with MachineAdapter(cfg, diagnostic="OTR2", allow_unverified_pvs=True) as machine:
@@ -249,7 +291,8 @@ def test_events_go_to_a_json_lines_file(lcls_ioc, cfg, tmp_path):
         machine.beam_sizes(*_rows(-2.5))
     events = [json.loads(line) for line in path.read_text().splitlines()]
     ops = {e["op"] for e in events}
-    assert ops == {"get", "put"} and all(isinstance(e["t"], float) and e["ok"] for e in events)
+    assert ops == {"get", "put", "monitor"} and all(isinstance(e["t"], float) and e["ok"] for e in events)
+    assert all(e["received"] <= e["t"] for e in events if e["op"] == "monitor")
     assert any(e["op"] == "put" and e["pv"] == "QUAD:IN20:525:BCTRL" and e["value"] == -2.5 for e in events)
 
 

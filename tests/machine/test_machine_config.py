@@ -41,6 +41,10 @@ def _write(tmp_path, mutate):
         (lambda d: d["scan_quad"].pop("length_m"), ["scan_quad.length_m", "missing"]),
         (lambda d: d["simulation"]["initial"].pop("Q5"), ["simulation.initial keys", "expected exactly"]),
         (lambda d: d["simulation"]["drive_limits"].update(CQ1=[-0.01, 0.01]), ["CQ1 bounds", "drive_limits"]),
+        (lambda d: d["diagnostics"]["WS02"].update(idle_value=2), ["diagnostics.WS02.wire.idle_value", "got 2",
+                                                                     "a value other than running_value=2"]),
+        (lambda d: d["diagnostics"]["WS02"].update(running_value=1), ["diagnostics.WS02.wire.running_value", "got 1",
+                                                                        "a value other than request_value=1"]),
     ],
 )
 def test_bad_files_name_field_value_and_expectation(tmp_path, mutate, expected):

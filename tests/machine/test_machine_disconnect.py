@@ -41,3 +41,25 @@ def test_a_lost_magnet_pv_stops_cleanly_and_restores_the_others(own_lcls_ioc, cf
     assert err.value.restored is False
     _assert_restored(own_lcls_ioc, cfg)
     _assert_no_put_outside_limits(own_lcls_ioc, cfg)
+
+
+def test_the_wire_support_pv_lost_during_a_scan_fails_the_measurement_at_once(own_lcls_ioc, cfg):
+    """The subscription hears of the lost channel: the measurement fails with that reason, not a scan timeout."""
+    wire = cfg.diagnostics["WS02"]
+    events = []
+
+    def sink(event):
+        events.append(event)
+        if event["op"] == "put" and event["pv"] == wire.scan_pv:  # the scan was requested: lose its PV now
+            caput(FAULT + "DISCONNECT", wire.scan_pv)
+
+    caput(FAULT + "WIRE_DELAY", 30.0)  # longer than the scan timeout: only the lost PV can end the wait early
+    try:
+        with MachineAdapter(cfg, event_log=sink) as machine:
+            out = machine.beam_sizes(*_rows(-3.0))
+    finally:
+        caput(FAULT + "DISCONNECT", "")
+    assert out.reasons == [f"diagnostic PV lost: PV {wire.scan_pv} disconnected while subscribed"]
+    lost = [e for e in events if e["op"] == "monitor" and not e["ok"]]
+    assert [e.get("error") for e in lost] == ["disconnected"] and wire.abort_pv not in [e["pv"] for e in events]
+    _assert_restored(own_lcls_ioc, cfg)

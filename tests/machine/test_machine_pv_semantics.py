@@ -3,8 +3,8 @@ PyEmittance's support PV, the record types the simulated IOC serves, and the ref
 
 Oracles: the public procedures (SLAC-ML/Badger-Plugins ``environments/lcls/__init__.py`` compares
 ``PC_RATE`` / ``BEAMPMSV`` as strings; slaclab/PyEmittance ``pyemittance/wire_io.py`` writes 1 to
-``SIOC:SYS0:ML01:AO020``, sees 2 while the scan runs and 0 when done), the Channel Access field types a client
-sees, and the IOC's record of every put.
+``SIOC:SYS0:ML01:AO020``, sees 2 while the scan runs and 0 when done; the adapter sees them on a subscription),
+the Channel Access field types a client sees, and the IOC's record of every put.
 """
 
 from __future__ import annotations
@@ -65,10 +65,12 @@ def test_wire_scan_follows_the_pyemittance_procedure(lcls_ioc):
         out = machine.beam_sizes(*ROW)
     assert out.reasons == [None] and torch.isfinite(out.sigma).all()
     scan = [e for e in events.events if e["pv"] == wire.scan_pv]
-    assert (scan[0]["op"], scan[0]["value"]) == ("put", wire.request_value)
-    reads = [e["value"] for e in scan[1:]]
-    running = reads.index(wire.running_value)  # the scan was seen running, then idle again
-    assert wire.idle_value in reads[running:]
+    # subscribed first (the current value, idle), then the request, then what the support PV showed after it
+    assert [(e["op"], e["value"]) for e in scan[:2]] == [("monitor", wire.idle_value), ("put", wire.request_value)]
+    assert all(e["op"] in ("monitor", "get") for e in scan[2:])
+    seen = [e["value"] for e in scan[2:]]
+    running = seen.index(wire.running_value)  # the scan was seen running, then idle again
+    assert wire.idle_value in seen[running:]
     last_idle = max(i for i, e in enumerate(events.events) if e["pv"] == wire.scan_pv)
     size_reads = [i for i, e in enumerate(events.events) if e["pv"] in (wire.x_rms_pv, wire.y_rms_pv)]
     assert len(size_reads) == 2 and min(size_reads) > last_idle  # sizes read only after the scan is done

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
 import yaml
-from pydantic import AfterValidator, Field, ValidationError, field_validator, model_validator
+from pydantic import AfterValidator, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
 from multipoint.config import FrozenConfig
 
@@ -118,11 +118,19 @@ class WireConfig(FrozenConfig):
     """A wire scan requested through a support PV, as PyEmittance runs one at LCLS (GitHub slaclab/PyEmittance,
     ``pyemittance/wire_io.py``; PVs in ``pyemittance/configs/LCLS_WS02/meas_pv_info.json``).
 
-    Procedure: write ``request_value`` to ``scan_pv``; within ``start_timeout_s`` it must read
-    ``running_value`` (else the scan did not start); wait until it reads ``idle_value`` again (at most
-    ``scan_timeout_s``; then ``abort_pv`` gets ``abort_value`` if given), wait ``after_scan_s`` (PyEmittance
-    waits 3 s "to not break the wire scanner"), then read ``x_rms_pv``/``y_rms_pv`` in ``size_unit``. No
-    public source has an error PV for these sizes: each gets ``relative_error`` (PyEmittance assumes 2%).
+    Procedure: subscribe to ``scan_pv`` (a Channel Access monitor), then write ``request_value`` to it; within
+    ``start_timeout_s`` it must show ``running_value`` (else the scan did not start); wait until it shows
+    ``idle_value`` again (at most ``scan_timeout_s``; then ``abort_pv`` gets ``abort_value`` if given), wait
+    ``after_scan_s`` (PyEmittance waits 3 s "to not break the wire scanner"), then read ``x_rms_pv``/``y_rms_pv``
+    in ``size_unit``. No public source has an error PV for these sizes: each gets ``relative_error``
+    (PyEmittance assumes 2%).
+
+    The states are taken from the monitor's updates, which the server sends for every change in order: a scan
+    over within a poll interval is still seen running, then idle (PyEmittance reads the PV once, 1 s after the
+    request, and skips the scan unless it reads 2, so it misses a scan shorter than that). Whenever the monitor
+    has been quiet for ``poll_s`` the PV is also read directly (a backstop), and a timeout names the value read
+    then. The request going back to idle without the running state seen is not taken for a scan: it cannot be
+    told from a refused request, after which the size PVs still hold the previous scan's sizes.
     """
 
     type: Literal["wire"]
@@ -140,12 +148,21 @@ class WireConfig(FrozenConfig):
     size_unit: Literal["m", "mm", "um"] = "um"
     relative_error: float = Field(default=0.02, gt=0)
     scan_timeout_s: float = Field(default=60.0, gt=0)
-    poll_s: float = Field(default=0.2, gt=0)
+    poll_s: float = Field(default=0.2, gt=0, description="s without a monitor update before scan_pv is read")
     min_size_m: float = Field(default=5e-6, gt=0)
     max_size_m: float = Field(default=2e-3, gt=0)
     retries: int = Field(default=1, ge=0, description="extra attempts after a bad scan")
     design_beta_m: float | None = None
     design_alpha: float | None = None
+
+    @field_validator("running_value", "idle_value")
+    @classmethod
+    def _distinct_states(cls, v: float, info: ValidationInfo) -> float:
+        # Each state of scan_pv must be told from the others (the earlier fields are validated first).
+        for other in ("request_value", "running_value"):
+            if other != info.field_name and info.data.get(other) == v:
+                raise ValueError(f"expected a value other than {other}={v:g} (each state of scan_pv its own value)")
+        return v
 
     def read_pvs(self) -> list[str]:
         """Every PV the adapter reads (for connection checks)."""

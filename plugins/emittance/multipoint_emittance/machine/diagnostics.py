@@ -13,7 +13,7 @@ import numpy as np
 
 from . import otr
 from .config import SIZE_UNITS, BeamStateConfig, OtrConfig, WireConfig
-from .epics_io import EpicsIO
+from .epics_io import EpicsIO, Subscription
 from .errors import BadBeam, MeasurementFailed, PVDisconnected
 
 Sizes = tuple[np.ndarray, np.ndarray]
@@ -54,11 +54,14 @@ def wait_for_beam(io: EpicsIO, cfg: BeamStateConfig) -> None:
 
 
 def _wire_once(io: EpicsIO, cfg: WireConfig) -> Sizes:
-    io.put(cfg.scan_pv, cfg.request_value)
-    _wait_for_state(io, cfg, lambda v: v == cfg.running_value, cfg.start_timeout_s,
-                    f"wire scan did not start: {cfg.scan_pv} never read {cfg.running_value:g}", abort=False)
-    _wait_for_state(io, cfg, lambda v: v == cfg.idle_value, cfg.scan_timeout_s,
-                    f"wire scan did not finish within {cfg.scan_timeout_s:g} s", abort=True)
+    # Subscribed before the request: a scan over within a poll interval still shows every state it went through.
+    with io.subscribe(cfg.scan_pv) as updates:
+        io.put(cfg.scan_pv, cfg.request_value)
+        _wait_for_state(io, cfg, updates, cfg.running_value, cfg.start_timeout_s,
+                        f"wire scan did not start: {cfg.scan_pv} never read {cfg.running_value:g} (running) "
+                        f"within {cfg.start_timeout_s:g} s of the request", abort=False)
+        _wait_for_state(io, cfg, updates, cfg.idle_value, cfg.scan_timeout_s,
+                        f"wire scan did not finish within {cfg.scan_timeout_s:g} s", abort=True)
     if cfg.after_scan_s > 0:
         time.sleep(cfg.after_scan_s)
     sigma = np.array([io.get_float(cfg.x_rms_pv), io.get_float(cfg.y_rms_pv)]) * SIZE_UNITS[cfg.size_unit]
@@ -69,19 +72,31 @@ def _wire_once(io: EpicsIO, cfg: WireConfig) -> Sizes:
     return sigma, cfg.relative_error * sigma
 
 
-def _wait_for_state(io: EpicsIO, cfg: WireConfig, reached, timeout_s: float, failure: str, abort: bool) -> None:
-    """Poll ``cfg.scan_pv`` until ``reached(value)``; after ``timeout_s`` abort (if asked and configured) and fail."""
+def _wait_for_state(io: EpicsIO, cfg: WireConfig, updates: Subscription, target: float, timeout_s: float,
+                    failure: str, abort: bool) -> None:
+    """Wait until ``cfg.scan_pv`` shows ``target``: in its next monitor updates, or in a direct read whenever
+    the monitor has been quiet for ``cfg.poll_s``. After ``timeout_s``, the updates still queued and one last
+    read decide; then abort (if asked and configured) and fail naming the value read."""
     deadline = time.monotonic() + timeout_s
     while True:
-        value = io.get_float(cfg.scan_pv)
-        if reached(value):
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            break
+        value = updates.next(min(cfg.poll_s, remaining))
+        if value is None:  # nothing new for a poll interval: ask the server (a backstop, logged like any read)
+            value = io.get_float(cfg.scan_pv)
+        if float(value) == target:
             return
-        if time.monotonic() >= deadline:
-            if abort and cfg.abort_pv is not None:
-                io.put(cfg.abort_pv, cfg.abort_value)
-                failure += f" (aborted: {cfg.abort_pv}={cfg.abort_value:g})"
-            raise MeasurementFailed(f"{failure}; {cfg.scan_pv} reads {value:g}")
-        time.sleep(cfg.poll_s)
+    while (value := updates.next(0)) is not None:
+        if float(value) == target:
+            return
+    value = io.get_float(cfg.scan_pv)
+    if value == target:
+        return
+    if abort and cfg.abort_pv is not None:
+        io.put(cfg.abort_pv, cfg.abort_value)
+        failure += f" (aborted: {cfg.abort_pv}={cfg.abort_value:g})"
+    raise MeasurementFailed(f"{failure}; {cfg.scan_pv} reads {value:g}")
 
 
 def measure_wire(io: EpicsIO, cfg: WireConfig) -> Sizes:
