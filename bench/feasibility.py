@@ -3,7 +3,9 @@
 For every (problem, seed, arm) one Multipoint-BAX run of ``--measurements`` measurements, the estimate refreshed
 after every measurement; ``on`` is the default (``BAXConfig.feasibility.enabled``), ``off`` the same with the
 feasibility model disabled (the optimiser as it was before it: failures are left out of the model and
-nothing else). Per run:
+nothing else), ``unmasked`` the feasibility model on but the virtual objective's scans run over every setting
+on the samples (``feasibility.mask_virtual=false``: the samples' values where nothing can be measured are the
+model's extrapolation). Per run:
 
 - the share of model-based measurements (every one after the initial random design) that failed;
 - measurements until the true objective at the recommended controls stays within 5% of the optimum to the end
@@ -52,8 +54,9 @@ def run_one(problem_name: str, seed: int, arm: str, n: int, options: dict, bax: 
     from multipoint.registry import make_problem
 
     problem = make_problem(problem_name, **{**options, "seed": seed})
+    arm_settings = {"enabled": arm != "off", **({"mask_virtual": False} if arm == "unmasked" else {})}
     cfg = BAXConfig.model_validate({**bax, "seed": seed, "feasibility": {**bax.get("feasibility", {}),
-                                                                      "enabled": arm == "on"}})
+                                                                      **arm_settings}})
     solver = MultipointBAX.for_problem(problem, cfg)
     kinds, p_success = [], []
 
@@ -80,7 +83,7 @@ def run_one(problem_name: str, seed: int, arm: str, n: int, options: dict, bax: 
 def summarise(runs: list[dict]) -> list[dict]:
     rows = []
     for problem in sorted({r["problem"] for r in runs}):
-        for arm in ("off", "on"):
+        for arm in ("off", "unmasked", "on"):
             rs = [r for r in runs if r["problem"] == problem and r["arm"] == arm]
             if not rs:
                 continue
@@ -123,7 +126,9 @@ def main(argv=None) -> int:
     ap.add_argument("--problems", nargs="+", default=["toy-cutoff", "toy-parabola"])
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--first-seed", type=int, default=0)
-    ap.add_argument("--arms", nargs="+", default=["off", "on"], choices=["off", "on"])
+    ap.add_argument("--arms", nargs="+", default=["off", "on"], choices=["off", "unmasked", "on"],
+                    help="off: no feasibility model; on: the default (the virtual objective sees unmeasurable "
+                    "settings as failed); unmasked: the feasibility model on, the samples' scans unmasked")
     ap.add_argument("--measurements", type=int, default=60)
     ap.add_argument("--options", default="{}", help="JSON problem options (every problem)")
     ap.add_argument("--bax", default='{"n_samples": 16, "n_features": 512}', help="JSON BAXConfig fields, both arms")
