@@ -381,9 +381,28 @@ def summary_markdown(data: RunData, feasibility_figure: bool = False) -> str:
         if feasibility_figure:
             lines += ["", f"Where they failed, over the model's belief: [{FEASIBILITY_FIGURE}]({FEASIBILITY_FIGURE})."]
         lines.append("")
+    lines += _sample_failure_lines(data)
     figures = FIGURES + ((FEASIBILITY_FIGURE,) if feasibility_figure else ())
     lines += ["## Figures", ""] + [f"![{f[:-4]}]({f})" for f in figures] + [""]
     return "\n".join(lines)
+
+
+def _sample_failure_lines(data: RunData) -> list[str]:
+    """The summary's section on posterior samples the procedure failed on, by reason (none if it never did)."""
+    model_steps = [r for r in data.steps.values() if r.get("samples")]
+    failures: Counter = Counter()
+    for r in model_steps:
+        failures.update(r.get("sample_failures") or {})
+    if not failures:
+        return []
+    total = sum(r["samples"] for r in model_steps)
+    hit = sum(1 for r in model_steps if r.get("sample_failures"))
+    lines = ["## Posterior samples the procedure failed on", "",
+             f"On {hit} of {len(model_steps)} model-based steps the objective's procedure found no valid setting on "
+             f"some posterior samples: {sum(failures.values())} of {total} sample runs "
+             f"({100 * sum(failures.values()) / total:.0f}%). Such a sample does not steer the next measurement.",
+             "", "| reason | sample runs |", "|---|---|"]
+    return lines + [f"| {r} | {c} |" for r, c in failures.most_common()] + [""]
 
 
 def write_report(run_dir: str | Path, out: str | Path | None = None) -> list[Path]:

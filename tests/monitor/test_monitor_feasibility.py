@@ -79,3 +79,32 @@ def test_report_of_a_run_without_failures_has_no_feasibility_figure(tmp_path):
                  "--quiet"]) == 0
     written = write_report(tmp_path / "r")
     assert not any(p.name == "feasibility.png" for p in written)
+
+
+def test_the_record_console_and_report_count_the_samples_the_procedure_failed_on(tmp_path, capsys):
+    """A toy-cutoff whose sweep is measurable only below z = -1.5 (declared: the initial design stays there): two of
+    the 7 settings, too few for the quadratic fit, so on the samples as the experiment would see them the
+    procedure fails everywhere, and says why."""
+    from multipoint.cli import main
+    from multipoint.report import write_report
+
+    cfg = tmp_path / "fast.yaml"
+    config = {"bax": dict(FAST_CONFIG["bax"]), "problem": {"scan_points": 7, "seed": 5, "cutoff_at_0": -1.5,
+                                                             "cutoff_slope": 0.0, "known_constraint": True}}
+    cfg.write_text(yaml.safe_dump(config))
+    rc = main(["run", "toy-cutoff", "--measurements", "8", "--config", str(cfg), "--out", str(tmp_path / "r")])
+    assert rc == 3  # finished with warnings: most measurements failed, no estimate
+    console = capsys.readouterr().err
+    steps = read_jsonl(tmp_path / "r" / "steps.jsonl")
+    model_based = [r for r in steps if r["kind"] != "initial"]
+    assert model_based
+    for r in model_based:
+        assert r["samples"] == FAST_CONFIG["bax"]["n_samples"]
+        assert r["sample_failures"] == {"the scan's reduction gave no value": r["samples"]}, r["sample_failures"]
+        assert f"{r['samples']} of {r['samples']} samples failed (the scan's reduction gave no value" in console
+    estimates = read_jsonl(tmp_path / "r" / "estimates.jsonl")
+    assert estimates and all(e["fallback"] == "none defined" for e in estimates)
+    write_report(tmp_path / "r", tmp_path / "rep")
+    summary = (tmp_path / "rep" / "summary.md").read_text()
+    total = sum(r["samples"] for r in model_based)
+    assert f"{total} of {total} sample runs (100%)" in summary
