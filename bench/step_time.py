@@ -35,7 +35,7 @@ import subprocess
 import sys
 import time
 
-PROBLEMS = ("toy-parabola", "emittance-lcls-sim", "emittance-lcls-nn")
+PROBLEMS = ("toy-parabola", "emittance-lcls-sim", "emittance-lcls-nn", "emittance-lcls-sim-wire", "toy-peak-cutoff")
 PHASES = ("fit", "sampling", "virtual_objective", "acquisition", "total", "estimate")
 
 
@@ -50,11 +50,13 @@ def make_problem(name: str, controls: int, seed: int):
 
     if name == "toy-parabola":
         return make(name, n_controls=controls, seed=seed)
+    if name.startswith("toy-"):
+        return make(name, seed=seed)
     return make(name, relative_noise=0.1, seed=10_000 + seed)
 
 
 def time_configuration(problem_name: str, controls: int, n: int, samples: int, repeats: int, cold: int,
-                       threads: int, device: str, seed: int = 0) -> dict:
+                       threads: int, device: str, seed: int = 0, overrides: dict | None = None) -> dict:
     """Seconds per phase of ``repeats`` warm and ``cold`` cold steps from ``n`` random measurements (one child)."""
     import torch
 
@@ -64,7 +66,8 @@ def time_configuration(problem_name: str, controls: int, n: int, samples: int, r
     torch.set_num_threads(threads)
     keep_freed_memory()  # as `multipoint run` does
     problem = make_problem(problem_name, controls, seed)
-    config = BAXConfig(n_samples=samples, seed=seed, **({} if device == "cpu" else {"device": device}))
+    config = BAXConfig.model_validate({**(overrides or {}), "n_samples": samples, "seed": seed,
+                                       **({} if device == "cpu" else {"device": device})})
     bax = MultipointBAX.for_problem(problem, config)
     gen = torch.Generator().manual_seed(seed)
 
@@ -95,7 +98,8 @@ def time_configuration(problem_name: str, controls: int, n: int, samples: int, r
             for k, v in parts.items():
                 runs[kind].setdefault(k, []).append(v)
     out = {"problem": problem_name, "controls": problem.domain.dc, "n": n, "samples": samples, "threads": threads,
-           "device": device, "first_step_seconds": first, "rss_after_setup_mb": rss_setup, "peak_rss_mb": _rss_mb()}
+           "device": device, "overrides": overrides or {}, "feasibility_active": bax.feasibility.active,
+           "first_step_seconds": first, "rss_after_setup_mb": rss_setup, "peak_rss_mb": _rss_mb()}
     for kind, parts in runs.items():
         if parts:
             out[kind] = {"steps": len(parts["total"]),
@@ -163,6 +167,9 @@ def main(argv=None) -> int:
     ap.add_argument("--controls", type=int, nargs="+", default=[3], help="controls of toy-parabola (1 to 10)")
     ap.add_argument("--device", default="cpu", help="torch device of the step (BAXConfig.device), e.g. cuda")
     ap.add_argument("--out", help="also write the JSON here")
+    ap.add_argument("--bax", default="{}", help="JSON BAXConfig fields of every configuration, e.g. "
+                    "'{\"feasibility\": {\"mask_virtual\": false}}' (emittance-lcls-sim-wire and toy-peak-cutoff fail "
+                    "in part of their domain, so their feasibility model is active)")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
@@ -182,7 +189,8 @@ def main(argv=None) -> int:
             for n in args.n:
                 for threads in args.threads:
                     spec = dict(problem_name=problem, controls=controls or 3, n=n, samples=args.samples,
-                                repeats=args.repeats, cold=args.cold, threads=threads, device=args.device)
+                                repeats=args.repeats, cold=args.cold, threads=threads, device=args.device,
+                                overrides=json.loads(args.bax))
                     results.append(run_child(spec))
                     print(json.dumps({k: results[-1].get(k) for k in ("problem", "controls", "n", "threads")}
                                      | {"warm_total": results[-1].get("warm", {}).get("median_seconds", {}).get("total"),
@@ -192,7 +200,7 @@ def main(argv=None) -> int:
               "loadavg_before": list(load_before), "loadavg_after": list(os.getloadavg()),
               "wall_seconds": time.perf_counter() - t0, "device": args.device,
               "settings": {"samples": args.samples, "repeats": args.repeats, "cold": args.cold,
-                           "emittance_noise": 0.1},
+                           "emittance_noise": 0.1, "bax": json.loads(args.bax)},
               "results": results, "growth": growth(results)}
     text = json.dumps(result, indent=2)
     print(text)
