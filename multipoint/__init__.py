@@ -4,7 +4,7 @@ The public API, layered like botorch (each layer imports only the ones above it)
 
 - :mod:`multipoint.domain`: :class:`JointDomain`, :class:`Variable`, :func:`control`, :func:`measurement`
 - :mod:`multipoint.problem`: :class:`MultipointProblem`, :class:`Capabilities`, :class:`Measurements`,
-  :class:`KnownOptimum`, :class:`ObjectiveDisplay`
+  :class:`KnownOptimum`, :class:`NamedTruth`, :class:`ObjectiveDisplay`
 - :mod:`multipoint.virtual`: :class:`VirtualObjective`, :class:`ScanObjective`, :class:`Execution`
 - :mod:`multipoint.model`: :class:`ObservableModel`, :class:`ModelConfig`
 - :mod:`multipoint.samples`: :class:`PathwiseSamples`, :class:`PosteriorMean`
@@ -13,13 +13,15 @@ The public API, layered like botorch (each layer imports only the ones above it)
 """
 
 from .domain import DomainError, JointDomain, Variable, control, measurement
-from .problem import Capabilities, KnownOptimum, Measurements, MultipointProblem, ObjectiveDisplay, ObjectiveQuery
+from .problem import (Capabilities, KnownOptimum, Measurements, MultipointProblem, NamedTruth, ObjectiveDisplay,
+                      ObjectiveQuery)
 from .virtual import (Execution, ExecutionShapeError, FunctionBatch, MinimiserConfig, ScanObjective, ScanResult,
                       VirtualObjective, minimise_batched)
 
 __all__ = [
     "DomainError", "JointDomain", "Variable", "control", "measurement",
-    "Capabilities", "KnownOptimum", "Measurements", "MultipointProblem", "ObjectiveDisplay", "ObjectiveQuery",
+    "Capabilities", "KnownOptimum", "Measurements", "MultipointProblem", "NamedTruth", "ObjectiveDisplay",
+    "ObjectiveQuery",
     "Execution", "ExecutionShapeError", "FunctionBatch", "MinimiserConfig", "ScanObjective", "ScanResult",
     "VirtualObjective", "minimise_batched",
 ]

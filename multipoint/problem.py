@@ -11,6 +11,7 @@ variables) it declares in its :class:`Capabilities`, which the core reads. Plugi
 from __future__ import annotations
 
 import math
+import re
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Callable, Sequence
@@ -56,6 +57,48 @@ class KnownOptimum:
     value: float
 
 
+#: what a :class:`NamedTruth`'s name may look like: it keys tables, records and JSON fields
+TRUTH_NAME = re.compile(r"[a-z][a-z0-9_-]{0,31}")
+
+
+@dataclass(frozen=True, eq=False)
+class NamedTruth:
+    """Another definition of a benchmark's true objective, next to the problem's own (``true_objective``).
+
+    Some benchmarks have more than one defensible ground truth: a neural-network surrogate of an injector
+    predicts both beam sizes and its own emittance, and the emittance fitted from its sizes is not its own
+    emittance. The problem's :meth:`MultipointProblem.true_objective` and ``optimum`` stay the one truth the
+    core uses; each named truth is an extra yardstick a benchmark may also report (``bench/paper.py`` does).
+
+    Attributes:
+        name: a short identifier (lower case, digits, ``_`` or ``-``; at most 32 characters), e.g.
+            ``"network"``; it names the truth in tables, records and JSON keys.
+        objective: ``controls (C, dc)`` (physical units) ``-> (C,)``, the noise-free objective by this
+            definition in the problem's objective units; NaN where it is undefined.
+        optimum: its minimum over the control box, a :class:`KnownOptimum`.
+        definition: what this truth is and how its optimum was found, in words (kept with the results).
+    """
+
+    name: str
+    objective: "Callable[[Tensor], Tensor]"
+    optimum: KnownOptimum
+    definition: str
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not TRUTH_NAME.fullmatch(self.name):
+            raise ValueError(f"NamedTruth.name={self.name!r}: expected 1-32 characters of a-z, 0-9, '_' or '-', "
+                             "starting with a letter")
+        if not callable(self.objective):
+            raise TypeError(f"NamedTruth {self.name!r}: objective={self.objective!r}, expected a function of "
+                            "controls (C, dc) returning (C,)")
+        if not isinstance(self.optimum, KnownOptimum):
+            raise TypeError(f"NamedTruth {self.name!r}: optimum is a {type(self.optimum).__name__}, expected a "
+                            "KnownOptimum")
+        if not (isinstance(self.definition, str) and self.definition.strip()):
+            raise ValueError(f"NamedTruth {self.name!r}: definition={self.definition!r}, expected words saying "
+                             "what this truth is")
+
+
 @dataclass(frozen=True, eq=False)
 class Capabilities:
     """What a problem offers beyond the contract's minimum, declared by the problem and read by the core.
@@ -82,6 +125,10 @@ class Capabilities:
             a measurement there can succeed. The optimiser never measures where it is ``False`` (the
             probability of success is 0 there) and learns the rest from the failures
             (:mod:`multipoint.feasibility`); without it, every failure is learned.
+        extra_truths: other definitions of the true objective (benchmarks), each a :class:`NamedTruth` with
+            its own optimum; the core never reads them (its truth is ``true_objective`` and ``optimum``), a
+            benchmark may report by each (``bench/paper.py``). Names are unique; ``problem.extra_truth(name)``
+            looks one up.
     """
 
     optimum: KnownOptimum | None = None
@@ -91,6 +138,7 @@ class Capabilities:
     measurement_features: "Callable[[Tensor], Tensor] | None" = None
     noise_seed: int | None = None
     feasible: "Callable[[Tensor], Tensor] | None" = None
+    extra_truths: tuple[NamedTruth, ...] = ()
 
     def __post_init__(self) -> None:
         for name in ("noise_std", "relative_noise_std"):
@@ -111,6 +159,14 @@ class Capabilities:
                             "returning (n,) booleans")
         if self.noise_seed is not None and not isinstance(self.noise_seed, int):
             raise TypeError(f"Capabilities.noise_seed: {self.noise_seed!r}, expected an integer or None")
+        truths = tuple(self.extra_truths)
+        for t in truths:
+            if not isinstance(t, NamedTruth):
+                raise TypeError(f"Capabilities.extra_truths: holds a {type(t).__name__}, expected NamedTruth entries")
+        names = [t.name for t in truths]
+        if len(set(names)) != len(names):
+            raise ValueError(f"Capabilities.extra_truths: names {names}, expected each once")
+        object.__setattr__(self, "extra_truths", truths)
 
 
 class _Declared:
@@ -256,6 +312,15 @@ class MultipointProblem(ABC):
         """Noise-free objective ``(C,)`` of control settings ``(C, dc)``; benchmarks only (declared by
         ``capabilities.true_objective``)."""
         raise NotImplementedError(f"problem {self.name!r} has no ground-truth objective")
+
+    def extra_truth(self, name: str) -> NamedTruth:
+        """The :class:`NamedTruth` called ``name`` in ``capabilities.extra_truths``; ``KeyError`` naming the
+        ones there are otherwise."""
+        for t in self.capabilities.extra_truths:
+            if t.name == name:
+                return t
+        raise KeyError(f"problem {self.name!r}: no extra truth {name!r}; it has "
+                       f"{[t.name for t in self.capabilities.extra_truths]}")
 
     def query_objective(self, controls: Tensor) -> ObjectiveQuery:
         """Run the full multipoint query at one control setting ``(dc,)`` by measuring for real.

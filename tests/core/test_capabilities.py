@@ -82,3 +82,28 @@ def test_a_true_objective_is_used_only_where_it_is_declared():
         curve = recorder.curve()
         assert problem.truth_calls == calls
         assert (float(curve.best_true[0]) == pytest.approx(0.09)) if declared else torch.isnan(curve.best_true).all()
+
+
+def test_extra_truths_are_named_checked_and_looked_up():
+    from multipoint import NamedTruth
+
+    opt = KnownOptimum(torch.tensor([0.0], dtype=torch.float64), 0.0)
+    other = NamedTruth("other-bowl", lambda c: torch.as_tensor(c, dtype=torch.float64)[:, 0] ** 2, opt,
+                       "x^2, the bowl centred at 0")
+    problem = Bowl(extra_truths=[other])
+    assert problem.capabilities.extra_truths == (other,)  # a list becomes a tuple: the declaration is frozen
+    assert problem.extra_truth("other-bowl") is other
+    assert problem.extra_truth("other-bowl").objective(torch.tensor([[0.5]])).tolist() == [0.25]
+    with pytest.raises(KeyError, match=r"no extra truth 'network'; it has \['other-bowl'\]"):
+        problem.extra_truth("network")
+    assert Capabilities().extra_truths == () and Bowl().capabilities.extra_truths == ()
+    with pytest.raises(ValueError, match=r"names \['other-bowl', 'other-bowl'\], expected each once"):
+        Capabilities(extra_truths=(other, other))
+    with pytest.raises(TypeError, match="holds a tuple, expected NamedTruth"):
+        Capabilities(extra_truths=[("network", len, opt, "?")])
+    with pytest.raises(ValueError, match=r"NamedTruth.name='Network truth': expected 1-32 characters"):
+        NamedTruth("Network truth", len, opt, "words")
+    with pytest.raises(TypeError, match="optimum is a float, expected a KnownOptimum"):
+        NamedTruth("network", len, 0.5, "words")
+    with pytest.raises(ValueError, match="definition=' ', expected words"):
+        NamedTruth("network", len, opt, " ")
