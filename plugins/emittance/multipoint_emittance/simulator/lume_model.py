@@ -7,12 +7,14 @@ name where one exists, ``variable_class``, ``default_value``, ``value_range``, `
 ``AffineInputTransform`` files, each honouring its own ``reverse`` flag). The published LCLS Cu injector
 surrogate (GitHub ``slaclab/lcls_cu_injector_ml_model``, ``lcls_cu_inj_model/resources/``; no licence, so
 never shipped here) is one such model: 16 inputs in machine units, outputs ``OTRS:IN20:571:XRMS`` /
-``YRMS`` in ``um``. ``lume_torch.models.TorchModel`` evaluates it (``evaluate({pv_name: value})``); this
-module adds what an emittance problem needs on top:
+``YRMS`` in ``um``, ``sigma_z`` in ``m`` and the network's own normalised emittances ``norm_emit_x`` /
+``norm_emit_y`` in ``m.rad`` (all from its ``model_config.yaml``). ``lume_torch.models.TorchModel`` evaluates
+it (``evaluate({pv_name: value})``); this module adds what an emittance problem needs on top:
 
 - a *map* (YAML, :class:`LumeMap`; bundled: ``lume_maps/lcls-cu-injector.yaml``) naming the beamline and
   which model variables are its controls (by PV name, default: each beamline control's ``pv``), its scan
-  quad and its two beam sizes;
+  quad, its two beam sizes and, optionally, its own emittance outputs (``emittance: {x: ..., y: ...}``;
+  :meth:`LumeInjector.network_emittances`);
 - units from the config's unit strings, converted to the problem's (kG, kG m, metres); a unit this module
   does not know is refused, never guessed;
 - every input not mapped stays at the config's ``default_value`` (the model's operating point), or at a
@@ -20,7 +22,11 @@ module adds what an emittance problem needs on top:
   moved off its default);
 - ranges: each control bound must lie inside the variable's ``value_range`` (else an error naming both);
   the scan range is the intersection of the beamline's and the scan quad's ``value_range``, so the network
-  is never asked to extrapolate.
+  is not asked to extrapolate. A scan range of one's own (``scan_range_kg``) must lie inside the scan quad's
+  ``value_range`` too, unless ``allow_outside_value_range`` says otherwise: then every input used outside its
+  ``value_range`` is named in an :class:`ExtrapolationWarning` and in :attr:`LumeInjector.outside_value_range`
+  (the paper scanned Q5 over -6 ... 0 kG, the rough scan of ``slaclab/PyEmittance``, while the published
+  network's QE04 ``value_range`` ends at -1.08 kG).
 
 Files are opened with ``torch.load(weights_only=True)`` and an allow-list of module classes, so no code in a
 file runs; ``trust_pickles=True`` hands the paths to lume-torch's own loader (``weights_only=False``) for
@@ -65,11 +71,19 @@ UNITS: dict[str, dict[str, float]] = {
     "length": {"m": 1.0, "mm": 1e-3, "um": 1e-6, "µm": 1e-6, "μm": 1e-6, "micron": 1e-6, "nm": 1e-9},
     "integrated gradient": {"kG": 1.0, "T": 10.0},  # a quadrupole's BCTRL (SLAC: kG)
     "integrated field": {"kG*m": 1.0, "kG m": 1.0, "kG.m": 1.0, "kGm": 1.0, "T*m": 10.0, "T m": 10.0, "T.m": 10.0},
+    # a normalised emittance; the published config writes "m.rad" (µm alone is a length here, never an emittance)
+    "emittance": {"m rad": 1.0, "m.rad": 1.0, "m*rad": 1.0, "mm mrad": 1e-6, "mm.mrad": 1e-6, "mm*mrad": 1e-6,
+                  "um rad": 1e-6, "um.rad": 1e-6, "um*rad": 1e-6, "nm rad": 1e-9, "nm.rad": 1e-9, "nm*rad": 1e-9},
 }
 
 
 class LumeModelError(ValueError):
     """A LUME model, its map or an option is unusable; the message names the file or field, value, expectation."""
+
+
+class ExtrapolationWarning(UserWarning):
+    """A model input is used outside its ``value_range`` because the caller asked for it
+    (``allow_outside_value_range``): the network answers there from no training data."""
 
 
 def _quantity(unit: str) -> str | None:
@@ -219,6 +233,14 @@ class SizeOutputs(FrozenConfig):
     y: str
 
 
+class EmittanceOutputs(FrozenConfig):
+    """The model outputs that are the network's own normalised emittances (e.g. the published ``norm_emit_x``,
+    ``norm_emit_y``, unit ``m.rad``)."""
+
+    x: str
+    y: str
+
+
 class LumeMap(FrozenConfig):
     """How an emittance problem's variables meet a LUME model's (all model variables named by PV name).
 
@@ -227,6 +249,9 @@ class LumeMap(FrozenConfig):
         controls: control name -> model input; ``None``: each beamline control's ``pv``.
         scan_quad: the model input of the scan quad's setting.
         sizes: the model outputs of the rms sizes ``x`` and ``y``.
+        emittance: the model outputs of its own normalised emittances ``x`` and ``y`` (an emittance unit:
+            ``m.rad``, ``mm.mrad``, ...), or ``None``: the model's own emittance is not used. Named, they give
+            the problem a second truth (:func:`.nn_truth.network_truth`).
         units: units for model variables whose config gives none (a unit the config gives wins if equal,
             and a different one is an error).
         fixed: model inputs held at other values than their ``default_value``, by name (model units).
@@ -236,6 +261,7 @@ class LumeMap(FrozenConfig):
     controls: dict[str, str] | None = None
     scan_quad: str
     sizes: SizeOutputs
+    emittance: EmittanceOutputs | None = None
     units: dict[str, str] = {}
     fixed: dict[str, float] = {}
 
@@ -290,16 +316,27 @@ class LumeInjector:
         fixed: more fixed inputs by name (model units), on top of the map's ``fixed``.
         control_bounds: the problem's bounds per control name (the beamline's when ``None``), in the
             beamline's units; each must lie inside the mapped input's ``value_range``.
+        scan_range_kg: the scan quad's range ``(lower, upper)`` in kG; ``None``: the beamline's cut to the
+            scan quad's ``value_range``. It must lie inside the beamline's scan-quad range, and inside the
+            ``value_range`` unless ``allow_outside_value_range``.
+        allow_outside_value_range: let ``scan_range_kg`` reach beyond the scan quad's ``value_range``; each
+            input so used is then named in an :class:`ExtrapolationWarning` and in
+            :attr:`outside_value_range` (which the problem's record keeps). Never silently.
 
     Attributes:
         control_names: the controls, in the beamline's order.
-        beamline: the map's beamline with its scan range cut to the scan quad's ``value_range``.
+        beamline: the map's beamline with its scan range cut to the scan quad's ``value_range`` (or set to
+            ``scan_range_kg``).
         inputs: every model input's :class:`InputInfo`, by name; ``fixed_values``: the value each unmapped
             input is held at (model units).
+        emittance_outputs: the model outputs of its own emittances ``(x, y)``, or ``None`` (the map names none).
+        outside_value_range: one entry per input used outside its ``value_range`` (``input``, ``unit``,
+            ``value_range``, ``used``: ranges in the model's units); empty unless allowed.
     """
 
     def __init__(self, model, mapping: LumeMap, fixed: dict[str, float] | None = None,
-                 control_bounds: dict[str, tuple[float, float]] | None = None):
+                 control_bounds: dict[str, tuple[float, float]] | None = None,
+                 scan_range_kg: tuple[float, float] | None = None, allow_outside_value_range: bool = False):
         self.model = model
         self.mapping = mapping
         self.inputs = {v.name: _input_info(v) for v in model.input_variables}
@@ -318,6 +355,11 @@ class LumeInjector:
             if var not in outputs:
                 raise LumeModelError(f"map sizes.{plane}={var!r}: not an output of the model; outputs: "
                                      f"{sorted(outputs)}")
+        if mapping.emittance is not None:
+            for plane, var in (("x", mapping.emittance.x), ("y", mapping.emittance.y)):
+                if var not in outputs:
+                    raise LumeModelError(f"map emittance.{plane}={var!r}: not an output of the model; outputs: "
+                                         f"{sorted(outputs)} (a map without 'emittance' uses the sizes alone)")
         self.control_inputs = tuple(controls[n] for n in self.control_names)
         # problem units -> model units (inputs); model units -> metres (outputs)
         self.control_factors = tuple(unit_factor(known[n].unit, self._unit(controls[n], self.inputs), f"input {controls[n]}")
@@ -325,10 +367,17 @@ class LumeInjector:
         self.quad_factor = unit_factor("kG", self._unit(mapping.scan_quad, self.inputs), f"input {mapping.scan_quad}")
         self.size_outputs = (mapping.sizes.x, mapping.sizes.y)
         self.size_factors = tuple(unit_factor(self._unit(o, outputs), "m", f"output {o}") for o in self.size_outputs)
+        self.emittance_outputs = None if mapping.emittance is None else (mapping.emittance.x, mapping.emittance.y)
+        self.emittance_factors = None if self.emittance_outputs is None else tuple(
+            unit_factor(self._unit(o, outputs), "m rad", f"output {o}") for o in self.emittance_outputs)
         self.fixed_values = self._fixed({**mapping.fixed, **(fixed or {})})
         self._units = {n: known[n].unit for n in self.control_names}
-        self.check_control_bounds(control_bounds or {c.name: (c.lower, c.upper) for c in base.controls})
-        self.beamline = self._scan_range_cut(base)
+        bounds = control_bounds or {c.name: (c.lower, c.upper) for c in base.controls}
+        self.check_control_bounds(bounds)
+        self.beamline = self._scan_range(base, scan_range_kg, allow_outside_value_range)
+        self.outside_value_range = self._outside_value_range(bounds)
+        for entry in self.outside_value_range:
+            warnings.warn(outside_message(entry), ExtrapolationWarning, stacklevel=2)
         self._check_at_operating_point()
 
     def _unit(self, name: str, variables: dict) -> str | None:
@@ -375,13 +424,44 @@ class LumeInjector:
                     "would extrapolate); narrow the bounds"
                 )
 
-    def _scan_range_cut(self, base: Beamline) -> Beamline:
+    def _scan_range(self, base: Beamline, requested: tuple[float, float] | None, allow: bool) -> Beamline:
+        """The beamline with its scan range: cut to the scan quad's ``value_range``, or ``requested`` (kG)."""
         info = self.inputs[self.mapping.scan_quad]
         rlo, rhi = sorted(v / self.quad_factor for v in info.value_range)
-        try:
-            return base.with_scan_bounds(rlo, rhi)
-        except ValueError as exc:
-            raise LumeModelError(f"scan quad {info.name}: its value_range [{rlo:g}, {rhi:g}] kG: {exc}") from None
+        if requested is None:
+            try:
+                return base.with_scan_bounds(rlo, rhi)
+            except ValueError as exc:
+                raise LumeModelError(f"scan quad {info.name}: its value_range [{rlo:g}, {rhi:g}] kG: {exc}") from None
+        lo, hi = (float(v) for v in requested)
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            raise LumeModelError(f"scan_range_kg={list(requested)!r}: expected [lower, upper] in kG, finite, lower < "
+                                 "upper")
+        blo, bhi = base.scan_quad.bounds_kg
+        if lo < blo or hi > bhi:
+            raise LumeModelError(f"scan_range_kg [{lo:g}, {hi:g}] kG: outside the setting range [{blo:g}, {bhi:g}] kG "
+                                 f"of scan quad {base.scan_quad.name} in beamline {base.name!r}")
+        if (lo < rlo or hi > rhi) and not allow:
+            raise LumeModelError(
+                f"scan_range_kg [{lo:g}, {hi:g}] kG: outside the value_range [{rlo:g}, {rhi:g}] kG of model input "
+                f"{info.name} (the network was not trained there and would extrapolate); pass "
+                "allow_outside_value_range=true to scan there anyway, or a range inside it")
+        return base.with_scan_bounds(lo, hi)
+
+    def _outside_value_range(self, bounds: dict[str, tuple[float, float]]) -> tuple[dict, ...]:
+        """Every input whose used range (model units) leaves its ``value_range``: the scan quad over the scan
+        range, each control over its bounds (refused before this, so never listed), each fixed input."""
+        used = {var: sorted(b * f for b in bounds[n]) for n, var, f in
+                zip(self.control_names, self.control_inputs, self.control_factors) if n in bounds}
+        used[self.mapping.scan_quad] = sorted(b * self.quad_factor for b in self.beamline.scan_quad.bounds_kg)
+        used.update({name: [v, v] for name, v in self.fixed_values.items()})
+        out = []
+        for name, (lo, hi) in used.items():
+            info = self.inputs[name]
+            rlo, rhi = info.value_range
+            if lo < rlo or hi > rhi:
+                out.append(dict(input=name, unit=info.unit, value_range=[rlo, rhi], used=[lo, hi]))
+        return tuple(out)
 
     def _check_at_operating_point(self) -> None:
         """Sizes at the defaults must be finite and positive: a wrong unit or file shows up here, at load."""
@@ -392,6 +472,11 @@ class LumeInjector:
         if not (torch.isfinite(s).all() and (s > 0).all()):
             raise LumeModelError(f"model outputs {self.size_outputs} at the config's defaults: {s[0].tolist()} m; "
                                  "expected finite positive beam sizes")
+        if self.emittance_outputs is not None:
+            e = self.network_emittances(c)
+            if not (torch.isfinite(e).all() and (e > 0).all()):
+                raise LumeModelError(f"model outputs {self.emittance_outputs} at the config's defaults: "
+                                     f"{e[0].tolist()} m rad; expected finite positive emittances")
 
     def input_dict(self, controls: Tensor, quad_kg: Tensor) -> dict[str, Tensor]:
         """The model inputs by name ``(n,)`` each, model units, for controls ``(n, dc)`` and settings ``(n,)`` kG."""
@@ -413,6 +498,40 @@ class LumeInjector:
         cols = [out[name].reshape(-1).to(torch.float64) * f for name, f in zip(self.size_outputs, self.size_factors)]
         return torch.stack(cols, -1)
 
+    def network_emittances(self, controls: Tensor) -> Tensor:
+        """The network's own normalised emittances ``(n, 2)`` (m rad; x, y) at controls ``(n, dc)`` (beamline
+        units), every other input at its operating point: the scan quad at its ``default_value``, the unmapped
+        inputs at their defaults or ``fixed`` values. A network's emittance output may depend on the scan quad
+        (the published one's moves by a few percent over QE04's range): its default is the setting of record.
+
+        Raises:
+            LumeModelError: the map names no emittance outputs.
+        """
+        if self.emittance_outputs is None:
+            raise LumeModelError(f"map: no 'emittance' outputs named (model outputs: "
+                                 f"{sorted(v.name for v in self.model.output_variables)}); the network's own "
+                                 "emittance needs emittance: {x: OUTPUT, y: OUTPUT}")
+        controls = torch.as_tensor(controls, dtype=torch.float64)
+        if controls.ndim != 2 or controls.shape[1] != len(self.control_names):
+            raise ValueError(f"controls {tuple(controls.shape)}: expected (n, {len(self.control_names)}) columns "
+                             f"{self.control_names}")
+        q = torch.full((controls.shape[0],), self.inputs[self.mapping.scan_quad].default / self.quad_factor,
+                       dtype=torch.float64)
+        with torch.no_grad():
+            out = self.model.evaluate(self.input_dict(controls, q))
+        cols = [out[n].reshape(-1).to(torch.float64) * f
+                for n, f in zip(self.emittance_outputs, self.emittance_factors)]
+        return torch.stack(cols, -1)
+
     def operating_point(self) -> dict[str, float]:
         """Every input's value when nothing is set: the defaults with the fixed overrides (model units)."""
         return {name: self.fixed_values.get(name, info.default) for name, info in self.inputs.items()}
+
+
+def outside_message(entry: dict) -> str:
+    """``"model input QUAD:IN20:525:BCTRL used over [-6, 0] kG, outside its value_range [-7.55793, -1.08003] kG
+    (allow_outside_value_range): the network extrapolates there"``."""
+    unit = f" {entry['unit']}" if entry.get("unit") else ""
+    (lo, hi), (rlo, rhi) = entry["used"], entry["value_range"]
+    return (f"model input {entry['input']} used over [{lo:g}, {hi:g}]{unit}, outside its value_range "
+            f"[{rlo:g}, {rhi:g}]{unit} (allow_outside_value_range): the network extrapolates there")

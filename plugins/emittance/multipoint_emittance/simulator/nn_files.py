@@ -74,7 +74,8 @@ class LumeSource(NNInjectorSource):
 def lcls_nn_files_source(directory: str | os.PathLike | None = None, fixed: dict[str, float] | None = None,
                          mapping: str | os.PathLike | None = None, relative_noise: float = 0.1, seed: int = 0,
                          control_bounds: dict[str, tuple[float, float]] | None = None,
-                         trust_pickles: bool = False) -> LumeSource:
+                         trust_pickles: bool = False, scan_range_kg: tuple[float, float] | None = None,
+                         allow_outside_value_range: bool = False) -> LumeSource:
     """A beam-size source over the user's LUME model files, with the paper's noise model at the map's screen.
 
     Args:
@@ -84,8 +85,11 @@ def lcls_nn_files_source(directory: str | os.PathLike | None = None, fixed: dict
         relative_noise: relative rms error of one beam size; seed: of the noise.
         control_bounds: the problem's control bounds by name (checked against the model's ranges).
         trust_pickles: let lume-torch unpickle the files itself (runs any code they hold).
+        scan_range_kg, allow_outside_value_range: the scan quad's range and whether it may leave the input's
+            ``value_range`` (:class:`~.lume_model.LumeInjector`).
     """
     model = load_torch_model(directory, trust_pickles=trust_pickles)
-    injector = LumeInjector(model, load_lume_map(mapping), fixed, control_bounds)
+    injector = LumeInjector(model, load_lume_map(mapping), fixed, control_bounds, scan_range_kg,
+                            allow_outside_value_range)
     diag = OTR2.model_copy(update={"relative_noise": DiagnosticConfig(relative_noise=relative_noise).relative_noise})
     return LumeSource(injector, diag, seed)
