@@ -1,8 +1,9 @@
 """Ground truth of an NN surrogate, defined as a procedure (an NN's sigma^2(Q5) is not an exact parabola).
 
-Two procedures live here: the bundled surrogate's (a dense scan, below) and a user's LUME network's
-(:func:`adaptive_truth`, after it). The bundled surrogate's, fixed here and stored with its result in
-``data/lcls_sim_surrogate_optimum.json``:
+Three procedures live here: the bundled surrogate's (a dense scan, below), a user's LUME network's
+(:func:`adaptive_truth_minimum`, after it) and, where the LUME map names the network's own emittance outputs,
+the network's own emittance (:func:`network_truth`, last: a second truth, next to the procedure's). The
+bundled surrogate's, fixed here and stored with its result in ``data/lcls_sim_surrogate_optimum.json``:
 
 1. scan: Q5 at ``N_SCAN`` evenly spaced settings over the scan range of the LCLS preset;
 2. fit: unweighted least squares of sigma^2 in both planes with the thick-quad model of the WS02 line
@@ -161,6 +162,102 @@ def adaptive_truth_minimum(problem, grid: int | None = None) -> dict:
     return dict(controls=dict(zip(problem.domain.control_names, points[best].tolist())), value=float(values[best]),
                 valid_fraction=float(valid.double().mean()), grid_per_axis=grid, version=ADAPTIVE_TRUTH_VERSION,
                 definition=adaptive_truth_doc())
+
+
+# -- a user's network: its own emittance outputs, a second truth ----------------------------------------------
+
+#: version of :func:`network_minimum` (its result is recomputed on each build: cheap, never cached)
+NETWORK_TRUTH_VERSION = 1
+NETWORK_GRID = 21
+#: how many of the best grid points the refinement starts from
+NETWORK_STARTS = 3
+
+
+def network_truth_doc(grid: int = NETWORK_GRID, starts: int = NETWORK_STARTS) -> str:
+    """What "the network's own emittance" truth means (kept with the results)."""
+    return (
+        "the geometric mean sqrt(eps_nx * eps_ny) of the network's own normalised emittance outputs (the LUME "
+        "map's 'emittance' outputs, converted to m rad) at the controls, the scan quad at its default_value and "
+        "every other input at its operating point (default_value, or the problem's 'fixed' value); NaN where an "
+        "output is not finite and positive. It needs no scan and no fit, and differs from the emittance fitted "
+        f"from the same network's sizes. Minimum: brute force over a {grid}-per-axis grid of the control box, "
+        f"then bounded L-BFGS-B (finite differences, in box-normalised coordinates) from the {starts} best grid "
+        "points; the smallest value found. Deterministic."
+    )
+
+
+def network_objective(injector, controls: Tensor) -> Tensor:
+    """The network's own emittance ``(C,)`` (m rad) at controls ``(C, dc)``: ``sqrt(eps_nx eps_ny)`` of
+    ``injector.network_emittances`` (a :class:`~.lume_model.LumeInjector`), NaN where an output is not finite
+    and positive (and at non-finite controls)."""
+    C = torch.as_tensor(controls, dtype=torch.float64).reshape(-1, len(injector.control_names))
+    out = torch.full((C.shape[0],), float("nan"), dtype=torch.float64)
+    finite = torch.isfinite(C).all(-1)
+    if finite.any():
+        e = injector.network_emittances(C[finite])
+        ok = torch.isfinite(e).all(-1) & (e > 0).all(-1)
+        value = torch.sqrt(e[:, 0] * e[:, 1])
+        out[finite] = torch.where(ok, value, torch.full_like(value, float("nan")))
+    return out
+
+
+def network_minimum(injector, lower, upper, grid: int = NETWORK_GRID, starts: int = NETWORK_STARTS) -> dict:
+    """The minimum of :func:`network_objective` over the box ``[lower, upper]`` (each ``(dc,)``, the controls'
+    units): a ``grid``-per-axis grid, then bounded L-BFGS-B from the ``starts`` best grid points.
+
+    Returns a dict: ``controls`` (by name), ``value`` (m rad), ``grid_value`` (the grid's best, >= value),
+    ``valid_fraction`` (of the grid), ``grid_per_axis``, ``starts``, ``version``, ``definition``.
+
+    Raises:
+        ValueError: the network's emittance is undefined at every grid point.
+    """
+    from scipy.optimize import minimize
+
+    lo = torch.as_tensor(lower, dtype=torch.float64).reshape(-1)
+    hi = torch.as_tensor(upper, dtype=torch.float64).reshape(-1)
+    span = hi - lo
+    axes = [torch.linspace(0.0, 1.0, grid, dtype=torch.float64)] * lo.shape[0]
+    unit = torch.cartesian_prod(*axes).reshape(-1, lo.shape[0])
+    values = network_objective(injector, lo + unit * span)
+    valid = torch.isfinite(values)
+    if not valid.any():
+        raise ValueError(f"network truth: the network's own emittance is undefined (not finite and positive) at "
+                         f"all {unit.shape[0]} grid points of the control box [{lo.tolist()}, {hi.tolist()}]")
+    ranked = torch.where(valid, values, torch.full_like(values, float("inf"))).argsort()
+    best_u, best_v = unit[ranked[0]].clone(), float(values[ranked[0]])
+    grid_value = best_v
+    penalty = 10.0 * 1e6 * float(values[valid].max())  # outside the defined region: worse than anything seen
+
+    def fun(u):  # in um, so that L-BFGS-B's tolerances mean something
+        v = float(network_objective(injector, (lo + torch.as_tensor(u, dtype=torch.float64) * span)[None])[0])
+        return 1e6 * v if v == v else penalty
+
+    for i in ranked[:min(starts, int(valid.sum()))].tolist():
+        res = minimize(fun, unit[i].numpy(), method="L-BFGS-B", bounds=[(0.0, 1.0)] * lo.shape[0],
+                       options=dict(maxiter=200))
+        u = torch.as_tensor(res.x, dtype=torch.float64)
+        v = float(network_objective(injector, (lo + u * span)[None])[0])
+        if v == v and v < best_v:
+            best_u, best_v = u, v
+    controls = lo + best_u * span
+    return dict(controls=dict(zip(injector.control_names, controls.tolist())), value=best_v, grid_value=grid_value,
+                valid_fraction=float(valid.double().mean()), grid_per_axis=grid, starts=starts,
+                version=NETWORK_TRUTH_VERSION, definition=network_truth_doc(grid, starts))
+
+
+def network_truth(problem, grid: int = NETWORK_GRID, starts: int = NETWORK_STARTS):
+    """The :class:`~multipoint.problem.NamedTruth` ``"network"`` of a problem over a LUME source whose map
+    names emittance outputs (:func:`network_objective`, its optimum from :func:`network_minimum` over the
+    problem's control box), and the minimum's dict: ``(truth, result)``."""
+    from multipoint.problem import KnownOptimum, NamedTruth
+
+    injector = problem.source.injector
+    lo, hi = problem.domain.control_bounds
+    result = network_minimum(injector, lo, hi, grid, starts)
+    optimum = KnownOptimum(torch.tensor([result["controls"][n] for n in problem.domain.control_names],
+                                        dtype=torch.float64), result["value"])
+    return NamedTruth("network", lambda controls: network_objective(injector, controls), optimum,
+                      result["definition"]), result
 
 
 def cache_dir() -> Path:

@@ -10,7 +10,10 @@ Options: ``relative_noise`` (default 0.1, the paper's: the simulated size error,
 :class:`~multipoint_emittance.problem.EmittanceOptions`. ``emittance-lcls-nn-files`` also takes
 ``directory`` (the LUME model's folder or ``model_config.yaml``; default: ``$MULTIPOINT_LCLS_NN_DIR``),
 ``fixed`` (model inputs held off their defaults, by PV name), ``map`` (a LUME map name or YAML path),
-``ground_truth`` (compute or read the cached truth of :func:`.nn_truth.adaptive_truth_minimum`) and
+``ground_truth`` (compute or read the cached truth of :func:`.nn_truth.adaptive_truth_minimum`; where the map
+names the network's own emittance outputs, also the second truth ``"network"`` of
+:func:`.nn_truth.network_truth`, in ``capabilities.extra_truths``), ``scan_range_kg`` with
+``allow_outside_value_range`` (the scan quad's range, beyond its ``value_range`` only on request) and
 ``trust_pickles``; see :class:`NNFilesOptions`.
 """
 
@@ -38,10 +41,11 @@ from .nn_truth import (
     adaptive_truth_matrices,
     adaptive_truth_minimum,
     cached_truth,
+    network_truth,
     procedural_beam_matrices,
     stored_truth,
 )
-from .lume_model import file_names, files_hash, load_lume_map, resolve_config
+from .lume_model import file_names, files_hash, load_lume_map, outside_message, resolve_config
 from .simulator import InjectorSimulator
 from .surrogate import Surrogate
 from .machines import LCLS
@@ -71,7 +75,14 @@ class NNFilesOptions(SimulatedEmittanceOptions):
         "each must lie inside its model input's value_range")
     ground_truth: StrictBool = Field(False, description="attach the ground truth (true objective and optimum) of "
                                      "the adaptive-scan procedure, computed on first use and cached by the files' "
-                                     "hash (minutes on first use)")
+                                     "hash (minutes on first use); where the map names the network's emittance "
+                                     "outputs, also the extra truth 'network' (its own emittance; seconds)")
+    scan_range_kg: tuple[float, float] | None = Field(
+        None, description="the scan quad's range [lower, upper] in kG (None: the beamline's cut to the scan quad's "
+        "value_range), e.g. the paper's [-6, 0]; beyond the value_range only with allow_outside_value_range")
+    allow_outside_value_range: StrictBool = Field(
+        False, description="let scan_range_kg reach beyond the scan quad's value_range (the network extrapolates "
+        "there); every input so used is named in a warning and in the problem's record")
     trust_pickles: StrictBool = Field(False, description="let lume-torch unpickle the files itself "
                                       "(weights_only=False: runs the files' code)")
 
@@ -172,7 +183,8 @@ def make_lcls_nn_files(options: NNFilesOptions) -> EmittanceProblem:
     predictions at OTR2), read through lume-torch; see :class:`NNFilesOptions`. The control bounds are the
     beamline's, and each must lie inside its input's ``value_range``."""
     src = lcls_nn_files_source(options.directory, options.fixed, options.map, options.relative_noise, options.seed,
-                               trust_pickles=options.trust_pickles)
+                               trust_pickles=options.trust_pickles, scan_range_kg=options.scan_range_kg,
+                               allow_outside_value_range=options.allow_outside_value_range)
     bl, wanted = src.injector.beamline, options.control_bounds or {}
     unknown = sorted(set(wanted) - set(src.control_names))
     if unknown:
@@ -181,22 +193,41 @@ def make_lcls_nn_files(options: NNFilesOptions) -> EmittanceProblem:
     controls = [control(c.name, *wanted.get(c.name, (c.lower, c.upper)), c.unit) for c in bl.controls
                 if c.name in src.control_names]
     src.injector.check_control_bounds({v.name: (v.lower, v.upper) for v in controls})
-    problem = make_emittance_problem(bl, src, controls=controls, **options.problem_arguments(exclude=_SOURCE_OPTIONS))
+    problem = LumeEmittanceProblem(bl, src, controls=controls, **options.problem_arguments(exclude=_SOURCE_OPTIONS))
     problem.name = "emittance-lcls-nn-files"
     if options.ground_truth:
         attach_truth(problem, options.directory, options.map, src.injector.fixed_values)
     return problem
 
 
+class LumeEmittanceProblem(EmittanceProblem):
+    """The emittance problem over a LUME model (:class:`.nn_files.LumeSource`); its record also says which
+    inputs are used outside their ``value_range`` and which extra truths it has."""
+
+    def describe(self) -> dict:
+        """The emittance problem's description plus ``lume``: ``outside_value_range`` (one line per input used
+        outside its ``value_range``; empty unless allowed) and ``extra_truths`` (name, definition, optimum)."""
+        out = super().describe()
+        out["lume"] = dict(
+            outside_value_range=[outside_message(e) for e in self.source.injector.outside_value_range],
+            extra_truths=[dict(name=t.name, definition=t.definition, optimum_value=t.optimum.value,
+                               optimum_controls=dict(zip(self.domain.control_names, t.optimum.controls.tolist())))
+                          for t in self.capabilities.extra_truths])
+        return out
+
+
 def attach_truth(problem: EmittanceProblem, directory, map, fixed: dict) -> None:
-    """Give ``problem`` (over a :class:`.nn_files.LumeSource`) the adaptive-scan ground truth, cached."""
+    """Give ``problem`` (over a :class:`.nn_files.LumeSource`) the adaptive-scan ground truth, cached, and where
+    the map names the network's emittance outputs (and the objective is the emittance) the extra truth
+    ``"network"`` of :func:`.nn_truth.network_truth` (computed here: a grid and a refinement, seconds)."""
     src = problem.source
     src.true_beam_matrices = lambda controls: adaptive_truth_matrices(problem, controls)
     # declared before the minimum is searched: the search itself calls problem.true_objective
     problem.capabilities = replace(problem.capabilities, true_objective=True)
     config = resolve_config(directory)
-    spec = dict(files=files_hash(file_names(config)), map=load_lume_map(map).model_dump(), fixed=fixed,
-                beamline=src.injector.beamline.model_dump(), domain=problem.domain.describe(),
+    # the emittance outputs play no part in the procedure: a map naming them shares its cached truth
+    spec = dict(files=files_hash(file_names(config)), map=load_lume_map(map).model_dump(exclude={"emittance"}),
+                fixed=fixed, beamline=src.injector.beamline.model_dump(), domain=problem.domain.describe(),
                 adaptive=problem.adaptive.model_dump(), diagnostic=src.diagnostic.model_dump(exclude={"relative_noise"}),
                 objective=problem.virtual_objective.objective, version=ADAPTIVE_TRUTH_VERSION,
                 grid=nn_truth.ADAPTIVE_GRID, max_relative_error=nn_truth.TRUTH_MAX_RELATIVE_ERROR)
@@ -204,3 +235,6 @@ def attach_truth(problem: EmittanceProblem, directory, map, fixed: dict) -> None
     truth = cached_truth(key, lambda: adaptive_truth_minimum(problem))
     src.optimum = _known([truth["controls"][n] for n in problem.domain.control_names], truth["value"])
     problem.capabilities = replace(problem.capabilities, optimum=src.optimum)
+    if src.injector.emittance_outputs is not None and problem.virtual_objective.objective == "emittance":
+        network, _ = network_truth(problem)
+        problem.capabilities = replace(problem.capabilities, extra_truths=(*problem.capabilities.extra_truths, network))
