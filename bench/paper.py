@@ -30,6 +30,24 @@ Those outputs are made by ``paper_outputs.py`` from the run records alone; this 
 what is missing. Its ground truth is computed on first use (before any worker starts) and cached by the files'
 hash (``nn_truth.adaptive_truth_minimum``: the noise-free machine-side adaptive scan, its grid minimum).
 
+**Two truths.** Where the problem declares extra truths (``Capabilities.extra_truths``; on
+``emittance-lcls-nn-files`` the network's own emittance, ``"network"``, when the LUME map names its emittance
+outputs, as the bundled one does: ``nn_truth.network_truth``), each run also records its curve by each
+(``truths``: per name the optimum and the ratio at the same controls), the JSON adds ``summary_by_truth``
+(name -> rows as ``summary``) and ``problem_notes`` (each truth's definition and optimum), and the table adds
+a section "By each truth": per cell the measurements to stay within 5% and the final ratio by the problem's own
+truth (``problem``) and by each extra one. ``--problem-options JSON`` passes further options to every problem
+(shown in keys and tables as ``name[key=value,...]``); every model input a problem uses outside its training
+range is printed before the runs and listed in the table ("Inputs outside their training range").
+
+On a network with the published one's traits (its x waist beyond QE04's value_range, so the procedure needs the
+paper's scan range, -6 ... 0 kG, explicitly allowed past that range)::
+
+    python bench/build_lume_model.py /tmp/lume_traits --kind traits
+    MULTIPOINT_LCLS_NN_DIR=/tmp/lume_traits python bench/paper.py --problems emittance-lcls-nn-files \
+        --problem-options '{"scan_range_kg": [-6, 0], "allow_outside_value_range": true}' --noise 0.1 \
+        --seeds 10 --algorithms bax bo --name lume-traits
+
 ``--compare-observable`` runs Multipoint-BAX with the model of sigma and of sigma^2 instead (both
 emittance observables) and reports which reached the optimum sooner.
 
@@ -56,7 +74,7 @@ import time
 from dataclasses import dataclass, field, asdict
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # its outputs module, also when loaded by path
-from paper_outputs import variant_label, write_outputs  # noqa: E402
+from paper_outputs import problem_label, variant_label, write_outputs  # noqa: E402
 
 # problems whose noise option is an absolute std rather than the emittance problems' relative beam-size noise
 ABSOLUTE_NOISE_OPTION = {"toy-parabola": "noise_std", "toy-resonance": "noise_std", "toy-peak": "noise_std"}
@@ -78,18 +96,22 @@ class RunSpec:
     observable: str | None = None  # "sigma"/"sigma2" for emittance problems, None: the problem's default
     bax: dict = field(default_factory=dict)  # n_samples, n_initial, estimate_every, minimiser settings
     variant: str | None = None  # a name for non-default BAX settings (--bax-config), kept apart in tables
+    problem_options: dict | None = None  # more options of the problem (--problem-options), kept apart in tables
 
     @property
     def key(self) -> str:
-        label = variant_label(asdict(self))
-        return f"{self.algorithm}{'/' + label if label else ''}/{self.problem}/noise={self.noise:g}/seed={self.seed}"
+        spec = asdict(self)
+        label = variant_label(spec)
+        return (f"{self.algorithm}{'/' + label if label else ''}/{problem_label(spec)}/noise={self.noise:g}/"
+                f"seed={self.seed}")
 
 
 def make_benchmark_problem(spec: RunSpec):
     """The problem of ``spec``; its noise stream is seeded by the run seed (each seed sees other noise)."""
     from multipoint.registry import make_problem
 
-    options = {ABSOLUTE_NOISE_OPTION.get(spec.problem, "relative_noise"): spec.noise, "seed": 10_000 + spec.seed}
+    options = {**(spec.problem_options or {}),
+               ABSOLUTE_NOISE_OPTION.get(spec.problem, "relative_noise"): spec.noise, "seed": 10_000 + spec.seed}
     if spec.problem in GROUND_TRUTH_OPTION:  # files from MULTIPOINT_LCLS_NN_DIR; truth cached by their hash
         options[GROUND_TRUTH_OPTION[spec.problem]] = True
     if spec.observable is not None:
@@ -99,13 +121,20 @@ def make_benchmark_problem(spec: RunSpec):
     return make_problem(spec.problem, **options)
 
 
-def check_problems(specs: list[RunSpec]) -> None:
+def check_problems(specs: list[RunSpec]) -> dict:
     """Build each problem of ``specs`` once per set of options, here, before any worker starts: an unknown
     problem, a bad option (the problem's options model names it) or one without a known optimum (the metric
-    divides by it) is a ``ValueError`` naming it, not a failure per run."""
-    def options_of(s: RunSpec) -> tuple:  # what make_benchmark_problem's options depend on, but the seed
-        return s.problem, s.observable, json.dumps(s.bax.get("minimiser") if s.algorithm == "bax" else None)
+    divides by it) is a ``ValueError`` naming it, not a failure per run.
 
+    Returns, per problem label (:func:`paper_outputs.problem_label`) that has any, its notes for the outputs:
+    ``extra_truths`` (name, definition, optimum) and ``outside_value_range`` (one line per model input used
+    outside its training range), both from the problem's ``describe()``; each is also printed here.
+    """
+    def options_of(s: RunSpec) -> tuple:  # what make_benchmark_problem's options depend on, but the seed
+        return (s.problem, s.observable, json.dumps(s.bax.get("minimiser") if s.algorithm == "bax" else None),
+                json.dumps(s.problem_options, sort_keys=True))
+
+    notes: dict = {}
     for spec in {options_of(s): s for s in specs}.values():
         try:
             problem = make_benchmark_problem(spec)
@@ -115,8 +144,15 @@ def check_problems(specs: list[RunSpec]) -> None:
             if problem.optimum is None:
                 raise ValueError(f"--problems {spec.problem}: no known optimum; the benchmark's metric (true "
                                  "objective over the optimum) needs one, as the simulated and toy problems have")
+            lume = problem.describe().get("lume", {})
+            note = {k: lume[k] for k in ("extra_truths", "outside_value_range") if lume.get(k)}
+            if note:
+                notes[problem_label(asdict(spec))] = note
+                for line in note.get("outside_value_range", []):
+                    print(f"{spec.problem}: {line}", flush=True)
         finally:
             problem.close()
+    return notes
 
 
 def bax_config(spec: RunSpec):
@@ -128,6 +164,24 @@ def bax_config(spec: RunSpec):
                                      "n_samples": spec.bax.get("n_samples", 32)})
 
 
+def truth_curves(problem, controls) -> dict:
+    """The curves by the problem's extra truths (``Capabilities.extra_truths``) at controls ``(T, dc)``: per
+    truth name its ``optimum`` and ``ratio`` ``(T,)`` (its value over its optimum; NaN rows of ``controls``,
+    a baseline's before its first accepted query, stay NaN). ``{}`` for a problem without extra truths."""
+    import torch
+
+    controls = torch.as_tensor(controls, dtype=torch.float64).reshape(-1, problem.domain.dc)
+    finite = torch.isfinite(controls).all(-1)
+    out = {}
+    for truth in problem.capabilities.extra_truths:
+        values = torch.full((controls.shape[0],), float("nan"), dtype=torch.float64)
+        if finite.any():
+            values[finite] = torch.as_tensor(truth.objective(controls[finite]), dtype=torch.float64).reshape(-1)
+        opt = float(truth.optimum.value)
+        out[truth.name] = dict(optimum=opt, ratio=(values / opt).tolist())
+    return out
+
+
 def bax_curve(problem, estimates: list, X, Y) -> tuple[list, list, dict]:
     """A BAX run's curve from its estimates ``[(measurements, Estimate)]``, and what else its record keeps."""
     import torch
@@ -137,7 +191,9 @@ def bax_curve(problem, estimates: list, X, Y) -> tuple[list, list, dict]:
     controls = torch.stack([e.controls for _, e in estimates]) if steps else torch.empty(0, problem.domain.dc)
     true = problem.true_objective(controls).tolist() if steps else []
     argmins = [e.argmin.tolist() for _, e in estimates]
-    extra = dict(n_failed_measurements=int((~torch.isfinite(Y).all(-1)).sum()), estimate_controls=controls.tolist(),
+    truths = truth_curves(problem, controls)
+    extra = dict(**({"truths": truths} if truths else {}),
+                 n_failed_measurements=int((~torch.isfinite(Y).all(-1)).sum()), estimate_controls=controls.tolist(),
                  estimate_argmin=argmins,  # each estimate's own minimiser: what the recommendations average
                  estimate_objective_mean=[e.objective_mean / opt for _, e in estimates],
                  # every measurement, so estimates can be studied again offline on the same data (NaN: failed)
@@ -239,9 +295,11 @@ def reaverage_one(run: dict, halflife: float, variant: str | None) -> dict:
     controls = (torch.stack([recency_weighted_mean(history, n, halflife)[0] for n in run["measurements"]])
                 if history else argmins)
     values = problem.true_objective(controls).tolist() if history else []
+    truths = truth_curves(problem, controls)
     opt = float(problem.optimum.value)
     problem.close()
     kept = {k: run[k] for k in ("n_failed_measurements",) if k in run}
+    kept.update({"truths": truths} if truths else {})
     return run_record(spec, opt, run["measurements"], values, t0, reaverage_of=run["key"],
                       estimate_controls=controls.tolist(), estimate_argmin=argmins.tolist(), **kept)
 
@@ -298,7 +356,10 @@ def run_one(spec: RunSpec) -> dict:
         else:
             curve = run_nelder_mead(problem, spec.budget, NelderMeadConfig(seed=spec.seed))
         measurements, values = curve.measurements.int().tolist(), curve.best_true.tolist()
-        extra.update(best_measured=[v / opt for v in curve.best_measured.tolist()],
+        truths = truth_curves(problem, curve.best_controls)
+        # the controls each ratio is at (NaN before the first accepted query), as a BAX run keeps its estimates'
+        extra.update(**({"truths": truths} if truths else {}), best_controls=curve.best_controls.tolist(),
+                     best_measured=[v / opt for v in curve.best_measured.tolist()],
                      n_queries=len(curve.queries), n_failed_queries=sum(not q.accepted for q in curve.queries))
     else:
         raise ValueError(f"algorithm={spec.algorithm!r}: expected one of {ALGORITHMS}")
@@ -332,6 +393,26 @@ def parse_bax_config(text: str) -> dict:
     return config
 
 
+# problem options the benchmark sets itself: in --problem-options they would be overridden
+BENCHMARK_OPTIONS = ("relative_noise", "noise_std", "seed", "ground_truth", "observable", "minimiser")
+
+
+def parse_problem_options(text: str) -> dict:
+    """The ``--problem-options`` JSON object (the problems' own options model checks its fields when
+    ``check_problems`` builds them); the options the benchmark sets itself are refused here."""
+    try:
+        options = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise SystemExit(f"--problem-options={text!r}: not JSON ({e})") from None
+    if not isinstance(options, dict) or not options:
+        raise SystemExit(f"--problem-options={text!r}: expected a non-empty JSON object of problem options")
+    taken = sorted(set(options) & set(BENCHMARK_OPTIONS))
+    if taken:
+        raise SystemExit(f"--problem-options sets {taken}, which the benchmark sets itself (--noise, --seeds, "
+                         "--observable, --bax-minimiser, the ground truth); expected other problem options")
+    return options
+
+
 def build_specs(args) -> list[RunSpec]:
     """Every run of the requested grid, cheapest first within each seed so early results cover all algorithms."""
     bax = dict(n_samples=args.bax_samples, n_initial=args.bax_initial, estimate_every=args.bax_estimate_every)
@@ -340,19 +421,21 @@ def build_specs(args) -> list[RunSpec]:
     if args.bax_minimiser:
         c, s, st = (int(v) for v in args.bax_minimiser.split(","))
         bax["minimiser"] = dict(n_candidates=c, n_starts=s, steps=st)
+    problem_options = parse_problem_options(args.problem_options) if args.problem_options else None
     specs = []
     for seed in range(args.seed_offset, args.seed_offset + args.seeds):
         for prob in args.problems:
             for noise in args.noise:
                 if args.compare_observable:
                     for obs in ("sigma", "sigma2"):
-                        specs.append(RunSpec("bax", prob, noise, seed, args.bax_budget, obs, bax, args.variant))
+                        specs.append(RunSpec("bax", prob, noise, seed, args.bax_budget, obs, bax, args.variant,
+                                             problem_options))
                     continue
                 for algo in args.algorithms:
                     budget = args.bax_budget if algo == "bax" else args.baseline_budget
                     obs = args.observable if algo == "bax" else None
                     specs.append(RunSpec(algo, prob, noise, seed, budget, obs, bax if algo == "bax" else {},
-                                         args.variant if algo == "bax" else None))
+                                         args.variant if algo == "bax" else None, problem_options))
     return specs
 
 
@@ -376,6 +459,10 @@ def parse(argv=None):
                    help='further BAXConfig fields, e.g. \'{"estimate_risk": 2, "model": {"noise": "relative"}}\' '
                    '(not n_samples, n_initial or seed: --bax-samples, --bax-initial and --seeds set those)')
     p.add_argument("--variant", default=None, help="name of the --bax-config settings in keys, tables, figures")
+    p.add_argument("--problem-options", default=None, metavar="JSON",
+                   help='more options of every problem in --problems, e.g. \'{"scan_range_kg": [-6, 0], '
+                   '"allow_outside_value_range": true}\' for emittance-lcls-nn-files (not the noise, seed, '
+                   'observable, minimiser or ground truth: the benchmark sets those); shown in keys and tables')
     p.add_argument("--compare-observable", action="store_true", help="BAX with sigma vs sigma^2 observables")
     p.add_argument("--observable", choices=("sigma", "sigma2", "log_sigma"), default=None,
                    help="observable of the emittance problems for every BAX run (default: the problem's, sigma2)")
@@ -452,17 +539,18 @@ def merge(files: list[str], out: str, name: str, figures: bool,
     A run in several files counts once, the one in the latest file; ``relabel`` renames variants first
     (see ``relabelled``), so a re-run can take the place of the runs it re-did.
     """
-    runs, settings = {}, []
+    runs, settings, notes = {}, [], {}
     for f in files:
         with open(f) as fh:
             data = json.load(fh)
         settings.append(dict(file=os.path.basename(f), **data["settings"]))
+        notes.update(data.get("problem_notes", {}))
         for r in data["runs"]:
             r = relabelled(r, relabel or {})
             runs[r["key"]] = r
     renames = [[old or "default", new or "default"] for old, new in (relabel or {}).items()]
     merged = dict(merged=settings, **({"relabel": renames} if renames else {}))
-    return write_outputs(list(runs.values()), merged, out, name, figures)
+    return write_outputs(list(runs.values()), merged, out, name, figures, notes=notes or None)
 
 
 def runs_to_keep(path: str, specs: list[RunSpec], resume: bool, overwrite: bool) -> list[dict]:
@@ -539,7 +627,7 @@ def main(argv=None) -> int:
         tasks = [(run_one, (s,), f"run-{s.key}", s) for s in build_specs(args)]
     specs = [spec for *_, spec in tasks]  # the run spec each task's record will have
     try:
-        check_problems(specs)
+        notes = check_problems(specs)
         kept = runs_to_keep(os.path.join(args.out, f"{args.name}.json"), specs, args.resume, args.overwrite)
     except ValueError as e:
         raise SystemExit(str(e)) from None
@@ -577,10 +665,13 @@ def main(argv=None) -> int:
                 continue
             runs.append(run)
             r = run["ratio"][-1] if run["ratio"] else float("nan")
-            print(f"{progress} {run['key']}: final ratio {r:.4f}, {run['wall_time']:.1f}s", flush=True)
-            write_outputs(runs, settings, args.out, args.name, figures=False, failed=failed)  # keep partial results
+            by = "".join(f", by {t}: {c['ratio'][-1]:.4f}" for t, c in run.get("truths", {}).items() if c["ratio"])
+            print(f"{progress} {run['key']}: final ratio {r:.4f}{by}, {run['wall_time']:.1f}s", flush=True)
+            write_outputs(runs, settings, args.out, args.name, figures=False, failed=failed,
+                          notes=notes)  # keep partial results
     finally:
-        paths = write_outputs(runs, settings, args.out, args.name, figures=not args.no_figures, failed=failed)
+        paths = write_outputs(runs, settings, args.out, args.name, figures=not args.no_figures, failed=failed,
+                              notes=notes)
         client.close()
         if cluster is not None:
             cluster.close()

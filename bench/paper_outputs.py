@@ -2,9 +2,12 @@
 figure-6/7 style plots and the JSON that holds every run.
 
 A run is a dict (see ``paper.run_record``): its ``spec`` (algorithm, problem, noise, seed, budget,
-observable, variant), ``measurements`` (beam-size measurements spent, increasing) and ``ratio`` (the true
-objective at the algorithm's best controls over the true optimum, held between updates). Everything here
-is a function of those records alone, so outputs can be recomputed, merged and relabelled without a run.
+observable, variant, problem_options), ``measurements`` (beam-size measurements spent, increasing) and
+``ratio`` (the true objective at the algorithm's best controls over the true optimum, held between updates).
+A problem with extra truths (``Capabilities.extra_truths``, e.g. a network's own emittance) adds ``truths``:
+per truth name its ``optimum`` and its ``ratio`` at the same controls; the tables then report by each truth
+too (:func:`truth_runs`, :func:`truths_table`). Everything here is a function of those records alone, so
+outputs can be recomputed, merged and relabelled without a run.
 """
 
 from __future__ import annotations
@@ -29,6 +32,30 @@ def variant_label(spec: dict) -> str | None:
     """What tells runs of one algorithm apart in tables and figures: the observable and the variant name."""
     parts = [p for p in (spec.get("observable"), spec.get("variant")) if p]
     return "+".join(parts) or None
+
+
+def problem_label(spec: dict) -> str:
+    """The problem's name, with its ``problem_options`` when the run set any: ``name[key=value,...]``."""
+    options = spec.get("problem_options")
+    if not options:
+        return spec["problem"]
+    return spec["problem"] + "[" + ",".join(f"{k}={json.dumps(options[k], separators=(',', ':'))}"
+                                            for k in sorted(options)) + "]"
+
+
+#: the label of the problem's own truth (its ``true_objective``) next to the extra truths' names
+OWN_TRUTH = "problem"
+
+
+def truth_names(runs: list[dict]) -> list[str]:
+    """The extra truths some run reports (``run["truths"]``), sorted."""
+    return sorted({name for r in runs for name in r.get("truths", {})})
+
+
+def truth_runs(runs: list[dict], name: str) -> list[dict]:
+    """The runs that report truth ``name``, each with its curve (``ratio``, ``optimum``) by that truth."""
+    return [{**r, "ratio": r["truths"][name]["ratio"], "optimum": r["truths"][name]["optimum"]}
+            for r in runs if name in r.get("truths", {})]
 
 
 def on_grid(run: dict, n_max: int) -> np.ndarray:
@@ -69,7 +96,7 @@ def summarise(runs: list[dict]) -> list[dict]:
     groups: dict[tuple, list[dict]] = {}
     for r in runs:
         s = r["spec"]
-        groups.setdefault((s["problem"], s["noise"], s["algorithm"], variant_label(s)), []).append(r)
+        groups.setdefault((problem_label(s), s["noise"], s["algorithm"], variant_label(s)), []).append(r)
     rows, mean_curves = [], {}
     for (prob, noise, algo, obs), rs in sorted(groups.items(), key=lambda kv: tuple(str(k) for k in kv[0])):
         budget = max(int(r["spec"]["budget"]) for r in rs)
@@ -204,6 +231,45 @@ def table_markdown(rows: list[dict], settings: dict, best_rows: list[dict] | Non
     return "\n".join(lines) + "\n"
 
 
+def truths_table(rows: list[dict], by_truth: dict[str, list[dict]], notes: dict | None = None) -> list[str]:
+    """Markdown lines: per cell (problem, noise, algorithm), the measurements to stay within 5% and the final
+    ratio by the problem's own truth and by each extra truth (``by_truth``: name -> :func:`summarise` of
+    :func:`truth_runs`), then each truth's definition and optimum from ``notes`` (``paper.check_problems``)."""
+    if not by_truth:
+        return []
+    lines = ["## By each truth", "",
+             f"The same runs, their recommended controls judged by each truth: `{OWN_TRUTH}` is the problem's own",
+             "(the table above), the others are the problem's extra truths (their definitions below). A ratio is",
+             "the truth's value at the controls over that truth's own optimum.", "",
+             "| problem | noise | algorithm | seeds | truth | within 5%: median [q25, q75] | seeds in | "
+             "final ratio (median) |", "|---|---|---|---|---|---|---|---|"]
+    keyed = {name: {(r["problem"], r["noise"], r["algorithm"], r["observable"]): r for r in rs}
+             for name, rs in by_truth.items()}
+    for r in rows:
+        key = (r["problem"], r["noise"], r["algorithm"], r["observable"])
+        if not any(key in k for k in keyed.values()):
+            continue
+        name = LABELS.get(r["algorithm"], r["algorithm"]) + (f" ({r['observable']})" if r["observable"] else "")
+        for truth, row in ((OWN_TRUTH, r), *((t, keyed[t].get(key)) for t in sorted(keyed))):
+            if row is None:
+                continue
+            q1, med, q3 = row["stay_5"]
+            lines.append(f"| {r['problem']} | {r['noise']:g} | {name} | {row['n_seeds']} | {truth} | "
+                         f"{_fmt(med)} [{_fmt(q1)}, {_fmt(q3)}] | {row['reached_5']}/{row['n_seeds']} | "
+                         f"{row['final_ratio_median']:.4f} |")
+    defined = [f"- {problem}, truth `{t['name']}`: optimum {t['optimum_value']:.6g} at "
+               f"{json.dumps(t['optimum_controls'])}; {t['definition']}"
+               for problem, note in sorted((notes or {}).items()) for t in note.get("extra_truths", [])]
+    return lines + ([""] + defined if defined else [])
+
+
+def notes_lines(notes: dict | None) -> list[str]:
+    """Markdown lines naming every model input a problem uses outside its ``value_range`` (never silent)."""
+    out = [f"- {problem}: {line}" for problem, note in sorted((notes or {}).items())
+           for line in note.get("outside_value_range", [])]
+    return ["## Inputs outside their training range", "", *out] if out else []
+
+
 def _against_bo(r: dict, bo: dict, name: str, key: str) -> list[str]:
     """Sentences comparing the BAX row ``r`` with the BO row ``bo`` (``name`` in the text; ``key``: the
     prefix of its final-mean fields in ``r``): per-seed medians to 5%, mean curves, BO's final mean level."""
@@ -285,7 +351,7 @@ def plot(runs: list[dict], out: str, name: str) -> list[str]:
     for r in runs:
         s = r["spec"]
         algo = s["algorithm"] + (f"/{variant_label(s)}" if variant_label(s) else "")
-        groups.setdefault((s["problem"], s["noise"]), {}).setdefault(algo, []).append(r)
+        groups.setdefault((problem_label(s), s["noise"]), {}).setdefault(algo, []).append(r)
     for (prob, noise), algos in sorted(groups.items()):
         fig, (top, bottom) = plt.subplots(2, 1, figsize=(7, 7.5))
         for i, (algo, rs) in enumerate(sorted(algos.items())):
@@ -333,16 +399,23 @@ def plot(runs: list[dict], out: str, name: str) -> list[str]:
 
 
 def write_outputs(runs: list[dict], settings: dict, out: str, name: str, figures: bool = True,
-                  failed: list[dict] | None = None) -> dict:
+                  failed: list[dict] | None = None, notes: dict | None = None) -> dict:
     """Write the JSON (runs and summary), the table and (optionally) the figures; returns the file paths.
 
     ``failed``: runs that raised, ``{"key", "error"}`` each, listed in the JSON and the table (not in the summary).
+    ``notes``: per problem label, its ``extra_truths`` (name, definition, optimum) and ``outside_value_range``
+    lines (``paper.check_problems``), kept in the JSON (``problem_notes``) and shown in the table. Runs with extra
+    truths add ``summary_by_truth`` (truth name -> rows as ``summary``) to the JSON and a table by each truth.
     """
     os.makedirs(out, exist_ok=True)
     rows = summarise(runs) if runs else []
     best_rows = summarise([running_best(r) for r in runs]) if runs else []
+    by_truth = {t: summarise(truth_runs(runs, t)) for t in truth_names(runs)}
     paths = dict(json=os.path.join(out, f"{name}.json"), table=os.path.join(out, f"{name}_table.md"))
     table = table_markdown(rows, settings, best_rows)
+    for section in (notes_lines(notes), truths_table(rows, by_truth, notes)):
+        if section:
+            table += "\n" + "\n".join(section) + "\n"
     if failed:
         table += f"\n{len(failed)} runs failed and are not in the tables:\n\n" + "".join(
             f"- `{f['key']}`: {f['error']}\n" for f in failed)
@@ -351,6 +424,8 @@ def write_outputs(runs: list[dict], settings: dict, out: str, name: str, figures
     paths["figures"] = plot(runs, out, name) if (figures and runs) else []
     with open(paths["json"], "w") as fh:
         json.dump(dict(settings=settings, summary=rows, summary_running_best=best_rows,
+                       **({"summary_by_truth": by_truth} if by_truth else {}),
+                       **({"problem_notes": notes} if notes else {}),
                        runs=sorted(runs, key=lambda r: r["key"]), **({"failed": failed} if failed else {}),
                        files=paths), fh, allow_nan=True)
     return paths
