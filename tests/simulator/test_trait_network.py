@@ -130,7 +130,8 @@ def trait_c(problem) -> tuple[int, float]:
 
 def test_trait_a_the_x_waist_lies_beyond_the_upper_end_of_qe04s_value_range(network):
     """At most controls of the paper's box the x size still falls at QE04's upper end: an x scan over the
-    value_range sees one side of the parabola (its fit fails), one over the paper's -6 ... 0 kG the waist."""
+    value_range sees one side of the parabola (its fit fails), one over the paper's -6 ... 0 kG the waist (the
+    published network, by the same oracle: 40, 39 and 40 of the 40)."""
     _, _, problem = network
     lo, hi = problem.source.injector.inputs["QUAD:IN20:525:BCTRL"].value_range
     assert (lo, hi) == pytest.approx((-7.55793, -1.08003))
@@ -142,13 +143,14 @@ def test_trait_a_the_x_waist_lies_beyond_the_upper_end_of_qe04s_value_range(netw
 
 def test_trait_b_sigma2_is_a_few_percent_off_a_parabola_in_q5(network):
     """The median over the box is 2.5-9% in each plane and at least 4% in one (the published network, by the
-    same measure: 2.9% in x, 5.3% in y)."""
+    same oracle: 2.9% in x, 5.3% in y)."""
     medians = trait_b(network[2])
     assert all(0.025 <= m <= 0.09 for m in medians) and max(medians) >= 0.04, medians
 
 
 def test_trait_c_its_own_emittance_is_about_half_of_a_thick_quad_fit_of_its_sizes(network):
-    """The median ratio over the box is 0.4-0.6 (the published network: 0.55)."""
+    """The median ratio over the box is 0.4-0.6, with the fit valid at most controls (the published network, by
+    the same oracle: 0.66, with the fit valid at 6 of the 40)."""
     n_fits, ratio = trait_c(network[2])
     assert n_fits >= 0.8 * N_CONTROLS and 0.4 <= ratio <= 0.6, (n_fits, ratio)
 

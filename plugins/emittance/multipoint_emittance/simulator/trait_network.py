@@ -24,8 +24,10 @@ files, not statements of its authors (unverified beyond those files):
 (b) sigma^2 of its sizes is a few percent off a parabola in Q5 (rms residual of a least-squares parabola over
     a 15-setting scan of -6 ... 0 kG, over the mean sigma^2: medians 3% in x and 5% in y, 90th percentiles
     8-9%; elsewhere quoted as "4-9% rms"), so a fitted emittance depends on the scan window;
-(c) its own emittance outputs are about half of what a thick-quad fit of its sizes gives (median ratio 0.55
-    over 15-setting scans of -6 ... 0 kG; 1.3-9x by other windows), minimum sqrt(eps_nx eps_ny) near 0.56 um.
+(c) its own emittance outputs are about half of what a thick-quad fit of its sizes gives (median ratio 0.66
+    over the 6 of 40 noise-free 15-setting scans of -6 ... 0 kG whose fit is valid, 0.55 over the 8 of 40
+    41-setting ones; fits by other windows give 1.3-9x its own emittance), its own minimum sqrt(eps_nx eps_ny)
+    near 0.56 um. Most of its fits over that range fail (a non-physical beam matrix).
 
 :class:`TraitBeam` is a closed-form beam with those traits (every parameter a field, in stated units), and
 :func:`build_trait_network` writes a network in the published format that reproduces it: constructed, not
@@ -39,7 +41,8 @@ seconds for a test network and for the benchmark's (2 s, 0.7 GB); deterministic 
 The benchmark's network (``bench/build_lume_model.py --kind traits``), by the same measures on 60 random
 controls of the box: (a) the x size still falls at QE04's upper end at 98% of them and an x fit over the
 value_range fails at all, while over -6 ... 0 kG the x waist is inside at 98%; (b) medians 3.1% in x and
-5.0% in y (90th percentiles 4.0%, 5.1%); (c) median ratio 0.49 (10-90%: 0.39-0.55); sizes at the defaults
+5.0% in y (90th percentiles 4.0%, 5.1%); (c) median ratio 0.49 (10-90%: 0.39-0.55), with the fit valid at
+59 of 60 (unlike the published network's, so that the procedure's truth is defined); sizes at the defaults
 264 um and 94 um (the published network's: about 305 um and 124 um); its own minimum 0.548 um. Its
 distortion is kept that small on purpose: at twice the amplitude the noise-free fit of the problem's
 adaptive scan is more than 10% uncertain at most controls, and the procedure's truth
