@@ -7,8 +7,8 @@
                                                      continue a run from its durable record
     multipoint report RUN_DIR [--out DIR]            figures and a summary from a run record
 
-Exit codes (:mod:`multipoint.exits`): 0 finished, 1 stopped early, 2 refused, 3 finished with warnings, 4 the
-problem could not put its system back as it found it, 128 + N stopped by signal N. A run that ends early
+Exit codes (:mod:`multipoint.exits` is their one definition): 0 finished, 1 stopped early, 2 refused, 3 finished
+with warnings, 4 the problem could not put its system back as it found it, 128 + N stopped by signal N. A run that ends early
 (the problem gave up, e.g. a machine that became unsafe, or Ctrl-C) prints why and how to continue, keeps
 every measurement made, says why in ``stops.jsonl`` (and the traceback in ``error.log``); Ctrl-C, SIGTERM
 and SIGHUP stop it as cleanly as each other. Every run and resume ends with a line in ``exits.jsonl``.

@@ -127,6 +127,9 @@ def test_the_warning_rules():
 
 @pytest.mark.parametrize("doc", ["README.md", "docs/getting-started.md", "docs/emittance.md"])
 def test_the_exit_codes_are_documented_where_users_look(doc):
+    from multipoint.exits import OUTCOMES
+
     text = (Path(__file__).resolve().parents[2] / doc).read_text()
-    for code, words in ((0, "finished"), (1, "stopped"), (2, "refused"), (3, "warnings"), (4, "put back")):
-        assert f"`{code}`" in text and words in text, (doc, code)
+    for code, words in OUTCOMES.items():  # the module is the one definition; the docs use its words
+        words = words.removeprefix("finished with ")  # "`3` finished with warnings" and "`3` warnings" both say it
+        assert f"`{int(code)}`" in text and words in text, (doc, code, words)
