@@ -213,7 +213,8 @@ class MultipointBAX:
         feas, cfg = self.feasibility, self.config.feasibility
         if not (feas.active and cfg.mask_virtual):
             return f
-        return MeasurableFunctions(f, lambda X: feas.measurable(X, cfg.min_point_success), self.domain)
+        return MeasurableFunctions(f, lambda X: feas.measurable(X, cfg.min_point_success), self.domain,
+                                   lambda c, z: feas.measurable_grid(c, z, cfg.min_point_success))
 
     @property
     def samples(self) -> PathwiseSamples:

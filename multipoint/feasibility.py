@@ -272,6 +272,26 @@ class LaplaceGPClassifier:
         ks = _kernel(self.U, Uf, self.lengthscale, self.outputscale, self.trend)  # (n, q)
         return (self.prior_mean + self.grad @ ks).reshape(U.shape[:-1])
 
+    def latent_mean_grid(self, Uc: Tensor, Uz: Tensor, control_index: list[int],
+                         measurement_index: list[int]) -> Tensor:
+        """Latent predictive mean ``(..., C, M)`` on the product of controls ``Uc (..., C, dc)`` and settings
+        ``Uz (M, dm)`` (unit cube; their columns of the joint input are ``control_index`` and
+        ``measurement_index``): :meth:`latent_mean` on every (control, setting) pair, computed through the
+        kernel's factorisation, ``exp(-|a|^2/2) = exp(-|a_c|^2/2) exp(-|a_z|^2/2)`` and a linear trend that is a
+        sum over the two groups, so its cost is ``(C + M) n`` exponentials instead of ``C M n``."""
+        if not self.fitted:
+            raise RuntimeError("LaplaceGPClassifier: fit() first")
+        ci, mi = list(control_index), list(measurement_index)
+        ls, U = self.lengthscale, self.U
+        g = self.grad  # (n,)
+        exact = "donot_use_mm_for_euclid_dist"  # the distances as the joint kernel has them, not via a Gram matrix
+        Kc = torch.exp(-0.5 * torch.cdist(Uc / ls[ci], U[:, ci] / ls[ci], compute_mode=exact) ** 2)  # (..., C, n)
+        Kz = torch.exp(-0.5 * torch.cdist(Uz / ls[mi], U[:, mi] / ls[mi], compute_mode=exact) ** 2)  # (M, n)
+        rbf = (Kc * g) @ Kz.transpose(-1, -2)  # (..., C, M)
+        lin_c = (Uc - 0.5) @ ((U[:, ci] - 0.5).transpose(0, 1) @ g)  # (..., C)
+        lin_z = (Uz - 0.5) @ ((U[:, mi] - 0.5).transpose(0, 1) @ g)  # (M,)
+        return self.prior_mean + self.outputscale * rbf + self.trend * (lin_c.unsqueeze(-1) + lin_z)
+
     def probability(self, U: Tensor) -> Tensor:
         """``P(y = 1)`` ``(...,)`` at ``U (..., d)``: ``Phi(mean / sqrt(1 + var))``, the exact probit average."""
         mean, var = self.latent(U)
@@ -356,6 +376,30 @@ class FeasibilityModel:
                     learned = self.classifier.probability(U) >= threshold
                 ok = ok & learned.to(X.device)
         return ok
+
+    def measurable_grid(self, controls: Tensor, settings: Tensor, threshold: float = 0.5) -> Tensor:
+        """:meth:`measurable` on the product of controls ``(..., C, dc)`` and settings ``(M, dm)`` (physical):
+        ``(..., C, M)`` bool. At the default threshold through the classifier's factorised latent mean
+        (:meth:`LaplaceGPClassifier.latent_mean_grid`), the fast path the virtual objective's scan grids take."""
+        dom = self.domain
+        lead, C, M = controls.shape[:-2], controls.shape[-2], settings.shape[0]
+        if not self.active:
+            return torch.ones(*lead, C, M, dtype=torch.bool, device=controls.device)
+        if threshold != 0.5 or not self._learned:
+            pts = dom.join(controls.unsqueeze(-2).expand(*lead, C, M, dom.dc),
+                           settings.to(controls).expand(*lead, C, M, dom.dm))
+            return self.measurable(pts, threshold)
+        with torch.no_grad():
+            Uc = dom.controls_to_unit(controls.detach().cpu())
+            lo, hi = dom.measurement_bounds
+            Uz = (settings.detach().cpu().to(torch.float64) - lo) / (hi - lo)
+            ok = self.classifier.latent_mean_grid(Uc.to(torch.float64), Uz, list(dom.control_index),
+                                                  list(dom.measurement_index)) >= 0.0
+            if self.known is not None:
+                pts = dom.join(controls.detach().cpu().unsqueeze(-2).expand(*lead, C, M, dom.dc),
+                               settings.detach().cpu().to(controls.dtype).expand(*lead, C, M, dom.dm))
+                ok = ok & (self.known_feasible(pts) > 0.5)
+        return ok.to(controls.device)
 
     def scan_settings(self) -> Tensor:
         """The measurement settings ``(G, dm)`` a scan's success is averaged over: an even grid."""

@@ -58,11 +58,15 @@ class MeasurableFunctions:
     not be measured (see :data:`Reducer`).
 
     ``scan_grid`` is offered when ``f`` offers it (the product-grid fast path of
-    :class:`~multipoint.samples.PathwiseSamples`), masked the same way.
+    :class:`~multipoint.samples.PathwiseSamples`), masked the same way: by ``measurable_grid(controls (S or 1,
+    C, dc), settings (M, dm)) -> (S or 1, C, M)`` if given (a mask that factorises over the product), else by
+    ``measurable`` on every joint point.
     """
 
-    def __init__(self, f: FunctionBatch, measurable: Callable[[Tensor], Tensor], domain: JointDomain):
+    def __init__(self, f: FunctionBatch, measurable: Callable[[Tensor], Tensor], domain: JointDomain,
+                 measurable_grid: Callable[[Tensor, Tensor], Tensor] | None = None):
         self.f, self.measurable, self.domain = f, measurable, domain
+        self.measurable_grid = measurable_grid  # the mask on controls (S or 1, C, dc) x settings (M, dm), if faster
         self.n_samples = f.n_samples
         self.device = getattr(f, "device", None)
         if hasattr(f, "scan_grid"):
@@ -77,12 +81,15 @@ class MeasurableFunctions:
     def _scan_grid(self, controls: Tensor, settings: Tensor) -> Tensor:
         """Values ``(S, C, M, m)`` on controls ``(S or 1, C, dc)`` x settings ``(M, dm)``, NaN where rejected."""
         values = self.f.scan_grid(controls, settings)  # type: ignore[attr-defined]
-        S1, C, _ = controls.shape
-        M = settings.shape[0]
-        domain = self.domain
-        pts = domain.join(controls.unsqueeze(2).expand(S1, C, M, domain.dc),
-                          settings.to(controls).expand(S1, C, M, domain.dm))
-        ok = self.measurable(pts).expand(values.shape[:-1])
+        if self.measurable_grid is not None:
+            ok = self.measurable_grid(controls, settings).expand(values.shape[:-1])
+        else:
+            S1, C, _ = controls.shape
+            M = settings.shape[0]
+            domain = self.domain
+            pts = domain.join(controls.unsqueeze(2).expand(S1, C, M, domain.dc),
+                              settings.to(controls).expand(S1, C, M, domain.dm))
+            ok = self.measurable(pts).expand(values.shape[:-1])
         return torch.where(ok.unsqueeze(-1), values, torch.full_like(values, float("nan")))
 
 

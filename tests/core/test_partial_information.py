@@ -206,3 +206,21 @@ def test_the_console_says_how_many_samples_failed_and_why():
     line = out.getvalue().splitlines()[-1]
     assert "4 of 32 samples failed (x: waist beyond the scan range 3, y: too few measurable points 1)" in line
     assert "none defined" in line
+
+
+def test_the_factorised_grid_mask_equals_the_mask_on_every_joint_point(one_thread):
+    problem = ToyCutoff(seed=2, known_constraint=False)
+    g = torch.Generator().manual_seed(4)
+    X = problem.domain.random(90, generator=g)
+    feas = FeasibilityModel(problem.domain)
+    feas.fit(X, problem.measure(X).values)
+    controls = problem.domain.random(3 * 40, generator=g)[:, :2].reshape(3, 40, 2)  # per-sample controls
+    settings = torch.linspace(-3, 3, 13, dtype=torch.float64).unsqueeze(-1)
+    dom = problem.domain
+    pts = dom.join(controls.unsqueeze(-2).expand(3, 40, 13, 2), settings.expand(3, 40, 13, 1))
+    Uc = dom.controls_to_unit(controls)
+    Uz = (settings + 3.0) / 6.0
+    grid_mean = feas.classifier.latent_mean_grid(Uc, Uz, list(dom.control_index), list(dom.measurement_index))
+    torch.testing.assert_close(grid_mean, feas.classifier.latent_mean(dom.to_unit(pts)), rtol=1e-10, atol=1e-10)
+    assert torch.equal(feas.measurable_grid(controls, settings), feas.measurable(pts))
+    assert torch.equal(feas.measurable_grid(controls, settings, 0.7), feas.measurable(pts, 0.7))
