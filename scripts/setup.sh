@@ -15,6 +15,9 @@ if ! "$VENV/bin/python" -c "import torch, sys; sys.exit(0 if torch.__version__.s
 fi
 stamp="$VENV/.multipoint-installed"
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
+    # the distribution was called "multipoint" before it took a name of its own, "multipoint-bax": an old
+    # editable install would register every problem twice
+    "$VENV/bin/pip" uninstall --quiet --yes multipoint >/dev/null 2>&1 || true
     "$VENV/bin/pip" install --quiet --disable-pip-version-check -e ".[test]"
     touch "$stamp"
 fi

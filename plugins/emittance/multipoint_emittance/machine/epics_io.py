@@ -33,9 +33,9 @@ class EpicsIO:
 
     def __init__(self, sink: EventSink, dry_run: bool = False, connection_timeout: float = 5.0,
                  put_timeout: float = 5.0):
-        import epics  # deferred: libca reads the EPICS_CA_* environment at its first use
+        from .extras import require
 
-        self._epics = epics
+        self._epics = require("epics")  # deferred: libca reads the EPICS_CA_* environment at its first use
         self.sink = sink
         self.dry_run = dry_run
         self.connection_timeout = connection_timeout

@@ -96,6 +96,9 @@ def build(args: argparse.Namespace):
     import torch
 
     from .backend import make_backend  # deferred: imports torch
+    from .extras import require
+
+    require("caproto")  # the server: the 'ioc' extra
     from .ioc import SimulatedInjector
 
     torch.set_num_threads(1)  # one small evaluation per readback change: threads only contend
