@@ -13,8 +13,11 @@ fi
 if ! "$VENV/bin/python" -c "import torch, sys; sys.exit(0 if torch.__version__.startswith('2.13.0') else 1)" 2>/dev/null; then
     "$VENV/bin/pip" install --quiet --disable-pip-version-check "torch==2.13.0"
 fi
+# the test extra and the optional extras whose tests run in CI (EXTRAS overrides the list)
+EXTRAS="${EXTRAS:-test,crosscheck}"
 stamp="$VENV/.multipoint-installed"
-if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
-    "$VENV/bin/pip" install --quiet --disable-pip-version-check -e ".[test]"
-    touch "$stamp"
+if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || [ scripts/setup.sh -nt "$stamp" ] \
+        || [ "$(cat "$stamp")" != "$EXTRAS" ]; then
+    "$VENV/bin/pip" install --quiet --disable-pip-version-check -e ".[$EXTRAS]"
+    echo "$EXTRAS" > "$stamp"
 fi
