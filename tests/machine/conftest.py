@@ -7,7 +7,8 @@ harmless here: the repeater only relays server beacons, and no test depends on t
 """
 
 import pytest
-from ioc_helpers import start_ioc, stop_ioc
+from extras_helpers import require_extra
+from ioc_helpers import SERVERS, client_config, start_ioc, stop_ioc, use_ioc
 
 from multipoint_emittance.machine import ca_env
 
@@ -16,11 +17,39 @@ ca_env.apply(ca_env.client_env(ca_env.free_port(), ca_env.free_port()))
 
 
 @pytest.fixture(scope="session")
-def lcls_ioc(tmp_path_factory):
-    """The LCLS IOC shared by the tests that leave it as they found it."""
+def _lcls_caproto(tmp_path_factory):
     ioc = start_ioc("lcls", tmp_path_factory.mktemp("ioc"))
     yield ioc
     stop_ioc(ioc)
+
+
+@pytest.fixture(scope="session")
+def _lcls_softioc(tmp_path_factory):
+    require_extra("softioc", "softioc")
+    ioc = start_ioc("lcls", tmp_path_factory.mktemp("softioc"), server="softioc")
+    yield ioc
+    stop_ioc(ioc)
+
+
+@pytest.fixture
+def lcls_ioc(_lcls_caproto):
+    """The LCLS IOC (caproto) shared by the tests that leave it as they found it."""
+    use_ioc(_lcls_caproto)
+    return _lcls_caproto
+
+
+@pytest.fixture(params=SERVERS)
+def lcls_server(request):
+    """The shared LCLS IOC of each server in turn: caproto's and the EPICS base IOC (pythonSoftIOC)."""
+    ioc = request.getfixturevalue(f"_lcls_{request.param}")
+    use_ioc(ioc)
+    return ioc
+
+
+@pytest.fixture
+def server_cfg(lcls_server):
+    """The test configuration for a client of ``lcls_server`` (:func:`ioc_helpers.client_config`)."""
+    return client_config(lcls_server)
 
 
 @pytest.fixture

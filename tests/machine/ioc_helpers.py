@@ -1,4 +1,10 @@
-"""Helpers of the machine tests: a real simulated IOC (caproto subprocess) on a free loopback port.
+"""Helpers of the machine tests: a real simulated IOC (a subprocess) on a free loopback port.
+
+Two servers serve the same simulation: ``caproto`` (pure Python, :mod:`multipoint_emittance.machine.ioc_cli`)
+and ``softioc`` (an EPICS base IOC through pythonSoftIOC, :mod:`multipoint_emittance.machine.softioc_ioc`;
+the ``softioc`` extra). The EPICS base IOC cannot serve a motor record's field (the LCLS wire abort
+``WIRE:IN20:561:MOTR.STOP``): it is started without it, and :func:`client_config` leaves it out of the
+clients' configuration.
 
 pyepics reads the EPICS_CA_* environment when its CA context is created, so each IOC start sets the
 client environment for the new port and resets the pyepics context (``epics.ca.clear_cache``). IOCs are
@@ -29,15 +35,20 @@ FAST_OVERRIDES = {
     "beam_state": {"wait_s": 0.1, "poll_s": 0.02},
 }
 
+SERVERS = ("caproto", "softioc")
+_MODULES = {"caproto": "multipoint_emittance.machine.ioc_cli", "softioc": "multipoint_emittance.machine.softioc_ioc"}
+
+
 @dataclass
 class Ioc:
-    """A running simulated IOC: its machine, port, process and put record."""
+    """A running simulated IOC: its machine, port, process, put record and server (``caproto`` or ``softioc``)."""
 
     machine: str
     port: int
     repeater_port: int
     proc: subprocess.Popen
     put_log: Path
+    server: str = "caproto"
 
     def puts(self) -> list[dict]:
         """Every put the IOC has received so far, in order."""
@@ -57,18 +68,46 @@ def fast_config(machine: str, **extra) -> MachineConfig:
     return load_machine_config(machine, _merge(over, extra))
 
 
+def softioc_omitted(machine: str) -> list[str]:
+    """PVs of ``machine`` an EPICS base IOC cannot serve: fields of non-base records (a wire's ``MOTR.STOP``)."""
+    cfg = load_machine_config(machine)
+    return [d.abort_pv for d in cfg.diagnostics.values() if d.type == "wire" and d.abort_pv and "." in d.abort_pv]
+
+
+def client_config(ioc: Ioc, **extra) -> MachineConfig:
+    """:func:`fast_config` for a client of ``ioc``: without the PVs its server does not serve."""
+    cfg = fast_config(ioc.machine, **extra)
+    if ioc.server != "softioc":
+        return cfg
+    omitted = set(softioc_omitted(ioc.machine))
+    data = cfg.model_dump()
+    for d in data["diagnostics"].values():
+        if d.get("abort_pv") in omitted:
+            d["abort_pv"] = None
+    data["pv_sources"] = {pv: src for pv, src in data["pv_sources"].items() if pv not in omitted}
+    return MachineConfig.model_validate(data)
+
+
+def use_ioc(ioc: Ioc) -> None:
+    """Point the test's CA client at ``ioc`` (when several run at once; a fresh pyepics context if it moves)."""
+    if os.environ.get("EPICS_CA_SERVER_PORT") != str(ioc.port):
+        ca_env.apply(ca_env.client_env(ioc.port, ioc.repeater_port))
+        _reset_pyepics()
+
+
 def _reset_pyepics() -> None:
     import epics
 
     epics.ca.clear_cache()
 
 
-def start_ioc(machine: str, tmp: Path, *args: str) -> Ioc:
-    """Start ``multipoint_emittance.machine.ioc_cli`` for ``machine`` and wait for its READY line."""
+def start_ioc(machine: str, tmp: Path, *args: str, server: str = "caproto") -> Ioc:
+    """Start the ``server``'s IOC (:data:`SERVERS`) for ``machine`` and wait for its READY line."""
     port, repeater = ca_env.free_port(), ca_env.free_port()
     put_log = tmp / f"puts-{machine}-{port}.jsonl"
-    cmd = [sys.executable, "-m", "multipoint_emittance.machine.ioc_cli", "--machine", machine, "--port", str(port),
-           "--repeater-port", str(repeater), "--put-log", str(put_log), "--seed", "1", *FAST_IOC_ARGS, *args]
+    omit = [a for pv in softioc_omitted(machine) for a in ("--omit-pv", pv)] if server == "softioc" else []
+    cmd = [sys.executable, "-m", _MODULES[server], "--machine", machine, "--port", str(port),
+           "--repeater-port", str(repeater), "--put-log", str(put_log), "--seed", "1", *FAST_IOC_ARGS, *omit, *args]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)
     line = proc.stdout.readline()  # blocks until READY or exit
@@ -76,7 +115,7 @@ def start_ioc(machine: str, tmp: Path, *args: str) -> Ioc:
         proc.kill()
         proc.wait()
         raise RuntimeError(f"IOC did not start: {line!r} (exit {proc.poll()})")
-    ioc = Ioc(machine, port, repeater, proc, put_log)
+    ioc = Ioc(machine, port, repeater, proc, put_log, server)
     _active.append(ioc)
     ca_env.apply(ca_env.client_env(port, repeater))
     _reset_pyepics()

@@ -9,7 +9,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from ioc_helpers import WIRE_SCAN_S, caget, caput, fast_config
+from ioc_helpers import WIRE_SCAN_S, caget, caput, client_config, fast_config
 from multipoint_emittance.machine.adapter import MachineAdapter
 from multipoint_emittance.machine.backend import analytic_backend, true_sizes
 from multipoint_emittance.machine.config import load_machine_config
@@ -51,13 +51,16 @@ def _assert_restored(ioc, cfg):
 
 
 @pytest.fixture
-def cfg():
+def cfg(request):
+    """The test configuration; for a test run against each server (``lcls_server``), that server's client's."""
+    if "lcls_server" in request.fixturenames:
+        return client_config(request.getfixturevalue("lcls_server"))
     return fast_config("lcls")
 
 
-def test_wire_sizes_match_the_beam_and_every_access_is_logged(lcls_ioc, cfg):
+def test_wire_sizes_match_the_beam_and_every_access_is_logged(lcls_server, cfg):
     events = MemoryEventLog()
-    n_puts = len(lcls_ioc.puts())
+    n_puts = len(lcls_server.puts())
     with MachineAdapter(cfg, event_log=events) as machine:
         assert machine.start_setpoints == cfg.simulation.initial
         out = machine.beam_sizes(*_rows(-3.0, -5.0, -1.0))
@@ -69,17 +72,17 @@ def test_wire_sizes_match_the_beam_and_every_access_is_logged(lcls_ioc, cfg):
         assert abs(out.sigma[i, 0] - sx) < 0.15 * sx and abs(out.sigma[i, 1] - sy) < 0.15 * sy
         torch.testing.assert_close(out.sigma_err[i], cfg.selected_diagnostic.relative_error * out.sigma[i])
     puts = [e for e in events.events if e["op"] == "put"]
-    ioc_puts = lcls_ioc.puts()[n_puts:]
+    ioc_puts = lcls_server.puts()[n_puts:]
     assert [(e["pv"], e["value"]) for e in puts] == [(p["pv"], p["value"]) for p in ioc_puts]
     assert all({"t", "op", "pv", "value", "ok"} <= set(e) for e in events.events)
     assert [e["t"] for e in events.events] == sorted(e["t"] for e in events.events)
     gets = {e["pv"] for e in events.events if e["op"] == "get"}
     assert {m.readback_pv for m in cfg.magnets} <= gets and cfg.beam_state.rate.pv in gets
-    _assert_restored(lcls_ioc, cfg)
+    _assert_restored(lcls_server, cfg)
 
 
-def test_out_of_bounds_and_out_of_drive_limit_setpoints_are_refused_before_any_write(lcls_ioc, cfg):
-    n_puts = len(lcls_ioc.puts())
+def test_out_of_bounds_and_out_of_drive_limit_setpoints_are_refused_before_any_write(lcls_server, cfg):
+    n_puts = len(lcls_server.puts())
     caput("QUAD:IN20:525:BCTRL.DRVL", -6.0)  # the record's limit is now tighter than the configured bounds
     try:
         with MachineAdapter(cfg) as machine:
@@ -90,18 +93,18 @@ def test_out_of_bounds_and_out_of_drive_limit_setpoints_are_refused_before_any_w
         caput("QUAD:IN20:525:BCTRL.DRVL", cfg.simulation.drive_limits["Q5"][0])
     assert "Q5=-8 kG outside the drive limits [-6, 20]" in out.reasons[0] and out.reasons[1] is None
     assert torch.isnan(out.sigma[0]).all() and torch.isfinite(out.sigma[1]).all()
-    new = [p for p in lcls_ioc.puts()[n_puts:] if p["pv"].endswith(":BCTRL")]
+    new = [p for p in lcls_server.puts()[n_puts:] if p["pv"].endswith(":BCTRL")]
     assert new and all(p["value"] not in (0.05, -8.0) for p in new)
-    _assert_no_put_outside_limits(lcls_ioc, cfg)
-    _assert_restored(lcls_ioc, cfg)
+    _assert_no_put_outside_limits(lcls_server, cfg)
+    _assert_restored(lcls_server, cfg)
 
 
-def test_dry_run_reads_everything_and_makes_no_put(lcls_ioc, cfg):
+def test_dry_run_reads_everything_and_makes_no_put(lcls_server, cfg):
     events = MemoryEventLog()
-    n_puts = len(lcls_ioc.puts())
+    n_puts = len(lcls_server.puts())
     with MachineAdapter(cfg, dry_run=True, event_log=events) as machine:
         out = machine.beam_sizes(*_rows(-3.0, -4.0))
-    assert lcls_ioc.puts()[n_puts:] == []
+    assert lcls_server.puts()[n_puts:] == []
     assert all(r.startswith("dry-run: nothing written (would set SOL1=0.47") for r in out.reasons)
     skipped = [e for e in events.events if e["op"] == "put"]
     assert skipped and all(e["skipped"] == "dry-run" for e in skipped)
@@ -109,7 +112,7 @@ def test_dry_run_reads_everything_and_makes_no_put(lcls_ioc, cfg):
     assert set(cfg.selected_diagnostic.read_pvs()) <= gets and cfg.beam_state.permit.pv in gets
 
 
-def test_no_beam_fails_each_measurement_with_its_reason_and_the_run_goes_on(lcls_ioc, cfg):
+def test_no_beam_fails_each_measurement_with_its_reason_and_the_run_goes_on(lcls_server, cfg):
     with MachineAdapter(cfg) as machine:
         caput(FAULT + "NO_BEAM", 1)
         try:
@@ -121,7 +124,7 @@ def test_no_beam_fails_each_measurement_with_its_reason_and_the_run_goes_on(lcls
     assert all(r.startswith("no beam: IOC:BSY0:MP01:PC_RATE='0 Hz' (rate), expected one of ['120 Hz']")
                for r in out.reasons)
     assert torch.isnan(out.sigma).all() and after.reasons == [None]
-    _assert_restored(lcls_ioc, cfg)
+    _assert_restored(lcls_server, cfg)
 
 
 def test_too_many_failures_in_a_row_stop_cleanly_with_magnets_restored(lcls_ioc):
@@ -137,7 +140,7 @@ def test_too_many_failures_in_a_row_stop_cleanly_with_magnets_restored(lcls_ioc)
     _assert_restored(lcls_ioc, cfg)
 
 
-def test_stuck_magnet_fails_then_stops_cleanly_with_magnets_restored(lcls_ioc, cfg):
+def test_stuck_magnet_fails_then_stops_cleanly_with_magnets_restored(lcls_server, cfg):
     caput(FAULT + "STUCK", "CQ1")
     try:
         with pytest.raises(MachineUnsafe, match="magnets did not follow 2 times") as err:
@@ -149,8 +152,8 @@ def test_stuck_magnet_fails_then_stops_cleanly_with_magnets_restored(lcls_ioc, c
         caput(FAULT + "STUCK", "")
     # CQ1's readback never moved, so the restore verified at once; all setpoints are back.
     assert err.value.restored is True
-    _assert_restored(lcls_ioc, cfg)
-    _assert_no_put_outside_limits(lcls_ioc, cfg)
+    _assert_restored(lcls_server, cfg)
+    _assert_no_put_outside_limits(lcls_server, cfg)
 
 
 def test_slow_wire_scan_times_out_is_aborted_and_the_next_scan_works(lcls_ioc):
@@ -168,14 +171,14 @@ def test_slow_wire_scan_times_out_is_aborted_and_the_next_scan_works(lcls_ioc):
     assert after.reasons == [None]
 
 
-def test_a_wire_scan_shorter_than_the_poll_interval_is_measured(lcls_ioc):
+def test_a_wire_scan_shorter_than_the_poll_interval_is_measured(lcls_server):
     """The test IOC's scan (its pickup, then WIRE_SCAN_S running) is over well within LCLS's poll interval:
     polls of the support PV would read the request, then idle, never the running state; the scan must count."""
     poll_s = load_machine_config("lcls").diagnostics["WS02"].poll_s
     assert min(WIRE_PICKUP_S, WIRE_SCAN_S) + WIRE_SCAN_S < poll_s  # the premise: the scan fits between two polls
-    cfg = fast_config("lcls", diagnostics={"WS02": {"poll_s": poll_s}})
+    cfg = client_config(lcls_server, diagnostics={"WS02": {"poll_s": poll_s}})
     wire = cfg.diagnostics["WS02"]
-    n_puts = len(lcls_ioc.puts())
+    n_puts = len(lcls_server.puts())
     with MachineAdapter(cfg) as machine:
         out = machine.beam_sizes(*_rows(-3.0, -5.0))
         last = [caget(wire.x_rms_pv), caget(wire.y_rms_pv)]  # what the IOC simulated for the last scan
@@ -186,9 +189,9 @@ def test_a_wire_scan_shorter_than_the_poll_interval_is_measured(lcls_ioc):
         sx, sy = true_sizes(truth, CONTROLS, q)
         # 3% wire noise: 5 sigma bounds
         assert abs(out.sigma[i, 0] - sx) < 0.15 * sx and abs(out.sigma[i, 1] - sy) < 0.15 * sy
-    puts = [p["pv"] for p in lcls_ioc.puts()[n_puts:]]
+    puts = [p["pv"] for p in lcls_server.puts()[n_puts:]]
     assert puts.count(wire.scan_pv) == 2 and wire.abort_pv not in puts  # one request per scan, none aborted
-    _assert_restored(lcls_ioc, cfg)
+    _assert_restored(lcls_server, cfg)
 
 
 def test_a_wire_scan_that_never_starts_fails_naming_the_pv_and_the_value_read(lcls_ioc, cfg):
@@ -208,7 +211,7 @@ def test_a_wire_scan_that_never_starts_fails_naming_the_pv_and_the_value_read(lc
     _assert_restored(lcls_ioc, cfg)
 
 
-def test_otr_sizes_match_the_beam(lcls_ioc, cfg):
+def test_otr_sizes_match_the_beam(lcls_server, cfg):
     # OTR2's size and counter PVs are unverified: a live run on the simulated IOC needs the override
     with MachineAdapter(cfg, diagnostic="OTR2", allow_unverified_pvs=True) as machine:
         out = machine.beam_sizes(*_rows(-3.0, -6.0))
@@ -239,7 +242,7 @@ def test_corrupted_images_are_retried_then_fail_with_their_reason(lcls_ioc, cfg)
     _assert_restored(lcls_ioc, cfg)
 
 
-def test_ctrl_c_mid_measurement_restores_the_starting_setpoints(lcls_ioc, cfg):
+def test_ctrl_c_mid_measurement_restores_the_starting_setpoints(lcls_server, cfg):
     def interrupt_on_q5(event):
         if event["op"] == "put" and event["pv"] == cfg.scan_quad.setpoint_pv and event["value"] == -7.0:
             raise KeyboardInterrupt
@@ -247,12 +250,12 @@ def test_ctrl_c_mid_measurement_restores_the_starting_setpoints(lcls_ioc, cfg):
     with pytest.raises(KeyboardInterrupt):
         with MachineAdapter(cfg, event_log=interrupt_on_q5) as machine:
             machine.beam_sizes(*_rows(-2.0, -7.0, -1.0))
-    _assert_restored(lcls_ioc, cfg)
+    _assert_restored(lcls_server, cfg)
 
 
-def test_a_put_the_server_clips_is_caught_by_reading_the_setpoint_back(lcls_ioc):
+def test_a_put_the_server_clips_is_caught_by_reading_the_setpoint_back(lcls_server):
     # Without the drive-limit check the adapter relies on the read-back: pyepics reports the clipped put as done.
-    cfg = fast_config("lcls", scan_quad={"read_drive_limits": False})
+    cfg = client_config(lcls_server, scan_quad={"read_drive_limits": False})
     caput("QUAD:IN20:525:BCTRL.DRVL", -6.0)
     try:
         with MachineAdapter(cfg) as machine:
@@ -261,7 +264,7 @@ def test_a_put_the_server_clips_is_caught_by_reading_the_setpoint_back(lcls_ioc)
         caput("QUAD:IN20:525:BCTRL.DRVL", cfg.simulation.drive_limits["Q5"][0])
     assert out.reasons == ["Q5: wrote -7 to QUAD:IN20:525:BCTRL but it reads back -6 (refused or clipped by the server); "
                            "the batch was put back"]
-    _assert_restored(lcls_ioc, cfg)
+    _assert_restored(lcls_server, cfg)
 
 
 def test_a_batch_the_server_refuses_after_writing_is_put_back_whole(lcls_ioc):

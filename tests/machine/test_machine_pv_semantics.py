@@ -14,7 +14,7 @@ import logging
 import pytest
 import torch
 
-from ioc_helpers import _with_pv, caput, fast_config
+from ioc_helpers import _with_pv, caput, client_config, fast_config
 from multipoint_emittance.machine.adapter import MachineAdapter
 from multipoint_emittance.machine.config import ConfigError, load_machine_config
 from multipoint_emittance.machine.errors import MachineUnsafe
@@ -29,8 +29,8 @@ def _info(pv: str) -> tuple[str, int]:
     return _with_pv(pv, lambda p: (p.type, p.count))
 
 
-def test_served_records_have_the_real_types(lcls_ioc):
-    cfg = fast_config("lcls")
+def test_served_records_have_the_real_types(lcls_server):
+    cfg = client_config(lcls_server)
     b, wire, otr = cfg.beam_state, cfg.diagnostics["WS02"], cfg.diagnostics["OTR2"]
     assert "enum" in _info(b.rate.pv)[0] and "enum" in _info(b.permit.pv)[0]
     enum_strings = _with_pv(b.rate.pv, lambda p: (p.get_ctrlvars() or {}).get("enum_strs"))
@@ -41,9 +41,9 @@ def test_served_records_have_the_real_types(lcls_ioc):
     assert ("long" in kind or "int" in kind) and count == cfg.simulation.image_width * cfg.simulation.image_height  # waveform
 
 
-def test_enum_states_are_read_as_strings_not_indices(lcls_ioc):
+def test_enum_states_are_read_as_strings_not_indices(lcls_server):
     """With no beam PC_RATE is '0 Hz', the enum's index 1: a numeric read (1 >= 1 Hz) took that for beam."""
-    cfg = fast_config("lcls")
+    cfg = client_config(lcls_server)
     caput(FAULT + "NO_BEAM", 1)
     try:
         index = _with_pv(cfg.beam_state.rate.pv, lambda p: p.get(use_monitor=False))
@@ -56,11 +56,11 @@ def test_enum_states_are_read_as_strings_not_indices(lcls_ioc):
     assert out.reasons[0].startswith("no beam: IOC:BSY0:MP01:PC_RATE='0 Hz' (rate)")
 
 
-def test_wire_scan_follows_the_pyemittance_procedure(lcls_ioc):
-    cfg = fast_config("lcls")
+def test_wire_scan_follows_the_pyemittance_procedure(lcls_server):
+    cfg = client_config(lcls_server)
     wire = cfg.diagnostics["WS02"]
     events = MemoryEventLog()
-    n_puts = len(lcls_ioc.puts())
+    n_puts = len(lcls_server.puts())
     with MachineAdapter(cfg, event_log=events) as machine:
         out = machine.beam_sizes(*ROW)
     assert out.reasons == [None] and torch.isfinite(out.sigma).all()
@@ -74,7 +74,7 @@ def test_wire_scan_follows_the_pyemittance_procedure(lcls_ioc):
     last_idle = max(i for i, e in enumerate(events.events) if e["pv"] == wire.scan_pv)
     size_reads = [i for i, e in enumerate(events.events) if e["pv"] in (wire.x_rms_pv, wire.y_rms_pv)]
     assert len(size_reads) == 2 and min(size_reads) > last_idle  # sizes read only after the scan is done
-    puts = [p["pv"] for p in lcls_ioc.puts()[n_puts:]]
+    puts = [p["pv"] for p in lcls_server.puts()[n_puts:]]
     assert puts.count(wire.scan_pv) == 1 and wire.abort_pv not in puts
 
 

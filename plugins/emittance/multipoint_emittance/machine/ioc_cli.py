@@ -76,8 +76,10 @@ def configure_parser(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     return p
 
 
-def build(args: argparse.Namespace):
-    """Validate ``args`` and build the :class:`~.ioc.SimulatedInjector` (raises ConfigError / CliError)."""
+def build(args: argparse.Namespace, injector_class=None):
+    """Validate ``args`` and build the :class:`~.ioc.SimulatedInjector` (raises ConfigError / CliError).
+
+    ``injector_class``: a subclass to build instead (the EPICS base IOC's, :mod:`.softioc_ioc`)."""
     if not is_loopback(args.bind) and not args.allow_remote:
         raise CliError(f"--bind={args.bind!r}: expected a loopback address (127.0.0.1); "
                        f"pass --allow-remote to serve on another interface")
@@ -104,7 +106,8 @@ def build(args: argparse.Namespace):
                     corrupt_images=args.fault_corrupt_images, wire_delay=args.fault_wire_delay,
                     wire_no_start=int(args.fault_wire_no_start))
     backends = {name: make_backend(config, name, args.backend) for name in config.diagnostics}
-    return SimulatedInjector(config, backends, faults, put_log=args.put_log, seed=args.seed)
+    cls = injector_class or SimulatedInjector
+    return cls(config, backends, faults, put_log=args.put_log, seed=args.seed)
 
 
 class BeaconNotice(logging.Filter):
