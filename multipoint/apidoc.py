@@ -17,7 +17,7 @@ MODULES = ("multipoint.domain", "multipoint.problem", "multipoint.query_interval
            "multipoint.loop", "multipoint.store", "multipoint.exits", "multipoint.registry",
            "multipoint.diagnostics", "multipoint.monitor", "multipoint.report", "multipoint.progress",
            "multipoint.steps", "multipoint.runtime", "multipoint.options", "multipoint.config",
-           "multipoint.seeding")
+           "multipoint.seeding", "multipoint.generator")
 
 
 def _doc(obj) -> str:
