@@ -31,7 +31,9 @@ from multipoint.domain import control
 from multipoint.options import problem_factory
 from multipoint.problem import KnownOptimum
 
+from ..adaptive_scan import AdaptiveScanConfig
 from ..problem import EmittanceOptions, EmittanceProblem, make_emittance_problem
+from ..virtual_emittance import VirtualScanConfig
 from .config import InjectorConfig
 from .nn_files import lcls_nn_files_source
 from .nn_source import NNInjectorSource
@@ -60,9 +62,37 @@ class SimulatedEmittanceOptions(EmittanceOptions):
     seed: int = Field(0, description="seed of the simulated measurement noise")
 
 
+def _one_sided_virtual() -> VirtualScanConfig:
+    return VirtualScanConfig(require_waist=False)
+
+
+def _one_sided_adaptive() -> AdaptiveScanConfig:
+    return AdaptiveScanConfig(require_waist=False)
+
+
+ONE_SIDED_EVIDENCE = (
+    "a network with the published LCLS one's traits (the x waist beyond QE04's value_range at most controls), "
+    "10% noise, 80 measurements: with the waist required in the scan every procedure-truth estimate was "
+    "undefined and the network's own emittance ended at 1.19-1.76 x its minimum; with one-sided fits at "
+    "1.06-1.20 x (bench/results/NOTES.md)")
+
+
 class NNFilesOptions(SimulatedEmittanceOptions):
     """Options of ``emittance-lcls-nn-files``: where the user's LUME model is, how it maps onto the beamline,
-    the inputs held off their defaults, and whether to attach a ground truth."""
+    the inputs held off their defaults, and whether to attach a ground truth.
+
+    Unlike the bundled simulators, its scans accept a fit whose waist lies beyond the scanned range (a one-sided
+    scan, ``require_waist=false`` in ``virtual`` and ``adaptive``), with the larger error such a fit has: inside
+    the published network's QE04 ``value_range`` the x waist lies beyond the upper end at most controls, and
+    leaving those scans out leaves the optimiser almost nowhere to go (the benchmark in
+    :data:`ONE_SIDED_EVIDENCE`). ``-o virtual.require_waist=true -o adaptive.require_waist=true`` restores the
+    stricter rule; a scan range past the ``value_range`` (``scan_range_kg``) is the other way to see the waist.
+    """
+
+    virtual: VirtualScanConfig = Field(default_factory=_one_sided_virtual, description="the virtual scan run on "
+                                       "the posterior samples (here one-sided fits by default: require_waist=false)")
+    adaptive: AdaptiveScanConfig = Field(default_factory=_one_sided_adaptive, description="the machine-side "
+                                         "adaptive scan of a full query (here one-sided fits by default)")
 
     directory: Path | None = Field(None, description="the LUME model's folder or its model_config.yaml (None: "
                                    "$MULTIPOINT_LCLS_NN_DIR)")
