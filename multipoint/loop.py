@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Protocol, Sequence
 
 from torch import Tensor
 
+from .registry import registration
 from .runtime import stop_reason
 from .seeding import MeasurementContext, measure_with_context, takes_context
 from .steps import Estimate, RunResult, RunStop, StepInfo, StepReport
@@ -88,15 +89,29 @@ def run_loop(solver: Solver, problem: "MultipointProblem", n_measurements: int, 
         raise ValueError(f"n_measurements={n_measurements}: expected at least 1")
     if estimate_every < 1:
         raise ValueError(f"estimate_every={estimate_every}: expected at least 1")
-    _call(sinks, "on_start", dict(problem=problem.describe(), config=solver.describe(),
-                                  seeds=run_seeds(solver, problem), n_measurements=n_measurements,
-                                  resumed_from=solver.n_observations))
+    _call(sinks, "on_start", start_info(solver, problem, n_measurements))
     try:
         return _measure(solver, problem, n_measurements, sinks, estimate_every)
     except BaseException as exc:  # also Ctrl-C: the sinks say why the run stopped, then the caller decides
         stop = RunStop(solver.n_observations, n_measurements, stop_reason(exc), isinstance(exc, KeyboardInterrupt))
         _call(sinks, "on_stop", stop, tolerant=True)  # a failing sink must not hide the error that stopped the run
         raise
+
+
+def start_info(solver: Solver, problem: "MultipointProblem", n_measurements: int) -> dict:
+    """What the sinks' ``on_start`` hears, JSON-ready: the problem (``describe()``), the solver's settings
+    (``config``), the seeds (:func:`run_seeds`), the target ``n_measurements``, the measurements that exist
+    (``resumed_from``), how the registry built the problem (``registration``: ``{"name", "options"}``, ``None`` if
+    it did not; :func:`multipoint.registry.registration`) and a benchmark's ``known_optimum`` (``{"controls":
+    (dc,), "value"}`` or ``None``). The run record (:class:`multipoint.store.RunRecord`) writes ``run.json``
+    from it."""
+    reg = registration(problem)
+    optimum = problem.capabilities.optimum
+    return dict(problem=problem.describe(), config=solver.describe(), seeds=run_seeds(solver, problem),
+                n_measurements=n_measurements, resumed_from=solver.n_observations,
+                registration=None if reg is None else reg.describe(),
+                known_optimum=None if optimum is None else dict(controls=optimum.controls.tolist(),
+                                                                value=float(optimum.value)))
 
 
 def measurement_seed(solver: Solver, problem: "MultipointProblem") -> int:

@@ -13,6 +13,7 @@ problem's options.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from importlib.metadata import EntryPoint, entry_points
 from typing import Any, Callable, Mapping
 
@@ -70,11 +71,40 @@ def make_problem(name: str, **options) -> MultipointProblem:
     :class:`MultipointProblem`.
     """
     ep = problem_entry_point(name)
-    problem = call_factory(ep.load(), options, f"problem {name!r}")
+    factory = ep.load()
+    recorded = recorded_options(factory, options, f"problem {name!r}")
+    problem = call_factory(factory, options, f"problem {name!r}")
     if not isinstance(problem, MultipointProblem):
         raise TypeError(f"problem {name!r}: factory {ep.value} returned {type(problem).__name__}, "
                         "expected a multipoint.MultipointProblem")
+    try:  # what a run record keeps, so that the problem can be rebuilt from it (see registration)
+        setattr(problem, _REGISTRATION, Registration(name, recorded))
+    except AttributeError:  # a problem that takes no attributes (__slots__): recorded as not registered
+        pass
     return problem
+
+
+@dataclass(frozen=True)
+class Registration:
+    """How :func:`make_problem` built a problem: its registered ``name`` and its ``options`` as a run record keeps
+    them (validated, JSON-ready; with a declared model every option, defaults included)."""
+
+    name: str
+    options: dict
+
+    def describe(self) -> dict:
+        """JSON-ready, for the run loop's sinks (``run.json``'s ``problem_name`` and ``problem_options``)."""
+        return dict(name=self.name, options=dict(self.options))
+
+
+_REGISTRATION = "_multipoint_registration"
+
+
+def registration(problem: MultipointProblem) -> Registration | None:
+    """How ``problem`` was built by :func:`make_problem` (``None``: it was built otherwise, so a run record cannot
+    rebuild it: ``multipoint.resume`` then needs the problem passed in)."""
+    found = getattr(problem, _REGISTRATION, None)
+    return found if isinstance(found, Registration) else None
 
 
 def plugin_commands() -> list[EntryPoint]:
