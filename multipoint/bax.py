@@ -186,6 +186,15 @@ class MultipointBAX:
         """The configuration, JSON-ready (``run.json``'s ``config``; ``multipoint resume`` rebuilds it)."""
         return self.config.model_dump()
 
+    def restore(self, recorded) -> None:
+        """Continue a recorded run (:class:`multipoint.store.RecordedRun`): its measurements, the model's warm-start
+        state recorded with the last one and its estimates' minimisers, so that it fits and recommends exactly as
+        the uninterrupted run would have."""
+        if recorded.n_measured:
+            self.observe(recorded.X, recorded.Y, recorded.reasons)
+            self.model.warm_start = recorded.model_state
+            self.restore_argmins(recorded.argmins)
+
     def checkpoint(self) -> list | None:
         """The model's warm-start state, recorded with each measurement: a resumed run fits exactly as the
         uninterrupted one would."""

@@ -20,8 +20,11 @@ are the expected outcome, not failures. ``bind_run_dir`` may refuse a run direct
 resumed record made with another configuration).
 
 ``multipoint resume`` checks the record first and refuses a damaged one with the file, the line and the field
-(exit 2; a torn last line, left by a crash while it was written, is the one repair), and a problem whose
-domain or observables differ from the recorded ones.
+(exit 2; a torn last line, left by a crash while it was written, is the one repair), a record that cannot
+rebuild its problem (recorded from Python with a problem not built by the registry: resume it with
+``multipoint.resume(RUN_DIR, problem=...)``), and a problem whose domain or observables differ from the recorded
+ones. ``run`` and ``resume`` write the same record as a run from Python (:class:`multipoint.store.RunRecord`),
+plus the ``exits.jsonl`` line of the process.
 
 ``--rerun`` writes a rerun recording of the run, ``--rerun-serve`` serves it live to a viewer (on 127.0.0.1
 unless ``--rerun-bind`` says otherwise; an address other hosts can reach needs ``--allow-remote``); see
@@ -266,7 +269,7 @@ def _close(problem) -> tuple[dict[str, str] | None, int | None]:
     return left, (hold.held[0] if hold.held else None)
 
 
-def _execute(problem, bax, n_measurements: int, out: Path, metadata: dict, args) -> int:
+def _execute(problem, bax, n_measurements: int, out: Path, args) -> int:
     from .diagnostics import Diagnostics
     from .progress import ProgressPrinter
     from .runtime import keep_freed_memory, stop_on_signals, stop_reason
@@ -289,7 +292,7 @@ def _execute(problem, bax, n_measurements: int, out: Path, metadata: dict, args)
         print(f"note: --measurements {n_measurements} is within the initial design of {bax.config.n_initial} random "
               "points (bax.n_initial): no model-based step and no estimate", file=sys.stderr)
     diagnostics = Diagnostics(bax, problem, run_dir=out)
-    sinks = [RunRecord(out, metadata), diagnostics]
+    sinks = [RunRecord(out), diagnostics]  # run.json as a run from Python writes it (multipoint.store)
     monitors = _monitor_sinks(args, bax, diagnostics)
     sinks.extend(monitors)
     if not args.quiet:
@@ -357,6 +360,7 @@ def _verify(problem, est, out: Path) -> dict:
     """Measure the objective at the recommended controls by one full query (``--verify``) and append it, with
     every point measured, to ``verification.jsonl`` in the run directory. A query that raises is recorded with
     its reason (the run's own record is complete either way)."""
+    from .record_format import VerificationLine
     from .store import JsonLines
 
     names = problem.domain.control_names
@@ -369,7 +373,7 @@ def _verify(problem, est, out: Path) -> dict:
     except Exception as exc:  # noqa: BLE001 - e.g. the machine refused: say so, keep the run's result
         row.update(value=float("nan"), interval=None, reason=f"{type(exc).__name__}: {exc}", n_measurements=0,
                    points=[], values=[])
-    record = JsonLines(out / "verification.jsonl")
+    record = JsonLines(out / "verification.jsonl", VerificationLine)
     record.append(row)
     record.close()
     return row
@@ -451,62 +455,32 @@ def cmd_run(args) -> int:
     if problem is None:
         return 2
     bax = MultipointBAX.for_problem(problem, config)
-    meta = dict(problem_name=args.problem, problem_options=options, n_measurements=args.measurements)
-    optimum = problem.capabilities.optimum
-    if optimum is not None:  # benchmarks: lets the report compare with the truth from the record alone
-        meta["known_optimum"] = dict(controls=optimum.controls.tolist(), value=optimum.value)
-    return _execute(problem, bax, args.measurements, out, meta, args)
+    return _execute(problem, bax, args.measurements, out, args)
 
 
 def _replay_warning(problem, seeds: list | None) -> str | None:
-    """Why a resumed run will not measure what the uninterrupted run would have, if that is so: the problem's
-    ``measure`` takes no context, or none of the recorded measurements drew from it (``seeds``: their
-    ``measurement_seed``; ``None``: a record too old to say)."""
-    from .seeding import takes_context
+    """See :func:`multipoint.resuming.replay_warning`."""
+    from .resuming import replay_warning
 
-    name = problem.name
-    if not takes_context(problem):
-        return (f"problem {name!r}: measure() takes no measurement context, so its randomness is its own: the "
-                "measurements this resumed run makes are not those the uninterrupted run would have made (what is "
-                "recorded, and the optimiser's own choices, are unaffected). To replay exactly, draw the noise "
-                "from the context: measure(points, context), see docs/plugins.md")
-    if seeds and all(s is None for s in seeds):
-        return (f"problem {name!r}: none of the {len(seeds)} recorded measurements drew randomness from its "
-                "measurement context. If they are random (a simulator with a generator of its own), this resumed run "
-                "does not measure what the uninterrupted run would have (draw the noise from context.generator, see "
-                "docs/plugins.md); a noiseless problem or a real machine is unaffected")
-    return None
-
-
-RECORD_FILES = ("measurements.jsonl", "estimates.jsonl", "steps.jsonl", "stops.jsonl", "diagnostics.jsonl",
-                "exits.jsonl")
+    return replay_warning(problem, seeds)
 
 
 def _read_record(run_dir: Path):
-    """The checked record of ``run_dir``: ``(meta, config, X, Y, reasons, model_state, argmins)``.
+    """The checked record of ``run_dir`` and its optimiser configuration: ``(recorded, config)``.
 
     Raises:
         RecordError: anything damaged, missing or inconsistent (the file, the line and the field).
     """
-    from .bax import BAXConfig
-    from .store import RecordError, check_step_lines, last_model_state, load_argmins, load_measurements, load_run
+    from .resuming import recorded_config
+    from .store import read_record
 
-    meta = load_run(run_dir)
-    try:
-        config = BAXConfig(**meta["config"])
-    except Exception as exc:  # pydantic's message names the field
-        raise RecordError(f"{run_dir / 'run.json'}: field config: {exc}") from None
-    prob = meta["problem"]
-    X, Y, reasons = load_measurements(run_dir, prob["domain"], prob["observables"],
-                                      checksums=meta.get("record_format", 1) >= 2)
-    check_step_lines(run_dir, X.shape[0])
-    controls = [v["name"] for v in prob["domain"] if v["role"] == "control"]
-    return meta, config, X, Y, reasons, last_model_state(run_dir), load_argmins(run_dir, controls, X.shape[0])
+    recorded = read_record(run_dir)
+    return recorded, recorded_config(recorded)
 
 
 def cmd_resume(args) -> int:
-    from .bax import MultipointBAX
-    from .store import RecordError, describe_changes, jsonable, recorded_measurement_seeds, repair_torn_tail
+    from .resuming import problem_changes, repair_record, restored_solver, why_not_rebuildable
+    from .store import RecordError
 
     problem_msg = _check_monitor_args(args)
     if problem_msg:
@@ -517,45 +491,41 @@ def cmd_resume(args) -> int:
         print(f"error: {str(run_dir)!r} is not a run directory (no run.json)", file=sys.stderr)
         return 2
     try:
-        meta, config, X, Y, reasons, model_state, argmins = _read_record(run_dir)
+        recorded, _ = _read_record(run_dir)  # the configuration checked with the rest
     except RecordError as exc:
         print(f"error: {exc}", file=sys.stderr)
         print(f"nothing was resumed or changed: the record {run_dir} needs a look (a copy of it with the damaged "
               "line fixed or removed by hand can be resumed)", file=sys.stderr)
         return ExitCode.REFUSED
-    options = _problem_options(meta["problem_name"], meta.get("problem_options", {}))
+    header = recorded.header
+    why = why_not_rebuildable(recorded)  # e.g. recorded from Python with a problem that is not registered
+    if why:
+        print(f"error: {why}", file=sys.stderr)
+        return ExitCode.REFUSED
+    options = _problem_options(header.problem_name, header.problem_options or {})
     if options is None:
         return 2
-    problem = _build_problem(meta["problem_name"], options)
+    problem = _build_problem(header.problem_name, options)
     if problem is None:
         return 2
-    recorded = {k: meta["problem"][k] for k in ("domain", "observables")}
-    now = jsonable({k: problem.describe()[k] for k in ("domain", "observables")})
-    changes = describe_changes(recorded, now)
+    changes = problem_changes(recorded, problem)
     if changes:
-        print(f"error: {run_dir}: problem {meta['problem_name']!r} with the recorded options is not the recorded one "
+        print(f"error: {run_dir}: problem {header.problem_name!r} with the recorded options is not the recorded one "
               f"({'; '.join(changes)}); a resume continues only the problem it recorded: start a new run",
               file=sys.stderr)
         left, _ = _close(problem)
         return _report_left(left) or ExitCode.REFUSED
-    for name in RECORD_FILES:  # the one repair: a line a crash tore while writing it (never completed)
-        note = repair_torn_tail(run_dir / name)
-        if note:
-            print(f"note: {note}", file=sys.stderr)
-    if not X.shape[0]:
+    for note in repair_record(run_dir):  # the one repair: a line a crash tore while writing it (never completed)
+        print(f"note: {note}", file=sys.stderr)
+    if not recorded.n_measured:
         print("note: no measurement recorded yet: the run starts from its first", file=sys.stderr)
-    bax = MultipointBAX.for_problem(problem, config)
-    if X.shape[0]:
-        bax.observe(X, Y, reasons)
-        bax.model.warm_start = model_state  # fit exactly as the uninterrupted run would
-        bax.restore_argmins(argmins)  # and recommend so
-        warning = _replay_warning(problem, recorded_measurement_seeds(run_dir))
+    bax = restored_solver(recorded, problem)  # fits and recommends exactly as the uninterrupted run would
+    if recorded.n_measured:
+        warning = _replay_warning(problem, recorded.measurement_seeds)
         if warning:
             print(f"warning: {warning}", file=sys.stderr)
-    n = args.measurements or meta["n_measurements"]
-    keep = dict(problem_name=meta["problem_name"], problem_options=options,
-                n_measurements=n)
-    return _execute(problem, bax, n, run_dir, keep, args)
+    n = args.measurements or header.n_measurements
+    return _execute(problem, bax, n, run_dir, args)
 
 
 def cmd_report(args) -> int:
@@ -563,9 +533,7 @@ def cmd_report(args) -> int:
 
     from .store import RecordError
 
-    try:
-        if (Path(args.run_dir) / "run.json").exists():
-            _read_record(Path(args.run_dir))  # a damaged record is refused as resume refuses it, not drawn
+    try:  # a damaged record is refused as resume refuses it (RecordError), not drawn
         files = write_report(args.run_dir, args.out)
     except (ReportError, RecordError) as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -32,6 +32,7 @@ from torch import Tensor
 
 from .acquisition import PathEIG
 from .samples import PosteriorMean
+from .record_format import DiagnosticsLine
 from .store import JsonLines
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -189,7 +190,7 @@ class Diagnostics:
         self._file = None
         if run_dir is not None:
             Path(run_dir).mkdir(parents=True, exist_ok=True)
-            self._file = JsonLines(Path(run_dir) / DIAGNOSTICS_FILE)
+            self._file = JsonLines(Path(run_dir) / DIAGNOSTICS_FILE, DiagnosticsLine)
         self._cache: StepDiagnostics | None = None
         self.final: StepDiagnostics | None = None
 

@@ -24,6 +24,7 @@ from .steps import Estimate, RunResult, RunStop, StepInfo, StepReport
 
 if TYPE_CHECKING:  # pragma: no cover
     from .problem import MultipointProblem
+    from .store import RecordedRun
 
 
 class Solver(Protocol):
@@ -59,6 +60,11 @@ class Solver(Protocol):
 
     def checkpoint(self) -> list | None:
         """State to record with each measurement so that a resumed solver continues exactly (or ``None``)."""
+
+    def restore(self, recorded: "RecordedRun") -> None:
+        """Continue a recorded run (:func:`multipoint.store.read_record`): take its measurements in, with the
+        state recorded with them (its ``checkpoint``s), so that the next suggestion is the one the uninterrupted
+        run would have made. Needed only to resume (:func:`multipoint.resuming.resume`)."""
 
 
 def _call(sinks: Sequence, method: str, arg, tolerant: bool = False) -> None:

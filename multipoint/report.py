@@ -1,8 +1,10 @@
 """``multipoint report RUN_DIR``: figures and a short markdown summary from a run record alone.
 
-Reads the files of :mod:`multipoint.store` (``run.json``, ``measurements.jsonl``, ``estimates.jsonl``,
-``steps.jsonl``) and, when present, ``diagnostics.jsonl`` (:mod:`multipoint.diagnostics`); it needs neither the
-problem nor the optimiser. Writes into ``RUN_DIR/report`` (or ``out``):
+Reads the record through :func:`multipoint.store.read_record` (``run.json``, ``measurements.jsonl``,
+``estimates.jsonl``, ``steps.jsonl`` and, when present, ``diagnostics.jsonl``, ``stops.jsonl``,
+``verification.jsonl``), checked as a resume checks it: a damaged record is refused, not drawn. It needs neither
+the problem nor the optimiser, so a run recorded from Python with a problem that is not registered is reported
+as well. Writes into ``RUN_DIR/report`` (or ``out``):
 
 - ``convergence.png``: the estimated objective with its spread over posterior samples (and the true objective
   for benchmarks), and the model's prediction error on each new measurement, the paper's convergence monitor;
@@ -18,14 +20,13 @@ problem nor the optimiser. Writes into ``RUN_DIR/report`` (or ``out``):
 
 from __future__ import annotations
 
-import json
 import math
 import statistics
 from collections import Counter
 from pathlib import Path
 
 from .problem import ObjectiveDisplay
-from .store import read_jsonl
+from .store import RecordedRun, read_record
 
 FIGURES = ("convergence.png", "posterior_scans.png", "controls.png")
 FEASIBILITY_FIGURE = "feasibility.png"
@@ -52,32 +53,40 @@ def _num(v) -> float:
 
 
 class RunData:
-    """The run record of ``run_dir`` as plain Python lists (NaN for missing values)."""
+    """The run record of ``run_dir`` as plain Python lists and dicts (``None`` for missing values): each file's
+    lines as :mod:`multipoint.record_format` defines them (``model_dump``), every field present.
+
+    Raises:
+        ReportError: no ``run.json``, or no measurement recorded yet.
+        multipoint.store.RecordError: a damaged record (the file, the line and the field).
+    """
 
     def __init__(self, run_dir: str | Path):
         self.dir = Path(run_dir)
-        meta = self.dir / "run.json"
-        if not meta.exists():
+        if not (self.dir / "run.json").exists():
             raise ReportError(f"{str(self.dir)!r} is not a run directory: no run.json")
-        self.meta = json.loads(meta.read_text())
+        self.record: RecordedRun = read_record(self.dir)
+        lines = {name: [r.model_dump() for r in rows] for name, rows in self.record.lines.items()}
+        self.meta = self.record.header.model_dump()
         self.problem = self.meta["problem"]
+        self.name = self.meta["problem_name"] or self.problem["name"]  # a problem that is not registered: its own
         self.variables = self.problem["domain"]
         self.controls = [v["name"] for v in self.variables if v["role"] == "control"]
         self.settings = [v["name"] for v in self.variables if v["role"] == "measurement"]
         self.observables = list(self.problem["observables"])
-        self.measurements = read_jsonl(self.dir / "measurements.jsonl")
+        self.measurements = lines["measurements.jsonl"]
         if not self.measurements:
             raise ReportError(f"{str(self.dir)!r}: no measurements recorded yet")
-        self.steps = {r["step"]: r for r in read_jsonl(self.dir / "steps.jsonl")}
-        est = read_jsonl(self.dir / "estimates.jsonl")
-        self.estimates = [r for r in est if not r.get("final")]
-        finals = [r for r in est if r.get("final")]
+        self.steps = {r["step"]: r for r in lines["steps.jsonl"]}
+        est = lines["estimates.jsonl"]
+        self.estimates = [r for r in est if not r["final"]]
+        finals = [r for r in est if r["final"]]
         self.final = finals[-1] if finals else (est[-1] if est else None)
         # an estimate at step s is based on s measurements: plot it at s, with the final one at the end
         self.trajectory = self.estimates + ([finals[-1]] if finals else [])
-        self.diagnostics = read_jsonl(self.dir / "diagnostics.jsonl")
-        self.stops = read_jsonl(self.dir / "stops.jsonl")  # each time the run ended early, and why
-        self.verifications = read_jsonl(self.dir / "verification.jsonl")  # `multipoint run --verify`
+        self.diagnostics = lines["diagnostics.jsonl"]
+        self.stops = lines["stops.jsonl"]  # each time the run ended early, and why
+        self.verifications = lines["verification.jsonl"]  # `multipoint run --verify`
         self.unit = {v["name"]: v.get("unit", "") for v in self.variables}
         self.display = ObjectiveDisplay.from_description(self.problem.get("objective_display"))
         self.optimum = self.meta.get("known_optimum")
@@ -141,7 +150,7 @@ def plot_convergence(data: RunData, path: Path) -> None:
     if data.optimum:
         ax.axhline(show.value(data.optimum["value"]), color="k", ls=":", lw=1, label="known optimum")
     ax.set_ylabel(show.label)
-    ax.set_title(f"{data.meta.get('problem_name', data.problem['name'])}: estimated optimum")
+    ax.set_title(f"{data.name}: estimated optimum")
     ax.legend(fontsize=7, loc="best")
     errors = data.prediction_errors()
     for k, o in enumerate(data.observables):
@@ -305,7 +314,7 @@ def summary_markdown(data: RunData, feasibility_figure: bool = False) -> str:
     n = len(data.measurements)
     reasons = Counter(m["reason"] for m in data.measurements if m.get("reason"))
     cfg = data.meta.get("config", {})
-    name = data.meta.get("problem_name", data.problem["name"])
+    name = data.name
     lines = [f"# Run report: {name}", "",
              f"- record: `{data.dir}`",
              f"- measurements: {n} of {data.meta.get('n_measurements', n)} ({sum(reasons.values())} failed)",

@@ -1,9 +1,10 @@
-"""The durable run record: a directory that survives a crash.
+"""The durable run record: a directory that survives a crash, written and read by the same code.
 
-Layout of ``RUN_DIR``:
+Layout of ``RUN_DIR`` (each file's content is a model of :mod:`multipoint.record_format`):
 
-- ``run.json``: problem description and options, optimiser configuration, the seeds (``seeds``: the
-  optimiser's and the measurements', see :mod:`multipoint.seeding`), budget (written once, atomically);
+- ``run.json`` (:class:`~multipoint.record_format.RunHeader`): the problem, the name it is registered as and its
+  options, the optimiser's configuration, the seeds (``seeds``: the optimiser's and the measurements', see
+  :mod:`multipoint.seeding`), the budget (written once, atomically);
 - ``measurements.jsonl``: one line per measurement (step, joint point by name, observables, failure reason,
   wall time, the seed of its measurement context if the problem drew from it), appended, flushed and fsynced
   before the run goes on, so nothing measured is ever lost;
@@ -14,19 +15,22 @@ Layout of ``RUN_DIR``:
   :class:`multipoint.gp_fit.FitReport`), the feasibility model's probability that the chosen measurement
   succeeds (``p_success``, 1 until a failure is seen) and how its classifier's fit went (``feasibility_fit``:
   lengthscales by variable, output scale, prior mean, log evidence; ``null`` while nothing is learned; see
-  :mod:`multipoint.feasibility`);
+  :mod:`multipoint.feasibility`), and the posterior samples its procedure failed on (``sample_failures``);
 - ``stops.jsonl``: one line each time a run ended early (an error or Ctrl-C): how many measurements existed,
   the target, and why (a resumed run appends its own);
-- ``exits.jsonl``: one line each time a run or resume process ended: its exit code and outcome, the
-  warnings, and whether the problem put its system back as it found it (``restored``, ``not_restored``;
-  see :mod:`multipoint.exits`).
+- ``exits.jsonl``: one line each time a ``multipoint run`` or ``resume`` process ended: its exit code and
+  outcome, the warnings, and whether the problem put its system back as it found it (``restored``,
+  ``not_restored``; see :mod:`multipoint.exits`);
+- ``diagnostics.jsonl`` (:mod:`multipoint.diagnostics`) and ``verification.jsonl`` (``multipoint run --verify``).
 
 Every line of the JSON-lines files carries a CRC-32 of each of its fields (``"crc"``), so a line changed after
-it was written is found, with its field. Reading is strict (:func:`read_jsonl`, :class:`RecordError`): a
-damaged line anywhere but at the very end refuses the record, naming the file, the line and the field; the
-one repair is a torn last line (a crash in the middle of writing it: never completed, so never relied on),
-which is cut before appending. The record is a sink of the run loop (:mod:`multipoint.loop`);
-:func:`load_run` (``run.json``), :func:`load_measurements` and :func:`load_argmins` read it back, checked.
+it was written is found, with its field. Reading is strict (:func:`read_jsonl`, :func:`read_lines`,
+:class:`RecordError`): a damaged line anywhere but at the very end refuses the record, naming the file, the line
+and the field; the one repair is a torn last line (a crash in the middle of writing it: never completed, so
+never relied on), which is cut before appending. :class:`RunRecord` is the sink of the run loop
+(:mod:`multipoint.loop`) that writes a record, from the command line and from Python alike; :func:`read_record`
+reads one back whole, checked (:class:`RecordedRun`: what ``multipoint report`` draws and
+:func:`multipoint.resuming.resume` continues).
 """
 
 from __future__ import annotations
@@ -36,33 +40,20 @@ import math
 import os
 import time
 import zlib
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import Tensor
 
+from .record_format import (LINE_FILES, RECORD_FORMAT, RUN_FILE, EstimateLine, ExitLine, MeasurementLine, RecordError,
+                            RecordLine, RunHeader, StepLine, StopLine, _clean, jsonable, validate_header,
+                            validate_line)
 
-def _clean(v: Any) -> Any:
-    """JSON-safe: NaN/inf become None, tensors become lists."""
-    if isinstance(v, Tensor):
-        v = v.tolist()
-    if isinstance(v, float):
-        return v if math.isfinite(v) else None
-    if isinstance(v, dict):
-        return {k: _clean(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_clean(x) for x in v]
-    return v
-
-
-RECORD_FORMAT = 2
-"""``run.json``'s ``record_format``: from 2 on, every JSON line of the record carries its checksums."""
-
-
-class RecordError(ValueError):
-    """A damaged run record: the message names the file, the line and the field, and what was expected."""
+__all__ = ["RECORD_FORMAT", "RecordError", "jsonable", "JsonLines", "repair_torn_tail", "read_jsonl", "read_lines",
+           "write_json_atomic", "read_json", "describe_changes", "RunRecord", "append_exit", "load_run",
+           "RecordedRun", "read_record"]
 
 
 def _crc(value: Any) -> int:
@@ -70,24 +61,35 @@ def _crc(value: Any) -> int:
     return zlib.crc32(json.dumps(value, sort_keys=True, separators=(",", ":"), allow_nan=False).encode())
 
 
-def jsonable(value: Any) -> Any:
-    """``value`` as the record holds it once read back: NaN/inf as None, tensors and tuples as lists."""
-    return json.loads(json.dumps(_clean(value), allow_nan=False))
-
-
 class JsonLines:
-    """An append-only JSON-lines file, each record flushed and fsynced before ``append`` returns.
+    """An append-only JSON-lines file, each line flushed and fsynced before ``append`` returns.
 
     Each line is the record plus ``"crc"``: the CRC-32 of each field, checked by :func:`read_jsonl`. Opening
     repairs a torn last line (see :func:`repair_torn_tail`), so that appending starts on a fresh line.
+
+    Args:
+        path: the file (created if missing).
+        line_type: the model of its lines (:data:`multipoint.record_format.LINE_FILES`): ``append`` then takes a
+            line of that type, or its fields as a mapping, validated by
+            :meth:`~multipoint.record_format.RecordLine.of`; without one, any JSON-ready mapping (a file that is
+            not part of the run record).
     """
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, line_type: type[RecordLine] | None = None):
         self.path = Path(path)
+        self.line_type = line_type
         repair_torn_tail(self.path)
         self._fh = open(self.path, "a", encoding="utf-8")
 
-    def append(self, record: dict) -> None:
+    def append(self, record: dict | RecordLine) -> None:
+        if self.line_type is not None:
+            if not isinstance(record, self.line_type):
+                if isinstance(record, RecordLine):
+                    raise TypeError(f"{self.path}: a {type(record).__name__}, expected a {self.line_type.__name__}")
+                record = self.line_type.of(**record)
+            record = record.fields()
+        elif isinstance(record, RecordLine):
+            record = record.fields()
         # the checksums are of the fields as they will read back (JSON keys are strings, tuples lists)
         fields = jsonable(record)
         line = json.dumps({**fields, "crc": {k: _crc(v) for k, v in fields.items()}}, allow_nan=False)
@@ -188,6 +190,20 @@ def read_jsonl(path: Path, checksums: bool = False) -> list[dict]:
     return out
 
 
+def read_lines(path: Path, line_type: type[RecordLine], checksums: bool = False) -> list:
+    """The lines of a JSON-lines file of the record as ``line_type``
+    (:data:`multipoint.record_format.LINE_FILES`), each checked (see :func:`read_jsonl`) and validated; ``[]`` if
+    there is no file.
+
+    Raises:
+        RecordError: a damaged line, or a field missing or of the wrong kind (the file, the line, the field, the
+            value and what was expected).
+    """
+    path = Path(path)
+    return [validate_line(line_type, row, f"{path}, line {i}")
+            for i, row in enumerate(read_jsonl(path, checksums), start=1)]
+
+
 def write_json_atomic(path: Path, data: dict) -> None:
     """Write ``data`` to ``path`` durably: a temporary file, fsynced, renamed, and the directory fsynced (so the
     rename survives a power cut as well); never a half-written file."""
@@ -248,37 +264,72 @@ def describe_changes(recorded: Any, now: Any, where: str = "") -> list[str]:
 
 
 class RunRecord:
-    """Sink of the run loop that writes the durable record to ``run_dir``.
+    """Sink of the run loop that writes the durable record to ``run_dir``, the same from the command line and
+    from Python.
+
+    ``run.json`` is written when the run starts, unless it exists (a resumed run keeps the first one). It
+    records the name the problem is registered as and its options when the problem was built by
+    :func:`multipoint.registry.make_problem` (as ``multipoint run`` builds it), so that ``multipoint resume`` and
+    :func:`multipoint.resume` can rebuild it; a problem built otherwise is recorded with ``problem_name`` null
+    (the record can be reported; resuming it needs the problem passed in), unless ``problem_name`` says how.
 
     Args:
         run_dir: created if missing.
-        metadata: extra JSON-ready fields for ``run.json`` (e.g. the problem name and its options).
+        problem_name: the registered name that rebuilds the problem with ``problem_options`` (default: what
+            :func:`~multipoint.registry.make_problem` recorded on the problem, if it built it).
+        problem_options: with ``problem_name``: its options (default ``{}``).
     """
 
-    def __init__(self, run_dir: str | Path, metadata: dict | None = None):
+    def __init__(self, run_dir: str | Path, *, problem_name: str | None = None, problem_options: dict | None = None):
+        if problem_options is not None and problem_name is None:
+            raise ValueError("problem_options without problem_name: expected the registered name they are options of")
         self.dir = Path(run_dir)
         self.dir.mkdir(parents=True, exist_ok=True)
-        self.metadata = dict(metadata or {})
-        self.measurements = JsonLines(self.dir / "measurements.jsonl")
-        self.estimates = JsonLines(self.dir / "estimates.jsonl")
-        self.steps = JsonLines(self.dir / "steps.jsonl")
+        self.problem_name, self.problem_options = problem_name, problem_options
+        self.measurements = JsonLines(self.dir / "measurements.jsonl", MeasurementLine)
+        self.estimates = JsonLines(self.dir / "estimates.jsonl", EstimateLine)
+        self.steps = JsonLines(self.dir / "steps.jsonl", StepLine)
         self._names: tuple[str, ...] = ()
         self._obs: tuple[str, ...] = ()
         self._controls: tuple[str, ...] = ()
+
+    def header(self, info: dict) -> RunHeader:
+        """``run.json`` of a run that starts with ``info`` (what :func:`multipoint.loop.run_loop` tells its
+        sinks: ``problem``, ``config``, ``seeds``, ``n_measurements``, ``resumed_from``, ``registration``,
+        ``known_optimum``).
+
+        Raises:
+            TypeError: problem options that JSON cannot hold (the record could not rebuild the problem).
+        """
+        name, options = self.problem_name, self.problem_options
+        if name is None and info.get("registration") is not None:
+            name, options = info["registration"]["name"], info["registration"]["options"]
+        if name is not None:
+            try:
+                options = jsonable(dict(options or {}))
+            except (TypeError, ValueError) as exc:
+                raise TypeError(f"problem {name!r}: options {options!r}: {exc}; expected options JSON can hold "
+                                "(the run record keeps them so that the problem can be rebuilt)") from None
+        fields = dict(record_format=RECORD_FORMAT, created=time.time(), problem_name=name,
+                      problem_options=options if name is not None else None,
+                      n_measurements=info["n_measurements"], known_optimum=info.get("known_optimum"),
+                      problem=info["problem"], config=info["config"], seeds=info.get("seeds"),
+                      resumed_from=info.get("resumed_from"))
+        return validate_header(jsonable(fields), f"{self.dir / RUN_FILE} (to be written)")
 
     def on_start(self, info: dict) -> None:
         prob = info["problem"]
         self._names = tuple(v["name"] for v in prob["domain"])
         self._controls = tuple(v["name"] for v in prob["domain"] if v["role"] == "control")
         self._obs = tuple(prob["observables"])
-        path = self.dir / "run.json"
+        path = self.dir / RUN_FILE
         if not path.exists():
-            write_json_atomic(path, {**self.metadata, **info, "record_format": RECORD_FORMAT, "created": time.time()})
+            write_json_atomic(path, self.header(info).fields())
 
     def on_step(self, report) -> None:
         # The estimate first: a crash after the measurement's line can then never lose the estimate the resumed
         # run's recommendations need; one made for a measurement that was not recorded is ignored on resume
-        # (load_argmins) and made again, so it may appear twice.
+        # (read_record) and made again, so it may appear twice.
         if report.estimate is not None:
             self.estimates.append(dict(step=report.step, **report.estimate.as_dict(self._controls)))
         self.measurements.append(dict(
@@ -288,9 +339,8 @@ class RunRecord:
             measurement_seed=report.measurement_seed))
         info = report.info
         self.steps.append(dict(step=report.step, kind=info.kind, acquisition=info.acquisition_value,
-                               timings=info.timings,
-                               predicted_mean=None if info.predicted_mean is None else info.predicted_mean.tolist(),
-                               predicted_std=None if info.predicted_std is None else info.predicted_std.tolist(),
+                               timings=info.timings, predicted_mean=info.predicted_mean,
+                               predicted_std=info.predicted_std,
                                fit=None if info.fit_report is None else [
                                    dict(asdict(r), observable=self._obs[r.observable]) for r in info.fit_report],
                                p_success=info.p_success, feasibility_fit=info.feasibility_fit,
@@ -304,7 +354,7 @@ class RunRecord:
 
     def on_stop(self, stop) -> None:
         """The run ended early (:class:`multipoint.steps.RunStop`): say why in ``stops.jsonl``."""
-        stops = JsonLines(self.dir / "stops.jsonl")
+        stops = JsonLines(self.dir / "stops.jsonl", StopLine)
         stops.append(dict(asdict(stop), time=time.time()))
         stops.close()
         self._close()
@@ -314,157 +364,150 @@ class RunRecord:
             f.close()
 
 
-def recorded_measurement_seeds(run_dir: str | Path) -> list[int | None] | None:
-    """Per recorded measurement, the seed of the context it drew its randomness from (``None``: it drew none);
-    ``None`` for a record made before measurements recorded it."""
-    rows = read_jsonl(Path(run_dir) / "measurements.jsonl")
-    if any("measurement_seed" not in r for r in rows):
-        return None
-    return [r["measurement_seed"] for r in rows]
-
-
 def append_exit(run_dir: str | Path, entry: dict) -> None:
-    """Append how a run or resume process ended to ``exits.jsonl`` (exit code, outcome, warnings, restored)."""
-    exits = JsonLines(Path(run_dir) / "exits.jsonl")
+    """Append how a run or resume process ended to ``exits.jsonl`` (an :class:`~multipoint.record_format.ExitLine`
+    without its ``time``: exit code, outcome, warnings, restored)."""
+    exits = JsonLines(Path(run_dir) / "exits.jsonl", ExitLine)
     exits.append(dict(entry, time=time.time()))
     exits.close()
 
 
-def _number(x: Any) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-
-
-def _field(meta: dict, path: str, kind: type | tuple, where: str) -> Any:
-    value: Any = meta
-    for k in path.split("."):
-        if not isinstance(value, dict) or k not in value:
-            raise RecordError(f"{where}: field {path} is missing; the record is damaged")
-        value = value[k]
-    if not isinstance(value, kind) or isinstance(value, bool) and kind is int:
-        raise RecordError(f"{where}: field {path}: {json.dumps(value)[:60]}, expected {getattr(kind, '__name__', kind)}")
-    return value
-
-
-def load_run(run_dir: str | Path) -> dict:
-    """``run.json`` of a record, checked: the problem's name and options, the configuration, the budget, and the
-    domain and observables the measurements are read against.
+def load_run(run_dir: str | Path) -> RunHeader:
+    """``run.json`` of a record, checked, of any record format from 1 on.
 
     Raises:
         RecordError: missing, damaged, or a field missing or of the wrong kind (names the file and the field).
     """
-    where = Path(run_dir) / "run.json"
-    meta = read_json(where)
-    _field(meta, "problem_name", str, where)
-    _field(meta, "config", dict, where)
-    if _field(meta, "n_measurements", int, where) < 1:
-        raise RecordError(f"{where}: field n_measurements: {meta['n_measurements']}, expected at least 1")
-    if not isinstance(meta.get("problem_options", {}), dict):
-        raise RecordError(f"{where}: field problem_options: {meta['problem_options']!r}, expected an object")
-    domain = _field(meta, "problem.domain", list, where)
-    for i, v in enumerate(domain):
-        if not (isinstance(v, dict) and isinstance(v.get("name"), str) and v.get("role") in ("control", "measurement")
-                and _number(v.get("lower")) and _number(v.get("upper")) and v["lower"] < v["upper"]):
-            raise RecordError(f"{where}: field problem.domain[{i}]: {json.dumps(v)[:80]}, expected a variable with "
-                              "name, role (control or measurement) and finite lower < upper")
-    observables = _field(meta, "problem.observables", list, where)
-    if not observables or not all(isinstance(o, str) for o in observables):
-        raise RecordError(f"{where}: field problem.observables: {observables!r}, expected a list of names")
-    return meta
+    where = Path(run_dir) / RUN_FILE
+    return validate_header(read_json(where), str(where))
 
 
-def last_model_state(run_dir: str | Path) -> list | None:
-    """The model's warm-start state recorded with the last measurement (``None`` if none was recorded)."""
-    rows = read_jsonl(Path(run_dir) / "measurements.jsonl")
-    return rows[-1].get("model_state") if rows else None
+@dataclass
+class RecordedRun:
+    """A run record read back whole, every file and line checked: what ``multipoint report`` draws and a resumed
+    run continues (:meth:`multipoint.loop.Solver.restore`).
+
+    Attributes:
+        dir: the run directory; header: its ``run.json``.
+        lines: every line of every JSON-lines file, by file name (:data:`multipoint.record_format.LINE_FILES`;
+            ``[]`` for a file that does not exist), as written (a torn last line left out).
+        X: ``(n, d)`` the measured joint points, in the order of ``header.problem.domain``; Y: ``(n, m)`` the
+            observables (NaN: failed); reasons: ``n`` entries, why each failed (``None``: it did not).
+        model_state: the model's warm-start state recorded with the last measurement (``None``: none).
+        argmins: ``[(measurements, (dc,) minimiser)]`` of the estimates a continuing run would have made before the
+            ``n`` measurements (not one made for a measurement that was not recorded, nor a final one).
+        measurement_seeds: per measurement, the seed of the context it drew from (``None``: none drawn);
+            ``None`` for a record older than the field.
+    """
+
+    dir: Path
+    header: RunHeader
+    lines: dict[str, list]
+    X: Tensor
+    Y: Tensor
+    reasons: list[str | None]
+    model_state: list | None
+    argmins: list[tuple[int, Tensor]]
+    measurement_seeds: list[int | None] | None
+
+    @property
+    def n_measured(self) -> int:
+        """Measurements recorded, failed ones included."""
+        return int(self.X.shape[0])
+
+    @property
+    def measurements(self) -> list[MeasurementLine]:
+        return self.lines["measurements.jsonl"]
+
+    @property
+    def steps(self) -> list[StepLine]:
+        return self.lines["steps.jsonl"]
+
+    @property
+    def estimates(self) -> list[EstimateLine]:
+        return self.lines["estimates.jsonl"]
 
 
-def load_measurements(run_dir: str | Path, domain: list[dict], observable_names: list[str], checksums: bool = False
-                      ) -> tuple[Tensor, Tensor, list[str | None]]:
-    """Joint points ``(n, d)``, observables ``(n, m)`` (NaN for failures) and reasons from a record, checked.
+def read_record(run_dir: str | Path) -> RecordedRun:
+    """The record of ``run_dir``, read and checked whole; nothing is changed.
 
-    Args:
-        domain: the recorded variables (``run.json``'s ``problem.domain``: name, lower, upper).
-        checksums: every line must carry its checksums (see :func:`read_jsonl`).
+    Checks, beyond each line's checksums and fields (:func:`read_lines`; every line of a record of format 2 on
+    must carry its checksums): every measurement's point within its variable's bounds, its observables those
+    recorded, its step next in sequence (none lost or recorded twice); steps and estimates at most one past the
+    measurements, each step once and in order; every estimate's minimiser a number for each control.
 
     Raises:
-        RecordError: a line that is damaged (see :func:`read_jsonl`), lacks a field, holds a point that is not
-            a number within its variable's bounds, a value that is neither a number nor null, or a step out of
-            sequence (a measurement lost or recorded twice); the message names the file, the line and the field.
+        RecordError: anything damaged, missing or inconsistent (names the file, the line and the field).
     """
-    path = Path(run_dir) / "measurements.jsonl"
-    rows = read_jsonl(path, checksums)
+    run_dir = Path(run_dir)
+    header = load_run(run_dir)
+    measured = read_lines(run_dir / "measurements.jsonl", MeasurementLine, header.checksums)
+    X, Y, reasons = _check_measurements(run_dir / "measurements.jsonl", measured, header)  # first: the data
+    lines = {name: measured if model is MeasurementLine else read_lines(run_dir / name, model, header.checksums)
+             for name, model in LINE_FILES.items()}
+    n = int(X.shape[0])
+    _check_step_lines(run_dir, lines, n)
+    return RecordedRun(run_dir, header, lines, X, Y, reasons,
+                       model_state=measured[-1].model_state if measured else None,
+                       argmins=_argmins(run_dir / "estimates.jsonl", lines["estimates.jsonl"], header.control_names,
+                                        n),
+                       measurement_seeds=[m.measurement_seed for m in measured]
+                       if all(m.seed_recorded for m in measured) else None)
+
+
+def _check_measurements(path: Path, rows: list[MeasurementLine], header: RunHeader
+                        ) -> tuple[Tensor, Tensor, list[str | None]]:
+    """Joint points ``(n, d)``, observables ``(n, m)`` (NaN for failures) and reasons of checked lines."""
+    domain, observables = header.problem.domain, header.problem.observables
+    names = header.variable_names
     for i, r in enumerate(rows):
         where = f"{path}, line {i + 1}"
-        for key in ("step", "point", "values", "reason"):
-            if key not in r:
-                raise RecordError(f"{where}: field {key} is missing; expected step, point, values and reason")
-        if r["step"] != i or isinstance(r["step"], bool):
-            raise RecordError(f"{where}: field step: {json.dumps(r['step'])}, expected {i} (the steps run 0, 1, 2, ..."
-                              " in order: a measurement was lost or recorded twice)")
-        for key, names in (("point", [v["name"] for v in domain]), ("values", observable_names)):
-            if not isinstance(r[key], dict) or set(r[key]) != set(names):
-                got = sorted(r[key]) if isinstance(r[key], dict) else json.dumps(r[key])[:60]
-                raise RecordError(f"{where}: field {key}: {got}, expected the names {names}")
+        if r.step != i:
+            raise RecordError(f"{where}: field step: {r.step}, expected {i} (the steps run 0, 1, 2, ... in order: a "
+                              "measurement was lost or recorded twice)")
+        for key, expected in (("point", names), ("values", observables)):
+            if set(getattr(r, key)) != set(expected):
+                raise RecordError(f"{where}: field {key}: {sorted(getattr(r, key))}, expected the names {expected}")
         for v in domain:
-            x, lo, hi = r["point"][v["name"]], v["lower"], v["upper"]
+            x, lo, hi = r.point[v.name], v.lower, v.upper
             slack = 1e-9 * (hi - lo)  # as MultipointBAX checks points
-            if not (_number(x) and lo - slack <= x <= hi + slack):
-                raise RecordError(f"{where}: field point.{v['name']}: {json.dumps(x)}, expected a number within "
+            if not lo - slack <= x <= hi + slack:
+                raise RecordError(f"{where}: field point.{v.name}: {json.dumps(x)}, expected a number within "
                                   f"[{lo}, {hi}]")
-        for k in observable_names:
-            if not (r["values"][k] is None or _number(r["values"][k])):
-                raise RecordError(f"{where}: field values.{k}: {json.dumps(r['values'][k])}, expected a number "
-                                  "(or null for a failed measurement)")
-        if not (r["reason"] is None or isinstance(r["reason"], str)):
-            raise RecordError(f"{where}: field reason: {json.dumps(r['reason'])[:60]}, expected a text or null")
-    names = [v["name"] for v in domain]
-    X = torch.tensor([[r["point"][k] for k in names] for r in rows], dtype=torch.float64).reshape(-1, len(names))
-    Y = torch.tensor([[float("nan") if r["values"][k] is None else r["values"][k] for k in observable_names]
-                      for r in rows], dtype=torch.float64).reshape(-1, len(observable_names))
-    return X, Y, [r["reason"] for r in rows]
+    X = torch.tensor([[r.point[k] for k in names] for r in rows], dtype=torch.float64).reshape(-1, len(names))
+    Y = torch.tensor([[math.nan if r.values[k] is None else r.values[k] for k in observables] for r in rows],
+                     dtype=torch.float64).reshape(-1, len(observables))
+    return X, Y, [r.reason for r in rows]
 
 
-def check_step_lines(run_dir: str | Path, n_measured: int) -> None:
+def _check_step_lines(run_dir: Path, lines: dict[str, list], n_measured: int) -> None:
     """``steps.jsonl`` and ``estimates.jsonl`` agree with ``n_measured`` measurements: every step recorded at most
-    once, none beyond the measurements (more would mean measurements were lost).
-
-    Raises:
-        RecordError: naming the file, the line and the step.
-    """
+    once, none beyond the measurements (more would mean measurements were lost)."""
     for name, at_most in (("steps.jsonl", n_measured - 1), ("estimates.jsonl", n_measured)):
-        path = Path(run_dir) / name
+        path = run_dir / name
         last = -1
-        for i, r in enumerate(read_jsonl(path), start=1):
-            step = r.get("step")
-            if not isinstance(step, int) or isinstance(step, bool) or step > at_most:
-                raise RecordError(f"{path}, line {i}: field step: {json.dumps(step)}, expected at most {at_most}: "
+        for i, r in enumerate(lines[name], start=1):
+            if r.step > at_most:
+                raise RecordError(f"{path}, line {i}: field step: {r.step}, expected at most {at_most}: "
                                   f"measurements.jsonl holds {n_measured} measurements (some were lost?)")
-            if name == "steps.jsonl" and step <= last:
-                raise RecordError(f"{path}, line {i}: field step: {step} after {last}, expected each step once, "
+            if name == "steps.jsonl" and r.step <= last:
+                raise RecordError(f"{path}, line {i}: field step: {r.step} after {last}, expected each step once, "
                                   "in order")
-            last = step
+            last = r.step
 
 
-def load_argmins(run_dir: str | Path, control_names: list[str], n_measured: int | None = None
-                 ) -> list[tuple[int, Tensor]]:
-    """The minimiser ``(dc,)`` found by each recorded estimate, with the measurement count it was made at.
-
-    What :meth:`multipoint.bax.MultipointBAX.restore_argmins` takes on resume. Records written before estimates
-    kept their ``argmin`` recommended the minimiser itself, as ``controls``. With ``n_measured`` (the recorded
-    measurements), only the estimates a continuing run would have made before them: not those made for a
-    measurement that was not recorded, nor a finished run's final one, which the resumed run makes again.
-
-    Raises:
-        RecordError: a damaged line, or one without a finite minimiser for each control.
-    """
-    path = Path(run_dir) / "estimates.jsonl"
+def _argmins(path: Path, rows: list[EstimateLine], control_names: list[str], n_measured: int
+             ) -> list[tuple[int, Tensor]]:
+    """The minimiser ``(dc,)`` of each estimate a continuing run would have made before ``n_measured``
+    measurements, with the measurement count it was made at (what
+    :meth:`multipoint.bax.MultipointBAX.restore_argmins` takes). Records written before estimates kept their
+    ``argmin`` recommended the minimiser itself, as ``controls``."""
     out = []
-    for i, r in enumerate(read_jsonl(path), start=1):
-        argmin = r.get("argmin") or r.get("controls")
-        if not (isinstance(argmin, dict) and all(_number(argmin.get(k)) for k in control_names)
-                and isinstance(r.get("step"), int)):
-            raise RecordError(f"{path}, line {i}: fields step and argmin: {json.dumps(r.get('step'))}, "
-                              f"{json.dumps(argmin)[:80]}, expected a step and a number for each of {control_names}")
-        if n_measured is None or (r["step"] < n_measured and not r.get("final")):
-            out.append((r["step"], torch.tensor([argmin[k] for k in control_names], dtype=torch.float64)))
+    for i, r in enumerate(rows, start=1):
+        argmin = r.argmin if r.argmin is not None else r.controls
+        if set(argmin) != set(control_names):
+            raise RecordError(f"{path}, line {i}: field {'argmin' if r.argmin is not None else 'controls'}: "
+                              f"{sorted(argmin)}, expected a number for each of {control_names}")
+        if r.step < n_measured and not r.final:
+            out.append((r.step, torch.tensor([argmin[k] for k in control_names], dtype=torch.float64)))
     return out
