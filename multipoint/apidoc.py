@@ -14,7 +14,8 @@ MODULES = ("multipoint.domain", "multipoint.problem", "multipoint.query_interval
            "multipoint.model_config", "multipoint.gp_fit", "multipoint.gp_state", "multipoint.structures",
            "multipoint.structures.base", "multipoint.structures.stationary", "multipoint.structures.polynomial",
            "multipoint.structures.features", "multipoint.samples", "multipoint.feasibility", "multipoint.acquisition", "multipoint.bax",
-           "multipoint.loop", "multipoint.store", "multipoint.exits", "multipoint.registry",
+           "multipoint.loop", "multipoint.record_format", "multipoint.store", "multipoint.resuming",
+           "multipoint.exits", "multipoint.registry",
            "multipoint.diagnostics", "multipoint.monitor", "multipoint.report", "multipoint.progress",
            "multipoint.steps", "multipoint.runtime", "multipoint.options", "multipoint.config",
            "multipoint.seeding")
