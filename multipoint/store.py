@@ -327,24 +327,33 @@ class RunRecord:
             write_json_atomic(path, self.header(info).fields())
 
     def on_step(self, report) -> None:
-        # The estimate first: a crash after the measurement's line can then never lose the estimate the resumed
-        # run's recommendations need; one made for a measurement that was not recorded is ignored on resume
-        # (read_record) and made again, so it may appear twice.
-        if report.estimate is not None:
-            self.estimates.append(dict(step=report.step, **report.estimate.as_dict(self._controls)))
-        self.measurements.append(dict(
+        reason = report.reason if report.reason is None or isinstance(report.reason, str) else str(report.reason)
+        measurement = MeasurementLine.of(
             step=report.step, point=dict(zip(self._names, report.point.tolist())),
-            values=dict(zip(self._obs, report.values.tolist())), reason=report.reason,
-            time=report.wall_time, measure_seconds=report.measure_time, model_state=report.model_state,
-            measurement_seed=report.measurement_seed))
+            values=dict(zip(self._obs, report.values.tolist())), reason=reason, time=report.wall_time,
+            measure_seconds=report.measure_time, model_state=report.model_state,
+            measurement_seed=report.measurement_seed)
         info = report.info
-        self.steps.append(dict(step=report.step, kind=info.kind, acquisition=info.acquisition_value,
+        try:
+            estimate = None if report.estimate is None else EstimateLine.of(
+                step=report.step, **report.estimate.as_dict(self._controls))
+            step = StepLine.of(step=report.step, kind=info.kind, acquisition=info.acquisition_value,
                                timings=info.timings, predicted_mean=info.predicted_mean,
                                predicted_std=info.predicted_std,
                                fit=None if info.fit_report is None else [
                                    dict(asdict(r), observable=self._obs[r.observable]) for r in info.fit_report],
                                p_success=info.p_success, feasibility_fit=info.feasibility_fit,
-                               samples=info.n_samples, sample_failures=info.sample_failures))
+                               samples=info.n_samples, sample_failures=info.sample_failures)
+        except (RecordError, TypeError):
+            self.measurements.append(measurement)  # a line that cannot be written never costs a measurement
+            raise
+        # The estimate first: a crash after the measurement's line can then never lose the estimate the resumed
+        # run's recommendations need; one made for a measurement that was not recorded is ignored on resume
+        # (read_record) and made again, so it may appear twice.
+        if estimate is not None:
+            self.estimates.append(estimate)
+        self.measurements.append(measurement)
+        self.steps.append(step)
 
     def on_end(self, result) -> None:
         if result.estimate is not None:

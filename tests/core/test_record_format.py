@@ -326,3 +326,24 @@ def test_a_writer_cannot_write_a_field_the_format_does_not_have():
     line = MeasurementLine.of(step=0, point={"x": 0.0}, values={"y": float("nan")}, reason="lost",
                               model_state=torch.ones(2))
     assert line.values == {"y": None} and line.model_state == [1.0, 1.0]  # as it reads back
+
+
+def test_a_line_that_cannot_be_written_never_costs_the_measurement(tmp_path):
+    """A solver whose step says something the format cannot hold (a count that is a text): the run stops with the
+    field named, after the measurement's line is written; the record resumes."""
+
+    class Odd(MultipointBAX):
+        def suggest(self):
+            point = super().suggest()
+            if self.n_observations == 1:
+                self.last_step.sample_failures = {"no fit": "many"}
+            return point
+
+    problem = make_problem("toy-parabola", **OPTIONS)
+    bax = Odd.for_problem(problem, BAXConfig(**BAX))
+    with pytest.raises(RecordError, match='field sample_failures.no fit: "many", expected an integer'):
+        bax.run(problem, 3, sinks=[RunRecord(tmp_path)])
+    assert [r["step"] for r in read_jsonl(tmp_path / "measurements.jsonl")] == [0, 1]
+    assert [r["step"] for r in read_jsonl(tmp_path / "steps.jsonl")] == [0]
+    assert read_jsonl(tmp_path / "stops.jsonl")[0]["n_measured"] == 2
+    assert multipoint.resume(tmp_path, n_measurements=3).X.shape == (3, 3)
