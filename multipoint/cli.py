@@ -342,7 +342,8 @@ def _execute(problem, bax, n_measurements: int, out: Path, args) -> int:
     code = _report_left(left) or code
     append_exit(out, dict(exit_code=int(code), outcome=outcome(code), reason=why, n_measured=bax.n_observations,
                           n_measurements=n_measurements, dry_run=dry, warnings=warnings,
-                          restored=None if left is None else not left, not_restored=left or {}))
+                          restored=None if left is None else not left,
+                          not_restored={str(k): str(v) for k, v in (left or {}).items()}))
     return int(code)
 
 
