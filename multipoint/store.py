@@ -39,6 +39,7 @@ import json
 import math
 import os
 import time
+import warnings
 import zlib
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -298,8 +299,8 @@ class RunRecord:
         sinks: ``problem``, ``config``, ``seeds``, ``n_measurements``, ``resumed_from``, ``registration``,
         ``known_optimum``).
 
-        Raises:
-            TypeError: problem options that JSON cannot hold (the record could not rebuild the problem).
+        Options that JSON cannot hold (of a factory that declares none) cannot rebuild the problem: it is then
+        recorded as not registered (``problem_name`` null), with a warning.
         """
         name, options = self.problem_name, self.problem_options
         if name is None and info.get("registration") is not None:
@@ -308,8 +309,10 @@ class RunRecord:
             try:
                 options = jsonable(dict(options or {}))
             except (TypeError, ValueError) as exc:
-                raise TypeError(f"problem {name!r}: options {options!r}: {exc}; expected options JSON can hold "
-                                "(the run record keeps them so that the problem can be rebuilt)") from None
+                warnings.warn(f"problem {name!r}: options {options!r}: {exc}: the run record cannot keep them, so it "
+                              "records the problem as not rebuildable (problem_name null); resume it with "
+                              "multipoint.resume(run_dir, problem=...)", stacklevel=2)
+                name = None
         fields = dict(record_format=RECORD_FORMAT, created=time.time(), problem_name=name,
                       problem_options=options if name is not None else None,
                       n_measurements=info["n_measurements"], known_optimum=info.get("known_optimum"),

@@ -347,3 +347,9 @@ def test_a_line_that_cannot_be_written_never_costs_the_measurement(tmp_path):
     assert [r["step"] for r in read_jsonl(tmp_path / "steps.jsonl")] == [0]
     assert read_jsonl(tmp_path / "stops.jsonl")[0]["n_measured"] == 2
     assert multipoint.resume(tmp_path, n_measurements=3).X.shape == (3, 3)
+
+
+def test_options_json_cannot_hold_are_recorded_as_a_problem_that_cannot_be_rebuilt(tmp_path):
+    with pytest.warns(UserWarning, match="the run record cannot keep them, so it records the problem as not"):
+        python_run(tmp_path / "run", 1, problem_name="toy-parabola", problem_options={"where": tmp_path})
+    assert read_record(tmp_path / "run").header.problem_name is None
