@@ -2,19 +2,15 @@
 
 Each file of a run directory (:mod:`multipoint.store` writes and reads it) is one pydantic model here:
 
-============================  =====================  ==========================================================
-file                          model                  one line per
-============================  =====================  ==========================================================
-``run.json``                  :class:`RunHeader`     (one object) the problem, its options, the configuration,
-                                                     the seeds, the budget; written once
-``measurements.jsonl``        :class:`MeasurementLine`  measurement
-``steps.jsonl``               :class:`StepLine`      step: how its point was chosen
-``estimates.jsonl``           :class:`EstimateLine`  estimate of the optimum (each step's, and a run's final one)
-``stops.jsonl``               :class:`StopLine`      run that ended early
-``exits.jsonl``               :class:`ExitLine`      ``multipoint run`` or ``resume`` process that ended
-``diagnostics.jsonl``         :class:`DiagnosticsLine`  step's diagnostics (:mod:`multipoint.diagnostics`)
-``verification.jsonl``        :class:`VerificationLine`  ``multipoint run --verify`` query at the estimate
-============================  =====================  ==========================================================
+- ``run.json``: :class:`RunHeader`, one object written once: the problem, its options, the configuration,
+  the seeds, the budget;
+- ``measurements.jsonl``: :class:`MeasurementLine`, one line per measurement;
+- ``steps.jsonl``: :class:`StepLine`, per step, how its point was chosen;
+- ``estimates.jsonl``: :class:`EstimateLine`, per estimate of the optimum (each step's, and a run's final one);
+- ``stops.jsonl``: :class:`StopLine`, per run that ended early;
+- ``exits.jsonl``: :class:`ExitLine`, per ``multipoint run`` or ``resume`` process that ended;
+- ``diagnostics.jsonl``: :class:`DiagnosticsLine`, per step's diagnostics (:mod:`multipoint.diagnostics`);
+- ``verification.jsonl``: :class:`VerificationLine`, per ``multipoint run --verify`` query at the estimate.
 
 The writer makes each line with :meth:`RecordLine.of` from Python values (tensors become lists, NaN and
 infinities ``null``), which validates it exactly as the reader does (:func:`validate_line`): a record can only
