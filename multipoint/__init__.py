@@ -10,6 +10,9 @@ The public API, layered like botorch (each layer imports only the ones above it)
 - :mod:`multipoint.samples`: :class:`PathwiseSamples`, :class:`PosteriorMean`
 - :mod:`multipoint.acquisition`: :class:`PathEIG`, :func:`optimize_acquisition`
 - :mod:`multipoint.bax`: :class:`MultipointBAX`, :class:`BAXConfig`
+- :mod:`multipoint.store`: :class:`RunRecord` (the durable run record, a sink of the run); :mod:`multipoint.resuming`:
+  :func:`resume` (continue a recorded run, as ``multipoint resume`` does); the record's format:
+  :mod:`multipoint.record_format`
 """
 
 from .domain import DomainError, JointDomain, Variable, control, measurement
@@ -17,6 +20,8 @@ from .problem import (Capabilities, KnownOptimum, Measurements, MultipointProble
                       ObjectiveQuery)
 from .virtual import (Execution, ExecutionShapeError, FunctionBatch, MinimiserConfig, ScanObjective, ScanResult,
                       VirtualObjective, minimise_batched)
+from .store import RunRecord
+from .resuming import resume
 
 __all__ = [
     "DomainError", "JointDomain", "Variable", "control", "measurement",
@@ -24,5 +29,6 @@ __all__ = [
     "ObjectiveQuery",
     "Execution", "ExecutionShapeError", "FunctionBatch", "MinimiserConfig", "ScanObjective", "ScanResult",
     "VirtualObjective", "minimise_batched",
+    "RunRecord", "resume",
 ]
 __version__ = "0.1.0"
