@@ -49,8 +49,8 @@ except ImportError as exc:  # pragma: no cover - only without the extra
 from .bax import BAXConfig, MultipointBAX
 from .problem import MultipointProblem
 from .steps import Estimate, RunResult, StepInfo, StepReport
-from .store import (RecordError, RunRecord, describe_changes, jsonable, last_model_state, load_argmins,
-                    load_measurements, load_run, read_json, write_json_atomic)
+from .loop import start_info
+from .store import RecordError, RunRecord, describe_changes, jsonable, read_json, read_record, write_json_atomic
 
 FAILED_KEY = "xopt_error"
 """A result whose value here is true is a failed evaluation (Xopt's evaluator convention)."""
@@ -107,15 +107,15 @@ class MultipointGenerator(_GestGenerator):
         self.record: RunRecord | None = None
         self.record_dir = Path(record_dir) if record_dir is not None else None
         if self.record_dir is not None:
-            meta = dict(problem_name=problem_name or problem.name, problem_options=dict(problem_options or {}),
-                        n_measurements=int(n_measurements), generator="multipoint.generator.MultipointGenerator")
             if (self.record_dir / "run.json").exists():
                 self._restore()
-            self.record = RunRecord(self.record_dir, meta)
-            self.record.on_start(dict(problem=jsonable(problem.describe()), config=self.bax.describe(),
-                                      seeds=dict(optimiser=self.bax.seed, measurement=None,
-                                                 measurement_from="none: measured by the generator's caller"),
-                                      n_measurements=int(n_measurements), resumed_from=self.bax.n_observations))
+            # the record the run loop writes: problem_name as given, else as the registry built the problem
+            self.record = RunRecord(self.record_dir, problem_name=problem_name,
+                                    problem_options=None if problem_name is None else dict(problem_options or {}))
+            info = start_info(self.bax, problem, int(n_measurements))
+            info["seeds"] = dict(optimiser=self.bax.seed, measurement=None,
+                                 measurement_from="none: measured by the generator's caller")
+            self.record.on_start(jsonable(info))
 
     # -- gest-api ---------------------------------------------------------------------------------------
 
@@ -271,23 +271,19 @@ class MultipointGenerator(_GestGenerator):
         """Read the state back from ``record_dir``: the measurements, the model's warm start and the estimates'
         minimisers, as ``multipoint resume`` does."""
         d = self.record_dir
-        meta = load_run(d)
+        try:
+            recorded_run = read_record(d)
+        except RecordError as exc:
+            raise ValueError(f"record_dir {str(d)!r}: {exc}") from None
+        head = recorded_run.header.fields()
         now = dict(config=jsonable(self.bax.describe()), domain=jsonable(self.problem.domain.describe()),
                    observables=self.observable_names)
-        recorded = dict(config=meta["config"], domain=meta["problem"]["domain"],
-                        observables=meta["problem"]["observables"])
+        recorded = dict(config=head["config"], domain=head["problem"]["domain"],
+                        observables=head["problem"]["observables"])
         changes = describe_changes(recorded, now)
         if changes:
             raise ValueError(f"record_dir {str(d)!r} holds another generator's record: {'; '.join(changes)}")
-        try:
-            X, Y, reasons = load_measurements(d, meta["problem"]["domain"], meta["problem"]["observables"],
-                                              checksums=meta.get("record_format", 1) >= 2)
-        except RecordError as exc:
-            raise ValueError(f"record_dir {str(d)!r}: {exc}") from None
-        if X.shape[0]:
-            self.bax.observe(X, Y, reasons)
-            self.bax.model.warm_start = last_model_state(d)  # fit exactly as the uninterrupted run would
-            self.bax.restore_argmins(load_argmins(d, self.control_names, X.shape[0]))
+        self.bax.restore(recorded_run)  # measurements, warm start, minimisers: as the uninterrupted run
         n = self.bax.n_observations
         path = d / PENDING_FILE
         if path.exists():

@@ -17,7 +17,7 @@ from multipoint.bax import BAXConfig, MultipointBAX
 from multipoint.loop import measurement_seed
 from multipoint.registry import make_problem
 from multipoint.seeding import MeasurementContext, measure_with_context
-from multipoint.store import load_measurements, load_run, read_jsonl
+from multipoint.store import read_jsonl, read_record
 
 require_extra("gest_api", "gest")
 from gest_api.generator import Generator  # noqa: E402
@@ -156,11 +156,9 @@ def test_its_state_survives_a_restart_and_the_run_goes_on_as_if_uninterrupted(tm
     torch.testing.assert_close(again.bax.X, loop.X, rtol=0, atol=0)
     assert list(again.estimate()["controls"].values()) == loop.estimate.controls.tolist()
     # the record is the project's own: read back by multipoint.store
-    meta = load_run(tmp_path)
-    X, Y, reasons = load_measurements(tmp_path, meta["problem"]["domain"], meta["problem"]["observables"],
-                                      checksums=True)
-    torch.testing.assert_close(X, loop.X, rtol=0, atol=0)
-    assert meta["problem_name"] == "toy-parabola" and meta["config"]["seed"] == 3
+    recorded = read_record(tmp_path)
+    torch.testing.assert_close(recorded.X, loop.X, rtol=0, atol=0)
+    assert recorded.header.problem_name == "toy-parabola" and recorded.header.config["seed"] == 3
     again.finalize()  # the record ends as a finished run's: its final estimate is the loop's
     final = [r for r in read_jsonl(tmp_path / "estimates.jsonl") if r.get("final")]
     assert [list(r["controls"].values()) for r in final] == [loop.estimate.controls.tolist()]
