@@ -32,7 +32,7 @@ from .loop import run_loop
 from .model import ModelConfig, ObservableModel
 from .problem import MultipointProblem, as_points, validate_values
 from .samples import PathwiseSamples, PosteriorMean
-from .seeding import step_seed
+from .seeding import SeedStream, step_seed
 from .steps import Estimate, RunResult, StepInfo
 from .virtual import FunctionBatch, MeasurableFunctions, MinimiserConfig, VirtualObjective, minimise_batched
 
@@ -200,17 +200,19 @@ class MultipointBAX:
         uninterrupted one would."""
         return self.model.warm_start
 
-    def _step_seed(self, salt: int = 0) -> int:
-        return step_seed(self.config.seed, self.n_observations, salt)
+    def _step_seed(self, stream: SeedStream) -> int:
+        return step_seed(self.config.seed, self.n_observations, int(stream))
 
     # -- model ---------------------------------------------------------------------------------------
     def fit(self) -> ObservableModel:
         """Fit the model to the current data (a no-op if nothing changed) and redraw the samples."""
         if self._fitted_n != self.n_observations:
-            self.model.fit(self.X.to(self.device), self.Y.to(self.device), seed=self._step_seed(1))
+            self.model.fit(self.X.to(self.device), self.Y.to(self.device),
+                           seed=self._step_seed(SeedStream.MODEL_FIT))
             self.feasibility.fit(self.X, self.Y)  # deterministic in the data: a resumed run fits the same
             self._samples = PathwiseSamples(self.model, self.config.n_samples, self.config.n_features,
-                                            seed=self._step_seed(2), grid_precision=self.config.grid_precision)
+                                            seed=self._step_seed(SeedStream.POSTERIOR_SAMPLES),
+                                            grid_precision=self.config.grid_precision)
             self._functions = self._as_measured(self._samples)
             self._fitted_n = self.n_observations
         return self.model
@@ -253,7 +255,7 @@ class MultipointBAX:
         """The next joint point to measure, ``(1, d)`` in physical units."""
         step = self.n_observations
         if not self.model_ready:
-            gen = torch.Generator().manual_seed(self._step_seed(3))
+            gen = torch.Generator().manual_seed(self._step_seed(SeedStream.INITIAL_DESIGN))
             x = self.domain.random(1, generator=gen)
             if self.feasibility.known is not None:  # a known constraint: redraw (at most 100 times) until met
                 for _ in range(100):
@@ -271,7 +273,8 @@ class MultipointBAX:
         t["sampling"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         assert self._functions is not None
-        ex = self.virtual_objective.execute(self._functions, self.domain, seed=self._step_seed(4))
+        ex = self.virtual_objective.execute(self._functions, self.domain,
+                                            seed=self._step_seed(SeedStream.VIRTUAL_CANDIDATES))
         ex.validate(samples.n_samples, self.domain, len(self.observable_names))
         t["virtual_objective"] = time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -296,8 +299,8 @@ class MultipointBAX:
         if explore_at is not None:
             explore_at = explore_at.to(self.device)  # the path points are candidates at other controls: not this step's
             extra, kind = None, "explore"
-        res = optimize_acquisition(acq, self.domain, self.config.acquisition, extra, seed=self._step_seed(5),
-                                   fixed_controls=explore_at)
+        res = optimize_acquisition(acq, self.domain, self.config.acquisition, extra,
+                                   seed=self._step_seed(SeedStream.ACQUISITION), fixed_controls=explore_at)
         t["acquisition"] = time.perf_counter() - t0
         t["total"] = sum(t.values())
         with torch.no_grad():
@@ -305,8 +308,9 @@ class MultipointBAX:
             p_success = float(feas.probability(res.point)[0])
         pred_std = (var[0] + self.model.noise_variance(res.point)[0]).sqrt()
         point = res.point.cpu()  # what the problem measures and the record keeps
-        self.last_step = StepInfo(step, point, kind, res.value, t, ex, mu[0].cpu(), pred_std.cpu(), self.model.fit_report,
-                                  p_success, feas.describe_fit(), ex.failure_counts(), samples.n_samples)
+        self.last_step = StepInfo(step, point, kind, res.value, t, ex, mu[0].cpu(), pred_std.cpu(),
+                                  self.model.fit_report, p_success, feas.describe_fit(), ex.failure_counts(),
+                                  samples.n_samples)
         return point
 
     def _exploration_controls(self) -> Tensor | None:
@@ -317,7 +321,7 @@ class MultipointBAX:
             return None
         latest = max(k for k, _ in self.argmin_history)
         controls, _ = recency_weighted_mean(self.argmin_history, latest, self.config.estimate_halflife)
-        gen = torch.Generator().manual_seed(self._step_seed(8))
+        gen = torch.Generator().manual_seed(self._step_seed(SeedStream.EXPLORATION))
         i = int(torch.randint(self.domain.dc, (1,), generator=gen))
         lo, hi = self.domain.control_bounds
         controls = torch.minimum(torch.maximum(controls, lo), hi)  # a new tensor: the history is not touched
@@ -352,12 +356,14 @@ class MultipointBAX:
         k, vo = self.config.estimate_samples, self.virtual_objective
         own = k is None or k == self.config.n_samples
         samples = self._functions if own else self._as_measured(PathwiseSamples(
-            self.model, k, self.config.n_features, seed=self._step_seed(7), grid_precision=self.config.grid_precision))
+            self.model, k, self.config.n_features, seed=self._step_seed(SeedStream.ESTIMATE_SAMPLES),
+            grid_precision=self.config.grid_precision))
         assert samples is not None
 
         # on the step's own samples, the step's own candidates (salt 4, as in suggest): the virtual objective
         # then has their values already (ScanObjective.evaluate), and the estimate skips the costliest part
-        risk, minimiser, seed = self.config.estimate_risk, _estimate_minimiser(vo), self._step_seed(4 if own else 6)
+        risk, minimiser, seed = self.config.estimate_risk, _estimate_minimiser(vo), self._step_seed(
+            SeedStream.VIRTUAL_CANDIDATES if own else SeedStream.ESTIMATE_CANDIDATES)
         candidates = self.domain.sobol_controls(minimiser.n_candidates, seed).to(self.device)  # the minimiser's own
         with torch.no_grad():
             at_candidates = vo.evaluate(samples, candidates[None])  # (S, C)

@@ -14,6 +14,7 @@ seeds (``seeds``), each measurement the seed its context had if the problem drew
 from __future__ import annotations
 
 import inspect
+from enum import IntEnum
 
 import numpy as np
 import torch
@@ -25,6 +26,22 @@ def step_seed(seed: int, step: int, salt: int = 0) -> int:
     Depends on nothing else, so a run resumed at step ``step`` draws what the uninterrupted run drew.
     """
     return (int(seed) * 1_000_003 + int(step) * 7_919 + int(salt)) % (2**62)
+
+
+class SeedStream(IntEnum):
+    """The optimiser's random streams: each step's seed for one of them is ``step_seed(seed, step, stream)``.
+
+    The values are part of every recorded run (a run replays only with the same ones): never renumber them.
+    """
+
+    MODEL_FIT = 1  # the GP fit's restarts
+    POSTERIOR_SAMPLES = 2  # the step's pathwise posterior samples
+    INITIAL_DESIGN = 3  # the uniform random points before the model is ready
+    VIRTUAL_CANDIDATES = 4  # the virtual objective's shared Sobol candidates (also the estimate's, on those samples)
+    ACQUISITION = 5  # the acquisition's candidates
+    ESTIMATE_CANDIDATES = 6  # the estimate's candidates when it draws samples of its own
+    ESTIMATE_SAMPLES = 7  # the estimate's own posterior samples (BAXConfig.estimate_samples)
+    EXPLORATION = 8  # which control an exploration step redraws, and where (BAXConfig.explore_every)
 
 
 MEASUREMENT_NOISE_SALT = 17  # keeps simulated measurement noise apart from the optimiser's own draws

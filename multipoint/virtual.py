@@ -49,8 +49,9 @@ class FunctionBatch(Protocol):
 class MeasurableFunctions:
     """A function batch that answers as the experiment would: NaN where a measurement would fail.
 
-    Wraps ``f`` (over ``domain``) and a mask ``measurable(X (..., d)) -> (...) bool`` (physical units; the optimiser passes the
-    feasibility model's prediction, :meth:`multipoint.feasibility.FeasibilityModel.measurable`). Every
+    Wraps ``f`` (over ``domain``) and a mask ``measurable(X (..., d)) -> (...) bool`` (physical units; the
+    optimiser passes the feasibility model's prediction, :meth:`multipoint.feasibility.FeasibilityModel.measurable`).
+    Every
     observable at a point the mask rejects is NaN, as a failed measurement is in
     :class:`~multipoint.problem.Measurements`: a virtual objective then drops those settings exactly as the
     real procedure drops failed points, instead of reducing values the model only extrapolates into. The
