@@ -19,26 +19,9 @@ import yaml
 from botorch.models.transforms.input import AffineInputTransform
 from torch import nn
 
-# PV name, unit, default (the operating point), value_range, read_only; machine -> simulation factor
-INPUTS = [
-    ("CAMR:IN20:186:R_DIST", "um", 423.8678, (210.2125, 499.9996), True, 1e-3),
-    ("Pulse_length", "ps", 1.85505, (1.81818, 7.27186), True, 1.65),
-    ("FBCK:BCI0:1:CHRG_S", "pC", 0.25, (0.25, 0.25), True, 1000.0),
-    ("SOLN:IN20:121:BCTRL", "kG*m", 0.47797, (0.37741, 0.49838), False, 0.51427),
-    ("QUAD:IN20:121:BCTRL", "kG", -0.0014992, (-0.020984, 0.020999), False, -0.47619),
-    ("QUAD:IN20:122:BCTRL", "kG", -0.0006873, (-0.020999, 0.020999), False, -0.47619),
-    ("ACCL:IN20:300:L0A_ADES", "MV", 58.0, (58.0, 58.0), True, 1e6),
-    ("ACCL:IN20:300:L0A_PDES", "deg", -9.53597, (-24.9987, 9.99175), False, 1.0),
-    ("ACCL:IN20:400:L0B_ADES", "MV", 70.0, (70.0, 70.0), True, 1e6),
-    ("ACCL:IN20:400:L0B_PDES", "deg", 9.85566, (-24.9997, 9.99890), False, 1.0),
-    ("QUAD:IN20:361:BCTRL", "kG", -2.00059, (-4.31805, -1.08004), False, -0.1 / 0.108),
-    ("QUAD:IN20:371:BCTRL", "kG", 2.00059, (1.09135, 4.30968), False, -0.1 / 0.108),
-    ("QUAD:IN20:425:BCTRL", "kG", -1.08076, (-7.55976, -1.08076), False, -0.1 / 0.108),
-    ("QUAD:IN20:441:BCTRL", "kG", -0.179388, (-1.07822, 7.55988), False, -0.1 / 0.108),
-    ("QUAD:IN20:511:BCTRL", "kG", 2.85217, (-1.07925, 7.55829), False, -0.1 / 0.108),
-    ("QUAD:IN20:525:BCTRL", "kG", -3.2184, (-7.55793, -1.08003), False, -0.1 / 0.108),
-]
-NAMES = [i[0] for i in INPUTS]
+# the published config's inputs: (PV name, unit, default, value_range, read_only, machine -> simulation factor)
+from multipoint_emittance.simulator.trait_network import INPUTS, NAMES
+
 OUTPUTS = [("OTRS:IN20:571:XRMS", "um"), ("OTRS:IN20:571:YRMS", "um"), ("sigma_z", "m"), ("norm_emit_x", "m.rad"),
            ("norm_emit_y", "m.rad")]
 PV_TO_SIM = torch.tensor([i[5] for i in INPUTS], dtype=torch.float64)

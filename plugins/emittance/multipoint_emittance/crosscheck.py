@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .fit import _check_args
 from .optics import ScanOptics
 
 PLANES = ("x", "y")
@@ -126,18 +127,10 @@ def pyemittance_fit(q_kg, sigma, sigma_err, optics: ScanOptics, bmag: bool = Fal
         CrosscheckUnavailable: pyemittance is not installed (the ``crosscheck`` extra).
         ValueError: shapes that do not match, a missing or non-positive error.
     """
-    q = np.asarray(q_kg, dtype=np.float64)
-    sig = np.asarray(sigma, dtype=np.float64)
-    if q.ndim != 1:
-        raise ValueError(f"q_kg: shape {q.shape}, expected (n,) scan-quad settings in kG")
-    if sig.shape != (q.shape[0], 2):
-        raise ValueError(f"sigma: shape {sig.shape}, expected ({q.shape[0]}, 2) = (len(q_kg), [sigma_x, sigma_y])")
     if sigma_err is None:
         raise ValueError("sigma_err=None: expected (n, 2) errors in metres (EmitCalc would silently assume 1.5 %)")
-    err = np.asarray(sigma_err, dtype=np.float64)
-    if err.shape != sig.shape:
-        raise ValueError(f"sigma_err: shape {err.shape}, expected {sig.shape} to match sigma")
-    if (err[np.isfinite(sig)] <= 0).any() or not np.isfinite(err[np.isfinite(sig)]).all():
+    q, sig, err, _ = _check_args(q_kg, sigma, sigma_err, None)  # the project's fit checks the same arguments
+    if not np.isfinite(err[np.isfinite(sig)]).all():
         raise ValueError("sigma_err: expected a positive finite error in metres wherever sigma is measured")
     EmitCalc = _emit_calc()
 

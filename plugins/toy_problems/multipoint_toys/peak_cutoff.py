@@ -24,15 +24,13 @@ left out, :class:`multipoint.virtual.MeasurableFunctions`), or its minimiser fol
 from __future__ import annotations
 
 import torch
-from pydantic import Field
 from torch import Tensor
 
 from multipoint import Measurements, ScanObjective
-from multipoint.config import StrictConfig
 from multipoint.options import problem_factory
 from multipoint.seeding import MeasurementContext
 
-from .peak import X_STAR, ToyPeak
+from .peak import X_STAR, PeakOptions, ToyPeak
 
 MARGIN, TILT = 1.42, -0.6
 REASON = "no reading: detuning above the cutoff"
@@ -80,13 +78,8 @@ class ToyPeakCutoff(ToyPeak):
         return Measurements(values, [None if bool(o) else REASON for o in ok])
 
 
-class PeakCutoffOptions(StrictConfig):
-    """Options of ``toy-peak-cutoff``."""
-
-    noise_std: float = Field(0.05, ge=0, description="std of the additive Gaussian noise on each reading")
-    seed: int = Field(0, description="seed of the simulated measurement noise")
-    scan_points: int = Field(25, ge=13, description="detuning settings per sweep, 12 k + 1 (the optimum's line "
-                             "centre is one of them)")
+class PeakCutoffOptions(PeakOptions):
+    """Options of ``toy-peak-cutoff``: ``toy-peak``'s (the cutoff is fixed, so that the closed form holds)."""
 
 
 @problem_factory(PeakCutoffOptions)
