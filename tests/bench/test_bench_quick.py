@@ -290,7 +290,9 @@ def test_problems_that_cannot_be_benchmarked_are_refused_before_any_worker(tmp_p
     monkeypatch.setenv("MULTIPOINT_LCLS_NN_DIR", str(nn))
     monkeypatch.setenv(nn_truth.CACHE_ENV, str(nn / "cache"))
     monkeypatch.setattr(nn_truth, "ADAPTIVE_GRID", 2)
+    # (with the waist required in every scan: a one-sided fit, the problem's default, finds an emittance there)
+    waist = json.dumps({"virtual": {"require_waist": True}, "adaptive": {"require_waist": True}})
     with pytest.raises(SystemExit, match=r"--problems emittance-lcls-nn-files: could not be built \(ValueError: ground "
                                          r"truth .*the adaptive scan failed at all 8 grid points"):
-        paper.main(["--problems", "emittance-lcls-nn-files", *common])
+        paper.main(["--problems", "emittance-lcls-nn-files", "--problem-options", waist, *common])
     assert not list(tmp_path.iterdir())  # nothing started, nothing written
