@@ -16,19 +16,50 @@ The public API, layered like botorch (each layer imports only the ones above it)
 """
 
 from .domain import DomainError, JointDomain, Variable, control, measurement
-from .problem import (Capabilities, KnownOptimum, Measurements, MultipointProblem, NamedTruth, ObjectiveDisplay,
-                      ObjectiveQuery)
-from .virtual import (Execution, ExecutionShapeError, FunctionBatch, MinimiserConfig, ScanObjective, ScanResult,
-                      VirtualObjective, minimise_batched)
-from .store import RunRecord
+from .problem import (
+    Capabilities,
+    KnownOptimum,
+    Measurements,
+    MultipointProblem,
+    NamedTruth,
+    ObjectiveDisplay,
+    ObjectiveQuery,
+)
 from .resuming import resume
+from .store import RunRecord
+from .virtual import (
+    Execution,
+    ExecutionShapeError,
+    FunctionBatch,
+    MinimiserConfig,
+    ScanObjective,
+    ScanResult,
+    VirtualObjective,
+    minimise_batched,
+)
 
 __all__ = [
-    "DomainError", "JointDomain", "Variable", "control", "measurement",
-    "Capabilities", "KnownOptimum", "Measurements", "MultipointProblem", "NamedTruth", "ObjectiveDisplay",
+    "DomainError",
+    "JointDomain",
+    "Variable",
+    "control",
+    "measurement",
+    "Capabilities",
+    "KnownOptimum",
+    "Measurements",
+    "MultipointProblem",
+    "NamedTruth",
+    "ObjectiveDisplay",
     "ObjectiveQuery",
-    "Execution", "ExecutionShapeError", "FunctionBatch", "MinimiserConfig", "ScanObjective", "ScanResult",
-    "VirtualObjective", "minimise_batched",
-    "RunRecord", "resume",
+    "Execution",
+    "ExecutionShapeError",
+    "FunctionBatch",
+    "MinimiserConfig",
+    "ScanObjective",
+    "ScanResult",
+    "VirtualObjective",
+    "minimise_batched",
+    "RunRecord",
+    "resume",
 ]
 __version__ = "0.1.0"

@@ -1,6 +1,7 @@
 """The InfoBAX expected information gain over execution paths, and its optimiser over the joint domain.
 
-For observable ``j`` with noise variance ``s_j^2`` (at ``x``, for a relative noise model), latent posterior variance ``v_j(x)`` given the data and
+For observable ``j`` with noise variance ``s_j^2`` (at ``x``, for a relative noise model), latent posterior variance
+``v_j(x)`` given the data and
 ``v_j^k(x)`` given the data plus the execution path of sample ``k`` (noise-free values, a small jitter):
 
     EIG(x) = sum_j [ 1/2 log(v_j(x) + s_j^2) - 1/K sum_k 1/2 log(v_j^k(x) + s_j^2) ]
@@ -137,9 +138,14 @@ class AcquisitionResult:
     value: float
 
 
-def optimize_acquisition(acq, domain: JointDomain, config: AcquisitionConfig | None = None,
-                         extra_candidates: Tensor | None = None, seed: int = 0,
-                         fixed_controls: Tensor | None = None) -> AcquisitionResult:
+def optimize_acquisition(
+    acq,
+    domain: JointDomain,
+    config: AcquisitionConfig | None = None,
+    extra_candidates: Tensor | None = None,
+    seed: int = 0,
+    fixed_controls: Tensor | None = None,
+) -> AcquisitionResult:
     """Maximise ``acq`` (maps ``(q, d)`` physical points to ``(q,)``) over the joint domain.
 
     Sobol candidates (plus ``extra_candidates (r, d)``, e.g. the path points), then batched Adam refinement of
@@ -155,8 +161,10 @@ def optimize_acquisition(acq, domain: JointDomain, config: AcquisitionConfig | N
         fixed = torch.as_tensor(fixed_controls, dtype=torch.float64, device=cand.device).reshape(-1)
         lo, hi = domain.control_bounds.to(fixed)
         if fixed.shape[0] != domain.dc or not bool(((fixed >= lo) & (fixed <= hi)).all()):
-            raise ValueError(f"fixed_controls: {fixed.tolist()}; expected {domain.dc} values within "
-                             f"{lo.tolist()} .. {hi.tolist()} ({', '.join(domain.control_names)})")
+            raise ValueError(
+                f"fixed_controls: {fixed.tolist()}; expected {domain.dc} values within "
+                f"{lo.tolist()} .. {hi.tolist()} ({', '.join(domain.control_names)})"
+            )
         free_acq = acq
 
         def acq(X: Tensor) -> Tensor:  # the controls carry no gradient, so refinement leaves them alone
@@ -175,7 +183,7 @@ def optimize_acquisition(acq, domain: JointDomain, config: AcquisitionConfig | N
         u, neg = refined
         best_x, best_v = domain.from_unit(u), -neg
     i = int(best_v.argmax())
-    point = best_x[i:i + 1].detach()
+    point = best_x[i : i + 1].detach()
     if fixed_controls is not None:
         point = domain.join(fixed, domain.split(point)[1])
     return AcquisitionResult(point, float(best_v[i]))

@@ -10,15 +10,41 @@ import importlib
 import inspect
 import sys
 
-MODULES = ("multipoint.domain", "multipoint.problem", "multipoint.query_interval", "multipoint.virtual", "multipoint.model",
-           "multipoint.model_config", "multipoint.gp_fit", "multipoint.gp_state", "multipoint.structures",
-           "multipoint.structures.base", "multipoint.structures.stationary", "multipoint.structures.polynomial",
-           "multipoint.structures.features", "multipoint.samples", "multipoint.feasibility", "multipoint.acquisition", "multipoint.bax",
-           "multipoint.loop", "multipoint.record_format", "multipoint.store", "multipoint.resuming",
-           "multipoint.exits", "multipoint.registry",
-           "multipoint.diagnostics", "multipoint.monitor", "multipoint.report", "multipoint.progress",
-           "multipoint.steps", "multipoint.runtime", "multipoint.options", "multipoint.config",
-           "multipoint.seeding", "multipoint.generator")
+MODULES = (
+    "multipoint.domain",
+    "multipoint.problem",
+    "multipoint.query_interval",
+    "multipoint.virtual",
+    "multipoint.model",
+    "multipoint.model_config",
+    "multipoint.gp_fit",
+    "multipoint.gp_state",
+    "multipoint.structures",
+    "multipoint.structures.base",
+    "multipoint.structures.stationary",
+    "multipoint.structures.polynomial",
+    "multipoint.structures.features",
+    "multipoint.samples",
+    "multipoint.feasibility",
+    "multipoint.acquisition",
+    "multipoint.bax",
+    "multipoint.loop",
+    "multipoint.record_format",
+    "multipoint.store",
+    "multipoint.resuming",
+    "multipoint.exits",
+    "multipoint.registry",
+    "multipoint.diagnostics",
+    "multipoint.monitor",
+    "multipoint.report",
+    "multipoint.progress",
+    "multipoint.steps",
+    "multipoint.runtime",
+    "multipoint.options",
+    "multipoint.config",
+    "multipoint.seeding",
+    "multipoint.generator",
+)
 
 
 def _doc(obj) -> str:
@@ -35,8 +61,9 @@ def _signature(obj) -> str:
 def _members(cls) -> list[tuple[str, object]]:
     out = []
     for name, member in cls.__dict__.items():
-        if name.startswith("_") or not (inspect.isfunction(member) or isinstance(member, (property, classmethod,
-                                                                                           staticmethod))):
+        if name.startswith("_") or not (
+            inspect.isfunction(member) or isinstance(member, (property, classmethod, staticmethod))
+        ):
             continue
         out.append((name, member))
     return out
@@ -65,10 +92,14 @@ def module_markdown(modname: str) -> str:
 
 def build() -> str:
     """The whole reference as markdown."""
-    head = ["# API reference", "",
-            "Generated from the docstrings by `python -m multipoint.apidoc > docs/api.md`; do not edit by hand.",
-            "Shapes follow botorch: `n` joint points of dimension `d` are `(n, d)`, observables `(n, m)`; physical",
-            "units at every public boundary.", ""]
+    head = [
+        "# API reference",
+        "",
+        "Generated from the docstrings by `python -m multipoint.apidoc > docs/api.md`; do not edit by hand.",
+        "Shapes follow botorch: `n` joint points of dimension `d` are `(n, d)`, observables `(n, m)`; physical",
+        "units at every public boundary.",
+        "",
+    ]
     return "\n".join(head) + "\n" + "\n".join(module_markdown(m) for m in MODULES).rstrip() + "\n"
 
 

@@ -44,38 +44,62 @@ class BAXConfig(StrictConfig):
     ``K`` per step. n_features: random Fourier features per sample. seed: fixes every random choice.
     """
 
-
     n_initial: int = Field(10, ge=2)
     n_samples: int = Field(32, ge=1)
     n_features: int = Field(1024, ge=16)
-    estimate_risk: float = Field(0.0, ge=0.0, description="the estimate minimises the mean plus estimate_risk "
-                                 "standard deviations of the objective over the posterior samples: 0 is the "
-                                 "expected objective; > 0 prefers controls the model is sure of")
-    estimate_samples: int | None = Field(None, ge=1, description="posterior samples the estimate averages over "
-                                         "(None: the step's own n_samples draws); more samples steady the "
-                                         "estimate of a vague model at a proportional cost")
-    estimate_halflife: float = Field(20.0, ge=0.0, description="the recommended controls are a weighted mean of the "
-                                     "minimisers found by every estimate so far, an estimate's weight halving "
-                                     "every estimate_halflife measurements since it was made (0: the latest "
-                                     "minimiser alone); each noisy measurement moves the minimiser, and the "
-                                     "average keeps the part of the movement that persists")
-    explore_every: int = Field(0, ge=0, description="every explore_every-th measurement (0: never) is taken at "
-                               "the recommended controls with one control, chosen at random, redrawn uniformly "
-                               "over its range, at the measurement settings of most EIG there. InfoBAX measures "
-                               "where the samples' minimisers are; when early noise put them all at one place "
-                               "(a bound), the data stay there and the rest of a control's range near the "
-                               "optimum is never seen again")
-    explore_after: int = Field(0, ge=0, description="exploration steps (explore_every) begin once this many "
-                               "measurements are in (0: from the first estimate on); neither option has shown a "
-                               "gain yet (bench/results/NOTES.md, commit 3fc4a5e)")
+    estimate_risk: float = Field(
+        0.0,
+        ge=0.0,
+        description="the estimate minimises the mean plus estimate_risk "
+        "standard deviations of the objective over the posterior samples: 0 is the "
+        "expected objective; > 0 prefers controls the model is sure of",
+    )
+    estimate_samples: int | None = Field(
+        None,
+        ge=1,
+        description="posterior samples the estimate averages over "
+        "(None: the step's own n_samples draws); more samples steady the "
+        "estimate of a vague model at a proportional cost",
+    )
+    estimate_halflife: float = Field(
+        20.0,
+        ge=0.0,
+        description="the recommended controls are a weighted mean of the "
+        "minimisers found by every estimate so far, an estimate's weight halving "
+        "every estimate_halflife measurements since it was made (0: the latest "
+        "minimiser alone); each noisy measurement moves the minimiser, and the "
+        "average keeps the part of the movement that persists",
+    )
+    explore_every: int = Field(
+        0,
+        ge=0,
+        description="every explore_every-th measurement (0: never) is taken at "
+        "the recommended controls with one control, chosen at random, redrawn uniformly "
+        "over its range, at the measurement settings of most EIG there. InfoBAX measures "
+        "where the samples' minimisers are; when early noise put them all at one place "
+        "(a bound), the data stay there and the rest of a control's range near the "
+        "optimum is never seen again",
+    )
+    explore_after: int = Field(
+        0,
+        ge=0,
+        description="exploration steps (explore_every) begin once this many "
+        "measurements are in (0: from the first estimate on); neither option has shown a "
+        "gain yet (bench/results/NOTES.md, commit 3fc4a5e)",
+    )
     grid_precision: Literal["double", "single"] = Field(
-        "single", description="precision of the posterior samples' feature sums on scan grids (the virtual "
+        "single",
+        description="precision of the posterior samples' feature sums on scan grids (the virtual "
         "objective's largest cost): 'single' takes the controls' cos/sin and sums in float32, about 2x faster, "
-        "within ~1e-7 (median; 1.5e-6 at most) of the sample's scale of double (see PathwiseSamples)")
-    device: str = Field("cpu", description="torch device of the step: the model, the posterior samples, the virtual "
-                        "objective and the acquisition ('cpu', 'cuda', 'cuda:1'); the measurements, the suggested "
-                        "points and the estimates stay on the CPU. Random draws use a generator on this device, so a "
-                        "run on another device draws other samples")
+        "within ~1e-7 (median; 1.5e-6 at most) of the sample's scale of double (see PathwiseSamples)",
+    )
+    device: str = Field(
+        "cpu",
+        description="torch device of the step: the model, the posterior samples, the virtual "
+        "objective and the acquisition ('cpu', 'cuda', 'cuda:1'); the measurements, the suggested "
+        "points and the estimates stay on the CPU. Random draws use a generator on this device, so a "
+        "run on another device draws other samples",
+    )
     seed: int = 0
     model: ModelConfig = Field(default_factory=ModelConfig)
 
@@ -89,6 +113,7 @@ class BAXConfig(StrictConfig):
         if device.type == "cuda" and not torch.cuda.is_available():
             raise ValueError(f"device={v!r}: torch sees no CUDA device on this machine; expected 'cpu'")
         return v
+
     acquisition: AcquisitionConfig = Field(default_factory=AcquisitionConfig)
     feasibility: FeasibilityConfig = Field(default_factory=FeasibilityConfig)
 
@@ -110,17 +135,25 @@ class MultipointBAX:
             (:attr:`multipoint.problem.Capabilities.feasible`), used by the feasibility model.
     """
 
-    def __init__(self, domain: JointDomain, observable_names: Sequence[str], virtual_objective: VirtualObjective,
-                 config: BAXConfig | None = None, noise_std: Sequence[float] | Tensor | None = None,
-                 relative_noise: Sequence[float] | Tensor | None = None, measurement_features=None,
-                 feasible=None):
+    def __init__(
+        self,
+        domain: JointDomain,
+        observable_names: Sequence[str],
+        virtual_objective: VirtualObjective,
+        config: BAXConfig | None = None,
+        noise_std: Sequence[float] | Tensor | None = None,
+        relative_noise: Sequence[float] | Tensor | None = None,
+        measurement_features=None,
+        feasible=None,
+    ):
         self.domain = domain
         self.observable_names = tuple(observable_names)
         self.virtual_objective = virtual_objective
         self.config = config or BAXConfig()
         self.device = torch.device(self.config.device)
-        self.model = ObservableModel(domain, len(self.observable_names), self.config.model, noise_std,
-                                     relative_noise, measurement_features)
+        self.model = ObservableModel(
+            domain, len(self.observable_names), self.config.model, noise_std, relative_noise, measurement_features
+        )
         self.feasibility = FeasibilityModel(domain, self.config.feasibility, feasible)
         self.X = torch.empty(0, domain.d, dtype=torch.float64)
         self.Y = torch.empty(0, len(self.observable_names), dtype=torch.float64)
@@ -137,8 +170,16 @@ class MultipointBAX:
         """An optimiser for ``problem``: its domain, observables and virtual objective, and what its
         :class:`~multipoint.problem.Capabilities` declare of its noise and measurement features."""
         caps = problem.capabilities
-        return cls(problem.domain, problem.observable_names, problem.virtual_objective, config, caps.noise_std,
-                   caps.relative_noise_std, caps.measurement_features, caps.feasible)
+        return cls(
+            problem.domain,
+            problem.observable_names,
+            problem.virtual_objective,
+            config,
+            caps.noise_std,
+            caps.relative_noise_std,
+            caps.measurement_features,
+            caps.feasible,
+        )
 
     # -- data ----------------------------------------------------------------------------------------
     @property
@@ -156,8 +197,11 @@ class MultipointBAX:
         X = as_points(points, self.domain.d)
         Y = validate_values(values, X.shape[0], len(self.observable_names))
         self.domain.check_points(X)
-        reasons = list(reasons) if reasons is not None else [
-            None if torch.isfinite(r).all() else "non-finite value" for r in Y]
+        reasons = (
+            list(reasons)
+            if reasons is not None
+            else [None if torch.isfinite(r).all() else "non-finite value" for r in Y]
+        )
         if len(reasons) != X.shape[0]:
             raise ValueError(f"reasons: {len(reasons)} entries for {X.shape[0]} points")
         self.X = torch.cat([self.X, X])
@@ -171,8 +215,9 @@ class MultipointBAX:
         for n, c in history:
             c = torch.as_tensor(c, dtype=torch.float64).reshape(-1)
             if c.shape[0] != self.domain.dc or not bool(torch.isfinite(c).all()):
-                raise ValueError(f"argmin history at {n} measurements: {c.tolist()}; expected {self.domain.dc} "
-                                 "finite control values")
+                raise ValueError(
+                    f"argmin history at {n} measurements: {c.tolist()}; expected {self.domain.dc} finite control values"
+                )
             rows.append((int(n), c))
         self.argmin_history = rows
 
@@ -207,12 +252,15 @@ class MultipointBAX:
     def fit(self) -> ObservableModel:
         """Fit the model to the current data (a no-op if nothing changed) and redraw the samples."""
         if self._fitted_n != self.n_observations:
-            self.model.fit(self.X.to(self.device), self.Y.to(self.device),
-                           seed=self._step_seed(SeedStream.MODEL_FIT))
+            self.model.fit(self.X.to(self.device), self.Y.to(self.device), seed=self._step_seed(SeedStream.MODEL_FIT))
             self.feasibility.fit(self.X, self.Y)  # deterministic in the data: a resumed run fits the same
-            self._samples = PathwiseSamples(self.model, self.config.n_samples, self.config.n_features,
-                                            seed=self._step_seed(SeedStream.POSTERIOR_SAMPLES),
-                                            grid_precision=self.config.grid_precision)
+            self._samples = PathwiseSamples(
+                self.model,
+                self.config.n_samples,
+                self.config.n_features,
+                seed=self._step_seed(SeedStream.POSTERIOR_SAMPLES),
+                grid_precision=self.config.grid_precision,
+            )
             self._functions = self._as_measured(self._samples)
             self._fitted_n = self.n_observations
         return self.model
@@ -224,8 +272,12 @@ class MultipointBAX:
         feas, cfg = self.feasibility, self.config.feasibility
         if not (feas.active and cfg.mask_virtual):
             return f
-        return MeasurableFunctions(f, lambda X: feas.measurable(X, cfg.min_point_success), self.domain,
-                                   lambda c, z: feas.measurable_grid(c, z, cfg.min_point_success))
+        return MeasurableFunctions(
+            f,
+            lambda X: feas.measurable(X, cfg.min_point_success),
+            self.domain,
+            lambda c, z: feas.measurable_grid(c, z, cfg.min_point_success),
+        )
 
     @property
     def samples(self) -> PathwiseSamples:
@@ -273,8 +325,9 @@ class MultipointBAX:
         t["sampling"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         assert self._functions is not None
-        ex = self.virtual_objective.execute(self._functions, self.domain,
-                                            seed=self._step_seed(SeedStream.VIRTUAL_CANDIDATES))
+        ex = self.virtual_objective.execute(
+            self._functions, self.domain, seed=self._step_seed(SeedStream.VIRTUAL_CANDIDATES)
+        )
         ex.validate(samples.n_samples, self.domain, len(self.observable_names))
         t["virtual_objective"] = time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -299,8 +352,14 @@ class MultipointBAX:
         if explore_at is not None:
             explore_at = explore_at.to(self.device)  # the path points are candidates at other controls: not this step's
             extra, kind = None, "explore"
-        res = optimize_acquisition(acq, self.domain, self.config.acquisition, extra,
-                                   seed=self._step_seed(SeedStream.ACQUISITION), fixed_controls=explore_at)
+        res = optimize_acquisition(
+            acq,
+            self.domain,
+            self.config.acquisition,
+            extra,
+            seed=self._step_seed(SeedStream.ACQUISITION),
+            fixed_controls=explore_at,
+        )
         t["acquisition"] = time.perf_counter() - t0
         t["total"] = sum(t.values())
         with torch.no_grad():
@@ -308,9 +367,21 @@ class MultipointBAX:
             p_success = float(feas.probability(res.point)[0])
         pred_std = (var[0] + self.model.noise_variance(res.point)[0]).sqrt()
         point = res.point.cpu()  # what the problem measures and the record keeps
-        self.last_step = StepInfo(step, point, kind, res.value, t, ex, mu[0].cpu(), pred_std.cpu(),
-                                  self.model.fit_report, p_success, feas.describe_fit(), ex.failure_counts(),
-                                  samples.n_samples)
+        self.last_step = StepInfo(
+            step,
+            point,
+            kind,
+            res.value,
+            t,
+            ex,
+            mu[0].cpu(),
+            pred_std.cpu(),
+            self.model.fit_report,
+            p_success,
+            feas.describe_fit(),
+            ex.failure_counts(),
+            samples.n_samples,
+        )
         return point
 
     def _exploration_controls(self) -> Tensor | None:
@@ -355,15 +426,28 @@ class MultipointBAX:
         self.fit()
         k, vo = self.config.estimate_samples, self.virtual_objective
         own = k is None or k == self.config.n_samples
-        samples = self._functions if own else self._as_measured(PathwiseSamples(
-            self.model, k, self.config.n_features, seed=self._step_seed(SeedStream.ESTIMATE_SAMPLES),
-            grid_precision=self.config.grid_precision))
+        samples = (
+            self._functions
+            if own
+            else self._as_measured(
+                PathwiseSamples(
+                    self.model,
+                    k,
+                    self.config.n_features,
+                    seed=self._step_seed(SeedStream.ESTIMATE_SAMPLES),
+                    grid_precision=self.config.grid_precision,
+                )
+            )
+        )
         assert samples is not None
 
         # on the step's own samples, the step's own candidates (salt 4, as in suggest): the virtual objective
         # then has their values already (ScanObjective.evaluate), and the estimate skips the costliest part
-        risk, minimiser, seed = self.config.estimate_risk, _estimate_minimiser(vo), self._step_seed(
-            SeedStream.VIRTUAL_CANDIDATES if own else SeedStream.ESTIMATE_CANDIDATES)
+        risk, minimiser, seed = (
+            self.config.estimate_risk,
+            _estimate_minimiser(vo),
+            self._step_seed(SeedStream.VIRTUAL_CANDIDATES if own else SeedStream.ESTIMATE_CANDIDATES),
+        )
         candidates = self.domain.sobol_controls(minimiser.n_candidates, seed).to(self.device)  # the minimiser's own
         with torch.no_grad():
             at_candidates = vo.evaluate(samples, candidates[None])  # (S, C)
@@ -403,8 +487,9 @@ class MultipointBAX:
             return criterion(vo.evaluate(samples, controls), measurable(controls))
 
         with torch.enable_grad():
-            best, _ = minimise_batched(expected, 1, self.domain, minimiser, seed=seed,
-                                       candidate_values=criterion(at_candidates, scan_ok))
+            best, _ = minimise_batched(
+                expected, 1, self.domain, minimiser, seed=seed, candidate_values=criterion(at_candidates, scan_ok)
+            )
         n = self.n_observations
         argmin = best[0].detach().cpu()
         self.argmin_history = [(k, c) for k, c in self.argmin_history if k != n] + [(n, argmin)]
@@ -428,8 +513,9 @@ class MultipointBAX:
         std = float(vals[ok].std()) if n_ok > 1 else float("nan")
         return Estimate(controls, mean, std, at_mean, vals, n_ok, argmin, n_effective, fallback)
 
-    def _defined_fallback(self, vo: VirtualObjective, samples: FunctionBatch, argmin: Tensor, candidates: Tensor,
-                          at_candidates: Tensor) -> tuple[Tensor, Tensor, str]:
+    def _defined_fallback(
+        self, vo: VirtualObjective, samples: FunctionBatch, argmin: Tensor, candidates: Tensor, at_candidates: Tensor
+    ) -> tuple[Tensor, Tensor, str]:
         """Controls ``(dc,)`` where the objective is defined on some sample, their values ``(S,)`` and which
         they are: the estimate's own minimiser if it is, else the candidate (of ``candidates (C, dc)``, values
         ``at_candidates (S, C)``) defined on the most samples; the minimiser itself if none is."""
@@ -443,8 +529,9 @@ class MultipointBAX:
         return candidates[j].detach().cpu(), at_candidates[:, j].detach().cpu(), "most defined candidate"
 
     # -- run loop ------------------------------------------------------------------------------------
-    def run(self, problem: MultipointProblem, n_measurements: int, sinks: Sequence = (),
-            estimate_every: int = 1) -> RunResult:
+    def run(
+        self, problem: MultipointProblem, n_measurements: int, sinks: Sequence = (), estimate_every: int = 1
+    ) -> RunResult:
         """Measure ``problem`` until ``n_measurements`` measurements exist (earlier ones count).
 
         After each step the sinks' ``on_step(report)`` is called with a :class:`~multipoint.steps.StepReport`

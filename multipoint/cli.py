@@ -8,7 +8,8 @@
     multipoint report RUN_DIR [--out DIR]            figures and a summary from a run record
 
 Exit codes (:mod:`multipoint.exits` is their one definition): 0 finished, 1 stopped early, 2 refused, 3 finished
-with warnings, 4 the problem could not put its system back as it found it, 128 + N stopped by signal N. A run that ends early
+with warnings, 4 the problem could not put its system back as it found it, 128 + N stopped by signal N. A run that
+ends early
 (the problem gave up, e.g. a machine that became unsafe, or Ctrl-C) prints why and how to continue, keeps
 every measurement made, says why in ``stops.jsonl`` (and the traceback in ``error.log``); Ctrl-C, SIGTERM
 and SIGHUP stop it as cleanly as each other. Every run and resume ends with a line in ``exits.jsonl``.
@@ -109,8 +110,10 @@ def _load_config(path: str | None) -> dict:
     except Exception as exc:  # noqa: BLE001
         raise UsageError(f"--config {path!r}: not valid YAML/JSON ({exc})")
     if not isinstance(data, dict) or set(data) - {"bax", "problem"}:
-        raise UsageError(f"--config {path!r}: expected a mapping with keys 'bax' and/or 'problem', got "
-                         f"{sorted(data) if isinstance(data, dict) else type(data).__name__}")
+        raise UsageError(
+            f"--config {path!r}: expected a mapping with keys 'bax' and/or 'problem', got "
+            f"{sorted(data) if isinstance(data, dict) else type(data).__name__}"
+        )
     return data
 
 
@@ -123,6 +126,7 @@ def _positive(name: str):
         if v < 1:
             raise argparse.ArgumentTypeError(f"{name}={text!r}: expected a positive integer")
         return v
+
     return parse
 
 
@@ -176,8 +180,7 @@ def _monitor_sinks(args, bax, diagnostics) -> list:
         return []
     from .monitor import RerunMonitor
 
-    mon = RerunMonitor(bax, path=args.rerun, serve_port=args.rerun_serve, bind=args.rerun_bind,
-                       diagnostics=diagnostics)
+    mon = RerunMonitor(bax, path=args.rerun, serve_port=args.rerun_serve, bind=args.rerun_bind, diagnostics=diagnostics)
     if args.rerun is not None:
         print(f"rerun recording: {args.rerun}", file=sys.stderr)
     if mon.url is not None:
@@ -198,8 +201,10 @@ def _check_monitor_args(args) -> str | None:
     if args.allow_remote and is_loopback(args.rerun_bind):
         return "--allow-remote: only used with --rerun-bind ADDR for an address other hosts can reach"
     if not is_loopback(args.rerun_bind) and not args.allow_remote:
-        return (f"--rerun-bind {args.rerun_bind}: not a loopback address, so every host that can reach it could "
-                "watch the run; expected 127.0.0.1 or ::1, or pass --allow-remote to serve there anyway")
+        return (
+            f"--rerun-bind {args.rerun_bind}: not a loopback address, so every host that can reach it could "
+            "watch the run; expected 127.0.0.1 or ::1, or pass --allow-remote to serve there anyway"
+        )
     if args.rerun_serve is not None:
         return _check_port_free(args.rerun_bind, args.rerun_serve)
     return None
@@ -285,12 +290,18 @@ def _execute(problem, bax, n_measurements: int, out: Path, args) -> int:
         return _report_left(left) or ExitCode.REFUSED
     dry = bool(getattr(problem, "dry_run", False))  # measures nothing by design: NaN rows are not failures
     if dry:
-        print(f"dry run: {problem.name} writes nothing; each of the {n_measurements} points is checked, not "
-              "measured (without measurements there is no model: every point is drawn at random over the domain, "
-              "as in the initial design)", file=sys.stderr)
+        print(
+            f"dry run: {problem.name} writes nothing; each of the {n_measurements} points is checked, not "
+            "measured (without measurements there is no model: every point is drawn at random over the domain, "
+            "as in the initial design)",
+            file=sys.stderr,
+        )
     elif n_measurements <= bax.config.n_initial:  # allowed (a short look at the machine), but say what it means
-        print(f"note: --measurements {n_measurements} is within the initial design of {bax.config.n_initial} random "
-              "points (bax.n_initial): no model-based step and no estimate", file=sys.stderr)
+        print(
+            f"note: --measurements {n_measurements} is within the initial design of {bax.config.n_initial} random "
+            "points (bax.n_initial): no model-based step and no estimate",
+            file=sys.stderr,
+        )
     diagnostics = Diagnostics(bax, problem, run_dir=out)
     sinks = [RunRecord(out), diagnostics]  # run.json as a run from Python writes it (multipoint.store)
     monitors = _monitor_sinks(args, bax, diagnostics)
@@ -316,16 +327,21 @@ def _execute(problem, bax, n_measurements: int, out: Path, args) -> int:
     warnings: list[str] = []
     if stopped is not None:
         print(f"stopped after {bax.n_observations} of {n_measurements} measurements: {why}", file=sys.stderr)
-        print(f"record: {out} (every measurement made is in it; why it stopped: stops.jsonl"
-              + (", traceback: error.log)" if stopped == 1 else ")"), file=sys.stderr)
+        print(
+            f"record: {out} (every measurement made is in it; why it stopped: stops.jsonl"
+            + (", traceback: error.log)" if stopped == 1 else ")"),
+            file=sys.stderr,
+        )
         print(f"continue with: multipoint resume {out}", file=sys.stderr)
         code = stopped
     else:
         est = result.estimate
         print(f"record: {out}")
         if dry:
-            print(f"dry run: {bax.n_observations} points checked, nothing written (each one's outcome: "
-                  f"{out / 'measurements.jsonl'})")
+            print(
+                f"dry run: {bax.n_observations} points checked, nothing written (each one's outcome: "
+                f"{out / 'measurements.jsonl'})"
+            )
         else:
             warnings = run_warnings(bax.reasons, est)
         if est is not None:
@@ -340,10 +356,20 @@ def _execute(problem, bax, n_measurements: int, out: Path, args) -> int:
         if signum is not None:  # a stop signal while the problem closed: the run is done, say it was asked to stop
             code, why = 128 + signum, f"stop signal {signal.Signals(signum).name} while closing"
     code = _report_left(left) or code
-    append_exit(out, dict(exit_code=int(code), outcome=outcome(code), reason=why, n_measured=bax.n_observations,
-                          n_measurements=n_measurements, dry_run=dry, warnings=warnings,
-                          restored=None if left is None else not left,
-                          not_restored={str(k): str(v) for k, v in (left or {}).items()}))
+    append_exit(
+        out,
+        dict(
+            exit_code=int(code),
+            outcome=outcome(code),
+            reason=why,
+            n_measured=bax.n_observations,
+            n_measurements=n_measurements,
+            dry_run=dry,
+            warnings=warnings,
+            restored=None if left is None else not left,
+            not_restored={str(k): str(v) for k, v in (left or {}).items()},
+        ),
+    )
     return int(code)
 
 
@@ -365,15 +391,31 @@ def _verify(problem, est, out: Path) -> dict:
     from .store import JsonLines
 
     names = problem.domain.control_names
-    row = dict(controls=dict(zip(names, est.controls.tolist())), model_mean=est.objective_mean,
-               model_std=est.objective_std, time=time.time())
+    row = dict(
+        controls=dict(zip(names, est.controls.tolist())),
+        model_mean=est.objective_mean,
+        model_std=est.objective_std,
+        time=time.time(),
+    )
     try:
         q = problem.query_objective(est.controls)
-        row.update(value=q.value, interval=None if q.interval is None else list(q.interval), reason=q.reason,
-                   n_measurements=q.n_measurements, points=q.points.tolist(), values=q.values.tolist())
+        row.update(
+            value=q.value,
+            interval=None if q.interval is None else list(q.interval),
+            reason=q.reason,
+            n_measurements=q.n_measurements,
+            points=q.points.tolist(),
+            values=q.values.tolist(),
+        )
     except Exception as exc:  # noqa: BLE001 - e.g. the machine refused: say so, keep the run's result
-        row.update(value=float("nan"), interval=None, reason=f"{type(exc).__name__}: {exc}", n_measurements=0,
-                   points=[], values=[])
+        row.update(
+            value=float("nan"),
+            interval=None,
+            reason=f"{type(exc).__name__}: {exc}",
+            n_measurements=0,
+            points=[],
+            values=[],
+        )
     record = JsonLines(out / "verification.jsonl", VerificationLine)
     record.append(row)
     record.close()
@@ -390,12 +432,16 @@ def _print_estimate(problem, est) -> None:
     ctl = ", ".join(f"{n}={v:.6g}" for n, v in zip(problem.domain.control_names, est.controls.tolist()))
     print(f"estimate: {ctl}")
     show, caps = problem.objective_display, problem.capabilities
-    print(f"{show.name}: {show.format(est.objective_mean, est.objective_std, 6, 3)} over {est.n_valid} posterior "
-          f"samples (posterior mean: {show.format(est.objective_at_mean, digits=6)})")
+    print(
+        f"{show.name}: {show.format(est.objective_mean, est.objective_std, 6, 3)} over {est.n_valid} posterior "
+        f"samples (posterior mean: {show.format(est.objective_at_mean, digits=6)})"
+    )
     if caps.true_objective and caps.optimum is not None:
         true = float(problem.true_objective(est.controls.unsqueeze(0))[0])
-        print(f"true {show.name} there: {show.format(true, digits=6)} = {true / problem.optimum.value:.4f} x the "
-              f"known optimum {show.format(problem.optimum.value, digits=6)}")
+        print(
+            f"true {show.name} there: {show.format(true, digits=6)} = {true / problem.optimum.value:.4f} x the "
+            f"known optimum {show.format(problem.optimum.value, digits=6)}"
+        )
 
 
 def _problem_options(name: str, options: dict) -> dict | None:
@@ -495,8 +541,11 @@ def cmd_resume(args) -> int:
         recorded, _ = _read_record(run_dir)  # the configuration checked with the rest
     except RecordError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        print(f"nothing was resumed or changed: the record {run_dir} needs a look (a copy of it with the damaged "
-              "line fixed or removed by hand can be resumed)", file=sys.stderr)
+        print(
+            f"nothing was resumed or changed: the record {run_dir} needs a look (a copy of it with the damaged "
+            "line fixed or removed by hand can be resumed)",
+            file=sys.stderr,
+        )
         return ExitCode.REFUSED
     header = recorded.header
     why = why_not_rebuildable(recorded)  # e.g. recorded from Python with a problem that is not registered
@@ -511,9 +560,11 @@ def cmd_resume(args) -> int:
         return 2
     changes = problem_changes(recorded, problem)
     if changes:
-        print(f"error: {run_dir}: problem {header.problem_name!r} with the recorded options is not the recorded one "
-              f"({'; '.join(changes)}); a resume continues only the problem it recorded: start a new run",
-              file=sys.stderr)
+        print(
+            f"error: {run_dir}: problem {header.problem_name!r} with the recorded options is not the recorded one "
+            f"({'; '.join(changes)}); a resume continues only the problem it recorded: start a new run",
+            file=sys.stderr,
+        )
         left, _ = _close(problem)
         return _report_left(left) or ExitCode.REFUSED
     for note in repair_record(run_dir):  # the one repair: a line a crash tore while writing it (never completed)
@@ -531,7 +582,6 @@ def cmd_resume(args) -> int:
 
 def cmd_report(args) -> int:
     from .report import ReportError, write_report
-
     from .store import RecordError
 
     try:  # a damaged record is refused as resume refuses it (RecordError), not drawn
@@ -547,16 +597,22 @@ def cmd_report(args) -> int:
 def _add_monitor_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rerun", type=_rrd_path, metavar="FILE.rrd", help="write a rerun recording of the run")
     p.add_argument("--rerun-serve", type=_port, metavar="PORT", help="serve the recording live on this port")
-    p.add_argument("--rerun-bind", type=_address, metavar="ADDR",
-                   help="address to serve on (default 127.0.0.1: this machine only)")
-    p.add_argument("--allow-remote", action="store_true",
-                   help="allow a --rerun-bind address other hosts can reach (e.g. 0.0.0.0: every interface)")
+    p.add_argument(
+        "--rerun-bind", type=_address, metavar="ADDR", help="address to serve on (default 127.0.0.1: this machine only)"
+    )
+    p.add_argument(
+        "--allow-remote",
+        action="store_true",
+        help="allow a --rerun-bind address other hosts can reach (e.g. 0.0.0.0: every interface)",
+    )
 
 
-VERIFY_HELP = ("after the run, measure the objective at the recommended controls by one full query (the problem's "
-               "machine-side procedure, e.g. an adaptive quad scan and its fit) and report it with its interval; "
-               "written to verification.jsonl. The model's own spread can be too sure where the model is "
-               "misspecified; a measurement's interval comes from the noise (docs/concepts.md)")
+VERIFY_HELP = (
+    "after the run, measure the objective at the recommended controls by one full query (the problem's "
+    "machine-side procedure, e.g. an adaptive quad scan and its fit) and report it with its interval; "
+    "written to verification.jsonl. The model's own spread can be too sure where the model is "
+    "misspecified; a measurement's interval comes from the noise (docs/concepts.md)"
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -568,9 +624,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="run Multipoint-BAX on a problem")
     p.add_argument("problem")
     p.add_argument("--measurements", "-n", type=_positive("--measurements"), default=60)
-    p.add_argument("--seed", type=_integer, default=None,
-                   help="seed of the optimiser's random choices (bax.seed); a simulated problem's noise has its own, "
-                   "its seed option (-o seed=S), else this one")
+    p.add_argument(
+        "--seed",
+        type=_integer,
+        default=None,
+        help="seed of the optimiser's random choices (bax.seed); a simulated problem's noise has its own, "
+        "its seed option (-o seed=S), else this one",
+    )
     p.add_argument("--out", help="run directory (default runs/PROBLEM-TIMESTAMP)")
     p.add_argument("--config", help="YAML/JSON with 'bax' and 'problem' sections")
     p.add_argument("--option", "-o", action="append", default=[], metavar="KEY=VALUE", help="problem option")

@@ -31,14 +31,14 @@ import torch
 from torch import Tensor
 
 from .acquisition import PathEIG
-from .samples import PosteriorMean
 from .record_format import DiagnosticsLine
+from .samples import PosteriorMean
 from .store import JsonLines
 
 if TYPE_CHECKING:  # pragma: no cover
     from .bax import MultipointBAX
-    from .steps import Estimate, RunResult, StepReport
     from .problem import MultipointProblem
+    from .steps import Estimate, RunResult, StepReport
 
 DIAGNOSTICS_FILE = "diagnostics.jsonl"
 
@@ -109,8 +109,16 @@ class StepDiagnostics:
     seconds: float = 0.0
 
 
-def posterior_scan(bax: "MultipointBAX", samples, controls: Tensor, X: Tensor, Y: Tensor, n_points: int = 41,
-                   radius: float = 0.15, variable: str | None = None) -> PosteriorScan:
+def posterior_scan(
+    bax: "MultipointBAX",
+    samples,
+    controls: Tensor,
+    X: Tensor,
+    Y: Tensor,
+    n_points: int = 41,
+    radius: float = 0.15,
+    variable: str | None = None,
+) -> PosteriorScan:
     """The posterior of ``bax.model`` and ``samples`` along a measurement variable at ``controls (dc,)``.
 
     ``X (n, d)``, ``Y (n, m)`` are the measurements to pick the neighbours from. ``variable`` defaults to the
@@ -132,12 +140,22 @@ def posterior_scan(bax: "MultipointBAX", samples, controls: Tensor, X: Tensor, Y
     Xc, Xz = dom.split(X)
     dist = (dom.controls_to_unit(Xc) - dom.controls_to_unit(c[0])).norm(dim=-1) / math.sqrt(dom.dc)
     near = dist <= radius
-    return PosteriorScan(c[0, 0].clone(), variable, grid[:, j].clone(), curves, mean, Xz[near, j].clone(),
-                         Y[near].clone(), near.nonzero().reshape(-1).tolist(), radius)
+    return PosteriorScan(
+        c[0, 0].clone(),
+        variable,
+        grid[:, j].clone(),
+        curves,
+        mean,
+        Xz[near, j].clone(),
+        Y[near].clone(),
+        near.nonzero().reshape(-1).tolist(),
+        radius,
+    )
 
 
-def eig_slice(bax: "MultipointBAX", execution, point: Tensor, axes: Sequence[str] | None = None,
-              n: int = 32) -> EIGSlice | None:
+def eig_slice(
+    bax: "MultipointBAX", execution, point: Tensor, axes: Sequence[str] | None = None, n: int = 32
+) -> EIGSlice | None:
     """The path EIG of ``bax.model`` given ``execution`` on an ``n x n`` grid through ``point (d,)``.
 
     ``axes`` defaults to (first control, first measurement variable). ``None`` if no sample gave a path.
@@ -164,8 +182,15 @@ def eig_slice(bax: "MultipointBAX", execution, point: Tensor, axes: Sequence[str
         values = acq(X).reshape(n, n)
         p_success = feas.probability(X).reshape(n, n) if feas.active else None
     path = execution.path_x[ok].reshape(-1, dom.d)[:, [ia, ib]]
-    return EIGSlice((axes[0], axes[1]), X[:n, ia].clone(), X[::n, ib].clone(), values,
-                    torch.as_tensor(point, dtype=torch.float64).reshape(-1)[[ia, ib]], path.clone(), p_success)
+    return EIGSlice(
+        (axes[0], axes[1]),
+        X[:n, ia].clone(),
+        X[::n, ib].clone(),
+        values,
+        torch.as_tensor(point, dtype=torch.float64).reshape(-1)[[ia, ib]],
+        path.clone(),
+        p_success,
+    )
 
 
 class Diagnostics:
@@ -180,9 +205,17 @@ class Diagnostics:
             control, first measurement variable); eig: whether to compute it (only the monitor draws it).
     """
 
-    def __init__(self, bax: "MultipointBAX", problem: "MultipointProblem | None" = None,
-                 run_dir: str | Path | None = None, scan_points: int = 41, radius: float = 0.15,
-                 eig_points: int = 32, eig_axes: Sequence[str] | None = None, eig: bool = False):
+    def __init__(
+        self,
+        bax: "MultipointBAX",
+        problem: "MultipointProblem | None" = None,
+        run_dir: str | Path | None = None,
+        scan_points: int = 41,
+        radius: float = 0.15,
+        eig_points: int = 32,
+        eig_axes: Sequence[str] | None = None,
+        eig: bool = False,
+    ):
         self.bax = bax
         self.problem = problem
         self.scan_points, self.radius = scan_points, radius
@@ -229,8 +262,9 @@ class Diagnostics:
         out = StepDiagnostics(int(result.X.shape[0]), "final", est.controls.clone())
         samples = self.bax.fitted_samples  # the final estimate fitted all the data
         if samples is not None:
-            out.scan = posterior_scan(self.bax, samples, est.controls, result.X, result.Y, self.scan_points,
-                                      self.radius)
+            out.scan = posterior_scan(
+                self.bax, samples, est.controls, result.X, result.Y, self.scan_points, self.radius
+            )
         out.true_objective = self._true(est.controls)
         out.seconds = time.perf_counter() - t0
         self.final = out
@@ -253,17 +287,27 @@ class Diagnostics:
         obs = self.bax.observable_names
         dom = self.bax.domain
         controls = dom.control_names
-        out: dict = dict(step=d.step, kind=d.kind, seconds=d.seconds, true_objective=d.true_objective,
-                         controls=None if d.controls is None else dict(zip(controls, d.controls.tolist())),
-                         prediction_error=None if d.prediction_error is None else dict(
-                             zip(obs, d.prediction_error.tolist())),
-                         z_score=None if d.z_score is None else dict(zip(obs, d.z_score.tolist())))
+        out: dict = dict(
+            step=d.step,
+            kind=d.kind,
+            seconds=d.seconds,
+            true_objective=d.true_objective,
+            controls=None if d.controls is None else dict(zip(controls, d.controls.tolist())),
+            prediction_error=None if d.prediction_error is None else dict(zip(obs, d.prediction_error.tolist())),
+            z_score=None if d.z_score is None else dict(zip(obs, d.z_score.tolist())),
+        )
         s = d.scan
         if s is not None:
             out["scan"] = dict(
-                variable=s.variable, settings=s.settings.tolist(), radius=s.radius,
+                variable=s.variable,
+                settings=s.settings.tolist(),
+                radius=s.radius,
                 samples={o: s.samples[..., k].tolist() for k, o in enumerate(obs)},
                 mean={o: s.mean[:, k].tolist() for k, o in enumerate(obs)},
-                measured=dict(settings=s.measured_settings.tolist(), steps=s.measured_steps,
-                              values={o: s.measured_values[:, k].tolist() for k, o in enumerate(obs)}))
+                measured=dict(
+                    settings=s.measured_settings.tolist(),
+                    steps=s.measured_steps,
+                    values={o: s.measured_values[:, k].tolist() for k, o in enumerate(obs)},
+                ),
+            )
         return out

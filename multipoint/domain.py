@@ -47,13 +47,9 @@ class Variable:
             if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
                 raise DomainError(f"variable {self.name!r}: {field}={value!r}, expected a finite number")
         if not self.lower < self.upper:
-            raise DomainError(
-                f"variable {self.name!r}: lower={self.lower!r} must be below upper={self.upper!r}"
-            )
+            raise DomainError(f"variable {self.name!r}: lower={self.lower!r} must be below upper={self.upper!r}")
         if self.role not in ("control", "measurement"):
-            raise DomainError(
-                f"variable {self.name!r}: role={self.role!r}, expected 'control' or 'measurement'"
-            )
+            raise DomainError(f"variable {self.name!r}: role={self.role!r}, expected 'control' or 'measurement'")
 
 
 def control(name: str, lower: float, upper: float, unit: str = "") -> Variable:
@@ -93,8 +89,9 @@ class JointDomain:
         )
         self.control_names = tuple(self.names[i] for i in self.control_index)
         self.measurement_names = tuple(self.names[i] for i in self.measurement_index)
-        self.bounds = torch.tensor([[v.lower for v in self.variables], [v.upper for v in self.variables]],
-                                   dtype=torch.float64)
+        self.bounds = torch.tensor(
+            [[v.lower for v in self.variables], [v.upper for v in self.variables]], dtype=torch.float64
+        )
         """Bounds of the joint domain, shape ``(2, d)``: row 0 lower, row 1 upper (physical units)."""
         self._control_bounds = self.bounds[:, list(self.control_index)]
         self._measurement_bounds = self.bounds[:, list(self.measurement_index)]
@@ -126,8 +123,9 @@ class JointDomain:
         return self._measurement_bounds
 
     def __repr__(self) -> str:
-        inner = ", ".join(f"{v.name}[{v.role[0]}]({v.lower}, {v.upper}){v.unit and ' ' + v.unit}"
-                          for v in self.variables)
+        inner = ", ".join(
+            f"{v.name}[{v.role[0]}]({v.lower}, {v.upper}){v.unit and ' ' + v.unit}" for v in self.variables
+        )
         return f"JointDomain({inner})"
 
     def describe(self) -> list[dict]:

@@ -37,8 +37,13 @@ class ExitCode(IntEnum):
     NOT_RESTORED = 4
 
 
-OUTCOMES = {ExitCode.OK: "finished", ExitCode.STOPPED: "stopped", ExitCode.REFUSED: "refused",
-            ExitCode.WARNINGS: "finished with warnings", ExitCode.NOT_RESTORED: "not put back"}
+OUTCOMES = {
+    ExitCode.OK: "finished",
+    ExitCode.STOPPED: "stopped",
+    ExitCode.REFUSED: "refused",
+    ExitCode.WARNINGS: "finished with warnings",
+    ExitCode.NOT_RESTORED: "not put back",
+}
 
 
 def outcome(code: int) -> str:
@@ -60,6 +65,8 @@ def run_warnings(reasons: Sequence[str | None], estimate) -> list[str]:
     if estimate is None:
         out.append("no estimate: too few valid measurements to fit the model")
     elif not (math.isfinite(estimate.objective_mean) and math.isfinite(estimate.objective_std)):
-        out.append(f"the estimate's objective is {estimate.objective_mean:.6g} ± {estimate.objective_std:.3g} over "
-                   f"{estimate.n_valid} posterior samples: no usable spread")
+        out.append(
+            f"the estimate's objective is {estimate.objective_mean:.6g} ± {estimate.objective_std:.3g} over "
+            f"{estimate.n_valid} posterior samples: no usable spread"
+        )
     return out

@@ -56,30 +56,54 @@ _SQRT2 = math.sqrt(2.0)
 class FeasibilityConfig(StrictConfig):
     """Settings of the feasibility model and how the optimiser uses it (validated; unknown keys refused)."""
 
-    enabled: bool = Field(True, description="learn where measurements fail and weigh the information gain by "
-                          "P(success) (only once a failure has been seen, or a known constraint is declared)")
-    min_scan_success: float = Field(0.5, ge=0.0, le=1.0, description="controls whose scans are expected to "
-                                    "succeed on less than this share of the measurement range are not "
-                                    "recommended, and posterior samples whose minimiser lies there do not "
-                                    "steer the information gain")
-    min_measure_success: float = Field(0.85, ge=0.0, le=1.0, description="the information gain is weighed by "
-                                       "P(success), and by a further 1e-3 where P(success) is below this: the "
-                                       "information gain stays high where measurements failed (a failure teaches "
-                                       "the observable model nothing), so the chosen point mostly lies on this "
-                                       "level of P(success) and about 1 - this share of such points fails; 0.85 "
-                                       "because at 0.7 and 0.8 too many failed on the emittance preset and 0.9 kept "
-                                       "the toy-cutoff runs too far from the boundary (bench/results/NOTES.md, "
-                                       "2026-12-22)")
-    min_point_success: float = Field(0.5, ge=0.0, le=1.0, description="execution-path points where P(success) "
-                                     "is below this are masked in the information gain: the experiment cannot "
-                                     "learn a sample's values there, so they tell nothing about its path; and "
-                                     "(mask_virtual) the virtual objective sees such settings as failed")
-    mask_virtual: bool = Field(True, description="the virtual objective runs on the posterior samples as the "
-                               "experiment would see them: a setting where P(success) < min_point_success is NaN "
-                               "(failed) on every sample, so a scan drops it as the real procedure drops a failed "
-                               "point, instead of reducing values the model only extrapolates into")
-    scan_settings: int = Field(16, ge=2, description="measurement settings per measurement variable over which "
-                               "a control's scan success is averaged")
+    enabled: bool = Field(
+        True,
+        description="learn where measurements fail and weigh the information gain by "
+        "P(success) (only once a failure has been seen, or a known constraint is declared)",
+    )
+    min_scan_success: float = Field(
+        0.5,
+        ge=0.0,
+        le=1.0,
+        description="controls whose scans are expected to "
+        "succeed on less than this share of the measurement range are not "
+        "recommended, and posterior samples whose minimiser lies there do not "
+        "steer the information gain",
+    )
+    min_measure_success: float = Field(
+        0.85,
+        ge=0.0,
+        le=1.0,
+        description="the information gain is weighed by "
+        "P(success), and by a further 1e-3 where P(success) is below this: the "
+        "information gain stays high where measurements failed (a failure teaches "
+        "the observable model nothing), so the chosen point mostly lies on this "
+        "level of P(success) and about 1 - this share of such points fails; 0.85 "
+        "because at 0.7 and 0.8 too many failed on the emittance preset and 0.9 kept "
+        "the toy-cutoff runs too far from the boundary (bench/results/NOTES.md, "
+        "2026-12-22)",
+    )
+    min_point_success: float = Field(
+        0.5,
+        ge=0.0,
+        le=1.0,
+        description="execution-path points where P(success) "
+        "is below this are masked in the information gain: the experiment cannot "
+        "learn a sample's values there, so they tell nothing about its path; and "
+        "(mask_virtual) the virtual objective sees such settings as failed",
+    )
+    mask_virtual: bool = Field(
+        True,
+        description="the virtual objective runs on the posterior samples as the "
+        "experiment would see them: a setting where P(success) < min_point_success is NaN "
+        "(failed) on every sample, so a scan drops it as the real procedure drops a failed "
+        "point, instead of reducing values the model only extrapolates into",
+    )
+    scan_settings: int = Field(
+        16,
+        ge=2,
+        description="measurement settings per measurement variable over which a control's scan success is averaged",
+    )
     fit_steps: int = Field(40, ge=0, description="Adam steps of the hyperparameter fit")
     fit_lr: float = Field(0.1, gt=0, description="Adam step size of the hyperparameter fit (log parameters)")
     newton_steps: int = Field(30, ge=1, description="at most this many Newton steps to find the Laplace mode")
@@ -113,7 +137,8 @@ class FeasibilityFit:
     Attributes:
         n: labelled measurements; n_failed: failures among them.
         lengthscales: ``(d,)`` in the unit cube, named by variable in :meth:`describe`; outputscale: latent
-            variance of the RBF part; trend: variance of the linear trend's slope; prior_mean: the constant latent prior mean; log_evidence: the Laplace log evidence.
+            variance of the RBF part; trend: variance of the linear trend's slope; prior_mean: the constant latent
+            prior mean; log_evidence: the Laplace log evidence.
         newton_converged: the last mode search converged (a change below 1e-8 in the latent values).
     """
 
@@ -128,9 +153,16 @@ class FeasibilityFit:
 
     def describe(self, names: tuple[str, ...]) -> dict:
         """JSON-ready, lengthscales by variable name."""
-        return dict(n=self.n, n_failed=self.n_failed, lengthscales=dict(zip(names, self.lengthscales)),
-                    outputscale=self.outputscale, trend=self.trend, prior_mean=self.prior_mean, log_evidence=self.log_evidence,
-                    newton_converged=self.newton_converged)
+        return dict(
+            n=self.n,
+            n_failed=self.n_failed,
+            lengthscales=dict(zip(names, self.lengthscales)),
+            outputscale=self.outputscale,
+            trend=self.trend,
+            prior_mean=self.prior_mean,
+            log_evidence=self.log_evidence,
+            newton_converged=self.newton_converged,
+        )
 
 
 class LaplaceGPClassifier:
@@ -203,8 +235,10 @@ class LaplaceGPClassifier:
         U = torch.as_tensor(U, dtype=torch.float64)
         labels = torch.as_tensor(labels, dtype=torch.float64).reshape(-1)
         if U.ndim != 2 or U.shape[0] != labels.shape[0]:
-            raise ValueError(f"LaplaceGPClassifier.fit: inputs {tuple(U.shape)} and labels {tuple(labels.shape)}, "
-                             "expected (n, d) and (n,)")
+            raise ValueError(
+                f"LaplaceGPClassifier.fit: inputs {tuple(U.shape)} and labels {tuple(labels.shape)}, "
+                "expected (n, d) and (n,)"
+            )
         n, d = U.shape
         y = 2.0 * labels - 1.0
         rate = (float(labels.sum()) + 1.0) / (n + 2.0)  # smoothed share of successes
@@ -226,8 +260,11 @@ class LaplaceGPClassifier:
 
         def log_prior():
             (ml, sl), (mo, so), (mt, st) = self.LENGTHSCALE_PRIOR, self.OUTPUTSCALE_PRIOR, self.TREND_PRIOR
-            return (-0.5 * (((log_ls - ml) / sl) ** 2).sum() - 0.5 * ((log_os - mo) / so) ** 2
-                    - 0.5 * ((log_tr - mt) / st) ** 2)
+            return (
+                -0.5 * (((log_ls - ml) / sl) ** 2).sum()
+                - 0.5 * ((log_os - mo) / so) ** 2
+                - 0.5 * ((log_tr - mt) / st) ** 2
+            )
 
         converged = False
         for _ in range(cfg.fit_steps):
@@ -248,8 +285,16 @@ class LaplaceGPClassifier:
         self.trend = tr.detach()
         self.grad, self.L, self.sw = grad, L, sw
         self.fitted = True
-        return FeasibilityFit(n, int((labels < 0.5).sum()), self.lengthscale.tolist(), float(self.outputscale),
-                              float(self.trend), float(self.prior_mean), float(log_q), converged)
+        return FeasibilityFit(
+            n,
+            int((labels < 0.5).sum()),
+            self.lengthscale.tolist(),
+            float(self.outputscale),
+            float(self.trend),
+            float(self.prior_mean),
+            float(log_q),
+            converged,
+        )
 
     def latent(self, U: Tensor) -> tuple[Tensor, Tensor]:
         """Latent predictive mean and variance ``(...,)`` at ``U (..., d)`` (R&W algorithm 3.2)."""
@@ -272,8 +317,9 @@ class LaplaceGPClassifier:
         ks = _kernel(self.U, Uf, self.lengthscale, self.outputscale, self.trend)  # (n, q)
         return (self.prior_mean + self.grad @ ks).reshape(U.shape[:-1])
 
-    def latent_mean_grid(self, Uc: Tensor, Uz: Tensor, control_index: list[int],
-                         measurement_index: list[int]) -> Tensor:
+    def latent_mean_grid(
+        self, Uc: Tensor, Uz: Tensor, control_index: list[int], measurement_index: list[int]
+    ) -> Tensor:
         """Latent predictive mean ``(..., C, M)`` on the product of controls ``Uc (..., C, dc)`` and settings
         ``Uz (M, dm)`` (unit cube; their columns of the joint input are ``control_index`` and
         ``measurement_index``): :meth:`latent_mean` on every (control, setting) pair, computed through the
@@ -311,8 +357,12 @@ class FeasibilityModel:
         last_fit: how the latest fit went (:class:`FeasibilityFit`), ``None`` while nothing is learned.
     """
 
-    def __init__(self, domain: JointDomain, config: FeasibilityConfig | None = None,
-                 known: Callable[[Tensor], Tensor] | None = None):
+    def __init__(
+        self,
+        domain: JointDomain,
+        config: FeasibilityConfig | None = None,
+        known: Callable[[Tensor], Tensor] | None = None,
+    ):
         self.domain = domain
         self.config = config or FeasibilityConfig()
         self.known = known
@@ -342,8 +392,10 @@ class FeasibilityModel:
         flat = X.detach().reshape(-1, X.shape[-1])
         ok = torch.as_tensor(self.known(flat))
         if ok.shape != (flat.shape[0],):
-            raise ValueError(f"Capabilities.feasible: returned shape {tuple(ok.shape)} for {flat.shape[0]} points, "
-                             f"expected ({flat.shape[0]},) booleans")
+            raise ValueError(
+                f"Capabilities.feasible: returned shape {tuple(ok.shape)} for {flat.shape[0]} points, "
+                f"expected ({flat.shape[0]},) booleans"
+            )
         return ok.to(dtype=X.dtype, device=X.device).reshape(X.shape[:-1])
 
     def probability(self, X: Tensor) -> Tensor:
@@ -352,8 +404,11 @@ class FeasibilityModel:
         if not self.active:
             return torch.ones(X.shape[:-1], dtype=X.dtype, device=X.device)
         # the classifier lives on the CPU (see fit); .cpu() and .to() keep the gradient in X
-        p = self.classifier.probability(self.domain.to_unit(X.cpu())).to(X.device) if self._learned else torch.ones(
-            X.shape[:-1], dtype=X.dtype, device=X.device)
+        p = (
+            self.classifier.probability(self.domain.to_unit(X.cpu())).to(X.device)
+            if self._learned
+            else torch.ones(X.shape[:-1], dtype=X.dtype, device=X.device)
+        )
         return p * self.known_feasible(X)
 
     def measurable(self, X: Tensor, threshold: float = 0.5) -> Tensor:
@@ -386,26 +441,34 @@ class FeasibilityModel:
         if not self.active:
             return torch.ones(*lead, C, M, dtype=torch.bool, device=controls.device)
         if threshold != 0.5 or not self._learned:
-            pts = dom.join(controls.unsqueeze(-2).expand(*lead, C, M, dom.dc),
-                           settings.to(controls).expand(*lead, C, M, dom.dm))
+            pts = dom.join(
+                controls.unsqueeze(-2).expand(*lead, C, M, dom.dc), settings.to(controls).expand(*lead, C, M, dom.dm)
+            )
             return self.measurable(pts, threshold)
         with torch.no_grad():
             Uc = dom.controls_to_unit(controls.detach().cpu())
             lo, hi = dom.measurement_bounds
             Uz = (settings.detach().cpu().to(torch.float64) - lo) / (hi - lo)
-            ok = self.classifier.latent_mean_grid(Uc.to(torch.float64), Uz, list(dom.control_index),
-                                                  list(dom.measurement_index)) >= 0.0
+            ok = (
+                self.classifier.latent_mean_grid(
+                    Uc.to(torch.float64), Uz, list(dom.control_index), list(dom.measurement_index)
+                )
+                >= 0.0
+            )
             if self.known is not None:
-                pts = dom.join(controls.detach().cpu().unsqueeze(-2).expand(*lead, C, M, dom.dc),
-                               settings.detach().cpu().to(controls.dtype).expand(*lead, C, M, dom.dm))
+                pts = dom.join(
+                    controls.detach().cpu().unsqueeze(-2).expand(*lead, C, M, dom.dc),
+                    settings.detach().cpu().to(controls.dtype).expand(*lead, C, M, dom.dm),
+                )
                 ok = ok & (self.known_feasible(pts) > 0.5)
         return ok.to(controls.device)
 
     def scan_settings(self) -> Tensor:
         """The measurement settings ``(G, dm)`` a scan's success is averaged over: an even grid."""
         lo, hi = self.domain.measurement_bounds
-        axes = [torch.linspace(float(a), float(b), self.config.scan_settings, dtype=torch.float64)
-                for a, b in zip(lo, hi)]
+        axes = [
+            torch.linspace(float(a), float(b), self.config.scan_settings, dtype=torch.float64) for a, b in zip(lo, hi)
+        ]
         return torch.cartesian_prod(*axes).reshape(-1, self.domain.dm)
 
     def scan_success(self, controls: Tensor) -> Tensor:
@@ -415,8 +478,10 @@ class FeasibilityModel:
             return torch.ones(controls.shape[:-1], dtype=controls.dtype, device=controls.device)
         z = self.scan_settings().to(dtype=controls.dtype, device=controls.device)  # (G, dm)
         G = z.shape[0]
-        pts = self.domain.join(controls.unsqueeze(-2).expand(*controls.shape[:-1], G, self.domain.dc),
-                               z.expand(*controls.shape[:-1], G, self.domain.dm))
+        pts = self.domain.join(
+            controls.unsqueeze(-2).expand(*controls.shape[:-1], G, self.domain.dc),
+            z.expand(*controls.shape[:-1], G, self.domain.dm),
+        )
         return self.probability(pts).mean(-1)
 
     def describe_fit(self) -> dict | None:

@@ -93,8 +93,9 @@ class _HalfQuadLogdet(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, kind: str, U: Tensor, lengthscale: Tensor, outputscale: Tensor, noise: Tensor,
-                r: Tensor) -> Tensor:
+    def forward(
+        ctx, kind: str, U: Tensor, lengthscale: Tensor, outputscale: Tensor, noise: Tensor, r: Tensor
+    ) -> Tensor:
         from linear_operator.utils.cholesky import psd_safe_cholesky
 
         r2 = scaled_distance(U, U, lengthscale)

@@ -36,7 +36,6 @@ from __future__ import annotations
 import math
 import time
 from pathlib import Path
-from typing import Any
 
 import torch
 
@@ -47,9 +46,9 @@ except ImportError as exc:  # pragma: no cover - only without the extra
     raise ImportError("multipoint.generator needs gest-api: pip install -e '.[gest]' (gest-api==0.2)") from exc
 
 from .bax import BAXConfig, MultipointBAX
+from .loop import start_info
 from .problem import MultipointProblem
 from .steps import Estimate, RunResult, StepInfo, StepReport
-from .loop import start_info
 from .store import RecordError, RunRecord, describe_changes, jsonable, read_json, read_record, write_json_atomic
 
 FAILED_KEY = "xopt_error"
@@ -64,8 +63,10 @@ def vocs_for(problem: MultipointProblem) -> VOCS:
     """The VOCS of ``problem``: its joint domain's variables (controls, then measurement variables) with their
     bounds, and its observables."""
     rows = problem.domain.describe()
-    return VOCS(variables={r["name"]: [float(r["lower"]), float(r["upper"])] for r in rows},
-                observables=list(problem.observable_names))
+    return VOCS(
+        variables={r["name"]: [float(r["lower"]), float(r["upper"])] for r in rows},
+        observables=list(problem.observable_names),
+    )
 
 
 class MultipointGenerator(_GestGenerator):
@@ -90,9 +91,16 @@ class MultipointGenerator(_GestGenerator):
 
     returns_id = True
 
-    def __init__(self, vocs: VOCS, problem: MultipointProblem, config: BAXConfig | dict | None = None,
-                 record_dir: str | Path | None = None, problem_name: str | None = None,
-                 problem_options: dict | None = None, n_measurements: int = 100):
+    def __init__(
+        self,
+        vocs: VOCS,
+        problem: MultipointProblem,
+        config: BAXConfig | dict | None = None,
+        record_dir: str | Path | None = None,
+        problem_name: str | None = None,
+        problem_options: dict | None = None,
+        n_measurements: int = 100,
+    ):
         self.problem = problem
         self._rows = problem.domain.describe()
         self.names = [r["name"] for r in self._rows]
@@ -110,11 +118,15 @@ class MultipointGenerator(_GestGenerator):
             if (self.record_dir / "run.json").exists():
                 self._restore()
             # the record the run loop writes: problem_name as given, else as the registry built the problem
-            self.record = RunRecord(self.record_dir, problem_name=problem_name,
-                                    problem_options=None if problem_name is None else dict(problem_options or {}))
+            self.record = RunRecord(
+                self.record_dir,
+                problem_name=problem_name,
+                problem_options=None if problem_name is None else dict(problem_options or {}),
+            )
             info = start_info(self.bax, problem, int(n_measurements))
-            info["seeds"] = dict(optimiser=self.bax.seed, measurement=None,
-                                 measurement_from="none: measured by the generator's caller")
+            info["seeds"] = dict(
+                optimiser=self.bax.seed, measurement=None, measurement_from="none: measured by the generator's caller"
+            )
             self.record.on_start(jsonable(info))
 
     # -- gest-api ---------------------------------------------------------------------------------------
@@ -126,23 +138,31 @@ class MultipointGenerator(_GestGenerator):
         missing = [n for n in self.names if n not in got]
         extra = [n for n in got if n not in self.names]
         if missing or extra:
-            raise ValueError(f"vocs.variables: {sorted(got)}; expected the joint domain's {self.names} "
-                             f"(missing {missing}, unknown {extra})")
+            raise ValueError(
+                f"vocs.variables: {sorted(got)}; expected the joint domain's {self.names} "
+                f"(missing {missing}, unknown {extra})"
+            )
         for r in self._rows:
             v = got[r["name"]]
             if not isinstance(v, ContinuousVariable):
                 raise ValueError(f"vocs.variables[{r['name']!r}]: {type(v).__name__}, expected a continuous variable")
             if [float(x) for x in v.domain] != [float(r["lower"]), float(r["upper"])]:
-                raise ValueError(f"vocs.variables[{r['name']!r}].domain={list(v.domain)}: expected the problem's "
-                                 f"bounds [{r['lower']}, {r['upper']}]")
+                raise ValueError(
+                    f"vocs.variables[{r['name']!r}].domain={list(v.domain)}: expected the problem's "
+                    f"bounds [{r['lower']}, {r['upper']}]"
+                )
         lacking = [o for o in self.observable_names if o not in vocs.observables]
         if lacking:
-            raise ValueError(f"vocs.observables: {sorted(vocs.observables)}; expected the problem's observables "
-                             f"{self.observable_names} (missing {lacking})")
+            raise ValueError(
+                f"vocs.observables: {sorted(vocs.observables)}; expected the problem's observables "
+                f"{self.observable_names} (missing {lacking})"
+            )
         for field in ("objectives", "constraints", "constants"):
             if getattr(vocs, field):
-                raise ValueError(f"vocs.{field}: {sorted(getattr(vocs, field))}; expected none: the objective is "
-                                 "the problem's virtual objective, computed on the model from the observables")
+                raise ValueError(
+                    f"vocs.{field}: {sorted(getattr(vocs, field))}; expected none: the objective is "
+                    "the problem's virtual objective, computed on the model from the observables"
+                )
 
     def suggest(self, num_points: int | None = None) -> list[dict]:
         """The next point to measure, ``[{variable: value, ..., "_id": n}]`` (``n``: the measurement's index).
@@ -153,8 +173,10 @@ class MultipointGenerator(_GestGenerator):
             ValueError: ``num_points`` other than 1 or ``None`` (one joint point at a time).
         """
         if num_points not in (None, 1):
-            raise ValueError(f"num_points={num_points!r}: expected 1 or None (Multipoint-BAX suggests one joint point "
-                             "at a time, from every measurement before it)")
+            raise ValueError(
+                f"num_points={num_points!r}: expected 1 or None (Multipoint-BAX suggests one joint point "
+                "at a time, from every measurement before it)"
+            )
         n = self.bax.n_observations
         if n in self._pending:
             return [dict(self._pending[n]["point"], _id=n)]
@@ -183,8 +205,10 @@ class MultipointGenerator(_GestGenerator):
                 raise ValueError(f"results[{i}]: variables {missing} missing; expected every VOCS variable")
             pid = r.get("_id")
             if pid is not None and pid not in self._pending:
-                raise ValueError(f"results[{i}]: _id={pid!r} was not suggested by this generator (pending: "
-                                 f"{sorted(self._pending)}); ingest a point measured elsewhere without _id")
+                raise ValueError(
+                    f"results[{i}]: _id={pid!r} was not suggested by this generator (pending: "
+                    f"{sorted(self._pending)}); ingest a point measured elsewhere without _id"
+                )
         for r in results:
             self._ingest_one(r)
         self._save_pending()
@@ -229,8 +253,14 @@ class MultipointGenerator(_GestGenerator):
     def _estimate_dict(self, est: Estimate, n: int) -> dict:
         s = est.samples[torch.isfinite(est.samples)]
         lo, hi = (float(torch.quantile(s, q)) for q in (0.025, 0.975)) if s.numel() else (math.nan, math.nan)
-        return dict(controls=dict(zip(self.control_names, est.controls.tolist())), objective=est.objective_mean,
-                    objective_std=est.objective_std, interval=(lo, hi), n_valid=est.n_valid, n_measurements=n)
+        return dict(
+            controls=dict(zip(self.control_names, est.controls.tolist())),
+            objective=est.objective_mean,
+            objective_std=est.objective_std,
+            interval=(lo, hi),
+            n_valid=est.n_valid,
+            n_measurements=n,
+        )
 
     # -- internals ------------------------------------------------------------------------------------------
 
@@ -259,13 +289,25 @@ class MultipointGenerator(_GestGenerator):
         if self.record is not None:
             info = pending["info"] if pending is not None else StepInfo(step=n, point=x[0], kind="external")
             est = pending["estimate"] if pending is not None else None
-            self.record.on_step(StepReport(n, x[0], values[0], reason, info, est, measure_time=0.0,
-                                           wall_time=time.time(), model_state=self.bax.checkpoint()))
+            self.record.on_step(
+                StepReport(
+                    n,
+                    x[0],
+                    values[0],
+                    reason,
+                    info,
+                    est,
+                    measure_time=0.0,
+                    wall_time=time.time(),
+                    model_state=self.bax.checkpoint(),
+                )
+            )
 
     def _save_pending(self) -> None:
         if self.record_dir is not None:
-            write_json_atomic(self.record_dir / PENDING_FILE,
-                              dict(pending={str(k): v["point"] for k, v in self._pending.items()}))
+            write_json_atomic(
+                self.record_dir / PENDING_FILE, dict(pending={str(k): v["point"] for k, v in self._pending.items()})
+            )
 
     def _restore(self) -> None:
         """Read the state back from ``record_dir``: the measurements, the model's warm start and the estimates'
@@ -276,10 +318,14 @@ class MultipointGenerator(_GestGenerator):
         except RecordError as exc:
             raise ValueError(f"record_dir {str(d)!r}: {exc}") from None
         head = recorded_run.header.fields()
-        now = dict(config=jsonable(self.bax.describe()), domain=jsonable(self.problem.domain.describe()),
-                   observables=self.observable_names)
-        recorded = dict(config=head["config"], domain=head["problem"]["domain"],
-                        observables=head["problem"]["observables"])
+        now = dict(
+            config=jsonable(self.bax.describe()),
+            domain=jsonable(self.problem.domain.describe()),
+            observables=self.observable_names,
+        )
+        recorded = dict(
+            config=head["config"], domain=head["problem"]["domain"], observables=head["problem"]["observables"]
+        )
         changes = describe_changes(recorded, now)
         if changes:
             raise ValueError(f"record_dir {str(d)!r} holds another generator's record: {'; '.join(changes)}")
@@ -291,5 +337,7 @@ class MultipointGenerator(_GestGenerator):
                 if int(k) == n:  # the suggestion for the next measurement: made again, it is the same point
                     self.suggest()
                     if self._pending[n]["point"] != point:
-                        raise ValueError(f"{path}: the pending suggestion {point} is not the one this generator "
-                                         f"makes again ({self._pending[n]['point']}): the record was changed")
+                        raise ValueError(
+                            f"{path}: the pending suggestion {point} is not the one this generator "
+                            f"makes again ({self._pending[n]['point']}): the record was changed"
+                        )

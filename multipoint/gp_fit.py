@@ -91,9 +91,17 @@ class FitReport:
         return self.status == "converged"
 
 
-def fit_gp(U: Tensor, ys: Tensor, structure: MeasurementStructure, config: ModelConfig,
-           noise_var: float | Tensor | None, seed: int, init: dict[str, list] | None = None,
-           start: str | None = None, optimise: bool = True):
+def fit_gp(
+    U: Tensor,
+    ys: Tensor,
+    structure: MeasurementStructure,
+    config: ModelConfig,
+    noise_var: float | Tensor | None,
+    seed: int,
+    init: dict[str, list] | None = None,
+    start: str | None = None,
+    optimise: bool = True,
+):
     """Build and fit a botorch SingleTaskGP on unit-cube inputs ``U (n, d)`` and standardised targets ``ys (n,)``.
 
     ``noise_var``: a known noise variance (standardised), ``(n,)`` per point, or ``None`` to learn it.
@@ -121,24 +129,34 @@ def fit_gp(U: Tensor, ys: Tensor, structure: MeasurementStructure, config: Model
     if config.max_lengthscale is None:
         ls_constraint = GreaterThan(2.5e-2, transform=None, initial_value=ls_prior.mode)
     else:
-        ls_constraint = Interval(2.5e-2, config.max_lengthscale, transform=None,
-                                 initial_value=min(float(ls_prior.mode), 0.5 * config.max_lengthscale))
+        ls_constraint = Interval(
+            2.5e-2,
+            config.max_lengthscale,
+            transform=None,
+            initial_value=min(float(ls_prior.mode), 0.5 * config.max_lengthscale),
+        )
     ls_kwargs = dict(ard_num_dims=d, lengthscale_prior=ls_prior, lengthscale_constraint=ls_constraint)
     if dims is not None:
         ls_kwargs["active_dims"] = dims
     covar = structure.covar_module(ls_kwargs)
     train_Y = ys.unsqueeze(-1)
     if noise_var is not None:
-        train_Yvar = torch.as_tensor(noise_var, dtype=train_Y.dtype, device=train_Y.device).expand(train_Y.shape[0]).reshape(-1, 1)
-        model = SingleTaskGP(U, train_Y, train_Yvar=train_Yvar.clone(), covar_module=covar,
-                             outcome_transform=None)
+        train_Yvar = (
+            torch.as_tensor(noise_var, dtype=train_Y.dtype, device=train_Y.device)
+            .expand(train_Y.shape[0])
+            .reshape(-1, 1)
+        )
+        model = SingleTaskGP(U, train_Y, train_Yvar=train_Yvar.clone(), covar_module=covar, outcome_transform=None)
     else:
         floor = config.min_noise_std**2
-        lik = GaussianLikelihood(noise_prior=LogNormalPrior(-4.0, 1.0),
-                                 noise_constraint=GreaterThan(floor, transform=None,
-                                                              initial_value=max(math.exp(-4.0), 2 * floor)))
+        lik = GaussianLikelihood(
+            noise_prior=LogNormalPrior(-4.0, 1.0),
+            noise_constraint=GreaterThan(floor, transform=None, initial_value=max(math.exp(-4.0), 2 * floor)),
+        )
         model = SingleTaskGP(U, train_Y, likelihood=lik, covar_module=covar, outcome_transform=None)
-    model = model.to(device=U.device)  # the kernel, the priors and the likelihood where the data are (a GPU: BAXConfig.device)
+    model = model.to(
+        device=U.device
+    )  # the kernel, the priors and the likelihood where the data are (a GPU: BAXConfig.device)
     if init:
         with torch.no_grad():
             for name, p in model.named_parameters():
@@ -156,8 +174,12 @@ def fit_gp(U: Tensor, ys: Tensor, structure: MeasurementStructure, config: Model
         # a failed attempt's OptimizationWarning is in the outcome (from its result); not printed as well
         warnings.filterwarnings("ignore", category=OptimizationWarning)
         try:
-            fit_gpytorch_mll(mll, closure=closure, optimizer=_recording_optimizer(attempts),
-                             optimizer_kwargs={"options": {"maxiter": config.fit_maxiter, "ftol": config.fit_ftol}})
+            fit_gpytorch_mll(
+                mll,
+                closure=closure,
+                optimizer=_recording_optimizer(attempts),
+                optimizer_kwargs={"options": {"maxiter": config.fit_maxiter, "ftol": config.fit_ftol}},
+            )
         except (ModelFittingError, RuntimeError, ValueError) as exc:  # the starting values stay (rolled back)
             error = exc
     model.eval()
@@ -198,8 +220,14 @@ def _outcome(start: str, attempts: list, error: Exception | None) -> FitOutcome:
     if last is None or isinstance(last, Exception):  # not botorch's usual path: nothing to report on
         return FitOutcome(start, "converged", "", len(attempts))
     status = "converged" if last.status == OptimizationStatus.SUCCESS else "stopped"
-    return FitOutcome(start, status, str(last.message or last.status.name) + history(attempts[:-1]),
-                      len(attempts), int(last.step), float(last.fval))
+    return FitOutcome(
+        start,
+        status,
+        str(last.message or last.status.name) + history(attempts[:-1]),
+        len(attempts),
+        int(last.step),
+        float(last.fval),
+    )
 
 
 def map_objective(gp) -> float:
@@ -219,14 +247,23 @@ def map_objective(gp) -> float:
     return value if math.isfinite(value) else -math.inf
 
 
-def freeze(gp, structure: MeasurementStructure, U: Tensor, ys: Tensor, y_mean: float, y_std: float,
-           noise_var: float | Tensor | None, relative_noise: float | None = None,
-           noise_floor: float = 0.0) -> ExactGPState:
+def freeze(
+    gp,
+    structure: MeasurementStructure,
+    U: Tensor,
+    ys: Tensor,
+    y_mean: float,
+    y_std: float,
+    noise_var: float | Tensor | None,
+    relative_noise: float | None = None,
+    noise_floor: float = 0.0,
+) -> ExactGPState:
     """The :class:`ExactGPState` of a model fitted by :func:`fit_gp` with ``structure`` (unfitted)."""
     noise = noise_var if noise_var is not None else float(gp.likelihood.noise.detach().reshape(-1)[0])
     mean = float(gp.mean_module.constant.detach().reshape(-1)[0])
-    return ExactGPState.from_structure(structure.freeze(gp.covar_module), noise, mean, U, ys, y_mean, y_std,
-                                       relative_noise, noise_floor)
+    return ExactGPState.from_structure(
+        structure.freeze(gp.covar_module), noise, mean, U, ys, y_mean, y_std, relative_noise, noise_floor
+    )
 
 
 class _torch_seed:

@@ -51,23 +51,55 @@ class ExactGPState:
     noise_floor: float = 0.0
 
     @classmethod
-    def from_structure(cls, structure: MeasurementStructure, noise: float | Tensor, mean: float, U: Tensor,
-                       y: Tensor, y_mean: float, y_std: float, relative_noise: float | None = None,
-                       noise_floor: float = 0.0) -> "ExactGPState":
+    def from_structure(
+        cls,
+        structure: MeasurementStructure,
+        noise: float | Tensor,
+        mean: float,
+        U: Tensor,
+        y: Tensor,
+        y_mean: float,
+        y_std: float,
+        relative_noise: float | None = None,
+        noise_floor: float = 0.0,
+    ) -> "ExactGPState":
         """Factorise ``K + noise`` for a fitted ``structure``; ``noise`` is a variance, or ``(n,)`` variances
         for relative noise."""
         train_noise = torch.as_tensor(noise, dtype=torch.float64, device=U.device).expand(U.shape[0]).clone()
-        st = cls(structure, float(train_noise.median()), float(mean), U, y, None, None, float(y_mean), float(y_std),
-                 train_noise, None if relative_noise is None else float(relative_noise), float(noise_floor))
+        st = cls(
+            structure,
+            float(train_noise.median()),
+            float(mean),
+            U,
+            y,
+            None,
+            None,
+            float(y_mean),
+            float(y_std),
+            train_noise,
+            None if relative_noise is None else float(relative_noise),
+            float(noise_floor),
+        )
         K = st.k(U, U) + torch.diag(train_noise + JITTER * structure.outputscale)
         st.chol = torch.linalg.cholesky(K)
         st.alpha = torch.cholesky_solve((y - mean).unsqueeze(-1), st.chol).squeeze(-1)
         return st
 
     @classmethod
-    def build(cls, kernel: str, lengthscale: Tensor, outputscale: float, noise: float | Tensor, mean: float,
-              U: Tensor, y: Tensor, y_mean: float, y_std: float, relative_noise: float | None = None,
-              noise_floor: float = 0.0) -> "ExactGPState":
+    def build(
+        cls,
+        kernel: str,
+        lengthscale: Tensor,
+        outputscale: float,
+        noise: float | Tensor,
+        mean: float,
+        U: Tensor,
+        y: Tensor,
+        y_mean: float,
+        y_std: float,
+        relative_noise: float | None = None,
+        noise_floor: float = 0.0,
+    ) -> "ExactGPState":
         """The state of a stationary ``kernel`` with ``lengthscale (d,)`` and ``outputscale`` (see
         :meth:`from_structure`)."""
         structure = StationaryStructure(kernel, lengthscale, float(outputscale))

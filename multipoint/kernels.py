@@ -74,8 +74,7 @@ def gpytorch_kernel(kind: str, **kwargs):
     raise ValueError(f"kernel={kind!r}: expected one of {KERNELS}")
 
 
-def spectral_frequencies(kind: str, n_features: int, d: int, lengthscale: Tensor,
-                         generator: torch.Generator) -> Tensor:
+def spectral_frequencies(kind: str, n_features: int, d: int, lengthscale: Tensor, generator: torch.Generator) -> Tensor:
     """Random frequencies ``(n_features, d)`` drawn from the kernel's normalised spectral density.
 
     RBF: Gaussian. Matern-nu: a multivariate Student-t with 2 nu degrees of freedom (a Gaussian scaled by

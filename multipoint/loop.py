@@ -80,8 +80,9 @@ def _call(sinks: Sequence, method: str, arg, tolerant: bool = False) -> None:
             warnings.warn(f"{type(s).__name__}.{method} failed: {type(exc).__name__}: {exc}", stacklevel=2)
 
 
-def run_loop(solver: Solver, problem: "MultipointProblem", n_measurements: int, sinks: Sequence = (),
-             estimate_every: int = 1) -> RunResult:
+def run_loop(
+    solver: Solver, problem: "MultipointProblem", n_measurements: int, sinks: Sequence = (), estimate_every: int = 1
+) -> RunResult:
     """Measure ``problem`` at the points ``solver`` suggests until ``n_measurements`` measurements exist.
 
     Earlier measurements (a resumed run) count. Measurement ``k`` is made with the context
@@ -113,11 +114,15 @@ def start_info(solver: Solver, problem: "MultipointProblem", n_measurements: int
     from it."""
     reg = registration(problem)
     optimum = problem.capabilities.optimum
-    return dict(problem=problem.describe(), config=solver.describe(), seeds=run_seeds(solver, problem),
-                n_measurements=n_measurements, resumed_from=solver.n_observations,
-                registration=None if reg is None else reg.describe(),
-                known_optimum=None if optimum is None else dict(controls=optimum.controls.tolist(),
-                                                                value=float(optimum.value)))
+    return dict(
+        problem=problem.describe(),
+        config=solver.describe(),
+        seeds=run_seeds(solver, problem),
+        n_measurements=n_measurements,
+        resumed_from=solver.n_observations,
+        registration=None if reg is None else reg.describe(),
+        known_optimum=None if optimum is None else dict(controls=optimum.controls.tolist(), value=float(optimum.value)),
+    )
 
 
 def measurement_seed(solver: Solver, problem: "MultipointProblem") -> int:
@@ -136,8 +141,9 @@ def run_seeds(solver: Solver, problem: "MultipointProblem") -> dict:
     return dict(optimiser=solver.seed, measurement=measurement_seed(solver, problem), measurement_from=source)
 
 
-def _measure(solver: Solver, problem: "MultipointProblem", n_measurements: int, sinks: Sequence,
-             estimate_every: int) -> RunResult:
+def _measure(
+    solver: Solver, problem: "MultipointProblem", n_measurements: int, sinks: Sequence, estimate_every: int
+) -> RunResult:
     estimates: list[tuple[int, Estimate]] = []
     est = None
     noise_seed = measurement_seed(solver, problem)
@@ -154,8 +160,17 @@ def _measure(solver: Solver, problem: "MultipointProblem", n_measurements: int, 
         res = measure_with_context(problem, point, context)
         dt = time.perf_counter() - t0
         solver.observe(point, res.values, res.reasons)
-        report = StepReport(step, point[0], res.values[0], res.reasons[0], info, est, dt,
-                            model_state=solver.checkpoint(), measurement_seed=context.seed if context.drawn else None)
+        report = StepReport(
+            step,
+            point[0],
+            res.values[0],
+            res.reasons[0],
+            info,
+            est,
+            dt,
+            model_state=solver.checkpoint(),
+            measurement_seed=context.seed if context.drawn else None,
+        )
         _call(sinks, "on_step", report)
     final = solver.estimate()
     if final is not None:

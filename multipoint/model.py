@@ -51,16 +51,22 @@ class ObservableModel:
         warm_start: raw hyperparameters per observable that the next fit starts from (the last fit's).
     """
 
-    def __init__(self, domain: JointDomain, m: int, config: ModelConfig | None = None,
-                 noise_std: Sequence[float] | Tensor | None = None,
-                 relative_noise: Sequence[float] | Tensor | None = None,
-                 measurement_features: Callable[[Tensor], Tensor] | None = None):
+    def __init__(
+        self,
+        domain: JointDomain,
+        m: int,
+        config: ModelConfig | None = None,
+        noise_std: Sequence[float] | Tensor | None = None,
+        relative_noise: Sequence[float] | Tensor | None = None,
+        measurement_features: Callable[[Tensor], Tensor] | None = None,
+    ):
         self.domain = domain
         self.m = m
         self.config = config or ModelConfig()
         structure = structure_class(self.config.measurement_kernel)
         self.structures: list[MeasurementStructure] = [
-            structure.for_observable(domain, self.config, j, measurement_features) for j in range(m)]
+            structure.for_observable(domain, self.config, j, measurement_features) for j in range(m)
+        ]
         self.states: list[ExactGPState] = []
         self.fit_report: list[FitReport] = []
         fixed = self.config.noise_std if self.config.noise_std is not None else noise_std
@@ -78,8 +84,10 @@ class ObservableModel:
         self.relative_noise = None
         if self.noise_mode == "relative":
             if rel is None:
-                raise ValueError("model noise='relative' needs relative_noise (in the config or from the problem's "
-                                 "relative_noise_std)")
+                raise ValueError(
+                    "model noise='relative' needs relative_noise (in the config or from the problem's "
+                    "relative_noise_std)"
+                )
             rel = [float(r) for r in torch.as_tensor(rel, dtype=torch.float64).reshape(-1)]
             if len(rel) != m:
                 raise ValueError(f"relative_noise: {len(rel)} values for {m} observables")
@@ -128,14 +136,19 @@ class ObservableModel:
             init = self.warm_start[j] if self.warm_start and len(self.warm_start) == self.m else None
             structure = self.structures[j]
             n = X.shape[0]
-            restart = (init is not None and self.config.restart_every and n % self.config.restart_every == 0
-                       and n <= self.config.restart_until)
+            restart = (
+                init is not None
+                and self.config.restart_every
+                and n % self.config.restart_every == 0
+                and n <= self.config.restart_until
+            )
             # relative noise, warm: the warm start is the previous fit's optimum, a measurement away from this
             # one, so its posterior mean gives every point's noise without a first fit on the measured values'
             # noise (half the fit's time; the one fit below then starts from the warm start)
             one_pass = rel is not None and init is not None and not restart
-            gp, outcome = fit_gp(U, ys, structure, self.config, noise_var, seed=seed * 7919 + j, init=init,
-                                 optimise=not one_pass)
+            gp, outcome = fit_gp(
+                U, ys, structure, self.config, noise_var, seed=seed * 7919 + j, init=init, optimise=not one_pass
+            )
             outcomes = [] if one_pass else [outcome]
             if restart:
                 # a warm start can stay in a poor mode (e.g. "it is all noise" from the first sparse data):
@@ -153,8 +166,16 @@ class ObservableModel:
                     fitted = y_mean + y_std * gp.posterior(U).mean.reshape(-1)
                 noise_var = self._relative_variance(fitted, rel, y_std)
                 init2 = {n_: p.detach().tolist() for n_, p in gp.named_parameters()}
-                gp, refit = fit_gp(U, ys, structure, self.config, noise_var, seed=seed * 7919 + j, init=init2,
-                                   start="warm" if one_pass else "refit")
+                gp, refit = fit_gp(
+                    U,
+                    ys,
+                    structure,
+                    self.config,
+                    noise_var,
+                    seed=seed * 7919 + j,
+                    init=init2,
+                    start="warm" if one_pass else "refit",
+                )
                 outcomes.append(refit)
             models.append(gp)
             reports.append(FitReport(j, int(ok.sum()), outcomes))
@@ -191,11 +212,22 @@ class ObservableModel:
     def hyperparameters(self) -> list[dict]:
         """JSON-ready fitted hyperparameters per observable (lengthscales in unit-cube units), with the
         measurement structure's name and its own hyperparameters (e.g. ``polynomial_offset``)."""
-        return [dict(kernel=s.kernel, lengthscale=s.lengthscale.tolist(), outputscale=s.outputscale,
-                     noise=s.noise, mean=s.mean, y_mean=s.y_mean, y_std=s.y_std, n=s.n,
-                     relative_noise=s.relative_noise, measurement_kernel=s.structure.name,
-                     **s.structure.hyperparameters())
-                for s in self.states]
+        return [
+            dict(
+                kernel=s.kernel,
+                lengthscale=s.lengthscale.tolist(),
+                outputscale=s.outputscale,
+                noise=s.noise,
+                mean=s.mean,
+                y_mean=s.y_mean,
+                y_std=s.y_std,
+                n=s.n,
+                relative_noise=s.relative_noise,
+                measurement_kernel=s.structure.name,
+                **s.structure.hyperparameters(),
+            )
+            for s in self.states
+        ]
 
     def _require_fit(self) -> None:
         if not self.fitted:

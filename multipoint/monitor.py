@@ -73,9 +73,16 @@ class RerunMonitor:
         application_id, recording_id: rerun identifiers (a fresh id by default, so runs never merge).
     """
 
-    def __init__(self, bax: "MultipointBAX", path: str | Path | None = None, serve_port: int | None = None,
-                 bind: str = "127.0.0.1", diagnostics: Diagnostics | None = None,
-                 application_id: str = "multipoint", recording_id: str | None = None):
+    def __init__(
+        self,
+        bax: "MultipointBAX",
+        path: str | Path | None = None,
+        serve_port: int | None = None,
+        bind: str = "127.0.0.1",
+        diagnostics: Diagnostics | None = None,
+        application_id: str = "multipoint",
+        recording_id: str | None = None,
+    ):
         if path is None and serve_port is None:
             raise ValueError("RerunMonitor: give a recording path, a serve_port, or both")
         import rerun as rr  # lazily: the core and a run without a monitor never import rerun
@@ -112,16 +119,22 @@ class RerunMonitor:
         )
         bounds = rrb.VisualBounds2D(x_range=[-22.0, _W + 4.0], y_range=[-8.0, _H + 10.0])
         middle = rrb.Vertical(
-            *[rrb.Spatial2DView(origin=f"posterior_scan/{o}", name=f"posterior scan at the estimate: {o}",
-                                visual_bounds=bounds) for o in obs],
+            *[
+                rrb.Spatial2DView(
+                    origin=f"posterior_scan/{o}", name=f"posterior scan at the estimate: {o}", visual_bounds=bounds
+                )
+                for o in obs
+            ],
             rrb.Horizontal(
                 rrb.Spatial2DView(origin="eig/slice", name="EIG slice through the chosen point"),
                 rrb.Spatial2DView(origin="feasibility/slice", name="P(success) on the same slice"),
             ),
         )
         right = rrb.Vertical(
-            *[rrb.TimeSeriesView(origin=f"controls/{c}", name=f"{c}: measured and estimated")
-              for c in dom.control_names],
+            *[
+                rrb.TimeSeriesView(origin=f"controls/{c}", name=f"{c}: measured and estimated")
+                for c in dom.control_names
+            ],
             rrb.TimeSeriesView(origin="measurements/values", name="measurements"),
             rrb.TextLogView(origin="measurements/log", name="measurement log"),
         )
@@ -141,9 +154,15 @@ class RerunMonitor:
         rec.set_sinks(*sinks, default_blueprint=self.blueprint())
         prob = info["problem"]
         rec.send_recording_name(f"{prob['name']}: {info['n_measurements']} measurements")
-        lines = [f"# {prob['name']}", "", f"{info['n_measurements']} measurements"
-                 + (f", resumed after {info['resumed_from']}" if info.get("resumed_from") else ""), "",
-                 "| variable | role | lower | upper | unit |", "|---|---|---|---|---|"]
+        lines = [
+            f"# {prob['name']}",
+            "",
+            f"{info['n_measurements']} measurements"
+            + (f", resumed after {info['resumed_from']}" if info.get("resumed_from") else ""),
+            "",
+            "| variable | role | lower | upper | unit |",
+            "|---|---|---|---|---|",
+        ]
         lines += [f"| {v['name']} | {v['role']} | {v['lower']} | {v['upper']} | {v['unit']} |" for v in prob["domain"]]
         lines += ["", "observables: " + ", ".join(prob["observables"])]
         rec.log("run/info", rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN), static=True)
@@ -152,8 +171,11 @@ class RerunMonitor:
         for c in self.bax.domain.control_names:
             rec.log(f"controls/{c}/measured", rr.SeriesPoints(names="measured", marker_sizes=2.5), static=True)
             rec.log(f"controls/{c}/estimate", rr.SeriesLines(names="estimate", widths=2.0), static=True)
-            rec.log(f"controls/{c}/argmin", rr.SeriesPoints(names="estimate's own minimiser", colors=_GREY,
-                                                            marker_sizes=1.5), static=True)
+            rec.log(
+                f"controls/{c}/argmin",
+                rr.SeriesPoints(names="estimate's own minimiser", colors=_GREY, marker_sizes=1.5),
+                static=True,
+            )
         rec.log("estimate/objective/samples", rr.SeriesPoints(colors=_GREY, marker_sizes=1.5), static=True)
         rec.log("estimate/objective/mean", rr.SeriesLines(names="mean over samples", widths=2.0), static=True)
         for k in ("plus_std", "minus_std"):
@@ -179,9 +201,12 @@ class RerunMonitor:
             rec.log(f"measurements/values/{o}", rr.Scalars(v))
         for n, v in zip(dom.names, point):
             rec.log(f"measurements/point/{n}", rr.Scalars(v))
-        text = (f"step {report.step} ({report.info.kind}): "
-                + ", ".join(f"{o}={v:.6g}" for o, v in zip(obs, values)) + " at "
-                + ", ".join(f"{n}={v:.6g}" for n, v in zip(dom.names, point)))
+        text = (
+            f"step {report.step} ({report.info.kind}): "
+            + ", ".join(f"{o}={v:.6g}" for o, v in zip(obs, values))
+            + " at "
+            + ", ".join(f"{n}={v:.6g}" for n, v in zip(dom.names, point))
+        )
         if report.reason:
             rec.log("measurements/log", rr.TextLog(f"{text}: FAILED: {report.reason}", level=rr.TextLogLevel.WARN))
         else:
@@ -243,9 +268,13 @@ class RerunMonitor:
             return
         self.rec.set_time("step", sequence=stop.n_measured)  # the measurement that was not made
         self.rec.set_time("wall_time", timestamp=time.time())
-        self.rec.log("measurements/log", self.rr.TextLog(
-            f"run stopped after {stop.n_measured} of {stop.n_measurements} measurements: {stop.reason}",
-            level=self.rr.TextLogLevel.ERROR))
+        self.rec.log(
+            "measurements/log",
+            self.rr.TextLog(
+                f"run stopped after {stop.n_measured} of {stop.n_measurements} measurements: {stop.reason}",
+                level=self.rr.TextLogLevel.ERROR,
+            ),
+        )
         self.close()
 
     def close(self) -> None:
@@ -275,17 +304,29 @@ class RerunMonitor:
             z0, z1 = float(z[0]), float(z[-1])
             sx, sy = _W / (z1 - z0), _H / (hi - lo)
             # value lo maps to the bottom of the canvas (y = _H): y = _H - (v - lo) sy
-            rec.log(f"posterior_scan/{o}/data", rr.Transform3D(translation=[-z0 * sx, _H + lo * sy, 0.0],
-                                                               scale=[sx, -sy, 1.0]))
+            rec.log(
+                f"posterior_scan/{o}/data",
+                rr.Transform3D(translation=[-z0 * sx, _H + lo * sy, 0.0], scale=[sx, -sy, 1.0]),
+            )
             strips = torch.stack([z.expand_as(curves), curves], -1)
-            rec.log(f"posterior_scan/{o}/data/samples",
-                    rr.LineStrips2D(strips.numpy(), colors=_GREY, radii=rr.Radius.ui_points(1.0)))
-            rec.log(f"posterior_scan/{o}/data/mean",
-                    rr.LineStrips2D(torch.stack([z, mean], -1).unsqueeze(0).numpy(), colors=_RED,
-                                    radii=rr.Radius.ui_points(2.0), labels="posterior mean"))
+            rec.log(
+                f"posterior_scan/{o}/data/samples",
+                rr.LineStrips2D(strips.numpy(), colors=_GREY, radii=rr.Radius.ui_points(1.0)),
+            )
+            rec.log(
+                f"posterior_scan/{o}/data/mean",
+                rr.LineStrips2D(
+                    torch.stack([z, mean], -1).unsqueeze(0).numpy(),
+                    colors=_RED,
+                    radii=rr.Radius.ui_points(2.0),
+                    labels="posterior mean",
+                ),
+            )
             pts = torch.stack([scan.measured_settings[ok], meas[ok]], -1)
-            rec.log(f"posterior_scan/{o}/data/measured",
-                    rr.Points2D(pts.reshape(-1, 2).numpy(), colors=_BLUE, radii=rr.Radius.ui_points(4.0)))
+            rec.log(
+                f"posterior_scan/{o}/data/measured",
+                rr.Points2D(pts.reshape(-1, 2).numpy(), colors=_BLUE, radii=rr.Radius.ui_points(4.0)),
+            )
             ticks, labels = [], []
             for i in range(5):
                 f = i / 4
@@ -298,8 +339,7 @@ class RerunMonitor:
             ticks.append([-10.0, -5.0])
             labels.append(o)
             rec.log(f"posterior_scan/{o}/axes", rr.Boxes2D(mins=[0.0, 0.0], sizes=[_W, _H], colors=(90, 90, 90, 255)))
-            rec.log(f"posterior_scan/{o}/axes/ticks", rr.Points2D(ticks, labels=labels, radii=0.01,
-                                                                  show_labels=True))
+            rec.log(f"posterior_scan/{o}/axes/ticks", rr.Points2D(ticks, labels=labels, radii=0.01, show_labels=True))
 
     def _log_p_success(self, sl: EIGSlice) -> None:
         """The feasibility model's P(success) on the EIG slice's grid (fixed range 0-1), with the chosen point."""
@@ -325,8 +365,16 @@ class RerunMonitor:
             py = (nb - 1) - (xy[:, 1] - b0) / (b1 - b0) * (nb - 1) + 0.5
             return torch.stack([px, py], -1)
 
-        rec.log("eig/slice/path", rr.Points2D(pixels(sl.path).numpy(), colors=(255, 255, 255, 120),
-                                              radii=rr.Radius.ui_points(2.0)))
-        rec.log("eig/slice/chosen", rr.Points2D(pixels(sl.point.reshape(1, 2)).numpy(), colors=_RED,
-                                                radii=rr.Radius.ui_points(6.0),
-                                                labels=f"chosen ({sl.axes[0]}, {sl.axes[1]})"))
+        rec.log(
+            "eig/slice/path",
+            rr.Points2D(pixels(sl.path).numpy(), colors=(255, 255, 255, 120), radii=rr.Radius.ui_points(2.0)),
+        )
+        rec.log(
+            "eig/slice/chosen",
+            rr.Points2D(
+                pixels(sl.point.reshape(1, 2)).numpy(),
+                colors=_RED,
+                radii=rr.Radius.ui_points(6.0),
+                labels=f"chosen ({sl.axes[0]}, {sl.axes[1]})",
+            ),
+        )

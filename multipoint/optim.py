@@ -14,8 +14,9 @@ import torch
 from torch import Tensor
 
 
-def refine_in_unit_cube(loss: Callable[[Tensor], Tensor], u0: Tensor, v0: Tensor, steps: int,
-                        lr: float) -> tuple[Tensor, Tensor]:
+def refine_in_unit_cube(
+    loss: Callable[[Tensor], Tensor], u0: Tensor, v0: Tensor, steps: int, lr: float
+) -> tuple[Tensor, Tensor]:
     """Minimise ``loss`` from starts ``u0 (..., p)`` in ``[0, 1]^p``.
 
     Args:
@@ -77,8 +78,14 @@ class RefinementSettings(Protocol):
     radius: float
 
 
-def refine(loss: Callable[[Tensor], Tensor], u0: Tensor, v0: Tensor, dim: int, settings: RefinementSettings,
-           differentiable: bool = True) -> tuple[Tensor, Tensor] | None:
+def refine(
+    loss: Callable[[Tensor], Tensor],
+    u0: Tensor,
+    v0: Tensor,
+    dim: int,
+    settings: RefinementSettings,
+    differentiable: bool = True,
+) -> tuple[Tensor, Tensor] | None:
     """Refine starts ``u0 (..., k, p)`` with values ``v0 (..., k)`` by the method ``settings`` name (``"auto"``
     resolved for ``dim`` variables): :func:`quadratic_search` or, for a ``differentiable`` loss,
     :func:`refine_in_unit_cube`. ``None`` where nothing is refined (0 iterations or steps)."""
@@ -107,8 +114,14 @@ def _quadratic_design(D: Tensor) -> Tensor:
     return torch.cat([D, D[..., i] * D[..., j] * half], -1)
 
 
-def quadratic_search(loss: Callable[[Tensor], Tensor], u0: Tensor, v0: Tensor, iterations: int,
-                     radius: float = 0.05, max_step: float = 0.25) -> tuple[Tensor, Tensor]:
+def quadratic_search(
+    loss: Callable[[Tensor], Tensor],
+    u0: Tensor,
+    v0: Tensor,
+    iterations: int,
+    radius: float = 0.05,
+    max_step: float = 0.25,
+) -> tuple[Tensor, Tensor]:
     """Minimise ``loss`` from starts ``u0 (..., k, p)`` in ``[0, 1]^p`` with trust-region steps on local quadratic
     models, without gradients.
 
@@ -165,8 +178,9 @@ def quadratic_search(loss: Callable[[Tensor], Tensor], u0: Tensor, v0: Tensor, i
         lam_min = torch.linalg.eigvalsh(H)[..., 0]
         shift = (1e-3 * H.diagonal(dim1=-2, dim2=-1).abs().amax(-1) - lam_min).clamp_min(0.0)
         shift = shift + 1e-12 * (1 + g.abs().amax(-1))
-        step = -torch.linalg.solve(H + shift[..., None, None] * torch.eye(p, dtype=H.dtype, device=H.device),
-                                   g.unsqueeze(-1)).squeeze(-1) * r.unsqueeze(-1)
+        step = -torch.linalg.solve(
+            H + shift[..., None, None] * torch.eye(p, dtype=H.dtype, device=H.device), g.unsqueeze(-1)
+        ).squeeze(-1) * r.unsqueeze(-1)
         norm = step.norm(dim=-1, keepdim=True)
         step = torch.where(norm > max_step, step * (max_step / norm.clamp_min(1e-300)), step)
         u_new = (best_u + step).clamp(0.0, 1.0)

@@ -54,8 +54,10 @@ def problem_factory(options: type[StrictConfig]) -> Callable[[F], F]:
             if len(args) == 1 and not kwargs and isinstance(args[0], options):
                 return fn(args[0])
             if args:
-                raise TypeError(f"{fn.__name__}: expected keyword options or one {options.__name__}, got "
-                                f"{len(args)} positional argument(s)")
+                raise TypeError(
+                    f"{fn.__name__}: expected keyword options or one {options.__name__}, got "
+                    f"{len(args)} positional argument(s)"
+                )
             return fn(validate(options, kwargs, fn.__name__))
 
         factory.options_model = options
@@ -93,8 +95,13 @@ def describe_errors(exc: ValidationError, where: str, model: type[BaseModel] | N
         name = ".".join(str(part) for part in err["loc"]) or "(options)"
         if err["type"] == "extra_forbidden":
             known = _known_names(model, err["loc"][:-1]) if model is not None else None
-            expected = (f"not an option; expected one of: {', '.join(known)}" if known else
-                        "not an option (there are none)" if known == [] else "not an option")
+            expected = (
+                f"not an option; expected one of: {', '.join(known)}"
+                if known
+                else "not an option (there are none)"
+                if known == []
+                else "not an option"
+            )
             lines.append(f"option {name!r} = {err['input']!r}: {expected}")
         elif err["type"] == "missing":
             lines.append(f"option {name!r}: required, not given")
@@ -164,13 +171,13 @@ def describe_options(model: type[BaseModel], prefix: str = "") -> list[OptionDoc
     for name, field in model.model_fields.items():
         nested = _nested_model(field.annotation)
         default = field.get_default(call_default_factory=True)
-        shown = "required" if field.is_required() else (
-            "(see below)" if isinstance(default, BaseModel) else repr(default))
+        shown = (
+            "required" if field.is_required() else ("(see below)" if isinstance(default, BaseModel) else repr(default))
+        )
         description = field.description or ""
         if nested is not None and not description:
-            description = (inspect.cleandoc(nested.__doc__ or "").split("\n\n")[0].replace("\n", " "))
-        out.append(OptionDoc(prefix + name, type_name(field.annotation) + _bounds(field.metadata), shown,
-                             description))
+            description = inspect.cleandoc(nested.__doc__ or "").split("\n\n")[0].replace("\n", " ")
+        out.append(OptionDoc(prefix + name, type_name(field.annotation) + _bounds(field.metadata), shown, description))
         if nested is not None:
             out.extend(describe_options(nested, prefix + name + "."))
     return out
@@ -221,5 +228,4 @@ def _model_from_signature(factory: Callable) -> type[BaseModel] | None:
         default = ... if p.default is inspect.Parameter.empty else p.default
         fields[p.name] = (hints.get(p.name, Any), default)
     name = getattr(factory, "__name__", "factory")
-    return create_model(f"{name}Options", __config__=ConfigDict(extra="forbid", arbitrary_types_allowed=True),
-                        **fields)
+    return create_model(f"{name}Options", __config__=ConfigDict(extra="forbid", arbitrary_types_allowed=True), **fields)

@@ -86,17 +86,23 @@ class NamedTruth:
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not TRUTH_NAME.fullmatch(self.name):
-            raise ValueError(f"NamedTruth.name={self.name!r}: expected 1-32 characters of a-z, 0-9, '_' or '-', "
-                             "starting with a letter")
+            raise ValueError(
+                f"NamedTruth.name={self.name!r}: expected 1-32 characters of a-z, 0-9, '_' or '-', "
+                "starting with a letter"
+            )
         if not callable(self.objective):
-            raise TypeError(f"NamedTruth {self.name!r}: objective={self.objective!r}, expected a function of "
-                            "controls (C, dc) returning (C,)")
+            raise TypeError(
+                f"NamedTruth {self.name!r}: objective={self.objective!r}, expected a function of "
+                "controls (C, dc) returning (C,)"
+            )
         if not isinstance(self.optimum, KnownOptimum):
-            raise TypeError(f"NamedTruth {self.name!r}: optimum is a {type(self.optimum).__name__}, expected a "
-                            "KnownOptimum")
+            raise TypeError(
+                f"NamedTruth {self.name!r}: optimum is a {type(self.optimum).__name__}, expected a KnownOptimum"
+            )
         if not (isinstance(self.definition, str) and self.definition.strip()):
-            raise ValueError(f"NamedTruth {self.name!r}: definition={self.definition!r}, expected words saying "
-                             "what this truth is")
+            raise ValueError(
+                f"NamedTruth {self.name!r}: definition={self.definition!r}, expected words saying what this truth is"
+            )
 
 
 @dataclass(frozen=True, eq=False)
@@ -104,7 +110,8 @@ class Capabilities:
     """What a problem offers beyond the contract's minimum, declared by the problem and read by the core.
 
     Every field's default means "not offered", so a problem declares only what it has, and a capability added
-    later changes no problem written before it. A problem sets ``self.capabilities = Capabilities(...)``, or one field at a time through
+    later changes no problem written before it. A problem sets ``self.capabilities = Capabilities(...)``, or one
+    field at a time through
     its attributes of the same names (``self.optimum = KnownOptimum(...)``).
 
     Attributes:
@@ -147,16 +154,19 @@ class Capabilities:
                 continue
             t = torch.as_tensor(v, dtype=torch.float64)
             if t.ndim != 1 or not bool((torch.isfinite(t) & (t >= 0)).all()):
-                raise ValueError(f"Capabilities.{name}: {t.tolist()}, expected (m,) finite values >= 0, one per "
-                                 "observable")
+                raise ValueError(
+                    f"Capabilities.{name}: {t.tolist()}, expected (m,) finite values >= 0, one per observable"
+                )
             object.__setattr__(self, name, t)
         if self.optimum is not None and not isinstance(self.optimum, KnownOptimum):
             raise TypeError(f"Capabilities.optimum: {type(self.optimum).__name__}, expected a KnownOptimum")
         if self.measurement_features is not None and not callable(self.measurement_features):
             raise TypeError("Capabilities.measurement_features: expected a function of settings (..., dm)")
         if self.feasible is not None and not callable(self.feasible):
-            raise TypeError(f"Capabilities.feasible: {self.feasible!r}, expected a function of joint points (n, d) "
-                            "returning (n,) booleans")
+            raise TypeError(
+                f"Capabilities.feasible: {self.feasible!r}, expected a function of joint points (n, d) "
+                "returning (n,) booleans"
+            )
         if self.noise_seed is not None and not isinstance(self.noise_seed, int):
             raise TypeError(f"Capabilities.noise_seed: {self.noise_seed!r}, expected an integer or None")
         truths = tuple(self.extra_truths)
@@ -319,8 +329,9 @@ class MultipointProblem(ABC):
         for t in self.capabilities.extra_truths:
             if t.name == name:
                 return t
-        raise KeyError(f"problem {self.name!r}: no extra truth {name!r}; it has "
-                       f"{[t.name for t in self.capabilities.extra_truths]}")
+        raise KeyError(
+            f"problem {self.name!r}: no extra truth {name!r}; it has {[t.name for t in self.capabilities.extra_truths]}"
+        )
 
     def query_objective(self, controls: Tensor) -> ObjectiveQuery:
         """Run the full multipoint query at one control setting ``(dc,)`` by measuring for real.
@@ -343,8 +354,12 @@ class MultipointProblem(ABC):
 
     def describe(self) -> dict:
         """A JSON-ready description (for the run record)."""
-        return dict(name=self.name, domain=self.domain.describe(), observables=list(self.observable_names),
-                    objective_display=self.objective_display.describe())
+        return dict(
+            name=self.name,
+            domain=self.domain.describe(),
+            observables=list(self.observable_names),
+            objective_display=self.objective_display.describe(),
+        )
 
     def bind_run_dir(self, run_dir) -> None:
         """Called with the run directory before a recorded run starts: a problem may keep its own logs there

@@ -2,7 +2,8 @@
 
 Shows the measurement count, how the point was chosen, the current estimate with its spread over posterior
 samples, any failure reason (of the measurement, or of the step's GP fit), the step time and the time left,
-so an operator can follow a run without a viewer. On a terminal the bar is redrawn in place (failures and the initial design still get their own
+so an operator can follow a run without a viewer. On a terminal the bar is redrawn in place (failures and the
+initial design still get their own
 lines, so nothing is lost from the scrollback); when the stream is a file or a pipe (a log, CI) every
 measurement is one line.
 """
@@ -39,8 +40,14 @@ class ProgressPrinter:
             failure.
     """
 
-    def __init__(self, total: int, control_names: tuple[str, ...], stream: TextIO | None = None,
-                 live: bool | None = None, dry_run: bool = False):
+    def __init__(
+        self,
+        total: int,
+        control_names: tuple[str, ...],
+        stream: TextIO | None = None,
+        live: bool | None = None,
+        dry_run: bool = False,
+    ):
         self.total = total
         self.dry_run = dry_run
         self.control_names = tuple(control_names)

@@ -25,8 +25,9 @@ from torch import Tensor
 from .virtual import ScanObjective
 
 
-def scan_bootstrap_interval(problem, points: Tensor, values: Tensor, value: float, level: float = 0.95,
-                            n_replicas: int = 400, seed: int = 0) -> tuple[float, float] | None:
+def scan_bootstrap_interval(
+    problem, points: Tensor, values: Tensor, value: float, level: float = 0.95, n_replicas: int = 400, seed: int = 0
+) -> tuple[float, float] | None:
     """The basic-bootstrap ``level`` interval of a fixed scan's objective ``value``.
 
     Args:

@@ -93,8 +93,9 @@ class RecordLine(RecordModel):
         """
         unknown = [k for k in fields if k not in cls.model_fields]
         if unknown:
-            raise TypeError(f"{cls.__name__}: fields {unknown} are not part of the record format; expected "
-                            f"{list(cls.model_fields)}")
+            raise TypeError(
+                f"{cls.__name__}: fields {unknown} are not part of the record format; expected {list(cls.model_fields)}"
+            )
         return validate_line(cls, jsonable(fields), f"a new {cls.__name__}")
 
     def fields(self) -> dict:
@@ -103,6 +104,7 @@ class RecordLine(RecordModel):
 
 
 # -- run.json ---------------------------------------------------------------------------------------------
+
 
 class VariableRecord(RecordModel):
     """One variable of the joint domain (:meth:`multipoint.domain.JointDomain.describe`)."""
@@ -199,8 +201,10 @@ class RunHeader(RecordModel):
         data.setdefault("record_format", 1)
         version = data["record_format"]
         if isinstance(version, int) and not isinstance(version, bool) and version > RECORD_FORMAT:
-            raise ValueError(f"record_format {version}: written by a newer multipoint; expected a record of "
-                             f"format 1 to {RECORD_FORMAT} (update multipoint to read it)")
+            raise ValueError(
+                f"record_format {version}: written by a newer multipoint; expected a record of "
+                f"format 1 to {RECORD_FORMAT} (update multipoint to read it)"
+            )
         if isinstance(version, int) and version < 3:  # fields a record written from Python did not hold
             for key in ("problem_name", "problem_options", "known_optimum"):
                 data.setdefault(key, None)
@@ -233,6 +237,7 @@ class RunHeader(RecordModel):
 
 
 # -- the lines ----------------------------------------------------------------------------------------------
+
 
 class MeasurementLine(RecordLine):
     """``measurements.jsonl``: one measurement, appended and synced before the run goes on.
@@ -418,8 +423,12 @@ class VerificationLine(RecordLine):
 
 
 LINE_FILES: dict[str, type[RecordLine]] = {
-    "measurements.jsonl": MeasurementLine, "steps.jsonl": StepLine, "estimates.jsonl": EstimateLine,
-    "stops.jsonl": StopLine, "exits.jsonl": ExitLine, "diagnostics.jsonl": DiagnosticsLine,
+    "measurements.jsonl": MeasurementLine,
+    "steps.jsonl": StepLine,
+    "estimates.jsonl": EstimateLine,
+    "stops.jsonl": StopLine,
+    "exits.jsonl": ExitLine,
+    "diagnostics.jsonl": DiagnosticsLine,
     "verification.jsonl": VerificationLine,
 }
 """Every JSON-lines file of a run record, with the model of its lines."""
@@ -428,9 +437,15 @@ LINE_FILES: dict[str, type[RecordLine]] = {
 # -- validation with errors that name the field -------------------------------------------------------------
 
 _EXPECTED = {
-    "float_type": "a number", "finite_number": "a finite number (a missing value is written null)",
-    "int_type": "an integer", "string_type": "a text", "bool_type": "true or false", "dict_type": "an object",
-    "model_type": "an object", "list_type": "a list", "none_required": "null",
+    "float_type": "a number",
+    "finite_number": "a finite number (a missing value is written null)",
+    "int_type": "an integer",
+    "string_type": "a text",
+    "bool_type": "true or false",
+    "dict_type": "an object",
+    "model_type": "an object",
+    "list_type": "a list",
+    "none_required": "null",
 }
 
 
@@ -455,8 +470,12 @@ def _expected(error: dict) -> str:
     if kind == "literal_error":
         return f"one of {ctx.get('expected')}"
     if kind in ("greater_than_equal", "greater_than", "less_than_equal", "less_than"):
-        word = {"greater_than_equal": "at least", "greater_than": "more than", "less_than_equal": "at most",
-                "less_than": "less than"}[kind]
+        word = {
+            "greater_than_equal": "at least",
+            "greater_than": "more than",
+            "less_than_equal": "at most",
+            "less_than": "less than",
+        }[kind]
         return f"{word} {next(iter(ctx.values()))}"
     if kind == "too_short":
         return f"at least {ctx.get('min_length')} entries"

@@ -75,8 +75,10 @@ def make_problem(name: str, **options) -> MultipointProblem:
     recorded = recorded_options(factory, options, f"problem {name!r}")
     problem = call_factory(factory, options, f"problem {name!r}")
     if not isinstance(problem, MultipointProblem):
-        raise TypeError(f"problem {name!r}: factory {ep.value} returned {type(problem).__name__}, "
-                        "expected a multipoint.MultipointProblem")
+        raise TypeError(
+            f"problem {name!r}: factory {ep.value} returned {type(problem).__name__}, "
+            "expected a multipoint.MultipointProblem"
+        )
     try:  # what a run record keeps, so that the problem can be rebuilt from it (see registration)
         setattr(problem, _REGISTRATION, Registration(name, recorded))
     except AttributeError:  # a problem that takes no attributes (__slots__): recorded as not registered

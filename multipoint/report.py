@@ -42,10 +42,15 @@ def verification_text(show: ObjectiveDisplay, row: dict) -> str:
     if row.get("reason"):
         return f"failed after {row['n_measurements']} measurements: {row['reason']}"
     interval = row.get("interval")
-    within = (f", interval {show.format_interval((_num(interval[0]), _num(interval[1])))}" if interval
-              else " (the problem reports no interval)")
-    return f"measured {show.name} {show.format(_num(row['value']), digits=6)}{within} from {row['n_measurements']} " \
+    within = (
+        f", interval {show.format_interval((_num(interval[0]), _num(interval[1])))}"
+        if interval
+        else " (the problem reports no interval)"
+    )
+    return (
+        f"measured {show.name} {show.format(_num(row['value']), digits=6)}{within} from {row['n_measurements']} "
         "measurements"
+    )
 
 
 def _num(v) -> float:
@@ -110,8 +115,7 @@ class RunData:
         return out
 
     def true_objectives(self) -> list[tuple[int, float]]:
-        return [(d["step"], d["true_objective"]) for d in self.diagnostics
-                if d.get("true_objective") is not None]
+        return [(d["step"], d["true_objective"]) for d in self.diagnostics if d.get("true_objective") is not None]
 
     def scans(self) -> list[dict]:
         """Diagnostics rows that carry a posterior scan, in step order (the final one last)."""
@@ -139,14 +143,31 @@ def plot_convergence(data: RunData, path: Path) -> None:
         mean = [show.value(_num(r["objective_mean"])) for r in data.trajectory]
         sd = [show.value(_num(r["objective_std"])) for r in data.trajectory]
         ax.plot(st, mean, color="C0", label="estimate: mean over posterior samples")
-        ax.fill_between(st, [m - s for m, s in zip(mean, sd)], [m + s for m, s in zip(mean, sd)], color="C0",
-                        alpha=0.25, label="± 1 std over samples")
-        ax.plot(st, [show.value(_num(r.get("objective_at_mean"))) for r in data.trajectory], color="C0", ls="--",
-                lw=1, label="on the posterior mean")
+        ax.fill_between(
+            st,
+            [m - s for m, s in zip(mean, sd)],
+            [m + s for m, s in zip(mean, sd)],
+            color="C0",
+            alpha=0.25,
+            label="± 1 std over samples",
+        )
+        ax.plot(
+            st,
+            [show.value(_num(r.get("objective_at_mean"))) for r in data.trajectory],
+            color="C0",
+            ls="--",
+            lw=1,
+            label="on the posterior mean",
+        )
     true = data.true_objectives()
     if true:
-        ax.plot([n for n, _ in true], [show.value(t) for _, t in true], color="C2", marker=".",
-                label=f"true {show.name} at the estimate")
+        ax.plot(
+            [n for n, _ in true],
+            [show.value(t) for _, t in true],
+            color="C2",
+            marker=".",
+            label=f"true {show.name} at the estimate",
+        )
     if data.optimum:
         ax.axhline(show.value(data.optimum["value"]), color="k", ls=":", lw=1, label="known optimum")
     ax.set_ylabel(show.label)
@@ -158,8 +179,9 @@ def plot_convergence(data: RunData, path: Path) -> None:
         rows = errors[o]
         if rows:
             st, err, sd = zip(*rows)
-            ax.fill_between(st, [-2 * s for s in sd], [2 * s for s in sd], color="C4", alpha=0.2,
-                            label="± 2 predictive std")
+            ax.fill_between(
+                st, [-2 * s for s in sd], [2 * s for s in sd], color="C4", alpha=0.2, label="± 2 predictive std"
+            )
             ax.plot(st, err, color="C4", marker=".", label="measured − predicted")
         ax.axhline(0.0, color="k", lw=0.5)
         ax.set_ylabel(f"{o} error")
@@ -176,12 +198,17 @@ def plot_scans(data: RunData, path: Path) -> None:
     scans = data.scans()
     picks = [scans[0], scans[-1]] if len(scans) > 1 else scans
     n_obs = len(data.observables)
-    fig, axes = plt.subplots(n_obs, max(1, len(picks)), figsize=(5 * max(1, len(picks)), 3.2 * n_obs),
-                             squeeze=False)
+    fig, axes = plt.subplots(n_obs, max(1, len(picks)), figsize=(5 * max(1, len(picks)), 3.2 * n_obs), squeeze=False)
     if not picks:
         for k in range(n_obs):
-            axes[k, 0].text(0.5, 0.5, "no posterior scan recorded\n(the model never became ready)",
-                            ha="center", va="center", transform=axes[k, 0].transAxes)
+            axes[k, 0].text(
+                0.5,
+                0.5,
+                "no posterior scan recorded\n(the model never became ready)",
+                ha="center",
+                va="center",
+                transform=axes[k, 0].transAxes,
+            )
     for j, d in enumerate(picks):
         sc = d["scan"]
         z = sc["settings"]
@@ -190,14 +217,19 @@ def plot_scans(data: RunData, path: Path) -> None:
         for k, o in enumerate(data.observables):
             ax = axes[k, j]
             for i, curve in enumerate(sc["samples"][o]):
-                ax.plot(z, [_num(v) for v in curve], color="0.6", lw=0.8, alpha=0.6,
-                        label="posterior samples" if i == 0 else None)
+                ax.plot(
+                    z,
+                    [_num(v) for v in curve],
+                    color="0.6",
+                    lw=0.8,
+                    alpha=0.6,
+                    label="posterior samples" if i == 0 else None,
+                )
             ax.plot(z, [_num(v) for v in sc["mean"][o]], color="red", lw=2, label="posterior mean")
             mz = sc["measured"]["settings"]
             mv = [_num(v) for v in sc["measured"]["values"][o]]
             if mz:
-                ax.plot(mz, mv, "o", color="C0", ms=4,
-                        label=f"measured within {sc['radius']:g} of these controls")
+                ax.plot(mz, mv, "o", color="C0", ms=4, label=f"measured within {sc['radius']:g} of these controls")
             ax.set_xlabel(data.label(sc["variable"]))
             ax.set_ylabel(o)
             ax.set_title(f"{title}\n{ctl}", fontsize=8)
@@ -218,16 +250,25 @@ def plot_controls(data: RunData, path: Path) -> None:
     for k, c in enumerate(data.controls):
         ax = axes[k, 0]
         for kind, color, label in (("initial", "0.5", "measured (initial design)"), (None, "C1", "measured (chosen)")):
-            rows = [(m["step"] + 1, m["point"][c]) for m in data.measurements
-                    if (kinds.get(m["step"]) == "initial") == (kind == "initial")]
+            rows = [
+                (m["step"] + 1, m["point"][c])
+                for m in data.measurements
+                if (kinds.get(m["step"]) == "initial") == (kind == "initial")
+            ]
             if rows:
                 ax.plot(*zip(*rows), "o", color=color, ms=3, label=label)
         if data.trajectory:
             own = [(r["step"], r["argmin"][c]) for r in data.trajectory if r.get("argmin")]
             if own:  # what the recommendation averages: its scatter is the noise the average removes
                 ax.plot(*zip(*own), "x", color="0.6", ms=3, label="estimate's own minimiser")
-            ax.plot([r["step"] for r in data.trajectory], [r["controls"][c] for r in data.trajectory], color="C0",
-                    lw=2, marker=".", label="estimate")
+            ax.plot(
+                [r["step"] for r in data.trajectory],
+                [r["controls"][c] for r in data.trajectory],
+                color="C0",
+                lw=2,
+                marker=".",
+                label="estimate",
+            )
         if data.optimum:
             ax.axhline(data.optimum["controls"][k], color="k", ls=":", lw=1, label="known optimum")
         ax.set_ylim(*bounds[c])
@@ -285,15 +326,19 @@ def plot_feasibility(data: RunData, path: Path) -> bool:
     fig.colorbar(im, ax=ax, label="P(success), the model at the end")
     ok = [m for m in data.measurements if not m.get("reason")]
     bad = [m for m in data.measurements if m.get("reason")]
-    ax.plot([m["point"][xa] for m in ok], [m["point"][xb] for m in ok], "o", mfc="none", mec="w", ms=4,
-            label="succeeded")
+    ax.plot(
+        [m["point"][xa] for m in ok], [m["point"][xb] for m in ok], "o", mfc="none", mec="w", ms=4, label="succeeded"
+    )
     ax.plot([m["point"][xa] for m in bad], [m["point"][xb] for m in bad], "x", color="C3", ms=5, label="failed")
     ax.set_xlabel(data.label(xa))
     ax.set_ylabel(data.label(xb))
     ax.set_title("where measurements failed (other controls at the estimate)", fontsize=9)
     ax.legend(fontsize=7, loc="lower left")
-    chosen = [(s, r.get("p_success"), data.measurements[s].get("reason") is not None) for s, r in data.steps.items()
-              if r.get("kind") != "initial" and r.get("p_success") is not None and s < len(data.measurements)]
+    chosen = [
+        (s, r.get("p_success"), data.measurements[s].get("reason") is not None)
+        for s, r in data.steps.items()
+        if r.get("kind") != "initial" and r.get("p_success") is not None and s < len(data.measurements)
+    ]
     for failed, color, label in ((False, "C0", "succeeded"), (True, "C3", "failed")):
         rows = [(s + 1, p) for s, p, f in chosen if f == failed]
         if rows:
@@ -315,13 +360,18 @@ def summary_markdown(data: RunData, feasibility_figure: bool = False) -> str:
     reasons = Counter(m["reason"] for m in data.measurements if m.get("reason"))
     cfg = data.meta.get("config", {})
     name = data.name
-    lines = [f"# Run report: {name}", "",
-             f"- record: `{data.dir}`",
-             f"- measurements: {n} of {data.meta.get('n_measurements', n)} ({sum(reasons.values())} failed)",
-             f"- optimiser: {cfg.get('n_initial', '?')} initial points, {cfg.get('n_samples', '?')} posterior "
-             f"samples, seed {cfg.get('seed', '?')}"]
-    lines += [f"- stopped early after {st['n_measured']} of {st['n_measurements']} measurements: {st['reason']}"
-              for st in data.stops]
+    lines = [
+        f"# Run report: {name}",
+        "",
+        f"- record: `{data.dir}`",
+        f"- measurements: {n} of {data.meta.get('n_measurements', n)} ({sum(reasons.values())} failed)",
+        f"- optimiser: {cfg.get('n_initial', '?')} initial points, {cfg.get('n_samples', '?')} posterior "
+        f"samples, seed {cfg.get('seed', '?')}",
+    ]
+    lines += [
+        f"- stopped early after {st['n_measured']} of {st['n_measurements']} measurements: {st['reason']}"
+        for st in data.stops
+    ]
     lines += [""]
     fin = data.final
     lines += ["## Estimated optimum", ""]
@@ -329,8 +379,11 @@ def summary_markdown(data: RunData, feasibility_figure: bool = False) -> str:
         lines += ["No estimate: too few valid measurements to fit the model.", ""]
     else:
         own = fin.get("argmin")  # the last estimate's own minimiser, which the recommendation averages
-        head = ("| control | estimate |" + (" its latest argmin |" if own else "")
-                + (" known optimum |" if data.optimum else ""))
+        head = (
+            "| control | estimate |"
+            + (" its latest argmin |" if own else "")
+            + (" known optimum |" if data.optimum else "")
+        )
         lines += [head, "|---|---|" + ("---|" if own else "") + ("---|" if data.optimum else "")]
         for k, c in enumerate(data.controls):
             row = f"| {data.label(c)} | {fin['controls'][c]:.6g} |" + (f" {own[c]:.6g} |" if own else "")
@@ -341,8 +394,11 @@ def summary_markdown(data: RunData, feasibility_figure: bool = False) -> str:
         name = show.name[:1].upper() + show.name[1:]
         spread = show.format(_num(fin["objective_mean"]), _num(fin["objective_std"]), 6, 3)
         at_mean = show.format(_num(fin.get("objective_at_mean")), digits=6)
-        lines += ["", f"{name} at the estimate: {spread} over {fin['n_valid']} posterior samples (on the posterior "
-                      f"mean: {at_mean}) after {fin['step']} measurements."]
+        lines += [
+            "",
+            f"{name} at the estimate: {spread} over {fin['n_valid']} posterior samples (on the posterior "
+            f"mean: {at_mean}) after {fin['step']} measurements.",
+        ]
         true = data.true_objectives()
         if true:
             t = true[-1][1]
@@ -356,37 +412,61 @@ def summary_markdown(data: RunData, feasibility_figure: bool = False) -> str:
         lines.append("")
     errors = data.prediction_errors()
     if any(errors.values()):
-        lines += ["## Convergence", "",
-                  "Prediction error of the model on each new measurement, last 10 model-based steps:", "",
-                  "| observable | median abs. error | median abs. error / predictive std |", "|---|---|---|"]
+        lines += [
+            "## Convergence",
+            "",
+            "Prediction error of the model on each new measurement, last 10 model-based steps:",
+            "",
+            "| observable | median abs. error | median abs. error / predictive std |",
+            "|---|---|---|",
+        ]
         for o in data.observables:
             rows = errors[o][-10:]
             if rows:
                 ae = statistics.median(abs(e) for _, e, _ in rows)
-                z = statistics.median(abs(e) / s for _, e, s in rows if s > 0) if any(s > 0 for *_, s in rows) \
+                z = (
+                    statistics.median(abs(e) / s for _, e, s in rows if s > 0)
+                    if any(s > 0 for *_, s in rows)
                     else float("nan")
+                )
                 lines.append(f"| {o} | {ae:.4g} | {z:.3g} |")
         lines.append("")
     timed = [r["timings"] for r in data.steps.values() if r.get("timings")]
     if timed:
         parts = sorted({k for t in timed for k in t})
         meas = [m.get("measure_seconds") or 0.0 for m in data.measurements]
-        lines += ["## Time", "", f"Mean seconds per model-based step ({len(timed)} steps):", "",
-                  "| part | seconds |", "|---|---|"]
+        lines += [
+            "## Time",
+            "",
+            f"Mean seconds per model-based step ({len(timed)} steps):",
+            "",
+            "| part | seconds |",
+            "|---|---|",
+        ]
         lines += [f"| {p} | {statistics.fmean(t.get(p, 0.0) for t in timed):.3g} |" for p in parts]
         lines += [f"| measure (all steps) | {statistics.fmean(meas):.3g} |", ""]
     if reasons:
         lines += ["## Failed measurements", "", "| reason | count |", "|---|---|"]
         lines += [f"| {r} | {c} |" for r, c in reasons.most_common()]
-        chosen = [(r.get("p_success"), data.measurements[s].get("reason") is not None) for s, r in data.steps.items()
-                  if r.get("kind") != "initial" and s < len(data.measurements)]
+        chosen = [
+            (r.get("p_success"), data.measurements[s].get("reason") is not None)
+            for s, r in data.steps.items()
+            if r.get("kind") != "initial" and s < len(data.measurements)
+        ]
         if chosen:
             n_bad = sum(f for _, f in chosen)
             ps = [p for p, _ in chosen if p is not None]
-            lines += ["", f"Of the {len(chosen)} model-based measurements {n_bad} failed "
-                          f"({100 * n_bad / len(chosen):.0f}%)" + (
-                              f"; the feasibility model gave the chosen points P(success) {statistics.fmean(ps):.2f} "
-                              "on average" if ps else "") + "."]
+            lines += [
+                "",
+                f"Of the {len(chosen)} model-based measurements {n_bad} failed "
+                f"({100 * n_bad / len(chosen):.0f}%)"
+                + (
+                    f"; the feasibility model gave the chosen points P(success) {statistics.fmean(ps):.2f} on average"
+                    if ps
+                    else ""
+                )
+                + ".",
+            ]
         if feasibility_figure:
             lines += ["", f"Where they failed, over the model's belief: [{FEASIBILITY_FIGURE}]({FEASIBILITY_FIGURE})."]
         lines.append("")
@@ -406,11 +486,16 @@ def _sample_failure_lines(data: RunData) -> list[str]:
         return []
     total = sum(r["samples"] for r in model_steps)
     hit = sum(1 for r in model_steps if r.get("sample_failures"))
-    lines = ["## Posterior samples the procedure failed on", "",
-             f"On {hit} of {len(model_steps)} model-based steps the objective's procedure found no valid setting on "
-             f"some posterior samples: {sum(failures.values())} of {total} sample runs "
-             f"({100 * sum(failures.values()) / total:.0f}%). Such a sample does not steer the next measurement.",
-             "", "| reason | sample runs |", "|---|---|"]
+    lines = [
+        "## Posterior samples the procedure failed on",
+        "",
+        f"On {hit} of {len(model_steps)} model-based steps the objective's procedure found no valid setting on "
+        f"some posterior samples: {sum(failures.values())} of {total} sample runs "
+        f"({100 * sum(failures.values()) / total:.0f}%). Such a sample does not steer the next measurement.",
+        "",
+        "| reason | sample runs |",
+        "|---|---|",
+    ]
     return lines + [f"| {r} | {c} |" for r, c in failures.most_common()] + [""]
 
 

@@ -57,11 +57,16 @@ def why_not_rebuildable(recorded: RecordedRun) -> str | None:
     header = recorded.header
     if header.problem_name is not None:
         return None
-    why = ("recorded from Python before record format 3, which keeps the name a problem is registered as"
-           if header.record_format < 3 else "recorded with a problem not built by multipoint.registry.make_problem")
-    return (f"{recorded.dir / RUN_FILE}: field problem_name: null: the run was {why}, so the record cannot rebuild "
-            f"its problem {header.problem.name!r}; resume it from Python with the problem: "
-            f"multipoint.resume({str(recorded.dir)!r}, problem=...)")
+    why = (
+        "recorded from Python before record format 3, which keeps the name a problem is registered as"
+        if header.record_format < 3
+        else "recorded with a problem not built by multipoint.registry.make_problem"
+    )
+    return (
+        f"{recorded.dir / RUN_FILE}: field problem_name: null: the run was {why}, so the record cannot rebuild "
+        f"its problem {header.problem.name!r}; resume it from Python with the problem: "
+        f"multipoint.resume({str(recorded.dir)!r}, problem=...)"
+    )
 
 
 def rebuild_problem(recorded: RecordedRun) -> "MultipointProblem":
@@ -85,8 +90,10 @@ def problem_changes(recorded: RecordedRun, problem: "MultipointProblem") -> list
     recorded options validated as the registry records them now, so an option added since, at its default, is
     no change)."""
     recorded_problem = recorded.header.problem
-    was = dict(domain=[v.model_dump(include={"name", "lower", "upper", "role", "unit"})
-                       for v in recorded_problem.domain], observables=list(recorded_problem.observables))
+    was = dict(
+        domain=[v.model_dump(include={"name", "lower", "upper", "role", "unit"}) for v in recorded_problem.domain],
+        observables=list(recorded_problem.observables),
+    )
     described = problem.describe()
     changes = describe_changes(jsonable(was), jsonable({k: described[k] for k in ("domain", "observables")}))
     reg, header = registration(problem), recorded.header
@@ -97,8 +104,10 @@ def problem_changes(recorded: RecordedRun, problem: "MultipointProblem") -> list
                 options = validate_problem_options(header.problem_name, options)
             except Exception:  # noqa: BLE001 - no longer valid: compared as recorded
                 pass
-        changes += describe_changes(jsonable(dict(problem_name=header.problem_name, problem_options=options)),
-                                    jsonable(dict(problem_name=reg.name, problem_options=reg.options)))
+        changes += describe_changes(
+            jsonable(dict(problem_name=header.problem_name, problem_options=options)),
+            jsonable(dict(problem_name=reg.name, problem_options=reg.options)),
+        )
     return changes
 
 
@@ -115,15 +124,19 @@ def replay_warning(problem, seeds: list | None) -> str | None:
     ``measurement_seed``; ``None``: a record too old to say)."""
     name = problem.name
     if not takes_context(problem):
-        return (f"problem {name!r}: measure() takes no measurement context, so its randomness is its own: the "
-                "measurements this resumed run makes are not those the uninterrupted run would have made (what is "
-                "recorded, and the optimiser's own choices, are unaffected). To replay exactly, draw the noise "
-                "from the context: measure(points, context), see docs/plugins.md")
+        return (
+            f"problem {name!r}: measure() takes no measurement context, so its randomness is its own: the "
+            "measurements this resumed run makes are not those the uninterrupted run would have made (what is "
+            "recorded, and the optimiser's own choices, are unaffected). To replay exactly, draw the noise "
+            "from the context: measure(points, context), see docs/plugins.md"
+        )
     if seeds and all(s is None for s in seeds):
-        return (f"problem {name!r}: none of the {len(seeds)} recorded measurements drew randomness from its "
-                "measurement context. If they are random (a simulator with a generator of its own), this resumed run "
-                "does not measure what the uninterrupted run would have (draw the noise from context.generator, see "
-                "docs/plugins.md); a noiseless problem or a real machine is unaffected")
+        return (
+            f"problem {name!r}: none of the {len(seeds)} recorded measurements drew randomness from its "
+            "measurement context. If they are random (a simulator with a generator of its own), this resumed run "
+            "does not measure what the uninterrupted run would have (draw the noise from context.generator, see "
+            "docs/plugins.md); a noiseless problem or a real machine is unaffected"
+        )
     return None
 
 
@@ -139,8 +152,14 @@ def restored_solver(recorded: RecordedRun, problem: "MultipointProblem") -> Mult
     return solver
 
 
-def resume(run_dir: str | Path, problem: "MultipointProblem | None" = None, n_measurements: int | None = None,
-           sinks: Sequence = (), solver: "Solver | None" = None, diagnostics: bool = True) -> "RunResult":
+def resume(
+    run_dir: str | Path,
+    problem: "MultipointProblem | None" = None,
+    n_measurements: int | None = None,
+    sinks: Sequence = (),
+    solver: "Solver | None" = None,
+    diagnostics: bool = True,
+) -> "RunResult":
     """Continue the run recorded in ``run_dir`` as ``multipoint resume RUN_DIR`` does, appending to its record.
 
     Args:
@@ -172,9 +191,11 @@ def resume(run_dir: str | Path, problem: "MultipointProblem | None" = None, n_me
     try:
         changes = problem_changes(recorded, problem)
         if changes:
-            raise ProblemMismatchError(f"{run_dir}: the problem {'rebuilt from' if own else 'given for'} the record is "
-                                       f"not the recorded one ({'; '.join(changes)}); a resume continues only the "
-                                       "problem it recorded: start a new run")
+            raise ProblemMismatchError(
+                f"{run_dir}: the problem {'rebuilt from' if own else 'given for'} the record is "
+                f"not the recorded one ({'; '.join(changes)}); a resume continues only the "
+                "problem it recorded: start a new run"
+            )
         problem.bind_run_dir(run_dir)
         for note in repair_record(run_dir):
             warnings.warn(note, ResumeWarning, stacklevel=2)

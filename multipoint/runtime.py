@@ -36,7 +36,8 @@ def keep_freed_memory(top_pad_bytes: int = 1 << 30) -> bool:
     """Ask glibc's allocator to keep freed memory for reuse instead of returning it to the kernel.
 
     Every allocation then comes from the heap (no mmap), the heap is trimmed only once more than 2 GiB of
-    it is free, and it grows by at least ``top_pad_bytes`` at a time, so the same pages serve the same tensors again and again. The price
+    it is free, and it grows by at least ``top_pad_bytes`` at a time, so the same pages serve the same tensors again
+    and again. The price
     is that the process keeps its peak memory (about 0.6 GB for an emittance run) until it exits.
 
     Process-wide and idempotent. Returns whether it applied: ``False`` on a C library without ``mallopt``
@@ -87,6 +88,7 @@ def stop_on_signals() -> Iterator[None]:
     Ctrl-C. The previous handlers come back at the end. Outside the main thread (where Python cannot set
     handlers) it does nothing.
     """
+
     def stop(signum, frame):
         raise Terminated(signal.Signals(signum).name)
 

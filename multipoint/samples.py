@@ -6,7 +6,8 @@ features of its measurement structure, :mod:`multipoint.structures`) plus a data
 
     f_s(x) = mean + phi(x)^T w_s + k(x, U) (K + Sigma)^-1 (y - mean - phi(U)^T w_s - eps_s),
 
-with ``Sigma`` the noise covariance of the data and ``eps_s ~ N(0, Sigma)``, so sample ``s`` is one fixed function: the same at a point whatever batch it is evaluated in, and
+with ``Sigma`` the noise covariance of the data and ``eps_s ~ N(0, Sigma)``, so sample ``s`` is one fixed function:
+the same at a point whatever batch it is evaluated in, and
 whenever. That is what lets an adaptive procedure choose later points from earlier answers.
 
 :class:`PosteriorMean` has the same interface and evaluates the posterior mean.
@@ -46,8 +47,14 @@ class PathwiseSamples:
     (:meth:`multipoint.structures.MeasurementStructure.pathwise`).
     """
 
-    def __init__(self, model: ObservableModel, n_samples: int, n_features: int = 1024, seed: int = 0,
-                 grid_precision: Literal["double", "single"] = "double"):
+    def __init__(
+        self,
+        model: ObservableModel,
+        n_samples: int,
+        n_features: int = 1024,
+        seed: int = 0,
+        grid_precision: Literal["double", "single"] = "double",
+    ):
         if n_samples < 1:
             raise ValueError(f"n_samples={n_samples}: expected at least 1")
         if n_features < 1:
@@ -62,14 +69,16 @@ class PathwiseSamples:
         self.n_features = n_features
         self.device = model.device
         gen = torch.Generator(device=model.device).manual_seed(int(seed))
-        self._parts = [s.structure.pathwise(s, n_samples, n_features, gen, _GRID_DTYPES[grid_precision])
-                       for s in model.states]
+        self._parts = [
+            s.structure.pathwise(s, n_samples, n_features, gen, _GRID_DTYPES[grid_precision]) for s in model.states
+        ]
 
     def __call__(self, X: Tensor) -> Tensor:
         """Values ``(S, n, m)`` at joint points ``X (S, n, d)`` or ``(1, n, d)``, physical units."""
         if X.ndim != 3 or X.shape[0] not in (1, self.n_samples) or X.shape[-1] != self.domain.d:
             raise ValueError(
-                f"X: shape {tuple(X.shape)}, expected ({self.n_samples}, n, {self.domain.d}) or (1, n, {self.domain.d})")
+                f"X: shape {tuple(X.shape)}, expected ({self.n_samples}, n, {self.domain.d}) or (1, n, {self.domain.d})"
+            )
         U = self.domain.to_unit(X)
         return torch.stack([p(U) for p in self._parts], -1)
 

@@ -51,11 +51,16 @@ class Estimate:
             self.argmin = self.controls
 
     def as_dict(self, control_names: Sequence[str]) -> dict:
-        return dict(controls=dict(zip(control_names, self.controls.tolist())),
-                    objective_mean=self.objective_mean, objective_std=self.objective_std,
-                    objective_at_mean=self.objective_at_mean, n_valid=self.n_valid,
-                    argmin=dict(zip(control_names, self.argmin.tolist())), n_effective=self.n_effective,
-                    fallback=self.fallback)
+        return dict(
+            controls=dict(zip(control_names, self.controls.tolist())),
+            objective_mean=self.objective_mean,
+            objective_std=self.objective_std,
+            objective_at_mean=self.objective_at_mean,
+            n_valid=self.n_valid,
+            argmin=dict(zip(control_names, self.argmin.tolist())),
+            n_effective=self.n_effective,
+            fallback=self.fallback,
+        )
 
 
 @dataclass

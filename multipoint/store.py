@@ -48,13 +48,41 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from .record_format import (LINE_FILES, RECORD_FORMAT, RUN_FILE, EstimateLine, ExitLine, MeasurementLine, RecordError,
-                            RecordLine, RunHeader, StepLine, StopLine, _clean, jsonable, validate_header,
-                            validate_line)
+from .record_format import (
+    LINE_FILES,
+    RECORD_FORMAT,
+    RUN_FILE,
+    EstimateLine,
+    ExitLine,
+    MeasurementLine,
+    RecordError,
+    RecordLine,
+    RunHeader,
+    StepLine,
+    StopLine,
+    _clean,
+    jsonable,
+    validate_header,
+    validate_line,
+)
 
-__all__ = ["RECORD_FORMAT", "RecordError", "jsonable", "JsonLines", "repair_torn_tail", "read_jsonl", "read_lines",
-           "write_json_atomic", "read_json", "describe_changes", "RunRecord", "append_exit", "load_run",
-           "RecordedRun", "read_record"]
+__all__ = [
+    "RECORD_FORMAT",
+    "RecordError",
+    "jsonable",
+    "JsonLines",
+    "repair_torn_tail",
+    "read_jsonl",
+    "read_lines",
+    "write_json_atomic",
+    "read_json",
+    "describe_changes",
+    "RunRecord",
+    "append_exit",
+    "load_run",
+    "RecordedRun",
+    "read_record",
+]
 
 
 def _crc(value: Any) -> int:
@@ -146,8 +174,10 @@ def _parse_line(path: Path, line_no: int, line: str, checksums: bool = False) ->
         raise RecordError(f"{where}: {type(row).__name__} {line[:40]!r}, expected a JSON object")
     crc = row.pop("crc", None)
     if crc is None and checksums:
-        raise RecordError(f"{where}: field crc is missing: the run writes the checksums of every line, so this one "
-                          "was changed or written by something else")
+        raise RecordError(
+            f"{where}: field crc is missing: the run writes the checksums of every line, so this one "
+            "was changed or written by something else"
+        )
     if crc is None:
         return row
     if not isinstance(crc, dict):
@@ -156,8 +186,10 @@ def _parse_line(path: Path, line_no: int, line: str, checksums: bool = False) ->
         if k not in row:
             raise RecordError(f"{where}: field {k!r} is missing (its checksum is there): the line was changed")
         if crc.get(k) != _crc(row[k]):
-            raise RecordError(f"{where}: field {k!r}: {json.dumps(row[k])[:80]} does not match its checksum: "
-                              "changed after it was written")
+            raise RecordError(
+                f"{where}: field {k!r}: {json.dumps(row[k])[:80]} does not match its checksum: "
+                "changed after it was written"
+            )
     return row
 
 
@@ -201,8 +233,9 @@ def read_lines(path: Path, line_type: type[RecordLine], checksums: bool = False)
             value and what was expected).
     """
     path = Path(path)
-    return [validate_line(line_type, row, f"{path}, line {i}")
-            for i, row in enumerate(read_jsonl(path, checksums), start=1)]
+    return [
+        validate_line(line_type, row, f"{path}, line {i}") for i, row in enumerate(read_jsonl(path, checksums), start=1)
+    ]
 
 
 def write_json_atomic(path: Path, data: dict) -> None:
@@ -236,8 +269,9 @@ def read_json(path: Path) -> dict:
     except UnicodeDecodeError:
         raise RecordError(f"{path}: not UTF-8 text; the record is damaged") from None
     except json.JSONDecodeError as exc:
-        raise RecordError(f"{path}, line {exc.lineno}: not valid JSON ({exc.msg} at column {exc.colno}); "
-                          "the record is damaged") from None
+        raise RecordError(
+            f"{path}, line {exc.lineno}: not valid JSON ({exc.msg} at column {exc.colno}); the record is damaged"
+        ) from None
     if not isinstance(data, dict):
         raise RecordError(f"{path}: {type(data).__name__}, expected a JSON object")
     return data
@@ -258,9 +292,17 @@ def describe_changes(recorded: Any, now: Any, where: str = "") -> list[str]:
         return out
     if isinstance(recorded, list) and isinstance(now, list) and len(recorded) == len(now):
         return [c for i, (a, b) in enumerate(zip(recorded, now)) for c in describe_changes(a, b, f"{where}[{i}]")]
-    same = recorded == now and type(recorded) is type(now) or (
-        isinstance(recorded, (int, float)) and isinstance(now, (int, float)) and not isinstance(recorded, bool)
-        and not isinstance(now, bool) and float(recorded) == float(now))
+    same = (
+        recorded == now
+        and type(recorded) is type(now)
+        or (
+            isinstance(recorded, (int, float))
+            and isinstance(now, (int, float))
+            and not isinstance(recorded, bool)
+            and not isinstance(now, bool)
+            and float(recorded) == float(now)
+        )
+    )
     return [] if same else [f"{where}: recorded {json.dumps(recorded)}, now {json.dumps(now)}"]
 
 
@@ -309,15 +351,25 @@ class RunRecord:
             try:
                 options = jsonable(dict(options or {}))
             except (TypeError, ValueError) as exc:
-                warnings.warn(f"problem {name!r}: options {options!r}: {exc}: the run record cannot keep them, so it "
-                              "records the problem as not rebuildable (problem_name null); resume it with "
-                              "multipoint.resume(run_dir, problem=...)", stacklevel=2)
+                warnings.warn(
+                    f"problem {name!r}: options {options!r}: {exc}: the run record cannot keep them, so it "
+                    "records the problem as not rebuildable (problem_name null); resume it with "
+                    "multipoint.resume(run_dir, problem=...)",
+                    stacklevel=2,
+                )
                 name = None
-        fields = dict(record_format=RECORD_FORMAT, created=time.time(), problem_name=name,
-                      problem_options=options if name is not None else None,
-                      n_measurements=info["n_measurements"], known_optimum=info.get("known_optimum"),
-                      problem=info["problem"], config=info["config"], seeds=info.get("seeds"),
-                      resumed_from=info.get("resumed_from"))
+        fields = dict(
+            record_format=RECORD_FORMAT,
+            created=time.time(),
+            problem_name=name,
+            problem_options=options if name is not None else None,
+            n_measurements=info["n_measurements"],
+            known_optimum=info.get("known_optimum"),
+            problem=info["problem"],
+            config=info["config"],
+            seeds=info.get("seeds"),
+            resumed_from=info.get("resumed_from"),
+        )
         return validate_header(jsonable(fields), f"{self.dir / RUN_FILE} (to be written)")
 
     def on_start(self, info: dict) -> None:
@@ -332,21 +384,37 @@ class RunRecord:
     def on_step(self, report) -> None:
         reason = report.reason if report.reason is None or isinstance(report.reason, str) else str(report.reason)
         measurement = MeasurementLine.of(
-            step=report.step, point=dict(zip(self._names, report.point.tolist())),
-            values=dict(zip(self._obs, report.values.tolist())), reason=reason, time=report.wall_time,
-            measure_seconds=report.measure_time, model_state=report.model_state,
-            measurement_seed=report.measurement_seed)
+            step=report.step,
+            point=dict(zip(self._names, report.point.tolist())),
+            values=dict(zip(self._obs, report.values.tolist())),
+            reason=reason,
+            time=report.wall_time,
+            measure_seconds=report.measure_time,
+            model_state=report.model_state,
+            measurement_seed=report.measurement_seed,
+        )
         info = report.info
         try:
-            estimate = None if report.estimate is None else EstimateLine.of(
-                step=report.step, **report.estimate.as_dict(self._controls))
-            step = StepLine.of(step=report.step, kind=info.kind, acquisition=info.acquisition_value,
-                               timings=info.timings, predicted_mean=info.predicted_mean,
-                               predicted_std=info.predicted_std,
-                               fit=None if info.fit_report is None else [
-                                   dict(asdict(r), observable=self._obs[r.observable]) for r in info.fit_report],
-                               p_success=info.p_success, feasibility_fit=info.feasibility_fit,
-                               samples=info.n_samples, sample_failures=info.sample_failures)
+            estimate = (
+                None
+                if report.estimate is None
+                else EstimateLine.of(step=report.step, **report.estimate.as_dict(self._controls))
+            )
+            step = StepLine.of(
+                step=report.step,
+                kind=info.kind,
+                acquisition=info.acquisition_value,
+                timings=info.timings,
+                predicted_mean=info.predicted_mean,
+                predicted_std=info.predicted_std,
+                fit=None
+                if info.fit_report is None
+                else [dict(asdict(r), observable=self._obs[r.observable]) for r in info.fit_report],
+                p_success=info.p_success,
+                feasibility_fit=info.feasibility_fit,
+                samples=info.n_samples,
+                sample_failures=info.sample_failures,
+            )
         except (RecordError, TypeError):
             self.measurements.append(measurement)  # a line that cannot be written never costs a measurement
             raise
@@ -360,8 +428,9 @@ class RunRecord:
 
     def on_end(self, result) -> None:
         if result.estimate is not None:
-            self.estimates.append(dict(step=int(result.X.shape[0]), final=True,
-                                       **result.estimate.as_dict(self._controls)))
+            self.estimates.append(
+                dict(step=int(result.X.shape[0]), final=True, **result.estimate.as_dict(self._controls))
+            )
         self._close()
 
     def on_stop(self, stop) -> None:
@@ -455,28 +524,38 @@ def read_record(run_dir: str | Path) -> RecordedRun:
     header = load_run(run_dir)
     measured = read_lines(run_dir / "measurements.jsonl", MeasurementLine, header.checksums)
     X, Y, reasons = _check_measurements(run_dir / "measurements.jsonl", measured, header)  # first: the data
-    lines = {name: measured if model is MeasurementLine else read_lines(run_dir / name, model, header.checksums)
-             for name, model in LINE_FILES.items()}
+    lines = {
+        name: measured if model is MeasurementLine else read_lines(run_dir / name, model, header.checksums)
+        for name, model in LINE_FILES.items()
+    }
     n = int(X.shape[0])
     _check_step_lines(run_dir, lines, n)
-    return RecordedRun(run_dir, header, lines, X, Y, reasons,
-                       model_state=measured[-1].model_state if measured else None,
-                       argmins=_argmins(run_dir / "estimates.jsonl", lines["estimates.jsonl"], header.control_names,
-                                        n),
-                       measurement_seeds=[m.measurement_seed for m in measured]
-                       if all(m.seed_recorded for m in measured) else None)
+    return RecordedRun(
+        run_dir,
+        header,
+        lines,
+        X,
+        Y,
+        reasons,
+        model_state=measured[-1].model_state if measured else None,
+        argmins=_argmins(run_dir / "estimates.jsonl", lines["estimates.jsonl"], header.control_names, n),
+        measurement_seeds=[m.measurement_seed for m in measured] if all(m.seed_recorded for m in measured) else None,
+    )
 
 
-def _check_measurements(path: Path, rows: list[MeasurementLine], header: RunHeader
-                        ) -> tuple[Tensor, Tensor, list[str | None]]:
+def _check_measurements(
+    path: Path, rows: list[MeasurementLine], header: RunHeader
+) -> tuple[Tensor, Tensor, list[str | None]]:
     """Joint points ``(n, d)``, observables ``(n, m)`` (NaN for failures) and reasons of checked lines."""
     domain, observables = header.problem.domain, header.problem.observables
     names = header.variable_names
     for i, r in enumerate(rows):
         where = f"{path}, line {i + 1}"
         if r.step != i:
-            raise RecordError(f"{where}: field step: {r.step}, expected {i} (the steps run 0, 1, 2, ... in order: a "
-                              "measurement was lost or recorded twice)")
+            raise RecordError(
+                f"{where}: field step: {r.step}, expected {i} (the steps run 0, 1, 2, ... in order: a "
+                "measurement was lost or recorded twice)"
+            )
         for key, expected in (("point", names), ("values", observables)):
             if set(getattr(r, key)) != set(expected):
                 raise RecordError(f"{where}: field {key}: {sorted(getattr(r, key))}, expected the names {expected}")
@@ -484,11 +563,13 @@ def _check_measurements(path: Path, rows: list[MeasurementLine], header: RunHead
             x, lo, hi = r.point[v.name], v.lower, v.upper
             slack = 1e-9 * (hi - lo)  # as MultipointBAX checks points
             if not lo - slack <= x <= hi + slack:
-                raise RecordError(f"{where}: field point.{v.name}: {json.dumps(x)}, expected a number within "
-                                  f"[{lo}, {hi}]")
+                raise RecordError(
+                    f"{where}: field point.{v.name}: {json.dumps(x)}, expected a number within [{lo}, {hi}]"
+                )
     X = torch.tensor([[r.point[k] for k in names] for r in rows], dtype=torch.float64).reshape(-1, len(names))
-    Y = torch.tensor([[math.nan if r.values[k] is None else r.values[k] for k in observables] for r in rows],
-                     dtype=torch.float64).reshape(-1, len(observables))
+    Y = torch.tensor(
+        [[math.nan if r.values[k] is None else r.values[k] for k in observables] for r in rows], dtype=torch.float64
+    ).reshape(-1, len(observables))
     return X, Y, [r.reason for r in rows]
 
 
@@ -500,16 +581,20 @@ def _check_step_lines(run_dir: Path, lines: dict[str, list], n_measured: int) ->
         last = -1
         for i, r in enumerate(lines[name], start=1):
             if r.step > at_most:
-                raise RecordError(f"{path}, line {i}: field step: {r.step}, expected at most {at_most}: "
-                                  f"measurements.jsonl holds {n_measured} measurements (some were lost?)")
+                raise RecordError(
+                    f"{path}, line {i}: field step: {r.step}, expected at most {at_most}: "
+                    f"measurements.jsonl holds {n_measured} measurements (some were lost?)"
+                )
             if name == "steps.jsonl" and r.step <= last:
-                raise RecordError(f"{path}, line {i}: field step: {r.step} after {last}, expected each step once, "
-                                  "in order")
+                raise RecordError(
+                    f"{path}, line {i}: field step: {r.step} after {last}, expected each step once, in order"
+                )
             last = r.step
 
 
-def _argmins(path: Path, rows: list[EstimateLine], control_names: list[str], n_measured: int
-             ) -> list[tuple[int, Tensor]]:
+def _argmins(
+    path: Path, rows: list[EstimateLine], control_names: list[str], n_measured: int
+) -> list[tuple[int, Tensor]]:
     """The minimiser ``(dc,)`` of each estimate a continuing run would have made before ``n_measured``
     measurements, with the measurement count it was made at (what
     :meth:`multipoint.bax.MultipointBAX.restore_argmins` takes). Records written before estimates kept their
@@ -518,8 +603,10 @@ def _argmins(path: Path, rows: list[EstimateLine], control_names: list[str], n_m
     for i, r in enumerate(rows, start=1):
         argmin = r.argmin if r.argmin is not None else r.controls
         if set(argmin) != set(control_names):
-            raise RecordError(f"{path}, line {i}: field {'argmin' if r.argmin is not None else 'controls'}: "
-                              f"{sorted(argmin)}, expected a number for each of {control_names}")
+            raise RecordError(
+                f"{path}, line {i}: field {'argmin' if r.argmin is not None else 'controls'}: "
+                f"{sorted(argmin)}, expected a number for each of {control_names}"
+            )
         if r.step < n_measured and not r.final:
             out.append((r.step, torch.tensor([argmin[k] for k in control_names], dtype=torch.float64)))
     return out

@@ -64,8 +64,13 @@ class MeasurableFunctions:
     ``measurable`` on every joint point.
     """
 
-    def __init__(self, f: FunctionBatch, measurable: Callable[[Tensor], Tensor], domain: JointDomain,
-                 measurable_grid: Callable[[Tensor, Tensor], Tensor] | None = None):
+    def __init__(
+        self,
+        f: FunctionBatch,
+        measurable: Callable[[Tensor], Tensor],
+        domain: JointDomain,
+        measurable_grid: Callable[[Tensor, Tensor], Tensor] | None = None,
+    ):
         self.f, self.measurable, self.domain = f, measurable, domain
         self.measurable_grid = measurable_grid  # the mask on controls (S or 1, C, dc) x settings (M, dm), if faster
         self.n_samples = f.n_samples
@@ -88,8 +93,9 @@ class MeasurableFunctions:
             S1, C, _ = controls.shape
             M = settings.shape[0]
             domain = self.domain
-            pts = domain.join(controls.unsqueeze(2).expand(S1, C, M, domain.dc),
-                              settings.to(controls).expand(S1, C, M, domain.dm))
+            pts = domain.join(
+                controls.unsqueeze(2).expand(S1, C, M, domain.dc), settings.to(controls).expand(S1, C, M, domain.dm)
+            )
             ok = self.measurable(pts).expand(values.shape[:-1])
         return torch.where(ok.unsqueeze(-1), values, torch.full_like(values, float("nan")))
 
@@ -197,17 +203,20 @@ class MinimiserConfig(StrictConfig):
 
     n_candidates: int = Field(256, ge=1, description="shared Sobol candidates in the control box")
     n_starts: int = Field(4, ge=1, description="best candidates refined by gradient per sample")
-    steps: int = Field(30, ge=0, description="Adam iterations of the refinement in the unit cube (0: candidates "
-                       "only)")
+    steps: int = Field(30, ge=0, description="Adam iterations of the refinement in the unit cube (0: candidates only)")
     lr: float = Field(0.03, gt=0, description="Adam step size in the unit cube")
     method: Literal["auto", "adam", "quadratic"] = Field(
-        "auto", description="refinement: 'quadratic' (trust-region steps on local quadratic models, no gradients: "
+        "auto",
+        description="refinement: 'quadratic' (trust-region steps on local quadratic models, no gradients: "
         "'iterations', 'radius'), 'adam' (projected Adam: 'steps', 'lr'), or 'auto': quadratic up to "
-        f"{QUADRATIC_MAX_DIM} controls, Adam beyond (the quadratic stencil grows as the square of the dimension)")
-    iterations: int = Field(4, ge=0, description="rounds of the quadratic refinement (each evaluates a stencil "
-                            "and a step)")
-    radius: float = Field(0.05, gt=0, le=0.5, description="initial stencil radius of the quadratic refinement "
-                          "(unit cube)")
+        f"{QUADRATIC_MAX_DIM} controls, Adam beyond (the quadratic stencil grows as the square of the dimension)",
+    )
+    iterations: int = Field(
+        4, ge=0, description="rounds of the quadratic refinement (each evaluates a stencil and a step)"
+    )
+    radius: float = Field(
+        0.05, gt=0, le=0.5, description="initial stencil radius of the quadratic refinement (unit cube)"
+    )
 
 
 def minimise_batched(
@@ -249,8 +258,14 @@ def minimise_batched(
     top_vals, top_idx = safe.topk(k, dim=1, largest=False)  # (S, k)
     starts = cand[top_idx]  # (S, k, dc)
     best_x, best_v = starts[:, 0].clone(), top_vals[:, 0].clone()
-    refined = refine(lambda u: objective(domain.controls_from_unit(u)), domain.controls_to_unit(starts), top_vals,
-                     domain.dc, cfg, differentiable)
+    refined = refine(
+        lambda u: objective(domain.controls_from_unit(u)),
+        domain.controls_to_unit(starts),
+        top_vals,
+        domain.dc,
+        cfg,
+        differentiable,
+    )
     if refined is not None:
         u, v = refined  # (S, k, dc), (S, k)
         j = v.argmin(dim=1)
@@ -295,8 +310,13 @@ class ScanResult:
     objective's ``failure_reasons`` (0 where it gave one; ``None``: not said).
     """
 
-    def __init__(self, values: Tensor, points: Tensor | Callable[[], Tensor], observations: Tensor,
-                 failures: Tensor | None = None):
+    def __init__(
+        self,
+        values: Tensor,
+        points: Tensor | Callable[[], Tensor],
+        observations: Tensor,
+        failures: Tensor | None = None,
+    ):
         self.values = values
         self._points = points
         self.observations = observations
@@ -333,8 +353,11 @@ class ScanObjective(VirtualObjective):
     ):
         self.domain = domain
         self.reduce = reduce
-        self.grid = grid_over(domain.measurement_bounds, points_per_dim) if grid is None else torch.as_tensor(
-            grid, dtype=torch.float64)
+        self.grid = (
+            grid_over(domain.measurement_bounds, points_per_dim)
+            if grid is None
+            else torch.as_tensor(grid, dtype=torch.float64)
+        )
         if self.grid.ndim != 2 or self.grid.shape[1] != domain.dm:
             raise ValueError(f"grid: shape {tuple(self.grid.shape)}, expected (M, {domain.dm})")
         self.minimiser = MinimiserConfig.model_validate(minimiser or {})  # also from a dict
@@ -358,7 +381,8 @@ class ScanObjective(VirtualObjective):
                 f"ScanObjective: the reducer {getattr(self.reduce, '__qualname__', self.reduce)!r} failed on scans "
                 f"with settings that could not be measured (NaN rows): {e}. A reducer must leave NaN rows out, or "
                 "take a third argument 'weights' (1 measured, 0 not; see multipoint.virtual.Reducer); "
-                "feasibility.mask_virtual=false runs the samples' scans unmasked") from e
+                "feasibility.mask_virtual=false runs the samples' scans unmasked"
+            ) from e
 
     def scan(self, f: FunctionBatch, controls: Tensor) -> ScanResult:
         """Run the scan at controls ``(S, C, dc)`` on every member of ``f``."""
@@ -386,8 +410,14 @@ class ScanObjective(VirtualObjective):
         controls = _batched_controls(controls, f.n_samples, self.domain.dc)
         keep = controls.shape[0] == 1 and not torch.is_grad_enabled() and not controls.requires_grad
         memo = getattr(self, "_shared_memo", None)
-        if keep and memo is not None and memo[0] is f and memo[1].shape == controls.shape \
-                and memo[1].device == controls.device and torch.equal(memo[1], controls):
+        if (
+            keep
+            and memo is not None
+            and memo[0] is f
+            and memo[1].shape == controls.shape
+            and memo[1].device == controls.device
+            and torch.equal(memo[1], controls)
+        ):
             return memo[2]
         values = self.scan(f, controls).values
         if keep:
@@ -402,13 +432,15 @@ class ScanObjective(VirtualObjective):
             shared = cand.unsqueeze(0)
             at = self.scan(f, shared)
             self._shared_memo = (f, shared.clone(), at.values)
-        best_x, best_v = minimise_batched(lambda c: self.scan(f, c).values, S, domain, self.minimiser, seed,
-                                          candidate_values=at.values)
+        best_x, best_v = minimise_batched(
+            lambda c: self.scan(f, c).values, S, domain, self.minimiser, seed, candidate_values=at.values
+        )
         with torch.no_grad():
             res = self.scan(f, best_x.unsqueeze(1))
         m = res.observations.shape[-1]
-        ex = Execution(best_x, best_v, res.points[:, 0], res.observations[:, 0],
-                       self._sample_failures(best_v, at.failures))
+        ex = Execution(
+            best_x, best_v, res.points[:, 0], res.observations[:, 0], self._sample_failures(best_v, at.failures)
+        )
         return ex.validate(S, domain, m)
 
     def _sample_failures(self, best_values: Tensor, failures: Tensor | None) -> list[str | None] | None:
@@ -419,8 +451,10 @@ class ScanObjective(VirtualObjective):
         counts = torch.nn.functional.one_hot(failures.clamp(0, n - 1).long(), n).sum(1)  # (S, reasons)
         counts[:, 0] = 0
         commonest = counts.argmax(1).tolist()
-        return [None if ok else (self.failure_reasons[i] if i else None)
-                for ok, i in zip(torch.isfinite(best_values).tolist(), commonest)]
+        return [
+            None if ok else (self.failure_reasons[i] if i else None)
+            for ok, i in zip(torch.isfinite(best_values).tolist(), commonest)
+        ]
 
 
 def _takes_weights(reduce: Reducer) -> bool:
@@ -504,8 +538,15 @@ class ScanEvaluator:
         t = ((q - self._lo) / self._h).clamp(0.0, G - 1.0)
         i = t.detach().floor().clamp(1, G - 3)  # cell start, kept off the ends so 4 neighbours exist
         u = t - i  # in [-1, 2] at the ends (mild extrapolation of the end cubic), [0, 1] inside
-        w = torch.stack([(-u**3 + 2 * u**2 - u) / 2, (3 * u**3 - 5 * u**2 + 2) / 2,
-                         (-3 * u**3 + 4 * u**2 + u) / 2, (u**3 - u**2) / 2], -1)  # (S, C, M, 4)
+        w = torch.stack(
+            [
+                (-(u**3) + 2 * u**2 - u) / 2,
+                (3 * u**3 - 5 * u**2 + 2) / 2,
+                (-3 * u**3 + 4 * u**2 + u) / 2,
+                (u**3 - u**2) / 2,
+            ],
+            -1,
+        )  # (S, C, M, 4)
         idx = (i.long().unsqueeze(-1) + torch.arange(-1, 3, device=i.device)).clamp(0, G - 1)  # (S, C, M, 4)
         S, C, M = idx.shape[:3]
         # gathered along the grid axis of V itself: its gradient is a scatter into (S, C, G, m), not into an

@@ -10,5 +10,4 @@ from .bo import BOConfig, run_bo
 from .curve import BaselineCurve, QueryRecord, accept_query
 from .nelder_mead import NelderMeadConfig, run_nelder_mead
 
-__all__ = ["BOConfig", "BaselineCurve", "NelderMeadConfig", "QueryRecord", "accept_query", "run_bo",
-           "run_nelder_mead"]
+__all__ = ["BOConfig", "BaselineCurve", "NelderMeadConfig", "QueryRecord", "accept_query", "run_bo", "run_nelder_mead"]

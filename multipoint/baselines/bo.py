@@ -49,11 +49,11 @@ class BOConfig(StrictConfig):
     n_initial: uniform random queries before the GP (the paper: 3). kappa: UCB exploration weight in the
     ``BayesianOptimization`` convention (botorch ``beta = kappa**2``). num_restarts, raw_samples: botorch
     ``optimize_acqf`` settings (the fitted surrogate's acquisition search). max_relative_uncertainty:
-    refuse values reported as more uncertain than this fraction. refused_radius: unit-cube distance within which a candidate counts as a refused point.
+    refuse values reported as more uncertain than this fraction. refused_radius: unit-cube distance within which a
+    candidate counts as a refused point.
     surrogate: ``"fitted"`` (a botorch GP with every hyperparameter and the noise fitted) or ``"package"``
     (the paper's package's near-noiseless GP; see the module docstring).
     """
-
 
     n_initial: int = Field(3, ge=1)
     kappa: float = Field(2.0, ge=0)
@@ -118,8 +118,9 @@ def _package_lengthscale(Z: Tensor, y: Tensor, generator: torch.Generator) -> fl
 
     lo, hi = (math.log(b) for b in PACKAGE_LENGTHSCALE_BOUNDS)
     starts = [0.0] + (lo + (hi - lo) * torch.rand(PACKAGE_RESTARTS, generator=generator, dtype=Z.dtype)).tolist()
-    best = min((minimize(neg_lml, [s], jac=True, method="L-BFGS-B", bounds=[(lo, hi)]) for s in starts),
-               key=lambda r: r.fun)
+    best = min(
+        (minimize(neg_lml, [s], jac=True, method="L-BFGS-B", bounds=[(lo, hi)]) for s in starts), key=lambda r: r.fun
+    )
     return math.exp(float(best.x[0]))
 
 
@@ -138,8 +139,14 @@ def _package_gp(U: Tensor, y: Tensor, ranges: Tensor, generator: torch.Generator
     length = _package_lengthscale(U * ranges, y_n, generator)
     kernel = RBFKernel(ard_num_dims=U.shape[-1])
     kernel.lengthscale = (length / ranges).to(U)
-    model = SingleTaskGP(U, y_n.unsqueeze(-1), train_Yvar=torch.full_like(y_n, PACKAGE_ALPHA).unsqueeze(-1),
-                         covar_module=kernel, mean_module=ZeroMean(), outcome_transform=None)
+    model = SingleTaskGP(
+        U,
+        y_n.unsqueeze(-1),
+        train_Yvar=torch.full_like(y_n, PACKAGE_ALPHA).unsqueeze(-1),
+        covar_module=kernel,
+        mean_module=ZeroMean(),
+        outcome_transform=None,
+    )
     return model.eval()
 
 
@@ -157,7 +164,7 @@ def _package_candidates(acq, dc: int, generator: torch.Generator) -> tuple[Tenso
     starts = torch.rand(PACKAGE_ACQ_STARTS, 1, dc, generator=generator, dtype=torch.float64)
     cand, vals = gen_candidates_scipy(starts, acq, lower_bounds=0.0, upper_bounds=1.0)
     best = int(v.argmax())
-    return torch.cat([X[best], cand.reshape(-1, dc)]), torch.cat([v[best:best + 1], vals.reshape(-1)])
+    return torch.cat([X[best], cand.reshape(-1, dc)]), torch.cat([v[best : best + 1], vals.reshape(-1)])
 
 
 def _next_point(model, dc: int, config: BOConfig, refused: Tensor, seed: int) -> Tensor | None:
@@ -172,9 +179,15 @@ def _next_point(model, dc: int, config: BOConfig, refused: Tensor, seed: int) ->
             cand, vals = _package_candidates(acq, dc, torch.Generator().manual_seed(seed))
         else:
             bounds = torch.stack([torch.zeros(dc), torch.ones(dc)]).to(torch.float64)
-            cand, vals = optimize_acqf(acq, bounds, q=1, num_restarts=config.num_restarts,
-                                       raw_samples=config.raw_samples, return_best_only=False,
-                                       options={"seed": seed})
+            cand, vals = optimize_acqf(
+                acq,
+                bounds,
+                q=1,
+                num_restarts=config.num_restarts,
+                raw_samples=config.raw_samples,
+                return_best_only=False,
+                options={"seed": seed},
+            )
     cand = cand.reshape(-1, dc).detach()
     order = torch.argsort(vals.reshape(-1).detach(), descending=True)
     for i in order.tolist():
@@ -213,8 +226,11 @@ def run_bo(problem: MultipointProblem, budget: int, config: BOConfig | None = No
             u = None
             if len(y_ok) >= max(config.n_initial, 2) and step >= config.n_initial:
                 U_fit, y_fit = torch.stack(U_ok), torch.tensor(y_ok, dtype=torch.float64)
-                model = (_fit_gp(U_fit, y_fit) if config.surrogate == "fitted"
-                         else _package_gp(U_fit, y_fit, ranges, fit_gen))
+                model = (
+                    _fit_gp(U_fit, y_fit)
+                    if config.surrogate == "fitted"
+                    else _package_gp(U_fit, y_fit, ranges, fit_gen)
+                )
                 R = torch.stack(refused) if refused else torch.empty(0, dc, dtype=torch.float64)
                 u = _next_point(model, dc, config, R, seed=config.seed * 100_003 + step)
             if u is None:  # initial design, too few accepted values, or every candidate refused

@@ -60,9 +60,14 @@ class BaselineCurve:
 
     def as_dict(self) -> dict:
         """JSON-ready lists (NaN kept as float nan; serialise with ``allow_nan``)."""
-        return dict(measurements=self.measurements.tolist(), best_controls=self.best_controls.tolist(),
-                    best_measured=self.best_measured.tolist(), best_true=self.best_true.tolist(),
-                    n_failed=sum(not q.accepted for q in self.queries), n_queries=len(self.queries))
+        return dict(
+            measurements=self.measurements.tolist(),
+            best_controls=self.best_controls.tolist(),
+            best_measured=self.best_measured.tolist(),
+            best_true=self.best_true.tolist(),
+            n_failed=sum(not q.accepted for q in self.queries),
+            n_queries=len(self.queries),
+        )
 
 
 class CurveRecorder:

@@ -28,7 +28,6 @@ class NelderMeadConfig(StrictConfig):
     the query reports an ``uncertainty`` (a refused value also gets ``failure_value``).
     """
 
-
     initial_step: float = Field(0.1, gt=0, le=0.5)
     xatol: float = Field(1e-4, gt=0)
     fatol: float = Field(0.0, ge=0)
@@ -80,9 +79,20 @@ def run_nelder_mead(problem: MultipointProblem, budget: int, config: NelderMeadC
         return float(query.value) if ok else config.failure_value
 
     try:
-        minimize(objective, x0, method="Nelder-Mead", bounds=[(0.0, 1.0)] * dc,
-                 options=dict(initial_simplex=_initial_simplex(x0, config.initial_step), xatol=config.xatol,
-                              fatol=config.fatol, maxfev=10**9, maxiter=10**9, adaptive=dc > 3))
+        minimize(
+            objective,
+            x0,
+            method="Nelder-Mead",
+            bounds=[(0.0, 1.0)] * dc,
+            options=dict(
+                initial_simplex=_initial_simplex(x0, config.initial_step),
+                xatol=config.xatol,
+                fatol=config.fatol,
+                maxfev=10**9,
+                maxiter=10**9,
+                adaptive=dc > 3,
+            ),
+        )
     except _BudgetSpent:
         pass
     return rec.curve()

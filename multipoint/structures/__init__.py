@@ -16,10 +16,20 @@ A new structure is one :class:`MeasurementStructure` subclass decorated with :fu
 """
 
 from .base import STRUCTURES, MeasurementStructure, ObservablePaths, register_structure, structure_class
+from .features import FeatureStructure
+from .polynomial import PolynomialStructure, QuadraticStructure
+
 # imported in the order the registry lists them
 from .stationary import StationaryStructure  # noqa: I001
-from .polynomial import PolynomialStructure, QuadraticStructure
-from .features import FeatureStructure
 
-__all__ = ["STRUCTURES", "FeatureStructure", "MeasurementStructure", "ObservablePaths", "PolynomialStructure",
-           "QuadraticStructure", "StationaryStructure", "register_structure", "structure_class"]
+__all__ = [
+    "STRUCTURES",
+    "FeatureStructure",
+    "MeasurementStructure",
+    "ObservablePaths",
+    "PolynomialStructure",
+    "QuadraticStructure",
+    "StationaryStructure",
+    "register_structure",
+    "structure_class",
+]

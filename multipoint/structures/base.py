@@ -63,8 +63,10 @@ def structure_class(name: str) -> type["MeasurementStructure"]:
     try:
         return STRUCTURES[name]
     except KeyError:
-        raise ValueError(f"measurement_kernel={name!r}: expected one of the registered measurement structures "
-                         f"({', '.join(STRUCTURES)})") from None
+        raise ValueError(
+            f"measurement_kernel={name!r}: expected one of the registered measurement structures "
+            f"({', '.join(STRUCTURES)})"
+        ) from None
 
 
 class MeasurementStructure:
@@ -85,8 +87,13 @@ class MeasurementStructure:
     outputscale: float | None
 
     @classmethod
-    def for_observable(cls, domain: "JointDomain", config: "ModelConfig", observable: int,
-                       measurement_features: Callable[[Tensor], Tensor] | None) -> "MeasurementStructure":
+    def for_observable(
+        cls,
+        domain: "JointDomain",
+        config: "ModelConfig",
+        observable: int,
+        measurement_features: Callable[[Tensor], Tensor] | None,
+    ) -> "MeasurementStructure":
         """The unfitted structure of observable ``observable`` (``measurement_features``: physical settings
         ``(..., dm)`` -> ``(..., m, F)``, the problem's, or ``None``). Raises ``ValueError`` for a domain or
         problem the structure cannot serve."""
@@ -124,14 +131,21 @@ class MeasurementStructure:
         return {}
 
     # -- pathwise samples --------------------------------------------------------------------------------
-    def pathwise(self, state: "ExactGPState", n_samples: int, n_features: int, generator: torch.Generator,
-                 grid_dtype: torch.dtype = torch.float64) -> "ObservablePaths":
+    def pathwise(
+        self,
+        state: "ExactGPState",
+        n_samples: int,
+        n_features: int,
+        generator: torch.Generator,
+        grid_dtype: torch.dtype = torch.float64,
+    ) -> "ObservablePaths":
         """``n_samples`` posterior functions of the observable of ``state`` (drawn from ``generator``);
         ``grid_dtype``: precision of the feature sums on scan grids, where the structure uses it."""
         raise NotImplementedError
 
-    def update_on_grid(self, state: "ExactGPState", Uc: Tensor, Uz: Tensor, ci: list[int], mi: list[int],
-                       v: Tensor) -> Tensor:
+    def update_on_grid(
+        self, state: "ExactGPState", Uc: Tensor, Uz: Tensor, ci: list[int], mi: list[int], v: Tensor
+    ) -> Tensor:
         """Matheron's data update ``sum_n k((c, z), U_n) v[s, n]`` on a grid: ``(S, C, M)`` for unit-cube
         controls ``Uc (S or 1, C, dc)``, settings ``Uz (M, dm)``, joint columns ``ci``/``mi`` of each group
         and weights ``v (S, n)``. Structures with a separable kernel override this with the factorised sum."""
@@ -210,6 +224,8 @@ def random_phases(n_features: int, gen: torch.Generator, *batch: int) -> Tensor:
 def control_and_measurement_dims(name: str, domain: "JointDomain") -> tuple[list[int], list[int]]:
     """The joint columns of the controls and of the single measurement variable a structure ``name`` needs."""
     if domain.dm != 1:
-        raise ValueError(f"measurement_kernel={name!r}: needs exactly one measurement variable, the domain "
-                         f"has {domain.dm} ({', '.join(domain.measurement_names)})")
+        raise ValueError(
+            f"measurement_kernel={name!r}: needs exactly one measurement variable, the domain "
+            f"has {domain.dm} ({', '.join(domain.measurement_names)})"
+        )
     return list(domain.control_index), list(domain.measurement_index)

@@ -16,8 +16,15 @@ import torch
 from torch import Tensor
 
 from ..kernels import gpytorch_kernel, kernel_matrix, spectral_frequencies
-from .base import (MAX_BLOCK, MeasurementStructure, ObservablePaths, control_and_measurement_dims, random_phases,
-                   register_structure, update_weights)
+from .base import (
+    MAX_BLOCK,
+    MeasurementStructure,
+    ObservablePaths,
+    control_and_measurement_dims,
+    random_phases,
+    register_structure,
+    update_weights,
+)
 
 
 @register_structure
@@ -62,12 +69,16 @@ class FeatureStructure(MeasurementStructure):
         grid = lo + torch.linspace(0, 1, 257, dtype=torch.float64).unsqueeze(-1) * (hi - lo)
         phi = torch.as_tensor(features(grid), dtype=torch.float64)
         if phi.ndim != 2 or phi.shape[0] != grid.shape[0] or not torch.isfinite(phi).all():
-            raise ValueError(f"measurement_features: {tuple(phi.shape)} values on {grid.shape[0]} settings, "
-                             "expected finite (M, F) per observable")
+            raise ValueError(
+                f"measurement_features: {tuple(phi.shape)} values on {grid.shape[0]} settings, "
+                "expected finite (M, F) per observable"
+            )
         scale = phi.abs().amax(0)
         if (scale <= 0).any():
-            raise ValueError(f"measurement_features: feature(s) {(scale <= 0).nonzero().flatten().tolist()} "
-                             "vanish over the whole measurement range")
+            raise ValueError(
+                f"measurement_features: feature(s) {(scale <= 0).nonzero().flatten().tolist()} "
+                "vanish over the whole measurement range"
+            )
         return cls(kernel, features, lo, hi, scale, list(domain.control_index), list(domain.measurement_index))
 
     @property
@@ -112,8 +123,9 @@ class FeatureStructure(MeasurementStructure):
 
         parts = []
         for i in range(self.n_features):
-            scaled = ScaleKernel(gpytorch_kernel(self.kernel, **lengthscale_kwargs),
-                                 outputscale_prior=LogNormalPrior(0.0, 1.0))
+            scaled = ScaleKernel(
+                gpytorch_kernel(self.kernel, **lengthscale_kwargs), outputscale_prior=LogNormalPrior(0.0, 1.0)
+            )
             scaled.outputscale = 1.0 / self.n_features
             parts.append(scaled * FeatureColumn(i, active_dims=self.measurement_dims))
         return AdditiveKernel(*parts)
@@ -121,8 +133,11 @@ class FeatureStructure(MeasurementStructure):
     def freeze(self, covar) -> "FeatureStructure":
         scaled = [part.kernels[0] for part in covar.kernels]
         return self.fitted(
-            lengthscales=torch.stack([k.base_kernel.lengthscale.detach().reshape(-1) for k in scaled]).to(torch.float64),
-            outputscales=torch.stack([k.outputscale.detach().reshape(()) for k in scaled]).to(torch.float64))
+            lengthscales=torch.stack([k.base_kernel.lengthscale.detach().reshape(-1) for k in scaled]).to(
+                torch.float64
+            ),
+            outputscales=torch.stack([k.outputscale.detach().reshape(()) for k in scaled]).to(torch.float64),
+        )
 
     def k(self, A: Tensor, B: Tensor) -> Tensor:
         pa, pb = self.phi(A[..., self.measurement_dims]), self.phi(B[..., self.measurement_dims])
@@ -130,7 +145,7 @@ class FeatureStructure(MeasurementStructure):
         out = 0.0
         for i in range(self.n_features):  # F is a handful: loop over features, batched over everything else
             kc = kernel_matrix(self.kernel, Ac, Bc, self.lengthscales[i], self.outputscales[i])
-            out = out + kc * pa[..., :, i:i + 1] * pb[..., i].unsqueeze(-2)
+            out = out + kc * pa[..., :, i : i + 1] * pb[..., i].unsqueeze(-2)
         return out
 
     def prior_variance(self, A: Tensor) -> Tensor:
@@ -148,7 +163,9 @@ class FeatureStructure(MeasurementStructure):
         phi_z, phi_n = self.phi(Uz), self.phi(state.U[:, mi])  # (M, P), (n, P)
         hs = []
         for i in range(self.n_features):
-            Kc = kernel_matrix(self.kernel, Uc, state.U[:, ci], self.lengthscales[i], self.outputscales[i])  # (S', C, n)
+            Kc = kernel_matrix(
+                self.kernel, Uc, state.U[:, ci], self.lengthscales[i], self.outputscales[i]
+            )  # (S', C, n)
             wv = phi_n[:, i] * v  # (S, n)
             hs.append((Kc @ wv.unsqueeze(-1)).squeeze(-1) if Kc.shape[0] == v.shape[0] else (Kc[0] @ wv.T).T)
         h = torch.stack(hs, -1)  # (S, C, P)
@@ -164,8 +181,9 @@ class FeaturePaths(ObservablePaths):
         ff = state.structure
         self.ci, self.mi = ff.control_dims, ff.measurement_dims
         P = ff.n_features
-        self.W = torch.stack([spectral_frequencies(state.kernel, F, len(self.ci), ff.lengthscales[i], gen)
-                              for i in range(P)])  # (P, F, dc)
+        self.W = torch.stack(
+            [spectral_frequencies(state.kernel, F, len(self.ci), ff.lengthscales[i], gen) for i in range(P)]
+        )  # (P, F, dc)
         self.b = random_phases(F, gen, P)
         self.w = torch.randn(S, P, F, generator=gen, dtype=torch.float64, device=gen.device)
         self.amp = (2.0 * ff.outputscales / F).sqrt()  # (P,)
@@ -178,10 +196,13 @@ class FeaturePaths(ObservablePaths):
         chunk = max(1, MAX_BLOCK // (self.w.shape[0] * P * F))
         out = []
         for i in range(0, flat.shape[1], chunk):  # bounded memory: S x chunk x P x F at once
-            phase = torch.einsum("snd,pfd->snpf", flat[:, i:i + chunk], self.W) + self.b
+            phase = torch.einsum("snd,pfd->snpf", flat[:, i : i + chunk], self.W) + self.b
             cos = torch.cos(phase)
-            g = (torch.einsum("snpf,spf->snp", cos.expand(self.w.shape[0], *cos.shape[1:]), self.w)
-                 if cos.shape[0] == 1 else torch.einsum("snpf,spf->snp", cos, self.w))
+            g = (
+                torch.einsum("snpf,spf->snp", cos.expand(self.w.shape[0], *cos.shape[1:]), self.w)
+                if cos.shape[0] == 1
+                else torch.einsum("snpf,spf->snp", cos, self.w)
+            )
             out.append(g * self.amp)
         return torch.cat(out, 1).reshape(self.w.shape[0], *Uc.shape[1:-1], P)
 

@@ -16,8 +16,14 @@ import torch
 from torch import Tensor
 
 from ..kernels import gpytorch_kernel, kernel_matrix, spectral_frequencies
-from .base import (MeasurementStructure, ObservablePaths, control_and_measurement_dims, random_phases,
-                   register_structure, update_weights)
+from .base import (
+    MeasurementStructure,
+    ObservablePaths,
+    control_and_measurement_dims,
+    random_phases,
+    register_structure,
+    update_weights,
+)
 
 
 @register_structure
@@ -67,9 +73,12 @@ class PolynomialStructure(MeasurementStructure):
 
     def freeze(self, covar) -> "PolynomialStructure":
         stationary, poly = covar.base_kernel.kernels
-        return self.fitted(offset=float(poly.offset.detach().reshape(-1)[0]), power=int(poly.power),
-                           lengthscale=stationary.lengthscale.detach().reshape(-1).to(torch.float64),
-                           outputscale=float(covar.outputscale.detach()))
+        return self.fitted(
+            offset=float(poly.offset.detach().reshape(-1)[0]),
+            power=int(poly.power),
+            lengthscale=stationary.lengthscale.detach().reshape(-1).to(torch.float64),
+            outputscale=float(covar.outputscale.detach()),
+        )
 
     def factor(self, A: Tensor, B: Tensor) -> Tensor:
         """``(a b + offset)^power`` for ``A (..., a, 1)``, ``B (..., b, 1)``: ``(..., a, b)``."""
@@ -130,7 +139,9 @@ class PolynomialPaths(ObservablePaths):
         self.ci, self.mi = q.control_dims, q.measurement_dims
         self.W = spectral_frequencies(state.kernel, F, len(self.ci), state.lengthscale, gen)  # (F, dc)
         self.b = random_phases(F, gen)
-        self.w = torch.randn(S, q.power + 1, F, generator=gen, dtype=torch.float64, device=gen.device)  # an RFF function per feature
+        self.w = torch.randn(
+            S, q.power + 1, F, generator=gen, dtype=torch.float64, device=gen.device
+        )  # an RFF function per feature
         self.scale = math.sqrt(2.0 * state.outputscale / F)
         self.v = update_weights(state, self.prior(state.U.unsqueeze(0)), gen)
 

@@ -43,14 +43,17 @@ class StationaryStructure(MeasurementStructure):
         from gpytorch.kernels import ScaleKernel
         from gpytorch.priors import LogNormalPrior
 
-        covar = ScaleKernel(gpytorch_kernel(self.kernel, **lengthscale_kwargs),
-                            outputscale_prior=LogNormalPrior(0.0, 1.0))
+        covar = ScaleKernel(
+            gpytorch_kernel(self.kernel, **lengthscale_kwargs), outputscale_prior=LogNormalPrior(0.0, 1.0)
+        )
         covar.outputscale = 1.0
         return covar
 
     def freeze(self, covar) -> "StationaryStructure":
-        return self.fitted(lengthscale=covar.base_kernel.lengthscale.detach().reshape(-1).to(torch.float64),
-                           outputscale=float(covar.outputscale.detach()))
+        return self.fitted(
+            lengthscale=covar.base_kernel.lengthscale.detach().reshape(-1).to(torch.float64),
+            outputscale=float(covar.outputscale.detach()),
+        )
 
     def k(self, A: Tensor, B: Tensor) -> Tensor:
         return kernel_matrix(self.kernel, A, B, self.lengthscale, self.outputscale)
@@ -94,7 +97,7 @@ class StationaryPaths(ObservablePaths):
         out = []
         chunk = max(1, MAX_BLOCK // self.W.shape[0])
         for i in range(0, U.shape[0], chunk):
-            out.append(self._features(U[i:i + chunk]) @ self.w.T)  # (c, S)
+            out.append(self._features(U[i : i + chunk]) @ self.w.T)  # (c, S)
         return torch.cat(out, 0).T
 
     def prior(self, U: Tensor) -> Tensor:
@@ -104,7 +107,7 @@ class StationaryPaths(ObservablePaths):
         chunk = max(1, MAX_BLOCK // (S * F))
         parts = []
         for i in range(0, U.shape[1], chunk):
-            Ui = U[:, i:i + chunk]
+            Ui = U[:, i : i + chunk]
             parts.append((self._features(Ui) * self.w.unsqueeze(1)).sum(-1))  # (S, c)
         return torch.cat(parts, 1)
 
@@ -122,8 +125,14 @@ class StationaryPaths(ObservablePaths):
         """``cos`` and ``sin`` ``(M, F)`` of the settings' phases, in ``grid_dtype``. A scan evaluates the same
         settings grid at every refinement step of the minimiser: the last grid's are kept and reused."""
         key = getattr(self, "_z_cache", None)
-        if key is not None and key[0] == mi and key[1].shape == Uz.shape and key[1].device == Uz.device \
-                and not Uz.requires_grad and torch.equal(key[1], Uz):
+        if (
+            key is not None
+            and key[0] == mi
+            and key[1].shape == Uz.shape
+            and key[1].device == Uz.device
+            and not Uz.requires_grad
+            and torch.equal(key[1], Uz)
+        ):
             return key[2], key[3]
         bz = Uz @ self.W[:, mi].T  # (M, F)
         cos_z, sin_z = torch.cos(bz).to(self.grid_dtype), torch.sin(bz).to(self.grid_dtype)
