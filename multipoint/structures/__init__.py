@@ -16,11 +16,13 @@ A new structure is one :class:`MeasurementStructure` subclass decorated with :fu
 """
 
 from .base import STRUCTURES, MeasurementStructure, ObservablePaths, register_structure, structure_class
-from .features import FeatureStructure
-from .polynomial import PolynomialStructure, QuadraticStructure
 
-# imported in the order the registry lists them
-from .stationary import StationaryStructure  # noqa: I001
+# imported in the order the registry lists them (registration is the import's side effect)
+# isort: off
+from .stationary import StationaryStructure
+from .polynomial import PolynomialStructure, QuadraticStructure
+from .features import FeatureStructure
+# isort: on
 
 __all__ = [
     "STRUCTURES",
