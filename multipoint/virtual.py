@@ -372,7 +372,7 @@ class ScanObjective(VirtualObjective):
         if self._takes_weights:
             filled = torch.where(measured.unsqueeze(-1), observations, torch.zeros_like(observations))
             return self.reduce(settings, filled, weights=measured.to(observations.dtype))  # type: ignore[call-arg]
-        if bool(measured.all()):
+        if bool(measured.all()):  # an error on fully measured scans is the reducer's own: passed on unchanged
             return self.reduce(settings, observations)
         try:
             return self.reduce(settings, observations)
