@@ -96,7 +96,7 @@ class Collector:
 
 def score(bax, problem, est, n: int, fresh_samples: int, inflate: tuple[float, ...], z_pred) -> dict:
     """One estimate made with ``n`` measurements: its intervals, the truth, and the diagnostics above."""
-    from multipoint.samples import PathwiseSamples, PosteriorMean
+    from multipoint.model.samples import PathwiseSamples, PosteriorMean
 
     vo, controls = problem.virtual_objective, est.controls.reshape(1, -1)
     true = float(problem.true_objective(controls)[0])
@@ -170,7 +170,7 @@ def run_one(problem_name: str, seed: int, budget: int, every: int, after: int, f
             inflate: tuple[float, ...], model: dict | None = None) -> dict:
     """One BAX run of ``problem_name`` with ``seed`` (``model``: other ``ModelConfig`` fields), its scored
     estimates."""
-    from multipoint.bax import MultipointBAX
+    from multipoint.optimiser.bax import MultipointBAX
 
     noise, _ = PROBLEMS[problem_name]
     spec = with_model(RunSpec("bax", problem_name, noise, seed, budget), model)
@@ -197,7 +197,7 @@ def replay_one(run: dict, at: list[int], fresh_samples: int, inflate: tuple[floa
     feeds a suggestion, so the measurements are the ones the run made). No prediction errors (``z_pred``).
     ``model``: other ``ModelConfig`` fields for the refits (an ablation on the same measurements).
     """
-    from multipoint.bax import MultipointBAX
+    from multipoint.optimiser.bax import MultipointBAX
 
     X, Y = recorded_measurements(run)
     spec = with_model(RunSpec(**run["spec"]), model)
@@ -362,7 +362,7 @@ def main(argv=None) -> int:
         print(md)
         return 0
     torch.set_num_threads(1)
-    from multipoint.runtime import keep_freed_memory
+    from multipoint.common.runtime import keep_freed_memory
 
     keep_freed_memory()
     record = args.record or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "paper.json")

@@ -55,7 +55,7 @@ def diagnose(run: dict, at: int | None = None, n_samples: int = 256, seed: int =
 
     ``model``: ``ModelConfig`` fields replacing the run's (``None``: the run's own model).
     """
-    from multipoint.samples import PathwiseSamples
+    from multipoint.model.samples import PathwiseSamples
 
     X, Y = recorded_measurements(run)
     n = X.shape[0] if at is None else int(at)
@@ -100,7 +100,7 @@ def diagnose(run: dict, at: int | None = None, n_samples: int = 256, seed: int =
 
 def _fitted(problem, spec: RunSpec, X, Y, model: dict | None):
     """A :class:`MultipointBAX` of the run's settings (``model``: other ``ModelConfig`` fields) fitted to ``X, Y``."""
-    from multipoint.bax import MultipointBAX
+    from multipoint.optimiser.bax import MultipointBAX
 
     config = bax_config(spec)
     if model:

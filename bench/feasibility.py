@@ -50,8 +50,8 @@ def stays_within(steps: list[int], ratios: list[float], tol: float) -> float:
 
 
 def run_one(problem_name: str, seed: int, arm: str, n: int, options: dict, bax: dict) -> dict:
-    from multipoint.bax import BAXConfig, MultipointBAX
-    from multipoint.registry import make_problem
+    from multipoint.optimiser.bax import BAXConfig, MultipointBAX
+    from multipoint.contract.registry import make_problem
 
     problem = make_problem(problem_name, **{**options, "seed": seed})
     arm_settings = {"enabled": arm != "off", **({"mask_virtual": False} if arm == "unmasked" else {})}

@@ -4,7 +4,7 @@ Both are fitted on ``n`` uniform points of the toy-cutoff joint domain (3-d, uni
 above the cutoff ``z > 1.8 - 1.2 x1``, 20% of the domain) labelled 1 (success) / 0 (failure), and scored by
 the log loss on 4000 held-out uniform points; fit time is wall time on one thread. Seeds 0-4 per size.
 
-- ``laplace``: :class:`multipoint.feasibility.LaplaceGPClassifier` (probit, Laplace, evidence-fitted ARD RBF);
+- ``laplace``: :class:`multipoint.model.feasibility.LaplaceGPClassifier` (probit, Laplace, evidence-fitted ARD RBF);
 - ``variational``: gpytorch ``ApproximateGP`` with a Cholesky variational distribution whose inducing points
   are the training points (learned), a constant mean, a scaled ARD RBF kernel and ``BernoulliLikelihood``,
   200 Adam steps (lr 0.05) on the variational ELBO; priors as Laplace's.
@@ -24,7 +24,7 @@ from pathlib import Path
 
 import torch
 
-from multipoint.feasibility import LaplaceGPClassifier
+from multipoint.model.feasibility import LaplaceGPClassifier
 
 OUT = Path(__file__).resolve().parent / "results"
 

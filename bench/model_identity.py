@@ -46,9 +46,9 @@ def _model_numbers(structure: str, noise: str, kernel: str) -> dict:
     import torch
 
     from multipoint import JointDomain, control, measurement
-    from multipoint.acquisition import PathEIG, PredictiveEntropy
-    from multipoint.model import ModelConfig, ObservableModel
-    from multipoint.samples import PathwiseSamples, PosteriorMean
+    from multipoint.optimiser.acquisition import PathEIG, PredictiveEntropy
+    from multipoint.model.observable import ModelConfig, ObservableModel
+    from multipoint.model.samples import PathwiseSamples, PosteriorMean
 
     dom = JointDomain([control("a", -1.0, 1.0), control("c", 0.0, 1.0), measurement("z", -2.0, 2.0)])
 
@@ -100,7 +100,7 @@ def _run_numbers(name: str, work: Path) -> dict:
     cfg = work / "features.json"
     cfg.write_text(json.dumps({"bax": {"model": {"measurement_kernel": "features"}}}))
     extra = [a.format(config=cfg) for a in RUNS[name]]
-    code = "import sys; from multipoint.cli import main; sys.exit(main(sys.argv[1:]))"
+    code = "import sys; from multipoint.cli.main import main; sys.exit(main(sys.argv[1:]))"
     # cwd: not this checkout, whose multipoint ``-c`` would import ahead of PYTHONPATH's
     subprocess.run([sys.executable, "-c", code, "run", problem, "-n", "15", "--seed", "3", "--out", str(out_dir),
                     "-q", *extra], check=True, env=os.environ.copy(), cwd=work)

@@ -23,9 +23,9 @@ import json
 
 import torch
 
-from multipoint.model import ModelConfig, ObservableModel
-from multipoint.registry import make_problem
-from multipoint.samples import PosteriorMean
+from multipoint.model.observable import ModelConfig, ObservableModel
+from multipoint.contract.registry import make_problem
+from multipoint.model.samples import PosteriorMean
 
 
 def landscape_quality(problem, n: int, seed: int, model: ModelConfig, n_controls: int = 256) -> dict:

@@ -108,7 +108,7 @@ class RunSpec:
 
 def make_benchmark_problem(spec: RunSpec):
     """The problem of ``spec``; its noise stream is seeded by the run seed (each seed sees other noise)."""
-    from multipoint.registry import make_problem
+    from multipoint.contract.registry import make_problem
 
     options = {**(spec.problem_options or {}),
                ABSOLUTE_NOISE_OPTION.get(spec.problem, "relative_noise"): spec.noise, "seed": 10_000 + spec.seed}
@@ -157,7 +157,7 @@ def check_problems(specs: list[RunSpec]) -> dict:
 
 def bax_config(spec: RunSpec):
     """The :class:`BAXConfig` of a BAX run spec."""
-    from multipoint.bax import BAXConfig
+    from multipoint.optimiser.bax import BAXConfig
 
     return BAXConfig.model_validate({**spec.bax.get("config", {}), "seed": spec.seed,
                                      "n_initial": spec.bax.get("n_initial", 10),
@@ -245,8 +245,8 @@ def replay_one(run: dict, update: dict, variant: str | None) -> dict:
     """
     import torch
 
-    from multipoint.bax import MultipointBAX
-    from multipoint.runtime import keep_freed_memory
+    from multipoint.optimiser.bax import MultipointBAX
+    from multipoint.common.runtime import keep_freed_memory
 
     torch.set_num_threads(1)
     keep_freed_memory()
@@ -283,7 +283,7 @@ def reaverage_one(run: dict, halflife: float, variant: str | None) -> dict:
     """
     import torch
 
-    from multipoint.bax import recency_weighted_mean
+    from multipoint.optimiser.bax import recency_weighted_mean
 
     t0 = time.perf_counter()
     spec = RunSpec(**run["spec"])
@@ -333,7 +333,7 @@ def run_one(spec: RunSpec) -> dict:
     """Run ``spec`` (in a Dask worker) and return its curve: measurements ``(T,)`` and true/optimum ``(T,)``."""
     import torch
 
-    from multipoint.runtime import keep_freed_memory
+    from multipoint.common.runtime import keep_freed_memory
 
     torch.set_num_threads(1)  # one run per worker process; the workers already fill the cores
     keep_freed_memory()  # Dask's workers trim the heap eagerly: a BAX step then runs about 1.8x slower
@@ -342,7 +342,7 @@ def run_one(spec: RunSpec) -> dict:
     opt = float(problem.optimum.value)
     extra: dict = {}
     if spec.algorithm == "bax":
-        from multipoint.bax import MultipointBAX
+        from multipoint.optimiser.bax import MultipointBAX
 
         bax = MultipointBAX.for_problem(problem, bax_config(spec))
         res = bax.run(problem, spec.budget, estimate_every=spec.bax.get("estimate_every", 1))
@@ -374,7 +374,7 @@ FLAG_OF_BAX_FIELD = {"n_samples": "--bax-samples", "n_initial": "--bax-initial",
 
 def parse_bax_config(text: str) -> dict:
     """The ``--bax-config`` JSON object, checked against :class:`BAXConfig` before any run starts."""
-    from multipoint.bax import BAXConfig
+    from multipoint.optimiser.bax import BAXConfig
 
     try:
         config = json.loads(text)

@@ -46,7 +46,7 @@ def _rss_mb() -> float:
 
 def make_problem(name: str, controls: int, seed: int):
     """The benchmark's instance of ``name``: the emittance problems at 10% noise, the toy with ``controls``."""
-    from multipoint.registry import make_problem as make
+    from multipoint.contract.registry import make_problem as make
 
     if name == "toy-parabola":
         return make(name, n_controls=controls, seed=seed)
@@ -60,8 +60,8 @@ def time_configuration(problem_name: str, controls: int, n: int, samples: int, r
     """Seconds per phase of ``repeats`` warm and ``cold`` cold steps from ``n`` random measurements (one child)."""
     import torch
 
-    from multipoint.bax import BAXConfig, MultipointBAX
-    from multipoint.runtime import keep_freed_memory
+    from multipoint.optimiser.bax import BAXConfig, MultipointBAX
+    from multipoint.common.runtime import keep_freed_memory
 
     torch.set_num_threads(threads)
     keep_freed_memory()  # as `multipoint run` does

@@ -2,7 +2,7 @@
 
 ``multipoint run --verify`` ends a run with one full query at the recommended controls and reports the measured
 objective with its interval (``ObjectiveQuery.interval``: the emittance fit's value +- 2 errors, or the basic
-parametric bootstrap of a fixed scan, :mod:`multipoint.query_interval`). This benchmark scores that interval
+parametric bootstrap of a fixed scan, :mod:`multipoint.contract.query_interval`). This benchmark scores that interval
 where it would be used: at every recommendation scored by ``bench/estimate_calibration.py`` (its JSON holds
 each estimate's controls and the true objective there), ``--draws`` verification queries with fresh noise each
 (the benchmark problem of the same noise level, noise seeds apart from the runs'). Per problem: the share of

@@ -1,22 +1,26 @@
 """multipoint: Multipoint-BAX for experiments whose objective is computed from a series of measurements.
 
-The public API, layered like botorch (each layer imports only the ones above it):
+The package is layered like botorch: each subpackage imports only the ones listed before it.
 
-- :mod:`multipoint.domain`: :class:`JointDomain`, :class:`Variable`, :func:`control`, :func:`measurement`
-- :mod:`multipoint.problem`: :class:`MultipointProblem`, :class:`Capabilities`, :class:`Measurements`,
-  :class:`KnownOptimum`, :class:`NamedTruth`, :class:`ObjectiveDisplay`
-- :mod:`multipoint.virtual`: :class:`VirtualObjective`, :class:`ScanObjective`, :class:`Execution`
-- :mod:`multipoint.model`: :class:`ObservableModel`, :class:`ModelConfig`
-- :mod:`multipoint.samples`: :class:`PathwiseSamples`, :class:`PosteriorMean`
-- :mod:`multipoint.acquisition`: :class:`PathEIG`, :func:`optimize_acquisition`
-- :mod:`multipoint.bax`: :class:`MultipointBAX`, :class:`BAXConfig`
-- :mod:`multipoint.store`: :class:`RunRecord` (the durable run record, a sink of the run); :mod:`multipoint.resuming`:
-  :func:`resume` (continue a recorded run, as ``multipoint resume`` does); the record's format:
-  :mod:`multipoint.record_format`
+- :mod:`multipoint.common`: the configuration base, seeds, batched local refinement, process settings
+- :mod:`multipoint.record`: the run record's format and the directory that holds it (:class:`RunRecord`)
+- :mod:`multipoint.contract`: the plugin contract: :class:`JointDomain`, :class:`Variable`, :func:`control`,
+  :func:`measurement`; :class:`MultipointProblem`, :class:`Capabilities`, :class:`Measurements`,
+  :class:`KnownOptimum`, :class:`NamedTruth`, :class:`ObjectiveDisplay`; :class:`VirtualObjective`,
+  :class:`ScanObjective`, :class:`Execution`; :func:`make_problem`
+- :mod:`multipoint.model`: GP models of the direct observables, their samples, the feasibility classifier
+- :mod:`multipoint.baselines`: BO and Nelder-Mead on the full multipoint objective
+- :mod:`multipoint.optimiser`: the acquisition, :class:`MultipointBAX` and :class:`BAXConfig`, the run loop,
+  :func:`resume`
+- :mod:`multipoint.interop`: the optimiser as a standard generator (optional extras)
+- :mod:`multipoint.views`: :class:`RerunMonitor`, console progress, the report
+- :mod:`multipoint.cli`: the ``multipoint`` command
+
+The names a user needs import from here.
 """
 
-from .domain import DomainError, JointDomain, Variable, control, measurement
-from .problem import (
+from multipoint.contract.domain import DomainError, JointDomain, Variable, control, measurement
+from multipoint.contract.problem import (
     Capabilities,
     KnownOptimum,
     Measurements,
@@ -25,9 +29,8 @@ from .problem import (
     ObjectiveDisplay,
     ObjectiveQuery,
 )
-from .resuming import resume
-from .store import RunRecord
-from .virtual import (
+from multipoint.contract.registry import make_problem
+from multipoint.contract.virtual import (
     Execution,
     ExecutionShapeError,
     FunctionBatch,
@@ -37,6 +40,10 @@ from .virtual import (
     VirtualObjective,
     minimise_batched,
 )
+from multipoint.optimiser.bax import BAXConfig, MultipointBAX
+from multipoint.optimiser.resuming import resume
+from multipoint.record.store import RunRecord
+from multipoint.views.monitor import RerunMonitor
 
 __all__ = [
     "DomainError",
@@ -59,7 +66,11 @@ __all__ = [
     "ScanResult",
     "VirtualObjective",
     "minimise_batched",
+    "BAXConfig",
+    "MultipointBAX",
+    "RerunMonitor",
     "RunRecord",
+    "make_problem",
     "resume",
 ]
 __version__ = "0.1.0"

@@ -38,9 +38,9 @@ import torch
 from pydantic import Field
 from torch import Tensor
 
-from ..config import StrictConfig
-from ..problem import MultipointProblem
-from .curve import BaselineCurve, CurveRecorder, accept_query
+from multipoint.baselines.curve import BaselineCurve, CurveRecorder, accept_query
+from multipoint.common.config import StrictConfig
+from multipoint.contract.problem import MultipointProblem
 
 
 class BOConfig(StrictConfig):

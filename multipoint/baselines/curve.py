@@ -4,7 +4,7 @@ A black-box baseline pays for a whole multipoint query (a scan of ``n`` observab
 After each query the curve records the cumulative number of measurements, the best controls so far (those
 with the lowest *measured* objective among the accepted queries) and that measured value. The ground-truth
 objective at those controls is filled in at the end in one batched call, for benchmark problems that have
-one (:meth:`~multipoint.problem.MultipointProblem.true_objective`).
+one (:meth:`~multipoint.contract.problem.MultipointProblem.true_objective`).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from ..problem import MultipointProblem, ObjectiveQuery
+from multipoint.contract.problem import MultipointProblem, ObjectiveQuery
 
 
 @dataclass
@@ -121,7 +121,7 @@ def accept_query(query: ObjectiveQuery, max_relative_uncertainty: float | None) 
     """Whether a baseline should use a query's value, and why not.
 
     A NaN value (failed scan) is refused. If the query reports an ``uncertainty`` (a standard deviation of
-    ``value``, same units; :class:`~multipoint.problem.ObjectiveQuery` does not carry one yet, so problems
+    ``value``, same units; :class:`~multipoint.contract.problem.ObjectiveQuery` does not carry one yet, so problems
     may attach it as an attribute) larger than ``max_relative_uncertainty * |value|``, it is refused too.
     """
     if not (query.value == query.value) or query.value in (float("inf"), float("-inf")):

@@ -3,7 +3,7 @@
 import torch
 
 from multipoint.baselines import BOConfig, run_bo
-from multipoint.problem import ObjectiveQuery
+from multipoint.contract.problem import ObjectiveQuery
 from multipoint_toys.parabola import ToyParabola
 from multipoint_toys.resonance import ToyResonance
 

@@ -6,7 +6,7 @@ import torch
 
 from multipoint.baselines import accept_query
 from multipoint.baselines.curve import CurveRecorder
-from multipoint.problem import ObjectiveQuery
+from multipoint.contract.problem import ObjectiveQuery
 from multipoint_toys.parabola import ToyParabola
 
 

@@ -4,7 +4,7 @@ import torch
 import pytest
 
 from multipoint.baselines import NelderMeadConfig, run_nelder_mead
-from multipoint.problem import ObjectiveQuery
+from multipoint.contract.problem import ObjectiveQuery
 from multipoint_toys.parabola import ToyParabola
 from multipoint_toys.resonance import ToyResonance
 

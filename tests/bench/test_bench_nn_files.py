@@ -45,6 +45,6 @@ def test_the_problem_is_built_with_its_cached_ground_truth(tmp_path, monkeypatch
 
 def _trusting(spec):
     """The benchmark's problem with the closed-form network's class trusted (it is this test suite's own)."""
-    from multipoint.registry import make_problem
+    from multipoint.contract.registry import make_problem
 
     return make_problem(spec.problem, relative_noise=spec.noise, seed=spec.seed, ground_truth=True, trust_pickles=True)

@@ -231,7 +231,7 @@ def test_reaverage_with_the_runs_own_halflife_reproduces_its_curve(quick):
     # default), it must give the run's own curve; with half-life 0 it recommends each estimate's minimiser
     _, data = quick
     paper = _paper_module()
-    from multipoint.bax import BAXConfig
+    from multipoint.optimiser.bax import BAXConfig
 
     halflife = BAXConfig().estimate_halflife
     for run in (r for r in data["runs"] if r["spec"]["algorithm"] == "bax"):

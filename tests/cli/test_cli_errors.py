@@ -6,7 +6,7 @@ import socket
 
 import pytest
 
-from multipoint.cli import main
+from multipoint.cli.main import main
 
 
 def _fails(capsys, argv, *expected):
@@ -70,7 +70,7 @@ def test_problems_lists_the_toys(capsys):
 
 
 def test_addresses_are_written_as_a_client_uses_them():
-    from multipoint.addresses import client_address, host_port, local_address
+    from multipoint.views.addresses import client_address, host_port, local_address
 
     assert host_port("::", 9876) == "[::]:9876" and host_port("0.0.0.0", 9876) == "0.0.0.0:9876"
     assert local_address("::") == "::1" and local_address("0.0.0.0") == "127.0.0.1"

@@ -1,4 +1,4 @@
-"""Exit codes tell the truth (multipoint.exits): 0 finished, 1 stopped, 2 refused, 3 finished with warnings,
+"""Exit codes tell the truth (multipoint.cli.exits): 0 finished, 1 stopped, 2 refused, 3 finished with warnings,
 4 not put back as found (outranking the others), 128 + N a signal; each run ends with a line in exits.jsonl.
 
 The problem is the real toy parabola; only what a detector or an instrument would do differently is wrapped:
@@ -14,11 +14,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from multipoint import registry
-from multipoint.cli import main
-from multipoint.exits import ExitCode, run_warnings
-from multipoint.problem import Measurements
-from multipoint.store import read_jsonl
+from multipoint.contract import registry
+from multipoint.cli.main import main
+from multipoint.cli.exits import ExitCode, run_warnings
+from multipoint.contract.problem import Measurements
+from multipoint.record.store import read_jsonl
 
 CONFIG = {"bax": {"n_initial": 4, "n_samples": 8, "n_features": 128, "seed": 1, "model": {"fit_maxiter": 40},
                   "acquisition": {"n_candidates": 64, "n_starts": 2, "steps": 2}},
@@ -127,7 +127,7 @@ def test_the_warning_rules():
 
 @pytest.mark.parametrize("doc", ["README.md", "docs/getting-started.md", "docs/emittance.md"])
 def test_the_exit_codes_are_documented_where_users_look(doc):
-    from multipoint.exits import OUTCOMES
+    from multipoint.cli.exits import OUTCOMES
 
     text = (Path(__file__).resolve().parents[2] / doc).read_text()
     for code, words in OUTCOMES.items():  # the module is the one definition; the docs use its words

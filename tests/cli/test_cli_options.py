@@ -11,9 +11,9 @@ import textwrap
 import pytest
 import yaml
 
-from multipoint.cli import main
-from multipoint.exits import ExitCode
-from multipoint.store import read_jsonl
+from multipoint.cli.main import main
+from multipoint.cli.exits import ExitCode
+from multipoint.record.store import read_jsonl
 
 FAST_BAX = {"n_initial": 3, "n_samples": 4, "n_features": 128, "seed": 1, "model": {"fit_maxiter": 30},
             "acquisition": {"n_candidates": 64, "n_starts": 2, "steps": 2}}
@@ -43,7 +43,7 @@ def test_a_nested_option_from_the_command_line_is_a_config_not_a_dict(tmp_path, 
 
 
 def test_dotted_options_set_nested_ones_over_the_config_files(tmp_path, capsys):
-    from multipoint.cli import _merge, _parse_options
+    from multipoint.cli.main import _merge, _parse_options
 
     given = _parse_options(['minimiser={"n_candidates": 64}', "minimiser.steps=2", "virtual.mode=dense", "seed=3"])
     assert given == {"minimiser": {"n_candidates": 64, "steps": 2}, "virtual": {"mode": "dense"}, "seed": 3}
@@ -151,8 +151,8 @@ def test_a_problem_class_with_no_options_registers_as_it_is(distribution):
     ''', {"focus": "my_optics:Focus"})
     code = textwrap.dedent(f'''
         import sys; sys.path.insert(0, {str(tmp_path)!r})
-        from multipoint.registry import make_problem
-        from multipoint.cli import main
+        from multipoint.contract.registry import make_problem
+        from multipoint.cli.main import main
         print(type(make_problem("focus")).__name__)
         try:
             make_problem("focus", tilt=1)

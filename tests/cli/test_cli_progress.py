@@ -6,8 +6,8 @@ import io
 
 import torch
 
-from multipoint.steps import Estimate, StepInfo, StepReport
-from multipoint.progress import ProgressPrinter
+from multipoint.optimiser.steps import Estimate, StepInfo, StepReport
+from multipoint.views.progress import ProgressPrinter
 
 INFO = dict(problem=dict(name="toy-parabola", domain=[], observables=["size"]), n_measurements=3, resumed_from=0)
 

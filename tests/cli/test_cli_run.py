@@ -18,7 +18,7 @@ FAST = {"bax": {"n_initial": 3, "n_samples": 4, "n_features": 128, "seed": 1, "m
 # the run in a fresh interpreter, so that sys.modules shows what a run without the monitor really imports
 SCRIPT = """
 import sys
-from multipoint.cli import main
+from multipoint.cli.main import main
 rc = main(sys.argv[1:])
 loaded = sorted(m for m in sys.modules if m == "rerun" or m.startswith("rerun.") or m.startswith("rerun_"))
 print("LOADED=" + ",".join(loaded))
@@ -67,7 +67,7 @@ def test_record_files(cli_run):
 
 
 def test_report_writes_its_files_from_the_record(cli_run, tmp_path, capsys):
-    from multipoint.cli import main
+    from multipoint.cli.main import main
 
     out, _ = cli_run
     dest = tmp_path / "rep"
@@ -91,7 +91,7 @@ def test_report_shows_the_objective_as_the_record_says(cli_run, tmp_path, capsys
     """A record whose problem reads its objective in mm (x 1000): the report scales what the record holds."""
     import shutil
 
-    from multipoint.cli import main
+    from multipoint.cli.main import main
 
     out = tmp_path / "run"
     shutil.copytree(cli_run[0], out)
@@ -109,7 +109,7 @@ def test_report_shows_the_objective_as_the_record_says(cli_run, tmp_path, capsys
 
 
 def test_a_run_within_the_initial_design_says_so_before_it_starts(tmp_path, capsys):
-    from multipoint.cli import main
+    from multipoint.cli.main import main
 
     assert main(["run", "toy-parabola", "-n", "3", "--out", str(tmp_path / "run"), "--quiet"]) == 3  # warnings
     printed = capsys.readouterr()

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from multipoint import registry
-from multipoint.cli import main
-from multipoint.store import read_jsonl
+from multipoint.contract import registry
+from multipoint.cli.main import main
+from multipoint.record.store import read_jsonl
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "monitor"))
 from rrd_helpers import FAST_CONFIG, read_recording  # noqa: E402

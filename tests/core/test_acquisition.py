@@ -6,9 +6,9 @@ import pytest
 import torch
 
 from multipoint import JointDomain, control, measurement
-from multipoint.acquisition import AcquisitionConfig, PathEIG, optimize_acquisition
-from multipoint.kernels import kernel_matrix
-from multipoint.model import ExactGPState, ObservableModel
+from multipoint.optimiser.acquisition import AcquisitionConfig, PathEIG, optimize_acquisition
+from multipoint.model.kernels import kernel_matrix
+from multipoint.model.observable import ExactGPState, ObservableModel
 
 
 def hand_model():

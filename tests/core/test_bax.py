@@ -9,11 +9,11 @@ import pytest
 import torch
 
 from multipoint import JointDomain, Measurements, MultipointProblem, ScanObjective, control, measurement
-from multipoint.acquisition import AcquisitionConfig
-from multipoint.bax import BAXConfig, MultipointBAX
+from multipoint.optimiser.acquisition import AcquisitionConfig
+from multipoint.optimiser.bax import BAXConfig, MultipointBAX
 from multipoint.baselines import NelderMeadConfig, run_nelder_mead
-from multipoint.registry import UnknownProblemError, available_problems, make_problem
-from multipoint.virtual import VirtualObjective
+from multipoint.contract.registry import UnknownProblemError, available_problems, make_problem
+from multipoint.contract.virtual import VirtualObjective
 
 BUDGET = 80
 
@@ -140,8 +140,8 @@ def test_a_problem_packaged_outside_this_repository_registers_by_entry_point(dis
     ''', {"ext-cavity": "ext_optics:make"})
     code = textwrap.dedent(f'''
         import sys; sys.path.insert(0, {str(tmp_path)!r})
-        from multipoint.registry import make_problem
-        from multipoint.cli import main
+        from multipoint.contract.registry import make_problem
+        from multipoint.cli.main import main
         p = make_problem("ext-cavity", centre=0.5)
         import torch
         print(type(p).__name__, float(p.measure(torch.tensor([[0.0, 0.1]])).values[0, 0]))

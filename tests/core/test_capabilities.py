@@ -8,8 +8,8 @@ import torch
 from multipoint import (Capabilities, JointDomain, KnownOptimum, Measurements, MultipointProblem, ScanObjective,
                         control, measurement)
 from multipoint.baselines.curve import CurveRecorder
-from multipoint.bax import MultipointBAX
-from multipoint.problem import ObjectiveQuery
+from multipoint.optimiser.bax import MultipointBAX
+from multipoint.contract.problem import ObjectiveQuery
 
 
 class Bowl(MultipointProblem):
@@ -56,7 +56,7 @@ def test_the_attributes_of_a_problem_read_and_set_its_declaration():
 
 
 def test_the_optimiser_takes_the_declared_noise_and_features(monkeypatch):
-    import multipoint.bax as bax_module
+    import multipoint.optimiser.bax as bax_module
 
     given = {}
 

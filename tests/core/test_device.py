@@ -8,8 +8,8 @@ valid point of the domain. Skipped where torch sees no CUDA device.
 import pytest
 import torch
 
-from multipoint.bax import BAXConfig, MultipointBAX
-from multipoint.registry import make_problem
+from multipoint.optimiser.bax import BAXConfig, MultipointBAX
+from multipoint.contract.registry import make_problem
 
 
 def test_a_device_torch_does_not_know_is_refused_by_name():

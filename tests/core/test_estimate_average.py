@@ -3,9 +3,9 @@
 import pytest
 import torch
 
-from multipoint.acquisition import AcquisitionConfig
-from multipoint.bax import BAXConfig, MultipointBAX, recency_weighted_mean
-from multipoint.registry import make_problem
+from multipoint.optimiser.acquisition import AcquisitionConfig
+from multipoint.optimiser.bax import BAXConfig, MultipointBAX, recency_weighted_mean
+from multipoint.contract.registry import make_problem
 
 CHEAP = dict(n_initial=6, n_samples=8, n_features=256,
              acquisition=AcquisitionConfig(n_candidates=128, n_starts=2, steps=5))

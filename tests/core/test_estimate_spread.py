@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from multipoint import Capabilities, JointDomain, Measurements, MultipointProblem, ScanObjective, control, measurement
-from multipoint.bax import BAXConfig, MultipointBAX
+from multipoint.optimiser.bax import BAXConfig, MultipointBAX
 
 SCAN = 9
 

@@ -6,10 +6,10 @@ import pytest
 import torch
 
 from multipoint import Capabilities
-from multipoint.acquisition import AcquisitionConfig
-from multipoint.bax import BAXConfig, MultipointBAX, _weighted_by_success
-from multipoint.feasibility import FeasibilityConfig, FeasibilityModel, LaplaceGPClassifier
-from multipoint.registry import make_problem
+from multipoint.optimiser.acquisition import AcquisitionConfig
+from multipoint.optimiser.bax import BAXConfig, MultipointBAX, _weighted_by_success
+from multipoint.model.feasibility import FeasibilityConfig, FeasibilityModel, LaplaceGPClassifier
+from multipoint.contract.registry import make_problem
 from multipoint_toys.cutoff import REASON, ToyCutoff
 from multipoint_toys.parabola import ToyParabola, parabola_invariant
 
@@ -32,7 +32,7 @@ def test_laplace_mode_is_the_fixed_point_and_the_classifier_separates_a_half_spa
     fit = c.fit(U, y)
     assert fit.newton_converged and fit.n == 80 and fit.n_failed == int((y == 0).sum())
     # at the Laplace mode the latent values are K times the likelihood's gradient (R&W eq. 3.17)
-    from multipoint.feasibility import _kernel
+    from multipoint.model.feasibility import _kernel
 
     K = _kernel(U, U, c.lengthscale, c.outputscale, c.trend) + 1e-8 * c.outputscale * torch.eye(80, dtype=U.dtype)
     mean, _ = c.latent(U)

@@ -11,7 +11,7 @@ from gpytorch.kernels import MaternKernel, PolynomialKernel, RBFKernel, ScaleKer
 from gpytorch.mlls import ExactMarginalLogLikelihood
 from gpytorch.priors import LogNormalPrior
 
-from multipoint.fit_objective import map_loss, map_loss_closure
+from multipoint.model.fit_objective import map_loss, map_loss_closure
 
 KERNELS = {"rbf": lambda **kw: RBFKernel(**kw), "matern52": lambda **kw: MaternKernel(nu=2.5, **kw),
            "matern32": lambda **kw: MaternKernel(nu=1.5, **kw)}

@@ -15,13 +15,13 @@ from botorch.exceptions.warnings import OptimizationWarning
 from botorch.optim.core import OptimizationResult, OptimizationStatus
 
 from multipoint import JointDomain, control, measurement
-from multipoint.acquisition import AcquisitionConfig
-from multipoint.bax import BAXConfig, MultipointBAX
-from multipoint.gp_fit import map_objective
-from multipoint.model import ModelConfig, ObservableModel
-from multipoint.progress import ProgressPrinter
-from multipoint.registry import make_problem
-from multipoint.store import RunRecord, read_jsonl
+from multipoint.optimiser.acquisition import AcquisitionConfig
+from multipoint.optimiser.bax import BAXConfig, MultipointBAX
+from multipoint.model.gp_fit import map_objective
+from multipoint.model.observable import ModelConfig, ObservableModel
+from multipoint.views.progress import ProgressPrinter
+from multipoint.contract.registry import make_problem
+from multipoint.record.store import RunRecord, read_jsonl
 
 DOM = JointDomain([control("a", -1.0, 1.0), control("c", 0.0, 1.0), measurement("z", -2.0, 2.0)])
 

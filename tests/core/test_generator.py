@@ -1,7 +1,7 @@
 """The gest-api generator driven by hand (suggest / ingest) against the project's own run loop at the same seed.
 
 Oracles: the run loop (``MultipointBAX.run``) on the same problem and seed, measuring with the same
-measurement contexts; the VOCS the problem implies; the run record reader of multipoint.store.
+measurement contexts; the VOCS the problem implies; the run record reader of multipoint.record.store.
 """
 
 from __future__ import annotations
@@ -12,18 +12,18 @@ import pytest
 import torch
 
 from extras_helpers import require_extra
-from multipoint.acquisition import AcquisitionConfig
-from multipoint.bax import BAXConfig, MultipointBAX
-from multipoint.loop import measurement_seed
-from multipoint.registry import make_problem
-from multipoint.seeding import MeasurementContext, measure_with_context
-from multipoint.store import read_jsonl, read_record
+from multipoint.optimiser.acquisition import AcquisitionConfig
+from multipoint.optimiser.bax import BAXConfig, MultipointBAX
+from multipoint.optimiser.loop import measurement_seed
+from multipoint.contract.registry import make_problem
+from multipoint.common.seeding import MeasurementContext, measure_with_context
+from multipoint.record.store import read_jsonl, read_record
 
 require_extra("gest_api", "gest")
 from gest_api.generator import Generator  # noqa: E402
 from gest_api.vocs import VOCS  # noqa: E402
 
-from multipoint.generator import MultipointGenerator, vocs_for  # noqa: E402
+from multipoint.interop.generator import MultipointGenerator, vocs_for  # noqa: E402
 
 N = 12  # 6 initial points, then 6 model-based steps
 
@@ -155,7 +155,7 @@ def test_its_state_survives_a_restart_and_the_run_goes_on_as_if_uninterrupted(tm
     _drive(again, problem, N)
     torch.testing.assert_close(again.bax.X, loop.X, rtol=0, atol=0)
     assert list(again.estimate()["controls"].values()) == loop.estimate.controls.tolist()
-    # the record is the project's own: read back by multipoint.store
+    # the record is the project's own: read back by multipoint.record.store
     recorded = read_record(tmp_path)
     torch.testing.assert_close(recorded.X, loop.X, rtol=0, atol=0)
     assert recorded.header.problem_name == "toy-parabola" and recorded.header.config["seed"] == 3

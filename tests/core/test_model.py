@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from multipoint import JointDomain, control, measurement
-from multipoint.model import ModelConfig, ObservableModel
+from multipoint.model.observable import ModelConfig, ObservableModel
 
 
 def smooth(X):
@@ -118,7 +118,7 @@ def test_default_fit_tolerance_reaches_the_tight_fits_map_value(domain):
     Each fit is warm-started from the previous one over 40 -> 70 observations, as in a run; a tolerance too
     loose (1e-2) fails this by stopping where the warm start left it.
     """
-    from multipoint.gp_fit import map_objective
+    from multipoint.model.gp_fit import map_objective
 
     X = domain.sobol(70, seed=3)
     gen = torch.Generator().manual_seed(3)

@@ -11,10 +11,10 @@ import pytest
 import torch
 
 from multipoint import JointDomain, control, measurement
-from multipoint.acquisition import PathEIG
-from multipoint.model import ModelConfig, ObservableModel
-from multipoint.structures import PolynomialStructure
-from multipoint.samples import PathwiseSamples
+from multipoint.optimiser.acquisition import PathEIG
+from multipoint.model.observable import ModelConfig, ObservableModel
+from multipoint.model.structures import PolynomialStructure
+from multipoint.model.samples import PathwiseSamples
 
 DOM = JointDomain([control("a", -1.0, 1.0), control("c", 0.0, 1.0), measurement("z", -2.0, 2.0)])
 

@@ -5,7 +5,7 @@ import math
 import pytest
 
 from multipoint import ObjectiveDisplay
-from multipoint.registry import make_problem
+from multipoint.contract.registry import make_problem
 
 
 def test_format_scales_the_value_and_appends_the_unit():

@@ -3,9 +3,9 @@
 import pytest
 from pydantic import Field, ValidationError
 
-from multipoint.config import StrictConfig
-from multipoint.options import OptionsError, describe_options, problem_factory
-from multipoint.virtual import MinimiserConfig
+from multipoint.common.config import StrictConfig
+from multipoint.contract.options import OptionsError, describe_options, problem_factory
+from multipoint.contract.virtual import MinimiserConfig
 
 
 def test_minimiser_settings_are_validated_with_bounds():

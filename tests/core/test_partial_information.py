@@ -10,12 +10,12 @@ import pytest
 import torch
 
 from multipoint import JointDomain, MinimiserConfig, ScanObjective, control, measurement
-from multipoint.acquisition import AcquisitionConfig
-from multipoint.bax import BAXConfig, MultipointBAX
-from multipoint.feasibility import FeasibilityModel
-from multipoint.progress import ProgressPrinter
-from multipoint.steps import Estimate, StepInfo, StepReport
-from multipoint.virtual import MeasurableFunctions
+from multipoint.optimiser.acquisition import AcquisitionConfig
+from multipoint.optimiser.bax import BAXConfig, MultipointBAX
+from multipoint.model.feasibility import FeasibilityModel
+from multipoint.views.progress import ProgressPrinter
+from multipoint.optimiser.steps import Estimate, StepInfo, StepReport
+from multipoint.contract.virtual import MeasurableFunctions
 from multipoint_toys.cutoff import ToyCutoff
 
 

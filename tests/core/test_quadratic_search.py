@@ -1,10 +1,10 @@
-"""The gradient-free trust-region refinement (multipoint.optim.quadratic_search) against closed forms."""
+"""The gradient-free trust-region refinement (multipoint.common.optim.quadratic_search) against closed forms."""
 
 import math
 
 import torch
 
-from multipoint.optim import quadratic_search, stencil_offsets
+from multipoint.common.optim import quadratic_search, stencil_offsets
 
 
 def test_stencil_determines_a_quadratic():
@@ -70,7 +70,7 @@ def test_every_start_failed_stays_failed():
 
 
 def test_auto_is_quadratic_in_few_variables_and_adam_beyond():
-    from multipoint.optim import QUADRATIC_MAX_DIM, resolved_method
+    from multipoint.common.optim import QUADRATIC_MAX_DIM, resolved_method
 
     assert resolved_method("auto", QUADRATIC_MAX_DIM) == "quadratic"
     assert resolved_method("auto", QUADRATIC_MAX_DIM + 1) == "adam"

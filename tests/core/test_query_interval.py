@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from multipoint import Capabilities, JointDomain, Measurements, MultipointProblem, ScanObjective, control, measurement
-from multipoint.query_interval import scan_bootstrap_interval
-from multipoint.registry import make_problem
+from multipoint.contract.query_interval import scan_bootstrap_interval
+from multipoint.contract.registry import make_problem
 
 SIGMA = 0.05
 M = 16

@@ -19,13 +19,13 @@ import pytest
 import torch
 
 import multipoint
-from multipoint.bax import BAXConfig, MultipointBAX
-from multipoint.cli import main
-from multipoint.diagnostics import Diagnostics
-from multipoint.record_format import LINE_FILES, RECORD_FORMAT, RunHeader
-from multipoint.registry import make_problem
-from multipoint.resuming import ProblemMismatchError
-from multipoint.store import RecordError, RunRecord, read_jsonl, read_record
+from multipoint.optimiser.bax import BAXConfig, MultipointBAX
+from multipoint.cli.main import main
+from multipoint.optimiser.diagnostics import Diagnostics
+from multipoint.record.record_format import LINE_FILES, RECORD_FORMAT, RunHeader
+from multipoint.contract.registry import make_problem
+from multipoint.optimiser.resuming import ProblemMismatchError
+from multipoint.record.store import RecordError, RunRecord, read_jsonl, read_record
 
 RECORDS = Path(__file__).parent / "records"  # written by the code of record format 2 (see its README)
 BAX = dict(seed=1, n_initial=4, n_samples=8, n_features=128, model={"fit_maxiter": 30},
@@ -118,8 +118,8 @@ def test_every_line_holds_every_field_of_its_type_and_nothing_else(runs):
 
 KILL = """
 import os, sys
-from multipoint.cli import main
-from multipoint.store import RunRecord
+from multipoint.cli.main import main
+from multipoint.record.store import RunRecord
 
 def on_step(self, report, _on_step=RunRecord.on_step):
     _on_step(self, report)
@@ -170,7 +170,7 @@ def test_a_problem_not_built_by_the_registry_is_reported_and_resumed_from_python
     before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
     assert main(["resume", str(run), "--quiet"]) == 2
     err = capsys.readouterr().err
-    assert f"{run / 'run.json'}: field problem_name: null" in err and "not built by multipoint.registry" in err
+    assert f"{run / 'run.json'}: field problem_name: null" in err and "not built by multipoint.contract.registry" in err
     assert f"multipoint.resume({str(run)!r}, problem=...)" in err
     with pytest.raises(ProblemMismatchError, match=r"field problem_name: null.*problem=\.\.\."):
         multipoint.resume(run)
@@ -189,7 +189,7 @@ def test_a_problem_not_built_by_the_registry_is_reported_and_resumed_from_python
 
 
 def _narrower(problem):
-    from multipoint.domain import JointDomain, Variable
+    from multipoint.contract.domain import JointDomain, Variable
 
     problem.domain = JointDomain([Variable(v.name, v.lower, v.upper if v.role == "control" else 2.0, v.role, v.unit)
                                   for v in problem.domain.variables])
@@ -319,7 +319,7 @@ def test_a_bad_field_is_named_with_its_value_and_what_was_expected(tmp_path, cap
 
 
 def test_a_writer_cannot_write_a_field_the_format_does_not_have():
-    from multipoint.record_format import MeasurementLine
+    from multipoint.record.record_format import MeasurementLine
 
     with pytest.raises(TypeError, match=r"MeasurementLine: fields \['colour'\] are not part of the record format"):
         MeasurementLine.of(step=0, point={"x": 0.0}, values={"y": 1.0}, reason=None, colour="red")

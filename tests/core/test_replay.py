@@ -15,10 +15,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from multipoint.bax import BAXConfig, MultipointBAX
-from multipoint.registry import make_problem
-from multipoint.seeding import MeasurementContext, measurement_noise_seed, step_seed
-from multipoint.store import RunRecord, read_jsonl
+from multipoint.optimiser.bax import BAXConfig, MultipointBAX
+from multipoint.contract.registry import make_problem
+from multipoint.common.seeding import MeasurementContext, measurement_noise_seed, step_seed
+from multipoint.record.store import RunRecord, read_jsonl
 
 DOCS = Path(__file__).resolve().parents[2] / "docs" / "plugins.md"
 FENCE = re.compile(r"^```(\w+)[^\n]*\n(.*?)^```", re.S | re.M)
@@ -98,7 +98,7 @@ def test_a_context_is_seeded_lazily_and_replays_its_draws():
 
 
 def test_the_resume_warning_says_what_a_problem_that_does_not_use_the_context_means():
-    from multipoint.cli import _replay_warning
+    from multipoint.cli.main import _replay_warning
 
     class Old:
         name = "old-style"
@@ -143,7 +143,7 @@ def _old_style(module: str) -> str:
 
 def _cli(path: Path, *args) -> subprocess.Popen:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(path)}
-    return subprocess.Popen([sys.executable, "-m", "multipoint.cli", *args], env=env, stdout=subprocess.PIPE,
+    return subprocess.Popen([sys.executable, "-m", "multipoint.cli.main", *args], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
 
 

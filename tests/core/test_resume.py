@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from multipoint.store import JsonLines, read_jsonl
+from multipoint.record.store import JsonLines, read_jsonl
 
 CONFIG = {"bax": {"seed": 3, "n_initial": 6, "n_samples": 8, "n_features": 256,
                   "acquisition": {"n_candidates": 128, "n_starts": 2, "steps": 5}}}
@@ -21,7 +21,7 @@ KEYS = ("step", "point", "values", "reason", "model_state")
 
 def multipoint(*args, **kw):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    return subprocess.Popen([sys.executable, "-m", "multipoint.cli", *args], env=env, stdout=subprocess.PIPE,
+    return subprocess.Popen([sys.executable, "-m", "multipoint.cli.main", *args], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, **kw)
 
 
@@ -90,7 +90,7 @@ FILES = ("run.json", "measurements.jsonl", "steps.jsonl", "estimates.jsonl")
 @pytest.fixture(scope="module")
 def record(tmp_path_factory):
     """A finished toy-parabola run of 5 measurements (x1, x2 in [-1, 1]; observable y)."""
-    from multipoint.cli import main
+    from multipoint.cli.main import main
 
     base = tmp_path_factory.mktemp("record")
     cfg = base / "config.json"
@@ -171,7 +171,7 @@ DAMAGE = {
 
 @pytest.mark.parametrize("case", list(DAMAGE))
 def test_resume_refuses_a_damaged_record_naming_file_line_and_field_and_changes_nothing(record, tmp_path, capsys, case):
-    from multipoint.cli import main
+    from multipoint.cli.main import main
 
     older, damage, named = DAMAGE[case]
     run = tmp_path / "run"
@@ -192,7 +192,7 @@ def test_resume_refuses_a_damaged_record_naming_file_line_and_field_and_changes_
 
 
 def test_a_torn_last_line_is_the_one_repair_and_the_resume_neither_loses_nor_duplicates(record, tmp_path, capsys):
-    from multipoint.cli import main
+    from multipoint.cli.main import main
 
     run = tmp_path / "run"
     shutil.copytree(record, run)
@@ -218,7 +218,7 @@ def test_a_complete_last_line_without_its_newline_is_kept(tmp_path):
 
 
 def test_an_empty_record_of_a_run_that_died_before_measuring_starts_from_the_first(record, tmp_path, capsys):
-    from multipoint.cli import main
+    from multipoint.cli.main import main
 
     run = tmp_path / "run"
     run.mkdir()

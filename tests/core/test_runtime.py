@@ -7,14 +7,14 @@ import sys
 
 import pytest
 
-from multipoint.runtime import keep_freed_memory
+from multipoint.common.runtime import keep_freed_memory
 
 # In a fresh process with Dask's worker setting (MALLOC_TRIM_THRESHOLD_=65536): allocate, fill and free a
 # 16 MiB tensor; print whether the call applied, the mmapped bytes it added (MiB) and the heap's free bytes
 # after the free (MiB).
 _PROBE = """
 import ctypes, sys, torch
-from multipoint.runtime import keep_freed_memory
+from multipoint.common.runtime import keep_freed_memory
 class Info(ctypes.Structure):
     _fields_ = [(n, ctypes.c_size_t) for n in
                 "arena ordblks smblks hblks hblkhd usmblks fsmblks uordblks fordblks keepcost".split()]
@@ -59,7 +59,7 @@ def test_stop_signals_raise_terminated_inside_the_block_and_the_old_handler_come
     import os
     import signal
 
-    from multipoint.runtime import Terminated, stop_on_signals, stop_reason
+    from multipoint.common.runtime import Terminated, stop_on_signals, stop_reason
 
     signum = getattr(signal, signame)
     before = signal.getsignal(signum)
@@ -75,7 +75,7 @@ def test_stop_on_signals_outside_the_main_thread_changes_nothing():
     import signal
     import threading
 
-    from multipoint.runtime import stop_on_signals
+    from multipoint.common.runtime import stop_on_signals
 
     before, errors = signal.getsignal(signal.SIGTERM), []
 

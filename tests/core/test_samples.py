@@ -4,8 +4,8 @@ import pytest
 import torch
 
 from multipoint import JointDomain, control, measurement
-from multipoint.model import ModelConfig, ObservableModel
-from multipoint.samples import PathwiseSamples, PosteriorMean
+from multipoint.model.observable import ModelConfig, ObservableModel
+from multipoint.model.samples import PathwiseSamples, PosteriorMean
 
 
 def fitted(kernel="rbf", n=20, measurement_kernel="stationary"):
@@ -122,7 +122,7 @@ def test_bad_inputs():
 
 
 def test_scan_evaluator_interpolation_matches_exact_evaluation():
-    from multipoint.virtual import ScanEvaluator
+    from multipoint.contract.virtual import ScanEvaluator
 
     dom, model = fitted()
     f = PathwiseSamples(model, n_samples=5, n_features=512, seed=2)

@@ -1,7 +1,7 @@
 """Measurement structures are one registered class each: a new one plugs in without touching the core.
 
 The structure written here (an additive kernel, ``k_c(c, c') + k_z(z, z')``, which no built-in structure is)
-uses only the documented contract (:mod:`multipoint.structures.base`). Oracles: botorch's own posterior of
+uses only the documented contract (:mod:`multipoint.model.structures.base`). Oracles: botorch's own posterior of
 the fitted gpytorch model, the additive form itself (a sample's change along ``z`` is the same at every
 control), pathwise samples on a grid against pointwise evaluation.
 """
@@ -13,12 +13,12 @@ import torch
 from pydantic import ValidationError
 
 from multipoint import JointDomain, control, measurement
-from multipoint.acquisition import PathEIG
-from multipoint.kernels import gpytorch_kernel, kernel_matrix, spectral_frequencies
-from multipoint.model import ModelConfig, ObservableModel
-from multipoint.samples import PathwiseSamples
-from multipoint.structures import STRUCTURES, MeasurementStructure, ObservablePaths, register_structure
-from multipoint.structures.base import control_and_measurement_dims, random_phases, update_weights
+from multipoint.optimiser.acquisition import PathEIG
+from multipoint.model.kernels import gpytorch_kernel, kernel_matrix, spectral_frequencies
+from multipoint.model.observable import ModelConfig, ObservableModel
+from multipoint.model.samples import PathwiseSamples
+from multipoint.model.structures import STRUCTURES, MeasurementStructure, ObservablePaths, register_structure
+from multipoint.model.structures.base import control_and_measurement_dims, random_phases, update_weights
 
 DOM = JointDomain([control("a", -1.0, 1.0), control("c", 0.0, 1.0), measurement("z", -2.0, 2.0)])
 

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from multipoint.registry import make_problem
+from multipoint.contract.registry import make_problem
 
 
 class Exact:

@@ -2,7 +2,7 @@
 
 import torch
 
-from multipoint.registry import make_problem
+from multipoint.contract.registry import make_problem
 from multipoint_toys.peak_cutoff import REASON
 
 

@@ -120,8 +120,8 @@ def test_the_estimate_reuses_the_steps_candidate_values_and_gets_what_it_would_c
     """The step's execute and the estimate after it evaluate the same candidates on the same samples: the
     second evaluation is the first's values (kept by the objective); the oracle is the estimate computed with
     nothing kept."""
-    from multipoint.bax import BAXConfig, MultipointBAX
-    from multipoint.registry import make_problem
+    from multipoint.optimiser.bax import BAXConfig, MultipointBAX
+    from multipoint.contract.registry import make_problem
 
     problem = make_problem("toy-parabola", n_controls=2, seed=2)
     bax = MultipointBAX.for_problem(problem, BAXConfig(seed=2, n_initial=4, n_samples=4, n_features=64))

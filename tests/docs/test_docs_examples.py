@@ -4,7 +4,7 @@ Shell examples (```bash lines starting ``multipoint``) are parsed by the real ar
 problem names checked against the installed problems (running them all would take minutes). A file
 marked ``<!-- docs-test: lcls-ioc -->`` gets the simulated LCLS IOC on a free loopback port. The plugin
 guide's outside package is built from its blocks, installed into a temporary directory and discovered
-through its entry point. ``docs/api.md`` must equal what ``python -m multipoint.apidoc`` generates.
+through its entry point. ``docs/api.md`` must equal what ``python -m multipoint.cli.apidoc`` generates.
 """
 
 from __future__ import annotations
@@ -97,8 +97,8 @@ def _commands():
 
 @pytest.mark.parametrize("line", list(_commands()))
 def test_shell_commands_parse(line):
-    from multipoint import registry
-    from multipoint.cli import build_parser
+    from multipoint.contract import registry
+    from multipoint.cli.main import build_parser
 
     argv = shlex.split(line)[1:]
     args = build_parser().parse_args(argv)  # exits on a bad flag or value
@@ -123,7 +123,7 @@ def test_outside_package_from_the_plugin_guide(tmp_path):
                          timeout=180)
     assert pip.returncode == 0, pip.stderr
     env = {**os.environ, "PYTHONPATH": str(target)}
-    script = ("from multipoint.cli import main; from multipoint.registry import make_problem; import sys;"
+    script = ("from multipoint.cli.main import main; from multipoint.contract.registry import make_problem; import sys;"
               "main(['problems']); p = make_problem('focus-spot', seed=3); print('BUILT', p.name, p.domain.d)")
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=120)
     assert out.returncode == 0, out.stderr
@@ -132,6 +132,6 @@ def test_outside_package_from_the_plugin_guide(tmp_path):
 
 
 def test_api_reference_is_up_to_date():
-    from multipoint.apidoc import build
+    from multipoint.cli.apidoc import build
 
-    assert (DOCS / "api.md").read_text() == build(), "regenerate: python -m multipoint.apidoc > docs/api.md"
+    assert (DOCS / "api.md").read_text() == build(), "regenerate: python -m multipoint.cli.apidoc > docs/api.md"

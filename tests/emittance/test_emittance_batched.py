@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from emittance_helpers import BEAM_X, BEAM_Y, ExactBatch, beam_matrix, exact_sizes
-from multipoint.domain import JointDomain, control, measurement
+from multipoint.contract.domain import JointDomain, control, measurement
 from multipoint_emittance.analytic import AnalyticBeam
 from multipoint_emittance.batched_fit import fit_batched
 from multipoint_emittance.fit import fit_emittance

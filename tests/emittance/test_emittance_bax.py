@@ -3,12 +3,12 @@
 import pytest
 import torch
 
-bax_mod = pytest.importorskip("multipoint.bax")
+bax_mod = pytest.importorskip("multipoint.optimiser.bax")
 
-from multipoint.acquisition import AcquisitionConfig  # noqa: E402
-from multipoint.domain import control  # noqa: E402
-from multipoint.model import ModelConfig  # noqa: E402
-from multipoint.virtual import MinimiserConfig  # noqa: E402
+from multipoint.optimiser.acquisition import AcquisitionConfig  # noqa: E402
+from multipoint.contract.domain import control  # noqa: E402
+from multipoint.model.observable import ModelConfig  # noqa: E402
+from multipoint.contract.virtual import MinimiserConfig  # noqa: E402
 from multipoint_emittance.analytic import AnalyticBeam  # noqa: E402
 from multipoint_emittance.problem import make_emittance_problem  # noqa: E402
 from multipoint_emittance.virtual_emittance import VirtualScanConfig  # noqa: E402

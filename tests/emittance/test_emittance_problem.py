@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from multipoint.domain import control
+from multipoint.contract.domain import control
 from multipoint_emittance.analytic import AnalyticBeam
 from multipoint_emittance.problem import make_emittance_problem
 

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from multipoint.registry import make_problem
+from multipoint.contract.registry import make_problem
 
 
 def test_a_quarter_of_the_papers_box_is_unmeasurable_and_only_the_range_changed():

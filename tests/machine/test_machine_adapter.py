@@ -304,7 +304,7 @@ def test_a_stop_signal_during_the_restore_is_held_until_every_magnet_is_back(lcl
     import os
     import signal
 
-    from multipoint.runtime import stop_on_signals
+    from multipoint.common.runtime import stop_on_signals
 
     sol1 = cfg.controls[0]
     sent = []

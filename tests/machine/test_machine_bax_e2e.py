@@ -7,12 +7,12 @@ import torch
 
 from ioc_helpers import caget, fast_config
 
-bax_mod = pytest.importorskip("multipoint.bax")
+bax_mod = pytest.importorskip("multipoint.optimiser.bax")
 problem_mod = pytest.importorskip("multipoint_emittance.problem")
 
-from multipoint.acquisition import AcquisitionConfig  # noqa: E402
-from multipoint.model import ModelConfig  # noqa: E402
-from multipoint.virtual import MinimiserConfig  # noqa: E402
+from multipoint.optimiser.acquisition import AcquisitionConfig  # noqa: E402
+from multipoint.model.observable import ModelConfig  # noqa: E402
+from multipoint.contract.virtual import MinimiserConfig  # noqa: E402
 from multipoint_emittance.machine.adapter import MachineAdapter  # noqa: E402
 from multipoint_emittance.machine.events import MemoryEventLog  # noqa: E402
 

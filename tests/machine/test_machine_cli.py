@@ -104,7 +104,7 @@ def test_the_printed_client_line_reaches_the_ioc_and_undelivered_beacons_are_one
     port, repeater = ca_env.free_port(), ca_env.free_port()
     err_path = tmp_path / "ioc.err"
     with err_path.open("w") as err:
-        ioc = subprocess.Popen([sys.executable, "-m", "multipoint.cli", "emittance", "ioc", "--machine", "lcls",
+        ioc = subprocess.Popen([sys.executable, "-m", "multipoint.cli.main", "emittance", "ioc", "--machine", "lcls",
                                 "--port", str(port), "--repeater-port", str(repeater), "--backend", "analytic"],
                                stdout=subprocess.PIPE, stderr=err, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:

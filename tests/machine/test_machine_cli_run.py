@@ -15,7 +15,7 @@ import pytest
 import yaml
 
 from ioc_helpers import caget, caput, fast_config
-from multipoint.cli import main
+from multipoint.cli.main import main
 
 SMALL = {"bax": {"n_initial": 4, "n_samples": 4, "n_features": 128, "seed": 1,
                  "model": {"fit_maxiter": 20},
@@ -100,7 +100,7 @@ def _live_run_past_three_rows(out, n: int, machine_yaml, run_yaml):
     """``multipoint run`` of n live measurements in its own process, once it has recorded three of them."""
     args = ["run", "emittance-lcls-machine", "-n", str(n), "--out", str(out), "--config", str(run_yaml),
             "-o", f"config={machine_yaml}", "-o", "dry_run=false", "--quiet"]
-    run = subprocess.Popen([sys.executable, "-m", "multipoint.cli", *args], env={**os.environ, "OMP_NUM_THREADS": "1"},
+    run = subprocess.Popen([sys.executable, "-m", "multipoint.cli.main", *args], env={**os.environ, "OMP_NUM_THREADS": "1"},
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     record = out / "measurements.jsonl"
     deadline = time.monotonic() + 300

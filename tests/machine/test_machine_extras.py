@@ -18,9 +18,9 @@ def _run(code: str) -> subprocess.CompletedProcess:
 
 def test_problems_and_simulators_run_without_the_machine_extras():
     out = _run("""
-        from multipoint.cli import main
+        from multipoint.cli.main import main
         assert main(["problems"]) == 0
-        from multipoint.registry import make_problem
+        from multipoint.contract.registry import make_problem
         p = make_problem("emittance-lcls-sim")
         import torch
         print(p.measure(p.domain.random(2, generator=torch.Generator().manual_seed(0))).values.shape)

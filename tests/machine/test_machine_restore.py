@@ -14,9 +14,9 @@ import pytest
 import yaml
 
 from ioc_helpers import caget, caput
-from multipoint import registry
-from multipoint.cli import main
-from multipoint.store import read_jsonl
+from multipoint.contract import registry
+from multipoint.cli.main import main
+from multipoint.record.store import read_jsonl
 from test_machine_cli_run import _live_run_past_three_rows, write_inputs
 
 FAULT = "SIM:LCLS:FAULT:"

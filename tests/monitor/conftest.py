@@ -11,7 +11,7 @@ def recorded_run(tmp_path_factory):
     """``multipoint run toy-parabola ... --rerun`` in this process: (run dir, recording path, exit code)."""
     import yaml
 
-    from multipoint.cli import main
+    from multipoint.cli.main import main
 
     base = tmp_path_factory.mktemp("monitored")
     cfg = base / "fast.yaml"

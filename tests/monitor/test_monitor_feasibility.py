@@ -13,7 +13,7 @@ SCALARS = "Scalars:scalars"
 @pytest.fixture(scope="module")
 def cutoff_run(tmp_path_factory):
     """``multipoint run toy-cutoff ... --rerun`` with a cutoff low enough that the initial design fails often."""
-    from multipoint.cli import main
+    from multipoint.cli.main import main
 
     base = tmp_path_factory.mktemp("feasibility")
     cfg = base / "fast.yaml"
@@ -53,7 +53,7 @@ def test_p_success_slice_beside_the_eig_slice(cutoff_run):
 
 
 def test_report_shows_where_failures_happened_and_the_models_belief(cutoff_run, tmp_path):
-    from multipoint.report import RunData, feasibility_belief, write_report
+    from multipoint.views.report import RunData, feasibility_belief, write_report
 
     written = write_report(cutoff_run["dir"], tmp_path / "rep")
     assert tmp_path / "rep" / "feasibility.png" in written and (tmp_path / "rep" / "feasibility.png").stat().st_size
@@ -70,8 +70,8 @@ def test_report_shows_where_failures_happened_and_the_models_belief(cutoff_run, 
 
 
 def test_report_of_a_run_without_failures_has_no_feasibility_figure(tmp_path):
-    from multipoint.cli import main
-    from multipoint.report import write_report
+    from multipoint.cli.main import main
+    from multipoint.views.report import write_report
 
     cfg = tmp_path / "fast.yaml"
     cfg.write_text(yaml.safe_dump({"bax": dict(FAST_CONFIG["bax"]), "problem": {"scan_points": 7, "seed": 5}}))
@@ -85,8 +85,8 @@ def test_the_record_console_and_report_count_the_samples_the_procedure_failed_on
     """A toy-cutoff whose sweep is measurable only below z = -1.5 (declared: the initial design stays there): two of
     the 7 settings, too few for the quadratic fit, so on the samples as the experiment would see them the
     procedure fails everywhere, and says why."""
-    from multipoint.cli import main
-    from multipoint.report import write_report
+    from multipoint.cli.main import main
+    from multipoint.views.report import write_report
 
     cfg = tmp_path / "fast.yaml"
     config = {"bax": dict(FAST_CONFIG["bax"]), "problem": {"scan_points": 7, "seed": 5, "cutoff_at_0": -1.5,

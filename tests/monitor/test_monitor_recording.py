@@ -173,7 +173,7 @@ def test_eig_slice(run):
 
 
 def test_true_objective_is_the_problems(run):
-    from multipoint.registry import make_problem
+    from multipoint.contract.registry import make_problem
 
     problem = make_problem("toy-parabola", scan_points=7, seed=5)
     import torch

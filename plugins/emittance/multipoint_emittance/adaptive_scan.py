@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from pydantic import Field, model_validator
 
-from multipoint.config import StrictConfig
+from multipoint.common.config import StrictConfig
 
 from .fit import PLANES, EmittanceFit, fit_emittance
 from .optics import ScanOptics

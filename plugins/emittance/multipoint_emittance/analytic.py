@@ -19,7 +19,7 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
-from multipoint.problem import KnownOptimum
+from multipoint.contract.problem import KnownOptimum
 
 from .source import BeamSizes
 from .optics import ScanOptics

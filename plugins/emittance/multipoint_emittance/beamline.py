@@ -20,7 +20,7 @@ from typing import Literal
 import yaml
 from pydantic import Field, ValidationError, model_validator
 
-from multipoint.config import FrozenConfig
+from multipoint.common.config import FrozenConfig
 
 from .optics import ScanOptics
 

@@ -9,7 +9,7 @@ constant). ``bench/results/NOTES.md`` has the measurements behind the default. `
 runs the machine-side adaptive scan on the source (what a black-box baseline pays, about 18 beam sizes);
 the virtual objective is :class:`~multipoint_emittance.virtual_emittance.VirtualEmittance`.
 
-What the problem offers it declares in its :class:`~multipoint.problem.Capabilities`, from what the source
+What the problem offers it declares in its :class:`~multipoint.contract.problem.Capabilities`, from what the source
 is: a :class:`~multipoint_emittance.source.SimulatedSource` (a simulator) gives its noise level and seed; a
 :class:`~multipoint_emittance.source.GroundTruthSource` (``true_beam_matrices(controls (C, dc)) -> (C, 2, 3)``,
 the beam-matrix elements per plane at the quad entrance, such as
@@ -29,12 +29,12 @@ from torch import Tensor
 
 from pydantic import Field
 
-from multipoint.config import StrictConfig
-from multipoint.seeding import MeasurementContext
-from multipoint.domain import JointDomain, Variable, control, measurement
-from multipoint.problem import (Capabilities, KnownOptimum, Measurements, MultipointProblem, ObjectiveDisplay,
+from multipoint.common.config import StrictConfig
+from multipoint.common.seeding import MeasurementContext
+from multipoint.contract.domain import JointDomain, Variable, control, measurement
+from multipoint.contract.problem import (Capabilities, KnownOptimum, Measurements, MultipointProblem, ObjectiveDisplay,
                                 ObjectiveQuery)
-from multipoint.virtual import MinimiserConfig
+from multipoint.contract.virtual import MinimiserConfig
 
 from .adaptive_scan import AdaptiveScanConfig, adaptive_scan
 from .batched_fit import _bmag

@@ -30,8 +30,8 @@ import torch
 from pydantic import Field
 from torch import Tensor
 
-from multipoint.domain import JointDomain
-from multipoint.virtual import FunctionBatch, MinimiserConfig, ScanEvaluator, ScanObjective, ScanResult
+from multipoint.contract.domain import JointDomain
+from multipoint.contract.virtual import FunctionBatch, MinimiserConfig, ScanEvaluator, ScanObjective, ScanResult
 
 from .adaptive_scan import WindowConfig
 from .batched_fit import FIT_FAILURES, BatchedFit, fit_batched

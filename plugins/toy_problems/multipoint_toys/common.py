@@ -6,7 +6,7 @@ import torch
 from torch import Tensor
 
 from multipoint import Measurements
-from multipoint.seeding import MeasurementContext
+from multipoint.common.seeding import MeasurementContext
 
 
 class NoisyMeasurements:

@@ -27,9 +27,9 @@ from pydantic import Field
 from torch import Tensor
 
 from multipoint import Measurements, ScanObjective
-from multipoint.config import StrictConfig
-from multipoint.options import problem_factory
-from multipoint.seeding import MeasurementContext
+from multipoint.common.config import StrictConfig
+from multipoint.contract.options import problem_factory
+from multipoint.common.seeding import MeasurementContext
 
 from .common import weighted_quadratic_fit
 from .parabola import ToyParabola

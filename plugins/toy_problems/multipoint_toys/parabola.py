@@ -24,9 +24,9 @@ from torch import Tensor
 
 from multipoint import (Capabilities, JointDomain, KnownOptimum, Measurements, MultipointProblem, ScanObjective, control,
                         measurement)
-from multipoint.config import StrictConfig
-from multipoint.options import problem_factory
-from multipoint.seeding import MeasurementContext
+from multipoint.common.config import StrictConfig
+from multipoint.contract.options import problem_factory
+from multipoint.common.seeding import MeasurementContext
 
 from .common import NoisyMeasurements, weighted_quadratic_fit
 

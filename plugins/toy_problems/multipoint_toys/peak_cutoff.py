@@ -18,7 +18,7 @@ falling line reads highest, is always measurable. The optimum is ``toy-peak``'s.
 What the toy tests: a posterior sample has no data above the cutoff, so there it is the prior's wiggle; the
 largest value of a sweep run over every setting picks that wiggle up, and more of it where more of the sweep is
 unmeasurable. The virtual objective must see the sweep as the detector would (settings predicted unmeasurable
-left out, :class:`multipoint.virtual.MeasurableFunctions`), or its minimiser follows the cutoff, not the line.
+left out, :class:`multipoint.contract.virtual.MeasurableFunctions`), or its minimiser follows the cutoff, not the line.
 """
 
 from __future__ import annotations
@@ -27,8 +27,8 @@ import torch
 from torch import Tensor
 
 from multipoint import Measurements, ScanObjective
-from multipoint.options import problem_factory
-from multipoint.seeding import MeasurementContext
+from multipoint.contract.options import problem_factory
+from multipoint.common.seeding import MeasurementContext
 
 from .peak import X_STAR, PeakOptions, ToyPeak
 
@@ -38,7 +38,7 @@ REASON = "no reading: detuning above the cutoff"
 
 def measured_maximum(z: Tensor, signal: Tensor, weights: Tensor) -> Tensor:
     """The largest reading of ``signal (..., M, 1)`` among the measured settings (``weights (..., M)`` 1; the
-    weighted form of :data:`multipoint.virtual.Reducer`); ``(...)``, NaN where no setting was measured."""
+    weighted form of :data:`multipoint.contract.virtual.Reducer`); ``(...)``, NaN where no setting was measured."""
     measured = weights > 0
     best = torch.where(measured, signal[..., 0], torch.full_like(signal[..., 0], float("-inf"))).amax(-1)
     return torch.where(measured.any(-1), best, torch.full_like(best, float("nan")))

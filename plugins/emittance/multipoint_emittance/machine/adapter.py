@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from multipoint.runtime import hold_stop_signals
+from multipoint.common.runtime import hold_stop_signals
 
 from ..source import BeamSizes
 from . import diagnostics

@@ -24,7 +24,7 @@ from typing import Annotated, Any, Literal, Union
 import yaml
 from pydantic import AfterValidator, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
-from multipoint.config import FrozenConfig
+from multipoint.common.config import FrozenConfig
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 

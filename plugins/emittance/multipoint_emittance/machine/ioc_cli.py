@@ -12,7 +12,7 @@ import asyncio
 import logging
 import sys
 
-from multipoint.addresses import client_address, is_loopback
+from multipoint.views.addresses import client_address, is_loopback
 
 from . import ca_env
 from .config import ConfigError, available_machines, load_machine_config

@@ -9,7 +9,7 @@ configuration that changed since, naming each change. A record made before this 
 magnets back to them by hand (:mod:`.restore`).
 
 Closing restores the magnets once and returns each magnet it could not verify back, which the command line
-reports (exit code 4, :mod:`multipoint.exits`).
+reports (exit code 4, :mod:`multipoint.cli.exits`).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import math
 import time
 from pathlib import Path
 
-from multipoint.store import RecordError, describe_changes, read_json, write_json_atomic
+from multipoint.record.store import RecordError, describe_changes, read_json, write_json_atomic
 
 from ..problem import EmittanceProblem
 from .adapter import MachineAdapter

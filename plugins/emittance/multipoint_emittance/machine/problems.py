@@ -27,8 +27,8 @@ from pathlib import Path
 
 from pydantic import Field, StrictBool
 
-from multipoint.domain import control
-from multipoint.options import problem_factory
+from multipoint.contract.domain import control
+from multipoint.contract.options import problem_factory
 
 from ..beamline import load_beamline
 from ..problem import EmittanceOptions, EmittanceProblem

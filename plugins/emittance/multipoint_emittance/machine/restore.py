@@ -10,7 +10,7 @@ Without ``--write`` it is a dry run: it reads each magnet's setpoint and readbac
 make. With ``--write`` it writes the starting setpoints (BCTRL, never BACT; each checked against the record's
 drive limits), reads them back and waits for every readback, each magnet tried whatever happens to the
 others, with stop signals held until it is done. Every get and put is appended to the run's
-``machine-events.jsonl``. Exit codes (:mod:`multipoint.exits`): 0 every magnet at its starting setpoint (or,
+``machine-events.jsonl``. Exit codes (:mod:`multipoint.cli.exits`): 0 every magnet at its starting setpoint (or,
 dry, shown), 2 refused (no or a damaged record, no magnet PV connected), 4 a magnet not verified back.
 """
 
@@ -21,9 +21,9 @@ import sys
 from pathlib import Path
 from typing import TextIO
 
-from multipoint.exits import ExitCode
-from multipoint.runtime import hold_stop_signals
-from multipoint.store import RecordError
+from multipoint.cli.exits import ExitCode
+from multipoint.common.runtime import hold_stop_signals
+from multipoint.record.store import RecordError
 
 from .epics_io import EpicsIO
 from .errors import PVDisconnected

@@ -11,7 +11,7 @@ import math
 
 from pydantic import Field, field_validator, model_validator
 
-from multipoint.config import FrozenConfig
+from multipoint.common.config import FrozenConfig
 
 
 class Bounds(FrozenConfig):

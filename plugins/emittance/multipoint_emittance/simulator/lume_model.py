@@ -52,7 +52,7 @@ from botorch.models.transforms.input import AffineInputTransform, Normalize
 from pydantic import ValidationError
 from torch import Tensor, nn
 
-from multipoint.config import FrozenConfig
+from multipoint.common.config import FrozenConfig
 
 from ..beamline import Beamline, load_beamline
 

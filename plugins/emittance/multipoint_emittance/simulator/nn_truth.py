@@ -246,10 +246,10 @@ def network_minimum(injector, lower, upper, grid: int = NETWORK_GRID, starts: in
 
 
 def network_truth(problem, grid: int = NETWORK_GRID, starts: int = NETWORK_STARTS):
-    """The :class:`~multipoint.problem.NamedTruth` ``"network"`` of a problem over a LUME source whose map
+    """The :class:`~multipoint.contract.problem.NamedTruth` ``"network"`` of a problem over a LUME source whose map
     names emittance outputs (:func:`network_objective`, its optimum from :func:`network_minimum` over the
     problem's control box), and the minimum's dict: ``(truth, result)``."""
-    from multipoint.problem import KnownOptimum, NamedTruth
+    from multipoint.contract.problem import KnownOptimum, NamedTruth
 
     injector = problem.source.injector
     lo, hi = problem.domain.control_bounds

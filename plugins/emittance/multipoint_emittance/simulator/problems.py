@@ -27,9 +27,9 @@ from pathlib import Path
 import torch
 from pydantic import Field, StrictBool
 
-from multipoint.domain import control
-from multipoint.options import problem_factory
-from multipoint.problem import KnownOptimum
+from multipoint.contract.domain import control
+from multipoint.contract.options import problem_factory
+from multipoint.contract.problem import KnownOptimum
 
 from ..adaptive_scan import AdaptiveScanConfig
 from ..problem import EmittanceOptions, EmittanceProblem, make_emittance_problem

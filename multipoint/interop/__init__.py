@@ -1,0 +1,7 @@
+"""The optimiser inside other tools: the CAMPA generator standard (:mod:`~multipoint.interop.generator`).
+
+Each module here needs an optional extra (named in its docstring) and is imported only by its user.
+
+Imports: :mod:`multipoint.common`, :mod:`multipoint.record`, :mod:`multipoint.contract`,
+:mod:`multipoint.optimiser`.
+"""

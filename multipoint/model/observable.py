@@ -1,0 +1,234 @@
+"""GP models of the direct observables over the joint domain (:class:`ObservableModel`).
+
+One independent GP per observable (e.g. sigma_x and sigma_y), inputs scaled to the unit cube, outputs
+standardised, its form in the measurement variable(s) given by a measurement structure
+(:mod:`multipoint.model.structures`, chosen by ``ModelConfig.measurement_kernel``). This module orchestrates the
+fits: which observations each GP gets, the noise model, warm starts and restarts. The pieces live apart:
+
+- :mod:`multipoint.model.model_config`: :class:`ModelConfig`, the settings;
+- :mod:`multipoint.model.gp_fit`: one GP's hyperparameter fit by botorch (ARD lengthscales, output scale, noise if
+  learned, by maximising the marginal likelihood plus log priors) and its :class:`FitReport`;
+- :mod:`multipoint.model.gp_state`: :class:`ExactGPState`, a fitted GP frozen into the training data, the fitted
+  structure and the Cholesky factor of the noisy kernel matrix, which every later computation of the step
+  (posterior, pathwise samples, path-conditioned variances for the information gain) reuses.
+
+Observations that are NaN (failed measurements) are skipped per observable; they stay in the run record.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import torch
+from torch import Tensor
+
+from multipoint.contract.domain import JointDomain
+from multipoint.model.gp_fit import FitOutcome, FitReport, fit_gp, freeze, map_objective
+from multipoint.model.gp_state import ExactGPState
+from multipoint.model.model_config import ModelConfig
+from multipoint.model.structures import MeasurementStructure, structure_class
+
+__all__ = ["ExactGPState", "FitOutcome", "FitReport", "ModelConfig", "ObservableModel"]
+
+
+class ObservableModel:
+    """Independent GPs of the ``m`` observables over a joint domain.
+
+    Args:
+        domain: the joint domain (inputs are scaled to its unit cube).
+        config: kernel and noise settings.
+        noise_std: ``(m,)`` known measurement noise in physical units (used when ``config.noise == "fixed"``
+            and ``config.noise_std`` is not given).
+        relative_noise: ``(m,)`` known noise std as a fraction of the value (used when
+            ``config.noise == "relative"`` and ``config.relative_noise`` is not given).
+        measurement_features: physical settings ``(..., dm)`` -> ``(..., m, F)`` known features of each
+            observable (needed by ``config.measurement_kernel == "features"``).
+
+    Attributes:
+        structures: the unfitted measurement structure of each observable.
+        states: after :meth:`fit`, the frozen GP of each observable (:class:`ExactGPState`).
+        fit_report: after :meth:`fit`, how each observable's hyperparameter fit went (:class:`FitReport`).
+        warm_start: raw hyperparameters per observable that the next fit starts from (the last fit's).
+    """
+
+    def __init__(
+        self,
+        domain: JointDomain,
+        m: int,
+        config: ModelConfig | None = None,
+        noise_std: Sequence[float] | Tensor | None = None,
+        relative_noise: Sequence[float] | Tensor | None = None,
+        measurement_features: Callable[[Tensor], Tensor] | None = None,
+    ):
+        self.domain = domain
+        self.m = m
+        self.config = config or ModelConfig()
+        structure = structure_class(self.config.measurement_kernel)
+        self.structures: list[MeasurementStructure] = [
+            structure.for_observable(domain, self.config, j, measurement_features) for j in range(m)
+        ]
+        self.states: list[ExactGPState] = []
+        self.fit_report: list[FitReport] = []
+        fixed = self.config.noise_std if self.config.noise_std is not None else noise_std
+        rel = self.config.relative_noise if self.config.relative_noise is not None else relative_noise
+        self.noise_mode = self.config.noise
+        if self.noise_mode == "auto":
+            self.noise_mode = "relative" if rel is not None else "learned"
+        if self.noise_mode == "fixed":
+            if fixed is None:
+                raise ValueError("model noise='fixed' needs noise_std (in the config or from the problem)")
+            fixed = [float(s) for s in torch.as_tensor(fixed, dtype=torch.float64).reshape(-1)]
+            if len(fixed) != m:
+                raise ValueError(f"noise_std: {len(fixed)} values for {m} observables")
+        self.fixed_noise_std = fixed if self.noise_mode == "fixed" else None
+        self.relative_noise = None
+        if self.noise_mode == "relative":
+            if rel is None:
+                raise ValueError(
+                    "model noise='relative' needs relative_noise (in the config or from the problem's "
+                    "relative_noise_std)"
+                )
+            rel = [float(r) for r in torch.as_tensor(rel, dtype=torch.float64).reshape(-1)]
+            if len(rel) != m:
+                raise ValueError(f"relative_noise: {len(rel)} values for {m} observables")
+            self.relative_noise = rel
+        self.gpytorch_models: list = []
+        self.warm_start: list[dict[str, list]] | None = None
+
+    @property
+    def device(self) -> torch.device:
+        """Where the fitted GPs live: the device of the data given to :meth:`fit` (CPU before a fit)."""
+        return self.states[0].U.device if self.states else torch.device("cpu")
+
+    @property
+    def fitted(self) -> bool:
+        return len(self.states) == self.m
+
+    def fit(self, X: Tensor, Y: Tensor, seed: int = 0) -> "ObservableModel":
+        """Fit every observable's GP to joint points ``X (n, d)`` (physical) and values ``Y (n, m)``.
+
+        Rows where an observable is NaN are left out of that observable's GP. Needs at least 2 valid rows per
+        observable. Deterministic for a given ``seed``. A fit that fails keeps its starting hyperparameters
+        (the warm start or the priors' modes); :attr:`fit_report` says so.
+        """
+        X = torch.as_tensor(X, dtype=torch.float64)
+        Y = torch.as_tensor(Y, dtype=torch.float64)
+        if X.ndim != 2 or X.shape[1] != self.domain.d:
+            raise ValueError(f"X: shape {tuple(X.shape)}, expected (n, {self.domain.d})")
+        if Y.shape != (X.shape[0], self.m):
+            raise ValueError(f"Y: shape {tuple(Y.shape)}, expected ({X.shape[0]}, {self.m})")
+        U_all = self.domain.to_unit(X)
+        states, models, reports = [], [], []
+        for j in range(self.m):
+            ok = torch.isfinite(Y[:, j]) & torch.isfinite(U_all).all(-1)
+            if int(ok.sum()) < 2:
+                raise ValueError(f"observable {j}: {int(ok.sum())} valid observations, need at least 2 to fit")
+            U, y = U_all[ok], Y[ok, j]
+            y_mean = float(y.mean())
+            y_std = float(y.std()) if y.numel() > 1 and float(y.std()) > 0 else 1.0
+            ys = (y - y_mean) / y_std
+            noise_var = None
+            rel = None if self.relative_noise is None else self.relative_noise[j]
+            if self.fixed_noise_std is not None:
+                noise_var = (self.fixed_noise_std[j] / y_std) ** 2
+            elif rel is not None:  # first pass: the noise of each point from its measured value
+                noise_var = self._relative_variance(y, rel, y_std)
+            init = self.warm_start[j] if self.warm_start and len(self.warm_start) == self.m else None
+            structure = self.structures[j]
+            n = X.shape[0]
+            restart = (
+                init is not None
+                and self.config.restart_every
+                and n % self.config.restart_every == 0
+                and n <= self.config.restart_until
+            )
+            # relative noise, warm: the warm start is the previous fit's optimum, a measurement away from this
+            # one, so its posterior mean gives every point's noise without a first fit on the measured values'
+            # noise (half the fit's time; the one fit below then starts from the warm start)
+            one_pass = rel is not None and init is not None and not restart
+            gp, outcome = fit_gp(
+                U, ys, structure, self.config, noise_var, seed=seed * 7919 + j, init=init, optimise=not one_pass
+            )
+            outcomes = [] if one_pass else [outcome]
+            if restart:
+                # a warm start can stay in a poor mode (e.g. "it is all noise" from the first sparse data):
+                # periodically also fit from the prior's mode and keep the better posterior
+                fresh, fresh_outcome = fit_gp(U, ys, structure, self.config, noise_var, seed=seed * 7919 + j)
+                better = map_objective(fresh) > map_objective(gp)
+                outcome.kept, fresh_outcome.kept = not better, better
+                outcomes.append(fresh_outcome)
+                if better:
+                    gp = fresh
+            if rel is not None:
+                # second pass: noise from the fitted values, because weights 1/y_i^2 from the noisy values
+                # favour the points that happened to be measured low (an optimistic, too-small waist)
+                with torch.no_grad():
+                    fitted = y_mean + y_std * gp.posterior(U).mean.reshape(-1)
+                noise_var = self._relative_variance(fitted, rel, y_std)
+                init2 = {n_: p.detach().tolist() for n_, p in gp.named_parameters()}
+                gp, refit = fit_gp(
+                    U,
+                    ys,
+                    structure,
+                    self.config,
+                    noise_var,
+                    seed=seed * 7919 + j,
+                    init=init2,
+                    start="warm" if one_pass else "refit",
+                )
+                outcomes.append(refit)
+            models.append(gp)
+            reports.append(FitReport(j, int(ok.sum()), outcomes))
+            states.append(freeze(gp, structure, U, ys, y_mean, y_std, noise_var, rel, self.config.min_noise_std**2))
+        self.states, self.gpytorch_models, self.fit_report = states, models, reports
+        if self.config.warm_start:
+            self.warm_start = [{n: p.detach().tolist() for n, p in gp.named_parameters()} for gp in models]
+        return self
+
+    def _relative_variance(self, values: Tensor, rel: float, y_std: float) -> Tensor:
+        """Standardised noise variances ``(n,)`` of relative noise ``rel`` at physical ``values (n,)``."""
+        return ((rel * values.abs() / y_std) ** 2).clamp_min(self.config.min_noise_std**2)
+
+    def posterior(self, X: Tensor) -> tuple[Tensor, Tensor]:
+        """Latent posterior mean and variance in physical units at joint points ``X (..., n, d)``: ``(..., n, m)``."""
+        self._require_fit()
+        U = self.domain.to_unit(X)
+        means, variances = [], []
+        for s in self.states:
+            mu, var = s.posterior(U)
+            means.append(s.y_mean + s.y_std * mu)
+            variances.append(var * s.y_std**2)
+        return torch.stack(means, -1), torch.stack(variances, -1)
+
+    def noise_variance(self, X: Tensor | None = None) -> Tensor:
+        """Observation-noise variance in physical units: ``(m,)`` (typical), or ``(..., n, m)`` at joint points
+        ``X (..., n, d)`` (differs from the typical one only for relative noise, taken at the posterior mean)."""
+        self._require_fit()
+        if X is None:
+            return torch.tensor([s.noise * s.y_std**2 for s in self.states], dtype=torch.float64, device=self.device)
+        U = self.domain.to_unit(X)
+        return torch.stack([s.noise_at_points(U) * s.y_std**2 for s in self.states], -1)
+
+    def hyperparameters(self) -> list[dict]:
+        """JSON-ready fitted hyperparameters per observable (lengthscales in unit-cube units), with the
+        measurement structure's name and its own hyperparameters (e.g. ``polynomial_offset``)."""
+        return [
+            dict(
+                kernel=s.kernel,
+                lengthscale=s.lengthscale.tolist(),
+                outputscale=s.outputscale,
+                noise=s.noise,
+                mean=s.mean,
+                y_mean=s.y_mean,
+                y_std=s.y_std,
+                n=s.n,
+                relative_noise=s.relative_noise,
+                measurement_kernel=s.structure.name,
+                **s.structure.hyperparameters(),
+            )
+            for s in self.states
+        ]
+
+    def _require_fit(self) -> None:
+        if not self.fitted:
+            raise RuntimeError("ObservableModel: call fit() first")
