@@ -45,12 +45,16 @@ import socket
 import sys
 import time
 import traceback
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 from multipoint.cli.exits import ExitCode, outcome, run_warnings
 from multipoint.contract import registry
 from multipoint.views.addresses import client_address, host_port, is_loopback, is_wildcard
+
+if TYPE_CHECKING:  # pragma: no cover
+    from multipoint.optimiser.steps import RunResult
 
 
 class UsageError(Exception):
@@ -274,13 +278,44 @@ def _close(problem) -> tuple[dict[str, str] | None, int | None]:
     return left, (hold.held[0] if hold.held else None)
 
 
+@dataclass
+class _Ending:
+    """How a run ended.
+
+    Attributes:
+        stopped: the exit code of a run that stopped early (``None``: it finished); why: the reason.
+        result: the run's result (``None`` if it stopped); verification: the ``--verify`` row, if measured.
+        left: what the problem could not put back (``None``: nothing to put back); signum: a stop signal that
+            arrived while the problem closed.
+    """
+
+    stopped: int | None
+    why: str | None
+    result: RunResult | None
+    verification: dict | None
+    left: dict[str, str] | None
+    signum: int | None
+
+
 def _execute(problem, bax, n_measurements: int, out: Path, args) -> int:
-    from multipoint.common.runtime import keep_freed_memory, stop_on_signals, stop_reason
-    from multipoint.optimiser.diagnostics import Diagnostics
-    from multipoint.record.store import RunRecord, append_exit
-    from multipoint.views.progress import ProgressPrinter
+    """Run ``bax`` on ``problem`` for ``n_measurements`` into the record ``out``, and return the exit code: bind
+    the record, say what the run will do, build its sinks, run it until it ends, conclude, record the exit."""
+    from multipoint.common.runtime import keep_freed_memory
 
     keep_freed_memory()  # a long run: reuse freed tensor memory instead of faulting fresh pages in each step
+    refused = _bind_record(problem, out)
+    if refused is not None:
+        return refused
+    _announce(problem, bax, n_measurements)
+    sinks, monitors = _run_sinks(problem, bax, n_measurements, out, args)
+    ending = _run_until_done(problem, bax, n_measurements, out, args, sinks, monitors)
+    code, why, warnings = _conclude(problem, bax, n_measurements, out, ending)
+    _record_exit(problem, bax, n_measurements, out, code, why, warnings, ending.left)
+    return int(code)
+
+
+def _bind_record(problem, out: Path) -> int | None:
+    """Create the run directory and hand it to the problem; the exit code if the problem refuses it."""
     out.mkdir(parents=True, exist_ok=True)
     try:
         problem.bind_run_dir(out)  # e.g. a machine records where it started, or refuses a record made otherwise
@@ -288,8 +323,12 @@ def _execute(problem, bax, n_measurements: int, out: Path, args) -> int:
         print(f"error: {out}: {exc}", file=sys.stderr)
         left, _ = _close(problem)
         return _report_left(left) or ExitCode.REFUSED
-    dry = bool(getattr(problem, "dry_run", False))  # measures nothing by design: NaN rows are not failures
-    if dry:
+    return None
+
+
+def _announce(problem, bax, n_measurements: int) -> None:
+    """Say what a dry run does, or that the run ends within the initial design (on standard error)."""
+    if problem.dry_run:
         print(
             f"dry run: {problem.name} writes nothing; each of the {n_measurements} points is checked, not "
             "measured (without measurements there is no model: every point is drawn at random over the domain, "
@@ -302,18 +341,34 @@ def _execute(problem, bax, n_measurements: int, out: Path, args) -> int:
             "points (bax.n_initial): no model-based step and no estimate",
             file=sys.stderr,
         )
+
+
+def _run_sinks(problem, bax, n_measurements: int, out: Path, args) -> tuple[list, list]:
+    """The run's sinks (the record, its diagnostics, the monitors asked for, progress unless quiet) and, among
+    them, the monitors (closed however the run ends)."""
+    from multipoint.optimiser.diagnostics import Diagnostics
+    from multipoint.record.store import RunRecord
+    from multipoint.views.progress import ProgressPrinter
+
     diagnostics = Diagnostics(bax, problem, run_dir=out)
     sinks = [RunRecord(out), diagnostics]  # run.json as a run from Python writes it (multipoint.record.store)
     monitors = _monitor_sinks(args, bax, diagnostics)
     sinks.extend(monitors)
     if not args.quiet:
-        sinks.append(ProgressPrinter(n_measurements, problem.domain.control_names, dry_run=dry))
-    stopped, why, result = None, None, None  # the exit code of a run that ended early, and why
-    verification = None
+        sinks.append(ProgressPrinter(n_measurements, problem.domain.control_names, dry_run=problem.dry_run))
+    return sinks, monitors
+
+
+def _run_until_done(problem, bax, n_measurements: int, out: Path, args, sinks: list, monitors: list) -> _Ending:
+    """Run (and verify, if asked) with stop signals turned into a clean stop; close the problem and the monitors
+    however it ends."""
+    from multipoint.common.runtime import stop_on_signals, stop_reason
+
+    stopped, why, result, verification = None, None, None, None
     try:
         with stop_on_signals():
             result = bax.run(problem, n_measurements, sinks=sinks)
-            if getattr(args, "verify", False) and result.estimate is not None and not dry:
+            if args.verify and result.estimate is not None and not problem.dry_run:
                 verification = _verify(problem, result.estimate, out)  # measured while the problem is open
     except KeyboardInterrupt as exc:  # Ctrl-C, kill, a closed terminal: 128 + the signal's number, as a shell says
         stopped, why = 128 + getattr(signal, getattr(exc, "signame", "SIGINT")), stop_reason(exc)
@@ -324,20 +379,28 @@ def _execute(problem, bax, n_measurements: int, out: Path, args) -> int:
         left, signum = _close(problem)
         for m in monitors:  # also on error or Ctrl-C: flush what was recorded, stop serving
             m.close()
+    return _Ending(stopped, why, result, verification, left, signum)
+
+
+def _conclude(problem, bax, n_measurements: int, out: Path, ending: _Ending) -> tuple[int, str | None, list[str]]:
+    """Print how the run ended (the record, the estimate, the verification, the warnings); the exit code, why
+    the run ended early (if it did) and the warnings."""
     warnings: list[str] = []
-    if stopped is not None:
+    why = ending.why
+    if ending.stopped is not None:
         print(f"stopped after {bax.n_observations} of {n_measurements} measurements: {why}", file=sys.stderr)
         print(
             f"record: {out} (every measurement made is in it; why it stopped: stops.jsonl"
-            + (", traceback: error.log)" if stopped == 1 else ")"),
+            + (", traceback: error.log)" if ending.stopped == 1 else ")"),
             file=sys.stderr,
         )
         print(f"continue with: multipoint resume {out}", file=sys.stderr)
-        code = stopped
+        code = ending.stopped
     else:
-        est = result.estimate
+        assert ending.result is not None  # a run that did not stop has a result
+        est = ending.result.estimate
         print(f"record: {out}")
-        if dry:
+        if problem.dry_run:
             print(
                 f"dry run: {bax.n_observations} points checked, nothing written (each one's outcome: "
                 f"{out / 'measurements.jsonl'})"
@@ -346,16 +409,31 @@ def _execute(problem, bax, n_measurements: int, out: Path, args) -> int:
             warnings = run_warnings(bax.reasons, est)
         if est is not None:
             _print_estimate(problem, est)
-        if verification is not None:
-            _print_verification(problem, verification)
-            if verification["reason"]:
-                warnings.append(f"the verification query at the estimate failed: {verification['reason']}")
+        if ending.verification is not None:
+            _print_verification(problem, ending.verification)
+            if ending.verification["reason"]:
+                warnings.append(f"the verification query at the estimate failed: {ending.verification['reason']}")
         for w in warnings:
             print(f"warning: {w}", file=sys.stderr)
         code = ExitCode.WARNINGS if warnings else ExitCode.OK
-        if signum is not None:  # a stop signal while the problem closed: the run is done, say it was asked to stop
-            code, why = 128 + signum, f"stop signal {signal.Signals(signum).name} while closing"
-    code = _report_left(left) or code
+        if ending.signum is not None:  # a stop signal while the problem closed: the run is done, say it was asked
+            code, why = 128 + ending.signum, f"stop signal {signal.Signals(ending.signum).name} while closing"
+    return _report_left(ending.left) or code, why, warnings
+
+
+def _record_exit(
+    problem,
+    bax,
+    n_measurements: int,
+    out: Path,
+    code: int,
+    why: str | None,
+    warnings: list[str],
+    left: dict[str, str] | None,
+) -> None:
+    """Append how the process ended to the record's ``exits.jsonl``."""
+    from multipoint.record.store import append_exit
+
     append_exit(
         out,
         dict(
@@ -364,13 +442,12 @@ def _execute(problem, bax, n_measurements: int, out: Path, args) -> int:
             reason=why,
             n_measured=bax.n_observations,
             n_measurements=n_measurements,
-            dry_run=dry,
+            dry_run=problem.dry_run,
             warnings=warnings,
             restored=None if left is None else not left,
             not_restored={str(k): str(v) for k, v in (left or {}).items()},
         ),
     )
-    return int(code)
 
 
 def _report_left(left: dict[str, str] | None) -> int | None:

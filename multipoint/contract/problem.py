@@ -276,7 +276,9 @@ class MultipointProblem(ABC):
     :meth:`measure`. What else they offer they declare in ``capabilities`` (:class:`Capabilities`: a known
     optimum, a true objective, the noise, measurement features, the noise seed); ``optimum``, ``noise_std``,
     ``relative_noise_std`` and ``measurement_features`` read and set the fields of the same names.
-    ``objective_display`` says how people read the objective (name, unit, scale; display only).
+    ``objective_display`` says how people read the objective (name, unit, scale; display only). ``dry_run``
+    true: the problem measures nothing by design (every value NaN with its reason, e.g. a machine adapter that
+    only checks each point), so NaN rows are not failures to warn about.
     """
 
     name: str = "unnamed"
@@ -289,6 +291,7 @@ class MultipointProblem(ABC):
     relative_noise_std = _Declared()
     measurement_features = _Declared()
     objective_display: ObjectiveDisplay = ObjectiveDisplay()
+    dry_run: bool = False
 
     @property
     def m(self) -> int:
