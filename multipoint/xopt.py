@@ -77,7 +77,7 @@ from .bax import BAXConfig
 from .generator import FAILED_KEY, REASON_KEY, MultipointGenerator, vocs_for
 from .options import call_factory
 from .problem import MultipointProblem
-from .registry import make_problem
+from .registry import UnknownProblemError, make_problem
 from .seeding import MeasurementContext, measure_with_context
 
 GENERATOR_NAME = "multipoint_bax"
@@ -97,7 +97,10 @@ def build_problem(problem: str, options: dict | None = None) -> MultipointProble
     """
     options = dict(options or {})
     if ":" not in problem:
-        return make_problem(problem, **options)
+        try:
+            return make_problem(problem, **options)
+        except UnknownProblemError as exc:  # a LookupError: pydantic reports only ValueErrors as the field's
+            raise ValueError(str(exc)) from None
     module, _, attr = problem.partition(":")
     try:
         factory = getattr(importlib.import_module(module), attr)
