@@ -170,6 +170,7 @@ class MultipointXoptGenerator(_XoptGenerator, StateOwner):
     _problem: MultipointProblem = PrivateAttr()
     _inner: MultipointGenerator = PrivateAttr()
     _issued: Optional[tuple[int, dict]] = PrivateAttr(None)  # (measurement index, point) of the latest suggestion
+    _restored: bool = PrivateAttr(False)  # restored from state, no row ingested since
 
     def __init__(self, **kwargs):
         cfg = kwargs.get("config")
@@ -271,6 +272,10 @@ class MultipointXoptGenerator(_XoptGenerator, StateOwner):
             missing = [n for n in names if n not in r or _missing(r[n])]
             if missing:
                 raise ValueError(f"add_data row {i}: variables {missing} missing; expected every VOCS variable")
+        if self._restored and self._holds(rows):  # the full data again, as Badger's Routine passes it on loading
+            self.data = new_data
+            self._ingest(rows[self._inner.bax.n_observations :])
+            return
         super().add_data(new_data)
         self._ingest(rows)
 
@@ -283,20 +288,30 @@ class MultipointXoptGenerator(_XoptGenerator, StateOwner):
         """
         data = pd.DataFrame(data)
         rows = data.to_dict(orient="records")
+        self._holds(rows, strict=True)
+        self.data = data
+        self._ingest(rows[self._inner.bax.n_observations :])
+
+    def _holds(self, rows: list[dict], strict: bool = False) -> bool:
+        """Whether ``rows`` begin with the generator's measurements (to Xopt's 10 digits); ``strict``: raise
+        ValueError naming the first row that differs instead of answering False."""
         known = self._inner.bax.X
         n = known.shape[0]
         if len(rows) < n:
-            raise ValueError(f"data: {len(rows)} rows; the generator's state holds {n} measurements")
+            if strict:
+                raise ValueError(f"data: {len(rows)} rows; the generator's state holds {n} measurements")
+            return False
         for i in range(n):
             for j, name in enumerate(self._inner.names):
-                v, want = float(rows[i][name]), float(known[i, j])
-                if not math.isclose(v, want, rel_tol=1e-8, abs_tol=1e-12):
-                    raise ValueError(
-                        f"data row {i}: {name}={v}; the generator's state measured {want} there (the data was "
-                        "changed after it was written)"
-                    )
-        self.data = data
-        self._ingest(rows[n:])
+                v, want = rows[i].get(name), float(known[i, j])
+                if _missing(v) or not math.isclose(float(v), want, rel_tol=1e-8, abs_tol=1e-12):
+                    if strict:
+                        raise ValueError(
+                            f"data row {i}: {name}={v}; the generator's state measured {want} there (the data "
+                            "was changed after it was written)"
+                        )
+                    return False
+        return True
 
     def finalize(self) -> None:
         """Nothing to close (the state lives in the generator's fields)."""
@@ -338,6 +353,7 @@ class MultipointXoptGenerator(_XoptGenerator, StateOwner):
                     res["_id"] = self._issued[0]
             inner.ingest([res])
             self._issued = None
+        self._restored = False
         self.state = self._state()
 
     def _state(self) -> dict:
@@ -379,6 +395,7 @@ class MultipointXoptGenerator(_XoptGenerator, StateOwner):
             argmins=[(int(k), torch.tensor(_floats(c), dtype=torch.float64)) for k, c in state.get("argmins", [])],
         )
         self._inner.bax.restore(recorded)
+        self._restored = True
 
     def __deepcopy__(self, memo: dict) -> "MultipointXoptGenerator":
         """A copy built again from the fields (``state`` included), as Xopt's construction makes one: the problem
