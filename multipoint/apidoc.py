@@ -44,6 +44,8 @@ MODULES = (
     "multipoint.config",
     "multipoint.seeding",
     "multipoint.generator",
+    "multipoint.xopt",
+    "multipoint.badger",
 )
 
 

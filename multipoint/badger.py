@@ -175,8 +175,16 @@ def make_problem(
 
         env_class, _ = get_env(environment)
     env = env_class(**dict(environment_params or {}))
-    return EnvironmentProblem(env, controls, measurements, observables, reducer, bounds=bounds,
-                              points_per_dim=points_per_dim, noise_std=noise_std)
+    return EnvironmentProblem(
+        env,
+        controls,
+        measurements,
+        observables,
+        reducer,
+        bounds=bounds,
+        points_per_dim=points_per_dim,
+        noise_std=noise_std,
+    )
 
 
 def make_routine(environment: Any, generator: Any, name: str = "multipoint", **fields: Any) -> Any:

@@ -108,7 +108,9 @@ def build_problem(problem: str, options: dict | None = None) -> MultipointProble
         raise ValueError(f"problem={problem!r}: {exc}; expected 'package.module:factory', importable") from None
     built = call_factory(factory, options, f"problem {problem!r}")
     if not isinstance(built, MultipointProblem):
-        raise ValueError(f"problem={problem!r}: the factory returned {type(built).__name__}, expected a MultipointProblem")
+        raise ValueError(
+            f"problem={problem!r}: the factory returned {type(built).__name__}, expected a MultipointProblem"
+        )
     return built
 
 
@@ -339,7 +341,6 @@ class MultipointXoptGenerator(_XoptGenerator, StateOwner):
         if not rows:
             return
         inner, names = self._inner, self._inner.names
-        results = []
         for r in rows:
             res = {n: float(r[n]) for n in names}
             for o in inner.observable_names:
@@ -373,7 +374,9 @@ class MultipointXoptGenerator(_XoptGenerator, StateOwner):
     def _restore(self, state: dict) -> None:
         for key, now in (("problem", self.problem), ("seed", self.seed)):
             if key in state and state[key] != now:
-                raise ValueError(f"state.{key}={state[key]!r}: the generator's {key} is {now!r}; expected its own state")
+                raise ValueError(
+                    f"state.{key}={state[key]!r}: the generator's {key} is {now!r}; expected its own state"
+                )
         X = torch.tensor(_floats(state.get("X", [])), dtype=torch.float64)
         Y = torch.tensor(_floats(state.get("Y", [])), dtype=torch.float64)
         n = X.shape[0]
