@@ -199,3 +199,15 @@ def test_constants_go_to_the_evaluator_and_not_to_the_optimiser():
     X = Xopt(generator=gen, evaluator=Evaluator(function=evaluate))
     X.step()
     assert seen == [2.0] and X.generator.multipoint.bax.X.shape == (1, 3)
+
+
+def test_points_xopt_measures_itself_are_learned_as_measurements_made_elsewhere():
+    X = _xopt(seed=2)
+    X.random_evaluate(3, seed=1)  # Xopt's own random points: not the generator's suggestions
+    X.step()
+    gen = X.generator
+    assert X.n_data == 4 and gen.multipoint.bax.n_observations == 4
+    torch.testing.assert_close(gen.multipoint.bax.X[:3], torch.tensor(X.data[gen.multipoint.names].to_numpy()[:3]))
+    copy = Xopt(generator=gen, evaluator=X.evaluator)  # Xopt copies a generator it is given: from its state
+    torch.testing.assert_close(copy.generator.multipoint.bax.X, gen.multipoint.bax.X, rtol=0, atol=0)
+    assert copy.generator.generate(1) == gen.generate(1)
