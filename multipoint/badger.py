@@ -21,8 +21,8 @@ setting or reading.
 
 Followed sources (badger-opt 1.6.0 as installed from the package index): ``badger/environment.py``
 (``BaseEnvironment``: ``variables``, ``observables``, ``get_variables``, ``set_variables``, ``get_observables``,
-``get_bounds``; ``validate_setpoints`` raises a ``BadgerError``, which opens a Qt message box, for a point outside
-the bounds: points are checked against the domain before they are set), ``badger/routine.py`` (``Routine``: its
+``get_bounds``; ``validate_setpoints`` refuses a point outside the bounds with ``BadgerEnvVarError``: points are
+checked against the domain, which lies within them, before they are set), ``badger/routine.py`` (``Routine``: its
 generator by object or ``get_generator(name)``, its evaluator ``evaluate_point``), ``badger/core.py``
 (``run_routine``: ``initial_points``, ``generator.generate(1)``, ``evaluate_data``, the ``active_callback``
 protocol), ``badger/factory.py`` (``get_env``, ``BADGER_PLUGIN_ROOT``, ``list_generators``).
