@@ -47,6 +47,8 @@ MODULES = (
     "multipoint.optimiser.resuming",
     "multipoint.interop",
     "multipoint.interop.generator",
+    "multipoint.interop.xopt",
+    "multipoint.interop.badger",
     "multipoint.views",
     "multipoint.views.monitor",
     "multipoint.views.progress",
