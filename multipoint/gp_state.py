@@ -14,6 +14,7 @@ import torch
 from torch import Tensor
 
 from .structures import MeasurementStructure, StationaryStructure
+from .structures.base import require_fitted
 
 JITTER = 1e-8  # relative to the output scale, added to the noisy kernel matrix before Cholesky
 
@@ -66,24 +67,24 @@ class ExactGPState:
         """Factorise ``K + noise`` for a fitted ``structure``; ``noise`` is a variance, or ``(n,)`` variances
         for relative noise."""
         train_noise = torch.as_tensor(noise, dtype=torch.float64, device=U.device).expand(U.shape[0]).clone()
-        st = cls(
+        outputscale = require_fitted(structure.outputscale, "outputscale")
+        K = structure.k(U, U) + torch.diag(train_noise + JITTER * outputscale)  # the state's k is its structure's
+        chol = torch.linalg.cholesky(K)
+        alpha = torch.cholesky_solve((y - mean).unsqueeze(-1), chol).squeeze(-1)
+        return cls(
             structure,
             float(train_noise.median()),
             float(mean),
             U,
             y,
-            None,
-            None,
+            chol,
+            alpha,
             float(y_mean),
             float(y_std),
             train_noise,
             None if relative_noise is None else float(relative_noise),
             float(noise_floor),
         )
-        K = st.k(U, U) + torch.diag(train_noise + JITTER * structure.outputscale)
-        st.chol = torch.linalg.cholesky(K)
-        st.alpha = torch.cholesky_solve((y - mean).unsqueeze(-1), st.chol).squeeze(-1)
-        return st
 
     @classmethod
     def build(
@@ -113,12 +114,12 @@ class ExactGPState:
     @property
     def lengthscale(self) -> Tensor:
         """The fitted lengthscales in the unit cube (shape: see the class)."""
-        return self.structure.lengthscale
+        return require_fitted(self.structure.lengthscale, "lengthscale")
 
     @property
     def outputscale(self) -> float:
         """The fitted prior variance scale."""
-        return self.structure.outputscale
+        return require_fitted(self.structure.outputscale, "outputscale")
 
     @property
     def n(self) -> int:

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import TYPE_CHECKING, Callable, ClassVar
+from typing import TYPE_CHECKING, Callable, ClassVar, TypeVar
 
 import torch
 from torch import Tensor
@@ -42,6 +42,9 @@ if TYPE_CHECKING:  # pragma: no cover
 
 # bound on doubles materialised at once by one feature block (S x chunk x F): ~128 MB
 MAX_BLOCK = 1 << 24
+
+_T = TypeVar("_T")
+_S = TypeVar("_S", bound="MeasurementStructure")
 
 STRUCTURES: dict[str, type["MeasurementStructure"]] = {}
 """Registered measurement structures by name (what ``ModelConfig.measurement_kernel`` accepts)."""
@@ -83,8 +86,14 @@ class MeasurementStructure:
     """Whether :func:`multipoint.fit_objective.map_loss` covers :meth:`covar_module` (else gpytorch's own)."""
 
     kernel: str  # "rbf", "matern52" or "matern32": the stationary kernel over (some of) the variables
-    lengthscale: Tensor | None
-    outputscale: float | None
+    if TYPE_CHECKING:  # pragma: no cover
+        # read-only in the contract: a subclass's dataclass field (None before freeze) or a property of its own
+
+        @property
+        def lengthscale(self) -> Tensor | None: ...
+
+        @property
+        def outputscale(self) -> float | None: ...
 
     @classmethod
     def for_observable(
@@ -113,9 +122,10 @@ class MeasurementStructure:
         """A fitted copy with the hyperparameters of the fitted ``covar`` (built by :meth:`covar_module`)."""
         raise NotImplementedError
 
-    def fitted(self, **hyperparameters) -> "MeasurementStructure":
+    def fitted(self: _S, **hyperparameters) -> _S:
         """A copy with the given fields replaced (what :meth:`freeze` returns)."""
-        return dataclasses.replace(self, **hyperparameters)
+        # the subclasses are dataclasses (see the class docstring); the base is not one, so mypy cannot tell
+        return dataclasses.replace(self, **hyperparameters)  # type: ignore[type-var]
 
     # -- the frozen GP's kernel algebra ------------------------------------------------------------------
     def k(self, A: Tensor, B: Tensor) -> Tensor:
@@ -192,6 +202,14 @@ class ObservablePaths:
         prior = self.prior_on_grid(Uc, Uz, ci, mi)
         update = st.structure.update_on_grid(st, Uc, Uz, ci, mi, self.v)
         return st.y_mean + st.y_std * (st.mean + prior + update)
+
+
+def require_fitted(value: _T | None, field: str) -> _T:
+    """``value``, a fitted hyperparameter of a structure; a ``RuntimeError`` naming ``field`` while it is ``None``
+    (an unfitted structure: :meth:`MeasurementStructure.freeze` sets it)."""
+    if value is None:
+        raise RuntimeError(f"measurement structure {field}=None: the structure is not fitted (freeze sets it)")
+    return value
 
 
 def update_weights(state: "ExactGPState", prior_at_data: Tensor, gen: torch.Generator) -> Tensor:

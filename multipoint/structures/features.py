@@ -23,6 +23,7 @@ from .base import (
     control_and_measurement_dims,
     random_phases,
     register_structure,
+    require_fitted,
     update_weights,
 )
 
@@ -90,12 +91,16 @@ class FeatureStructure(MeasurementStructure):
         return self.control_dims
 
     @property
-    def lengthscale(self) -> Tensor:
+    def lengthscale(self) -> Tensor | None:
         return self.lengthscales
 
     @property
     def outputscale(self) -> float:
-        return float(self.outputscales.sum())
+        return float(self._scales()[1].sum())
+
+    def _scales(self) -> tuple[Tensor, Tensor]:
+        """The fitted ``lengthscales (F, dc)`` and ``outputscales (F,)``."""
+        return require_fitted(self.lengthscales, "lengthscales"), require_fitted(self.outputscales, "outputscales")
 
     def phi(self, Uz: Tensor) -> Tensor:
         """Scaled features ``(..., F)`` at unit-cube settings ``Uz (..., dm)``."""
@@ -142,18 +147,19 @@ class FeatureStructure(MeasurementStructure):
     def k(self, A: Tensor, B: Tensor) -> Tensor:
         pa, pb = self.phi(A[..., self.measurement_dims]), self.phi(B[..., self.measurement_dims])
         Ac, Bc = A[..., self.control_dims], B[..., self.control_dims]
-        out = 0.0
+        lengthscales, outputscales = self._scales()
+        out = torch.zeros((), dtype=A.dtype, device=A.device)  # what adding to 0.0 gives, typed as a tensor
         for i in range(self.n_features):  # F is a handful: loop over features, batched over everything else
-            kc = kernel_matrix(self.kernel, Ac, Bc, self.lengthscales[i], self.outputscales[i])
+            kc = kernel_matrix(self.kernel, Ac, Bc, lengthscales[i], outputscales[i])
             out = out + kc * pa[..., :, i : i + 1] * pb[..., i].unsqueeze(-2)
         return out
 
     def prior_variance(self, A: Tensor) -> Tensor:
         phi = self.phi(A[..., self.measurement_dims])
-        return (phi * phi * self.outputscales).sum(-1)
+        return (phi * phi * self._scales()[1]).sum(-1)
 
     def hyperparameters(self) -> dict:
-        return dict(feature_outputscales=self.outputscales.tolist())
+        return dict(feature_outputscales=self._scales()[1].tolist())
 
     def pathwise(self, state, n_samples, n_features, generator, grid_dtype=torch.float64) -> "FeaturePaths":
         return FeaturePaths(state, n_samples, n_features, generator)  # small grid sums: always double
@@ -161,11 +167,10 @@ class FeatureStructure(MeasurementStructure):
     def update_on_grid(self, state, Uc, Uz, ci, mi, v):
         # sum_i phi_i(z) [sum_n s_i k_c(c, c_n; l_i) phi_i(z_n) v[s, n]]
         phi_z, phi_n = self.phi(Uz), self.phi(state.U[:, mi])  # (M, P), (n, P)
+        lengthscales, outputscales = self._scales()
         hs = []
         for i in range(self.n_features):
-            Kc = kernel_matrix(
-                self.kernel, Uc, state.U[:, ci], self.lengthscales[i], self.outputscales[i]
-            )  # (S', C, n)
+            Kc = kernel_matrix(self.kernel, Uc, state.U[:, ci], lengthscales[i], outputscales[i])  # (S', C, n)
             wv = phi_n[:, i] * v  # (S, n)
             hs.append((Kc @ wv.unsqueeze(-1)).squeeze(-1) if Kc.shape[0] == v.shape[0] else (Kc[0] @ wv.T).T)
         h = torch.stack(hs, -1)  # (S, C, P)
@@ -179,14 +184,18 @@ class FeaturePaths(ObservablePaths):
     def __init__(self, state, S: int, F: int, gen: torch.Generator):
         self.state = state
         ff = state.structure
+        if not isinstance(ff, FeatureStructure):
+            raise TypeError(f"FeaturePaths: a {type(ff).__name__} state, expected a FeatureStructure one")
+        self.structure = ff
+        lengthscales, outputscales = ff._scales()
         self.ci, self.mi = ff.control_dims, ff.measurement_dims
         P = ff.n_features
         self.W = torch.stack(
-            [spectral_frequencies(state.kernel, F, len(self.ci), ff.lengthscales[i], gen) for i in range(P)]
+            [spectral_frequencies(state.kernel, F, len(self.ci), lengthscales[i], gen) for i in range(P)]
         )  # (P, F, dc)
         self.b = random_phases(F, gen, P)
         self.w = torch.randn(S, P, F, generator=gen, dtype=torch.float64, device=gen.device)
-        self.amp = (2.0 * ff.outputscales / F).sqrt()  # (P,)
+        self.amp = (2.0 * outputscales / F).sqrt()  # (P,)
         self.v = update_weights(state, self.prior(state.U.unsqueeze(0)), gen)
 
     def _g(self, Uc: Tensor) -> Tensor:
@@ -208,10 +217,10 @@ class FeaturePaths(ObservablePaths):
 
     def prior(self, U: Tensor) -> Tensor:
         g = self._g(U[..., self.ci])  # (S, n, P)
-        return (g * self.state.structure.phi(U[..., self.mi])).sum(-1)
+        return (g * self.structure.phi(U[..., self.mi])).sum(-1)
 
     def prior_on_grid(self, Uc, Uz, ci, mi):
-        return self._g(Uc) @ self.state.structure.phi(Uz).T  # (S, C, P) @ (P, M)
+        return self._g(Uc) @ self.structure.phi(Uz).T  # (S, C, P) @ (P, M)
 
 
 def _select(features: Callable[[Tensor], Tensor], j: int) -> Callable[[Tensor], Tensor]:

@@ -22,6 +22,7 @@ from .base import (
     control_and_measurement_dims,
     random_phases,
     register_structure,
+    require_fitted,
     update_weights,
 )
 
@@ -82,7 +83,7 @@ class PolynomialStructure(MeasurementStructure):
 
     def factor(self, A: Tensor, B: Tensor) -> Tensor:
         """``(a b + offset)^power`` for ``A (..., a, 1)``, ``B (..., b, 1)``: ``(..., a, b)``."""
-        return (A @ B.transpose(-1, -2) + self.offset) ** self.power
+        return (A @ B.transpose(-1, -2) + require_fitted(self.offset, "offset")) ** self.power
 
     def features(self, z: Tensor) -> Tensor:
         """Exact feature map ``(..., power + 1)`` of the factor, for ``z (..., 1)``.
@@ -91,17 +92,22 @@ class PolynomialStructure(MeasurementStructure):
         ``sqrt(C(p, i) o^(p - i)) z^i``.
         """
         z = z[..., 0]
-        p, o = self.power, self.offset
+        p, o = self.power, require_fitted(self.offset, "offset")
         return torch.stack([math.sqrt(math.comb(p, i) * o ** (p - i)) * z**i for i in range(p + 1)], -1)
 
     def k(self, A: Tensor, B: Tensor) -> Tensor:
         ci, mi = self.control_dims, self.measurement_dims
-        kc = kernel_matrix(self.kernel, A[..., ci], B[..., ci], self.lengthscale, self.outputscale)
+        lengthscale, outputscale = self._scales()
+        kc = kernel_matrix(self.kernel, A[..., ci], B[..., ci], lengthscale, outputscale)
         return kc * self.factor(A[..., mi], B[..., mi])
 
     def prior_variance(self, A: Tensor) -> Tensor:
         z = A[..., self.measurement_dims[0]]
-        return self.outputscale * (z * z + self.offset) ** self.power
+        return self._scales()[1] * (z * z + require_fitted(self.offset, "offset")) ** self.power
+
+    def _scales(self) -> tuple[Tensor, float]:
+        """The fitted control ``lengthscale (dc,)`` and ``outputscale``."""
+        return require_fitted(self.lengthscale, "lengthscale"), require_fitted(self.outputscale, "outputscale")
 
     def hyperparameters(self) -> dict:
         return dict(polynomial_offset=self.offset, polynomial_degree=self.power)
@@ -111,7 +117,7 @@ class PolynomialStructure(MeasurementStructure):
 
     def update_on_grid(self, state, Uc, Uz, ci, mi, v):
         # separable: k_c(c, c_n) (z z_n + o)^p
-        Kc = kernel_matrix(self.kernel, Uc, state.U[:, ci], self.lengthscale, self.outputscale)  # (S', C, n)
+        Kc = kernel_matrix(self.kernel, Uc, state.U[:, ci], *self._scales())  # (S', C, n)
         Kz = self.factor(Uz, state.U[:, mi])  # (M, n)
         return (Kc * v.unsqueeze(1)) @ Kz.T
 
@@ -136,6 +142,9 @@ class PolynomialPaths(ObservablePaths):
     def __init__(self, state, S: int, F: int, gen: torch.Generator):
         self.state = state
         q = state.structure
+        if not isinstance(q, PolynomialStructure):
+            raise TypeError(f"PolynomialPaths: a {type(q).__name__} state, expected a PolynomialStructure one")
+        self.structure = q
         self.ci, self.mi = q.control_dims, q.measurement_dims
         self.W = spectral_frequencies(state.kernel, F, len(self.ci), state.lengthscale, gen)  # (F, dc)
         self.b = random_phases(F, gen)
@@ -154,7 +163,7 @@ class PolynomialPaths(ObservablePaths):
 
     def prior(self, U: Tensor) -> Tensor:
         g = self._g(U[..., self.ci])  # (S, n, p + 1)
-        return (g * self.state.structure.features(U[..., self.mi])).sum(-1)
+        return (g * self.structure.features(U[..., self.mi])).sum(-1)
 
     def prior_on_grid(self, Uc, Uz, ci, mi):
-        return self._g(Uc) @ self.state.structure.features(Uz).T  # (S, C, p + 1) @ (p + 1, M)
+        return self._g(Uc) @ self.structure.features(Uz).T  # (S, C, p + 1) @ (p + 1, M)

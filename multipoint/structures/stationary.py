@@ -15,7 +15,15 @@ import torch
 from torch import Tensor
 
 from ..kernels import gpytorch_kernel, kernel_matrix, spectral_frequencies
-from .base import MAX_BLOCK, MeasurementStructure, ObservablePaths, random_phases, register_structure, update_weights
+from .base import (
+    MAX_BLOCK,
+    MeasurementStructure,
+    ObservablePaths,
+    random_phases,
+    register_structure,
+    require_fitted,
+    update_weights,
+)
 
 
 @register_structure
@@ -56,10 +64,15 @@ class StationaryStructure(MeasurementStructure):
         )
 
     def k(self, A: Tensor, B: Tensor) -> Tensor:
-        return kernel_matrix(self.kernel, A, B, self.lengthscale, self.outputscale)
+        lengthscale, outputscale = self._scales()
+        return kernel_matrix(self.kernel, A, B, lengthscale, outputscale)
 
     def prior_variance(self, A: Tensor) -> Tensor:
-        return torch.full(A.shape[:-1], self.outputscale, dtype=A.dtype, device=A.device)
+        return torch.full(A.shape[:-1], self._scales()[1], dtype=A.dtype, device=A.device)
+
+    def _scales(self) -> tuple[Tensor, float]:
+        """The fitted ``lengthscale (d,)`` and ``outputscale``."""
+        return require_fitted(self.lengthscale, "lengthscale"), require_fitted(self.outputscale, "outputscale")
 
     def pathwise(self, state, n_samples, n_features, generator, grid_dtype=torch.float64) -> "StationaryPaths":
         return StationaryPaths(state, n_samples, n_features, generator, grid_dtype)
@@ -68,8 +81,9 @@ class StationaryStructure(MeasurementStructure):
         if self.kernel != "rbf":
             return super().update_on_grid(state, Uc, Uz, ci, mi, v)
         # separable: exp(-r_c^2/2) exp(-r_z^2/2)
-        Kc = kernel_matrix("rbf", Uc, state.U[:, ci], self.lengthscale[ci], self.outputscale)  # (S', C, n)
-        Kz = kernel_matrix("rbf", Uz, state.U[:, mi], self.lengthscale[mi], 1.0)  # (M, n)
+        lengthscale, outputscale = self._scales()
+        Kc = kernel_matrix("rbf", Uc, state.U[:, ci], lengthscale[ci], outputscale)  # (S', C, n)
+        Kz = kernel_matrix("rbf", Uz, state.U[:, mi], lengthscale[mi], 1.0)  # (M, n)
         return (Kc * v.unsqueeze(1)) @ Kz.T
 
 
