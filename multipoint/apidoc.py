@@ -59,7 +59,7 @@ def _signature(obj) -> str:
 
 
 def _members(cls) -> list[tuple[str, object]]:
-    out = []
+    out: list[tuple[str, object]] = []
     for name, member in cls.__dict__.items():
         if name.startswith("_") or not (
             inspect.isfunction(member) or isinstance(member, (property, classmethod, staticmethod))

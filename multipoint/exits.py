@@ -37,7 +37,7 @@ class ExitCode(IntEnum):
     NOT_RESTORED = 4
 
 
-OUTCOMES = {
+OUTCOMES: dict[int, str] = {
     ExitCode.OK: "finished",
     ExitCode.STOPPED: "stopped",
     ExitCode.REFUSED: "refused",

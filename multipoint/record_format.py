@@ -38,6 +38,7 @@ import math
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic_core import ErrorDetails
 
 RECORD_FORMAT = 3
 """The version of the record this code writes (``run.json``'s ``record_format``); it reads 1 to this one."""
@@ -463,7 +464,7 @@ def _dump(value: Any) -> str:
         return repr(value)[:80]
 
 
-def _expected(error: dict) -> str:
+def _expected(error: ErrorDetails) -> str:
     kind, ctx = error["type"], error.get("ctx") or {}
     if kind in _EXPECTED:
         return _EXPECTED[kind]
