@@ -39,6 +39,16 @@ class OptionsError(ValueError):
     """Options a problem factory refused; the message names each bad option, its value and what was expected."""
 
 
+@typing.runtime_checkable
+class DeclaredFactory(typing.Protocol):
+    """A problem factory that declares its options model: what :func:`problem_factory` returns (the decorated
+    function, with the model as its ``options_model`` attribute)."""
+
+    options_model: type[StrictConfig]
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any: ...
+
+
 def problem_factory(options: type[StrictConfig]) -> Callable[[F], F]:
     """Declare ``options`` (a :class:`~multipoint.config.StrictConfig` subclass) as the options of the factory
     it decorates, a function ``factory(options) -> MultipointProblem``.
@@ -60,8 +70,9 @@ def problem_factory(options: type[StrictConfig]) -> Callable[[F], F]:
                 )
             return fn(validate(options, kwargs, fn.__name__))
 
-        factory.options_model = options
-        return factory  # type: ignore[return-value]
+        declared = typing.cast(DeclaredFactory, factory)  # a function given the attribute the protocol declares
+        declared.options_model = options
+        return typing.cast(F, declared)
 
     return declare
 
@@ -69,7 +80,7 @@ def problem_factory(options: type[StrictConfig]) -> Callable[[F], F]:
 def options_model(factory: Callable) -> type[BaseModel] | None:
     """The options model of ``factory``: the declared one, else one made from its signature; ``None`` if the
     factory takes ``**kwargs`` or ``*args`` (its options cannot be checked)."""
-    declared = getattr(factory, "options_model", None)  # set by problem_factory, on the factory itself
+    declared = factory.options_model if isinstance(factory, DeclaredFactory) else None  # set by problem_factory
     if declared is not None:
         return declared
     return _model_from_signature(factory)
@@ -137,7 +148,7 @@ def call_factory(factory: Callable, options: Mapping[str, Any], where: str):
     if model is None:
         return factory(**options)
     validated = validate(model, options, where)
-    if getattr(factory, "options_model", None) is model:
+    if isinstance(factory, DeclaredFactory) and factory.options_model is model:
         return factory(validated)
     return factory(**{k: getattr(validated, k) for k in validated.model_fields_set})
 
@@ -150,7 +161,7 @@ def recorded_options(factory: Callable, options: Mapping[str, Any], where: str) 
     if model is None:
         return dict(options)
     validated = validate(model, options, where)
-    if getattr(factory, "options_model", None) is model:
+    if isinstance(factory, DeclaredFactory) and factory.options_model is model:
         return validated.model_dump(mode="json")
     return validated.model_dump(mode="json", include=validated.model_fields_set)
 
@@ -221,7 +232,7 @@ def _model_from_signature(factory: Callable) -> type[BaseModel] | None:
         hints = typing.get_type_hints(target)
     except Exception:  # noqa: BLE001 - an annotation that does not resolve: that parameter takes any value
         hints = {}
-    fields = {}
+    fields: dict[str, Any] = {}  # (annotation, default) by name; Any: create_model's keywords take any of them
     for p in signature.parameters.values():
         if p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD):
             return None
