@@ -21,7 +21,7 @@ triangular solves batched over samples and candidates.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, Protocol, runtime_checkable
 
 import torch
 from pydantic import Field
@@ -130,6 +130,16 @@ class PredictiveEntropy:
         return total
 
 
+@runtime_checkable
+class ModelAcquisition(Protocol):
+    """An acquisition computed from a fitted observable model (:class:`PathEIG`, :class:`PredictiveEntropy`):
+    ``acq(X (q, d)) -> (q,)``; :func:`optimize_acquisition` makes its candidates on the model's device."""
+
+    model: ObservableModel
+
+    def __call__(self, X: Tensor) -> Tensor: ...
+
+
 @dataclass
 class AcquisitionResult:
     """The chosen joint point ``(1, d)`` and its acquisition value."""
@@ -153,7 +163,7 @@ def optimize_acquisition(
     measurement settings are optimised: every point, candidates included, has those controls.
     """
     cfg = config or AcquisitionConfig()
-    device = getattr(getattr(acq, "model", None), "device", None)  # the model's, for a model-based acquisition
+    device = acq.model.device if isinstance(acq, ModelAcquisition) else None  # the model's, if it has one
     cand = domain.sobol(cfg.n_candidates, seed=seed).to(device)
     if extra_candidates is not None and extra_candidates.numel():
         cand = torch.cat([cand, extra_candidates.reshape(-1, domain.d).clamp(domain.bounds[0], domain.bounds[1])])

@@ -69,13 +69,23 @@ def resolved_method(method: str, dim: int) -> str:
 
 class RefinementSettings(Protocol):
     """The refinement fields shared by :class:`~multipoint.virtual.MinimiserConfig` and
-    :class:`~multipoint.acquisition.AcquisitionConfig`."""
+    :class:`~multipoint.acquisition.AcquisitionConfig` (read-only here: a config may narrow a type, as
+    ``method`` to its ``Literal`` of names)."""
 
-    method: str
-    steps: int
-    lr: float
-    iterations: int
-    radius: float
+    @property
+    def method(self) -> str: ...
+
+    @property
+    def steps(self) -> int: ...
+
+    @property
+    def lr(self) -> float: ...
+
+    @property
+    def iterations(self) -> int: ...
+
+    @property
+    def radius(self) -> float: ...
 
 
 def refine(
