@@ -26,7 +26,7 @@ from __future__ import annotations
 import inspect
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import Callable, Literal, Protocol
+from typing import Callable, Literal, Protocol, runtime_checkable
 
 import torch
 from pydantic import Field
@@ -44,6 +44,24 @@ class FunctionBatch(Protocol):
     n_samples: int
 
     def __call__(self, X: Tensor) -> Tensor: ...
+
+
+@runtime_checkable
+class GridFunctionBatch(FunctionBatch, Protocol):
+    """A function batch with the product-grid fast path (:meth:`multipoint.samples.PathwiseSamples.scan_grid`):
+    ``scan_grid(controls (S or 1, C, dc), settings (M, dm)) -> (S, C, M, m)``, the batch at every (control,
+    setting) pair, physical units. A scan uses it wherever the batch has it."""
+
+    def scan_grid(self, controls: Tensor, settings: Tensor) -> Tensor: ...
+
+
+@runtime_checkable
+class PlacedFunctionBatch(FunctionBatch, Protocol):
+    """A function batch that says where its tensors live (``device``): a virtual objective makes its
+    candidates there. A batch without it gets CPU candidates."""
+
+    @property
+    def device(self) -> torch.device | str | None: ...
 
 
 class MeasurableFunctions:
@@ -74,8 +92,9 @@ class MeasurableFunctions:
         self.f, self.measurable, self.domain = f, measurable, domain
         self.measurable_grid = measurable_grid  # the mask on controls (S or 1, C, dc) x settings (M, dm), if faster
         self.n_samples = f.n_samples
-        self.device = getattr(f, "device", None)
-        if hasattr(f, "scan_grid"):
+        self.device = f.device if isinstance(f, PlacedFunctionBatch) else None
+        if isinstance(f, GridFunctionBatch):  # offered as f offers it: the wrapper is a GridFunctionBatch then
+            self._grid_f = f
             self.scan_grid = self._scan_grid
 
     def __call__(self, X: Tensor) -> Tensor:
@@ -86,7 +105,7 @@ class MeasurableFunctions:
 
     def _scan_grid(self, controls: Tensor, settings: Tensor) -> Tensor:
         """Values ``(S, C, M, m)`` on controls ``(S or 1, C, dc)`` x settings ``(M, dm)``, NaN where rejected."""
-        values = self.f.scan_grid(controls, settings)  # type: ignore[attr-defined]
+        values = self._grid_f.scan_grid(controls, settings)
         if self.measurable_grid is not None:
             ok = self.measurable_grid(controls, settings).expand(values.shape[:-1])
         else:
@@ -360,10 +379,11 @@ class ScanObjective(VirtualObjective):
         )
         if self.grid.ndim != 2 or self.grid.shape[1] != domain.dm:
             raise ValueError(f"grid: shape {tuple(self.grid.shape)}, expected (M, {domain.dm})")
-        self.minimiser = MinimiserConfig.model_validate(minimiser or {})  # also from a dict
+        self.minimiser: MinimiserConfig = MinimiserConfig.model_validate(minimiser or {})  # also from a dict
         self._takes_weights = _takes_weights(reduce)
 
     failure_reasons = ("", "no measurable setting in the scan", "the scan's reduction gave no value")
+    _shared_memo: tuple[FunctionBatch, Tensor, Tensor] | None = None  # see evaluate: (f, controls, values)
 
     def reduce_scan(self, settings: Tensor, observations: Tensor) -> Tensor:
         """The reducer on ``settings (..., M, dm)`` and ``observations (..., M, m)`` (NaN rows: settings that
@@ -393,7 +413,7 @@ class ScanObjective(VirtualObjective):
         def points() -> Tensor:  # (S, C, M, d)
             return self.domain.join(controls.unsqueeze(2), grid).expand(S, C, M, -1)
 
-        if hasattr(f, "scan_grid"):  # product structure known to the function batch: much faster
+        if isinstance(f, GridFunctionBatch):  # product structure known to the function batch: much faster
             obs = f.scan_grid(controls, grid)
         else:
             obs = f(points()[:S1].reshape(S1, C * M, self.domain.d)).reshape(S, C, M, -1)
@@ -409,7 +429,7 @@ class ScanObjective(VirtualObjective):
         nothing."""
         controls = _batched_controls(controls, f.n_samples, self.domain.dc)
         keep = controls.shape[0] == 1 and not torch.is_grad_enabled() and not controls.requires_grad
-        memo = getattr(self, "_shared_memo", None)
+        memo = self._shared_memo
         if (
             keep
             and memo is not None
@@ -428,7 +448,8 @@ class ScanObjective(VirtualObjective):
         domain = domain or self.domain
         S = f.n_samples
         with torch.no_grad():  # kept for evaluate: an estimate on the same samples and candidates reuses them
-            cand = domain.sobol_controls(self.minimiser.n_candidates, seed).to(getattr(f, "device", None))
+            device = f.device if isinstance(f, PlacedFunctionBatch) else None
+            cand = domain.sobol_controls(self.minimiser.n_candidates, seed).to(device)
             shared = cand.unsqueeze(0)
             at = self.scan(f, shared)
             self._shared_memo = (f, shared.clone(), at.values)
@@ -502,8 +523,8 @@ class ScanEvaluator:
 
     def __init__(self, f: FunctionBatch, domain: JointDomain, controls: Tensor, n_grid: int | None = 64):
         self.f, self.domain, self.controls = f, domain, controls
-        self._grid_values = None
-        if n_grid is not None and domain.dm == 1 and hasattr(f, "scan_grid"):
+        self._grid_values: Tensor | None = None
+        if n_grid is not None and domain.dm == 1 and isinstance(f, GridFunctionBatch):
             if n_grid < 4:
                 raise ValueError(f"n_grid={n_grid}: expected at least 4 (cubic interpolation)")
             lo, hi = (float(b) for b in domain.measurement_bounds[:, 0])
@@ -526,14 +547,14 @@ class ScanEvaluator:
             S1 = max(self.controls.shape[0], settings.shape[0])
             pts = self.points(settings)[:S1]
             return self.f(pts.reshape(S1, -1, self.domain.d)).reshape(S, settings.shape[1], settings.shape[2], -1)
-        return self._interpolate(settings.expand(S, *settings.shape[1:3]))
+        return self._interpolate(self._grid_values, settings.expand(S, *settings.shape[1:3]))
 
     def __call__(self, settings: Tensor) -> tuple[Tensor, Tensor]:
         """Joint points ``(S, C, M, d)`` and values ``(S, C, M, m)`` at ``settings (S or 1, C, M)``."""
         return self.points(settings), self.values(settings)
 
-    def _interpolate(self, q: Tensor) -> Tensor:
-        V = self._grid_values  # (S, C, G, m)
+    def _interpolate(self, V: Tensor, q: Tensor) -> Tensor:
+        """Catmull-Rom interpolation of the grid values ``V (S, C, G, m)`` at settings ``q (S, C, M)``."""
         G, m = V.shape[-2], V.shape[-1]
         t = ((q - self._lo) / self._h).clamp(0.0, G - 1.0)
         i = t.detach().floor().clamp(1, G - 3)  # cell start, kept off the ends so 4 neighbours exist

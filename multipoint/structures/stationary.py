@@ -93,6 +93,8 @@ class StationaryPaths(ObservablePaths):
     ``grid_dtype``: precision of the feature sums in :meth:`prior_on_grid` (the phases stay double).
     """
 
+    _z_cache: tuple[list[int], Tensor, Tensor, Tensor] | None = None  # the last settings' (mi, Uz, cos, sin)
+
     def __init__(self, state, S: int, F: int, gen: torch.Generator, grid_dtype: torch.dtype = torch.float64):
         self.state = state
         self.grid_dtype = grid_dtype
@@ -138,7 +140,7 @@ class StationaryPaths(ObservablePaths):
     def _setting_features(self, Uz: Tensor, mi: list[int]) -> tuple[Tensor, Tensor]:
         """``cos`` and ``sin`` ``(M, F)`` of the settings' phases, in ``grid_dtype``. A scan evaluates the same
         settings grid at every refinement step of the minimiser: the last grid's are kept and reused."""
-        key = getattr(self, "_z_cache", None)
+        key = self._z_cache
         if (
             key is not None
             and key[0] == mi
