@@ -170,9 +170,11 @@ class Capabilities:
         if self.noise_seed is not None and not isinstance(self.noise_seed, int):
             raise TypeError(f"Capabilities.noise_seed: {self.noise_seed!r}, expected an integer or None")
         truths = tuple(self.extra_truths)
-        for t in truths:
-            if not isinstance(t, NamedTruth):
-                raise TypeError(f"Capabilities.extra_truths: holds a {type(t).__name__}, expected NamedTruth entries")
+        for truth in truths:
+            if not isinstance(truth, NamedTruth):
+                raise TypeError(
+                    f"Capabilities.extra_truths: holds a {type(truth).__name__}, expected NamedTruth entries"
+                )
         names = [t.name for t in truths]
         if len(set(names)) != len(names):
             raise ValueError(f"Capabilities.extra_truths: names {names}, expected each once")

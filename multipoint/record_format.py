@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 from pydantic_core import ErrorDetails
@@ -80,11 +80,14 @@ class RecordModel(BaseModel):
     model_config = ConfigDict(extra="allow", strict=True, allow_inf_nan=False)
 
 
+_Line = TypeVar("_Line", bound="RecordLine")
+
+
 class RecordLine(RecordModel):
     """One line of a JSON-lines file of the record."""
 
     @classmethod
-    def of(cls, **fields: Any):
+    def of(cls: type[_Line], **fields: Any) -> _Line:
         """The line from Python values (tensors, NaN for a missing value: see :func:`jsonable`), validated as a
         read line is.
 
@@ -499,7 +502,7 @@ def describe_validation_error(exc: ValidationError, where: str, model: type[Base
     return f"{where}: field {path}: {_dump(error['input'])}, expected {_expected(error)}"
 
 
-def validate_line(model: type[RecordLine], row: Any, where: str) -> RecordLine:
+def validate_line(model: type[_Line], row: Any, where: str) -> _Line:
     """``row`` (a JSON object, its checksums already checked and removed) as a line of type ``model``.
 
     Raises:

@@ -178,11 +178,11 @@ def plot_convergence(data: RunData, path: Path) -> None:
         ax = axes[1 + k, 0]
         rows = errors[o]
         if rows:
-            st, err, sd = zip(*rows)
+            at, err, psd = zip(*rows)  # tuples, not the lists st and sd above
             ax.fill_between(
-                st, [-2 * s for s in sd], [2 * s for s in sd], color="C4", alpha=0.2, label="± 2 predictive std"
+                at, [-2 * s for s in psd], [2 * s for s in psd], color="C4", alpha=0.2, label="± 2 predictive std"
             )
-            ax.plot(st, err, color="C4", marker=".", label="measured − predicted")
+            ax.plot(at, err, color="C4", marker=".", label="measured − predicted")
         ax.axhline(0.0, color="k", lw=0.5)
         ax.set_ylabel(f"{o} error")
         ax.legend(fontsize=7, loc="best")

@@ -57,7 +57,7 @@ class Estimate:
             objective_std=self.objective_std,
             objective_at_mean=self.objective_at_mean,
             n_valid=self.n_valid,
-            argmin=dict(zip(control_names, self.argmin.tolist())),
+            argmin=dict(zip(control_names, (self.controls if self.argmin is None else self.argmin).tolist())),
             n_effective=self.n_effective,
             fallback=self.fallback,
         )
