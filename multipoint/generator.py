@@ -116,7 +116,7 @@ class MultipointGenerator(_GestGenerator):
         self.record_dir = Path(record_dir) if record_dir is not None else None
         if self.record_dir is not None:
             if (self.record_dir / "run.json").exists():
-                self._restore()
+                self._restore(self.record_dir)
             # the record the run loop writes: problem_name as given, else as the registry built the problem
             self.record = RunRecord(
                 self.record_dir,
@@ -182,6 +182,8 @@ class MultipointGenerator(_GestGenerator):
             return [dict(self._pending[n]["point"], _id=n)]
         x = self.bax.suggest()
         info = self.bax.last_step
+        if info is None:  # pragma: no cover - suggest always sets it
+            raise RuntimeError("MultipointBAX.suggest() left last_step None")
         est = None
         if info.kind != "initial":  # as the run loop: the estimate with the data before this measurement
             est = self._estimate_at(n)
@@ -272,8 +274,9 @@ class MultipointGenerator(_GestGenerator):
         y, why = [], []
         for o in self.observable_names:
             v = r.get(o)
-            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-            y.append(float(v) if ok else math.nan)
+            number = float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) else None
+            ok = number is not None
+            y.append(math.nan if number is None else number)
             if not ok:
                 why.append(f"{o}={v!r}" if o in r else f"{o} missing")
         failed = bool(r.get(FAILED_KEY)) or bool(why)
@@ -309,10 +312,9 @@ class MultipointGenerator(_GestGenerator):
                 self.record_dir / PENDING_FILE, dict(pending={str(k): v["point"] for k, v in self._pending.items()})
             )
 
-    def _restore(self) -> None:
-        """Read the state back from ``record_dir``: the measurements, the model's warm start and the estimates'
-        minimisers, as ``multipoint resume`` does."""
-        d = self.record_dir
+    def _restore(self, d: Path) -> None:
+        """Read the state back from ``d``, the ``record_dir``: the measurements, the model's warm start and the
+        estimates' minimisers, as ``multipoint resume`` does."""
         try:
             recorded_run = read_record(d)
         except RecordError as exc:

@@ -150,6 +150,8 @@ def _measure(
     while solver.n_observations < n_measurements:
         point = solver.suggest()
         info = solver.last_step
+        if info is None:
+            raise RuntimeError(f"{type(solver).__name__}.suggest() left last_step None; a Solver's suggest sets it")
         step = solver.n_observations
         if info.kind != "initial" and (step % estimate_every == 0):
             est = solver.estimate()
