@@ -219,7 +219,7 @@ def _outcome(start: str, attempts: list, error: Exception | None) -> FitOutcome:
     last = attempts[-1] if attempts else None
     if last is None or isinstance(last, Exception):  # not botorch's usual path: nothing to report on
         return FitOutcome(start, "converged", "", len(attempts))
-    status = "converged" if last.status == OptimizationStatus.SUCCESS else "stopped"
+    status: Literal["converged", "stopped"] = "converged" if last.status == OptimizationStatus.SUCCESS else "stopped"
     return FitOutcome(
         start,
         status,

@@ -113,8 +113,8 @@ def _package_lengthscale(Z: Tensor, y: Tensor, generator: torch.Generator) -> fl
             return 1e25, [0.0]  # scikit-learn scores a failed factorisation as -inf likelihood
         a = torch.cholesky_solve(y[:, None], L)[:, 0]
         val = 0.5 * (y @ a) + torch.log(torch.diagonal(L)).sum() + 0.5 * Z.shape[0] * math.log(2 * math.pi)
-        val.backward()
-        return float(val.detach()), [float(t.grad)]
+        (grad,) = torch.autograd.grad(val, t)  # d val / d t, as val.backward() would leave in t.grad
+        return float(val.detach()), [float(grad)]
 
     lo, hi = (math.log(b) for b in PACKAGE_LENGTHSCALE_BOUNDS)
     starts = [0.0] + (lo + (hi - lo) * torch.rand(PACKAGE_RESTARTS, generator=generator, dtype=Z.dtype)).tolist()
@@ -179,7 +179,7 @@ def _next_point(model, dc: int, config: BOConfig, refused: Tensor, seed: int) ->
             cand, vals = _package_candidates(acq, dc, torch.Generator().manual_seed(seed))
         else:
             bounds = torch.stack([torch.zeros(dc), torch.ones(dc)]).to(torch.float64)
-            cand, vals = optimize_acqf(
+            cand, acq_values = optimize_acqf(
                 acq,
                 bounds,
                 q=1,
@@ -188,6 +188,9 @@ def _next_point(model, dc: int, config: BOConfig, refused: Tensor, seed: int) ->
                 return_best_only=False,
                 options={"seed": seed},
             )
+            if acq_values is None:  # botorch returns None only for return_acq_values=False
+                raise RuntimeError("optimize_acqf returned no acquisition values")
+            vals = acq_values
     cand = cand.reshape(-1, dc).detach()
     order = torch.argsort(vals.reshape(-1).detach(), descending=True)
     for i in order.tolist():
