@@ -18,7 +18,7 @@ same run, also after a restart from the record.
 from __future__ import annotations
 
 import time
-from typing import Literal, Sequence
+from typing import Callable, Literal, Sequence
 
 import torch
 from pydantic import Field, field_validator
@@ -336,6 +336,7 @@ class MultipointBAX:
         if feas.active:  # a sample whose minimiser cannot be scanned is left out, as a failed one is (if any remain)
             measurable = ok & (feas.scan_success(ex.best_controls) >= self.config.feasibility.min_scan_success)
             ok = measurable if measurable.any() else ok
+        acq: Callable[[Tensor], Tensor]  # (q, d) joint points -> (q,)
         if ok.any():
             mask = None
             if feas.active:  # the path is known only where it can be measured
@@ -424,8 +425,9 @@ class MultipointBAX:
         if not self.model_ready:
             return None
         self.fit()
-        k, vo = self.config.estimate_samples, self.virtual_objective
-        own = k is None or k == self.config.n_samples
+        vo = self.virtual_objective
+        k = self.config.estimate_samples or self.config.n_samples  # None: as many as the step's own samples
+        own = k == self.config.n_samples
         samples = (
             self._functions
             if own
@@ -462,7 +464,7 @@ class MultipointBAX:
             with torch.no_grad():
                 scan_ok = feas.scan_success(candidates) >= min_scan  # (C,)
             if not bool(scan_ok.any()):
-                feas, scan_ok = None, None
+                scan_ok = None  # no restriction: measurable() is None (and feas unused)
 
         def measurable(controls: Tensor) -> Tensor | None:  # (1, C, dc) -> (C,) bool, or None: no restriction
             if scan_ok is None:

@@ -239,7 +239,7 @@ class Diagnostics:
         t0 = time.perf_counter()
         bax, info, est = self.bax, report.info, report.estimate
         out = StepDiagnostics(report.step, "step")
-        if info.predicted_mean is not None:
+        if info.predicted_mean is not None and info.predicted_std is not None:  # set together
             out.prediction_error = report.values - info.predicted_mean
             out.z_score = out.prediction_error / info.predicted_std
         samples = bax.fitted_samples

@@ -236,7 +236,7 @@ class RerunMonitor:
             if diag.eig.p_success is not None:
                 self._log_p_success(diag.eig)
         rec.log("feasibility/p_success", rr.Scalars(report.info.p_success))
-        if diag.prediction_error is not None:
+        if diag.prediction_error is not None and diag.z_score is not None:  # set together
             for k, o in enumerate(obs):
                 rec.log(f"convergence/prediction_error/{o}", rr.Scalars(float(diag.prediction_error[k])))
                 rec.log(f"convergence/z_score/{o}", rr.Scalars(float(diag.z_score[k])))
@@ -250,11 +250,10 @@ class RerunMonitor:
         if self._closed:
             return
         rr, rec = self.rr, self.rec
-        final = self.diagnostics.for_end(result)
-        if final is not None:
+        final, est = self.diagnostics.for_end(result), result.estimate
+        if final is not None and est is not None:  # for_end makes one only with an estimate
             rec.set_time("step", sequence=final.step)
             rec.set_time("wall_time", timestamp=time.time())
-            est = result.estimate
             self._log_estimate_controls(est)
             rec.log("estimate/objective/mean", rr.Scalars(est.objective_mean))
             if final.true_objective is not None:
@@ -344,6 +343,8 @@ class RerunMonitor:
     def _log_p_success(self, sl: EIGSlice) -> None:
         """The feasibility model's P(success) on the EIG slice's grid (fixed range 0-1), with the chosen point."""
         rr, rec = self.rr, self.rec
+        if sl.p_success is None:  # a slice without a feasibility model: nothing to show
+            return
         img = sl.p_success.flip(0).to(torch.float32).numpy()  # same orientation as the EIG slice
         rec.log("feasibility/slice", rr.DepthImage(img, colormap="viridis", depth_range=[0.0, 1.0]))
         nb, na = img.shape
