@@ -335,6 +335,7 @@ def _execute(problem, bax, n_measurements: int, out: Path, args) -> int:
         print(f"continue with: multipoint resume {out}", file=sys.stderr)
         code = stopped
     else:
+        assert result is not None  # not stopped: bax.run returned
         est = result.estimate
         print(f"record: {out}")
         if dry:

@@ -367,8 +367,10 @@ class MultipointProblem(ABC):
         """Called with the run directory before a recorded run starts: a problem may keep its own logs there
         (e.g. every read and write of a machine). The default does nothing."""
 
-    def close(self) -> None:
-        """Release machine connections or other resources; the default does nothing."""
+    def close(self) -> dict[str, str] | None:
+        """Release machine connections or other resources; the default does nothing. A problem that changes a
+        machine may return what it could not put back as found, ``{what: why}`` (``None`` or ``{}``: nothing);
+        a run from the command line then ends with :attr:`multipoint.exits.ExitCode.NOT_RESTORED`."""
 
 
 def validate_values(values: Tensor, n: int, m: int, where: str = "values") -> Tensor:

@@ -78,10 +78,10 @@ def rebuild_problem(recorded: RecordedRun) -> "MultipointProblem":
         multipoint.registry.UnknownProblemError, multipoint.options.OptionsError: the problem is not installed,
             or its recorded options are no longer valid (the messages name them).
     """
-    why = why_not_rebuildable(recorded)
-    if why:
-        raise ProblemMismatchError(why)
-    return make_problem(recorded.header.problem_name, **(recorded.header.problem_options or {}))
+    name, why = recorded.header.problem_name, why_not_rebuildable(recorded)
+    if name is None or why:  # why says it exactly when there is no name
+        raise ProblemMismatchError(why or "the record has no problem_name")
+    return make_problem(name, **(recorded.header.problem_options or {}))
 
 
 def problem_changes(recorded: RecordedRun, problem: "MultipointProblem") -> list[str]:
@@ -186,7 +186,7 @@ def resume(
     if solver is None:
         recorded_config(recorded)  # a bad configuration is refused before the problem is built (or connected)
     own = problem is None
-    if own:
+    if problem is None:
         problem = rebuild_problem(recorded)
     try:
         changes = problem_changes(recorded, problem)
