@@ -260,6 +260,9 @@ class ObjectiveQuery:
         interval: ``(lo, hi)``, a 95% interval of the value from the measurement noise (the procedure's own,
             e.g. a fit's error, or :func:`multipoint.query_interval.scan_bootstrap_interval`); ``None`` where the
             problem cannot say.
+        uncertainty: a standard deviation of ``value`` (same units) where the problem reports one: the
+            baselines refuse a value more uncertain than their ``max_relative_uncertainty``
+            (:func:`multipoint.baselines.curve.accept_query`); ``None``: not reported.
     """
 
     value: float
@@ -268,6 +271,7 @@ class ObjectiveQuery:
     values: Tensor
     reason: str | None = None
     interval: tuple[float, float] | None = None
+    uncertainty: float | None = None
 
 
 class MultipointProblem(ABC):

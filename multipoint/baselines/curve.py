@@ -121,12 +121,12 @@ def accept_query(query: ObjectiveQuery, max_relative_uncertainty: float | None) 
     """Whether a baseline should use a query's value, and why not.
 
     A NaN value (failed scan) is refused. If the query reports an ``uncertainty`` (a standard deviation of
-    ``value``, same units; :class:`~multipoint.problem.ObjectiveQuery` does not carry one yet, so problems
-    may attach it as an attribute) larger than ``max_relative_uncertainty * |value|``, it is refused too.
+    ``value``, same units: :attr:`multipoint.problem.ObjectiveQuery.uncertainty`) larger than
+    ``max_relative_uncertainty * |value|``, it is refused too.
     """
     if not (query.value == query.value) or query.value in (float("inf"), float("-inf")):
         return False, query.reason or "failed query"
-    unc = getattr(query, "uncertainty", None)
+    unc = query.uncertainty
     if max_relative_uncertainty is not None and unc is not None and unc == unc:
         if abs(unc) > max_relative_uncertainty * abs(query.value):
             return False, f"relative uncertainty {abs(unc) / abs(query.value):.2f} > {max_relative_uncertainty}"
