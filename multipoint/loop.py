@@ -91,6 +91,10 @@ def run_loop(
     the sinks' ``on_step(report)`` is called with a :class:`~multipoint.steps.StepReport`; the estimate is
     refreshed every ``estimate_every`` steps and at the end. On any exception (also Ctrl-C) the sinks'
     ``on_stop`` hears why, then it is raised again.
+
+    A sink is any object with some of the hooks ``on_start(info: dict)`` (:func:`start_info`),
+    ``on_step(report: StepReport)``, ``on_stop(stop: RunStop)`` and ``on_end(result: RunResult)``: each is
+    optional, the loop calls the ones a sink has (:class:`multipoint.store.RunRecord` has all four).
     """
     if n_measurements < 1:
         raise ValueError(f"n_measurements={n_measurements}: expected at least 1")
