@@ -52,7 +52,9 @@ STRUCTURES: dict[str, type["MeasurementStructure"]] = {}
 
 def register_structure(cls: type["MeasurementStructure"]) -> type["MeasurementStructure"]:
     """Class decorator: make ``cls`` available as ``ModelConfig(measurement_kernel=cls.name)``."""
-    name = getattr(cls, "name", None)
+    if not (isinstance(cls, type) and issubclass(cls, MeasurementStructure)):
+        raise TypeError(f"register_structure({cls!r}): expected a MeasurementStructure subclass")
+    name = cls.name  # a ClassVar of the base: "" unless the subclass sets it
     if not isinstance(name, str) or not name:
         raise ValueError(f"{cls.__name__}.name={name!r}: expected a non-empty string")
     if name in STRUCTURES and STRUCTURES[name] is not cls:
