@@ -52,7 +52,9 @@ class GridFunctionBatch(FunctionBatch, Protocol):
     ``scan_grid(controls (S or 1, C, dc), settings (M, dm)) -> (S, C, M, m)``, the batch at every (control,
     setting) pair, physical units. A scan uses it wherever the batch has it."""
 
-    def scan_grid(self, controls: Tensor, settings: Tensor) -> Tensor: ...
+    def scan_grid(self, controls: Tensor, settings: Tensor) -> Tensor:
+        """Values ``(S, C, M, m)`` on controls ``(S or 1, C, dc)`` x settings ``(M, dm)``."""
+        ...
 
 
 @runtime_checkable
@@ -61,7 +63,9 @@ class PlacedFunctionBatch(FunctionBatch, Protocol):
     candidates there. A batch without it gets CPU candidates."""
 
     @property
-    def device(self) -> torch.device | str | None: ...
+    def device(self) -> torch.device | str | None:
+        """Where the batch's tensors live."""
+        ...
 
 
 class MeasurableFunctions:
