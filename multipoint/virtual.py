@@ -395,6 +395,7 @@ class ScanObjective(VirtualObjective):
         measured = torch.isfinite(observations).all(-1)  # (..., M)
         if self._takes_weights:
             filled = torch.where(measured.unsqueeze(-1), observations, torch.zeros_like(observations))
+            # the weighted form, told apart by its signature (_takes_weights): Reducer's type is the other one's
             return self.reduce(settings, filled, weights=measured.to(observations.dtype))  # type: ignore[call-arg]
         if bool(measured.all()):  # an error on fully measured scans is the reducer's own: passed on unchanged
             return self.reduce(settings, observations)
