@@ -170,9 +170,11 @@ class Capabilities:
         if self.noise_seed is not None and not isinstance(self.noise_seed, int):
             raise TypeError(f"Capabilities.noise_seed: {self.noise_seed!r}, expected an integer or None")
         truths = tuple(self.extra_truths)
-        for t in truths:
-            if not isinstance(t, NamedTruth):
-                raise TypeError(f"Capabilities.extra_truths: holds a {type(t).__name__}, expected NamedTruth entries")
+        for truth in truths:
+            if not isinstance(truth, NamedTruth):
+                raise TypeError(
+                    f"Capabilities.extra_truths: holds a {type(truth).__name__}, expected NamedTruth entries"
+                )
         names = [t.name for t in truths]
         if len(set(names)) != len(names):
             raise ValueError(f"Capabilities.extra_truths: names {names}, expected each once")
@@ -259,6 +261,9 @@ class ObjectiveQuery:
             e.g. a fit's error, or :func:`multipoint.contract.query_interval.scan_bootstrap_interval`); ``None`` where
             the
             problem cannot say.
+        uncertainty: a standard deviation of ``value`` (same units) where the problem reports one: the
+            baselines refuse a value more uncertain than their ``max_relative_uncertainty``
+            (:func:`multipoint.baselines.curve.accept_query`); ``None``: not reported.
     """
 
     value: float
@@ -267,6 +272,7 @@ class ObjectiveQuery:
     values: Tensor
     reason: str | None = None
     interval: tuple[float, float] | None = None
+    uncertainty: float | None = None
 
 
 class MultipointProblem(ABC):
@@ -369,8 +375,10 @@ class MultipointProblem(ABC):
         """Called with the run directory before a recorded run starts: a problem may keep its own logs there
         (e.g. every read and write of a machine). The default does nothing."""
 
-    def close(self) -> None:
-        """Release machine connections or other resources; the default does nothing."""
+    def close(self) -> dict[str, str] | None:
+        """Release machine connections or other resources; the default does nothing. A problem that changes a
+        machine may return what it could not put back as found, ``{what: why}`` (``None`` or ``{}``: nothing);
+        a run from the command line then ends with :attr:`multipoint.cli.exits.ExitCode.NOT_RESTORED`."""
 
 
 def validate_values(values: Tensor, n: int, m: int, where: str = "values") -> Tensor:

@@ -109,13 +109,16 @@ class EnvironmentProblem(MultipointProblem):
                 )
             rows[n] = want
         self.domain = JointDomain(
-            [control(n, *rows[n]) for n in controls] + [measurement(n, *rows[n]) for n in measurements]
+            [control(n, rows[n][0], rows[n][1]) for n in controls]
+            + [measurement(n, rows[n][0], rows[n][1]) for n in measurements]
         )
         self.observable_names = tuple(observables)
         self.variable_names = names
         fn = _import(reducer, "reducer") if isinstance(reducer, str) else reducer
         self.virtual_objective = ScanObjective(self.domain, fn, grid=grid, points_per_dim=points_per_dim)
-        self.capabilities = Capabilities(noise_std=None if noise_std is None else list(noise_std))
+        self.capabilities = Capabilities(
+            noise_std=None if noise_std is None else torch.tensor(list(noise_std), dtype=torch.float64)
+        )
 
     def measure(self, points: Tensor, context: Any = None) -> Measurements:
         """Set each joint point ``(n, d)`` (physical units, the domain's order) on the environment and read the

@@ -306,7 +306,7 @@ class MultipointXoptGenerator(_XoptGenerator, StateOwner):
         for i in range(n):
             for j, name in enumerate(self._inner.names):
                 v, want = rows[i].get(name), float(known[i, j])
-                if _missing(v) or not math.isclose(float(v), want, rel_tol=1e-8, abs_tol=1e-12):
+                if v is None or _missing(v) or not math.isclose(float(v), want, rel_tol=1e-8, abs_tol=1e-12):
                     if strict:
                         raise ValueError(
                             f"data row {i}: {name}={v}; the generator's state measured {want} there (the data "
@@ -342,7 +342,7 @@ class MultipointXoptGenerator(_XoptGenerator, StateOwner):
             return
         inner, names = self._inner, self._inner.names
         for r in rows:
-            res = {n: float(r[n]) for n in names}
+            res: dict[str, Any] = {n: float(r[n]) for n in names}
             for o in inner.observable_names:
                 v = r.get(o)
                 res[o] = None if _missing(v) else (float(v) if isinstance(v, (int, float)) else v)

@@ -21,6 +21,7 @@ from multipoint.model.structures.base import (
     ObservablePaths,
     random_phases,
     register_structure,
+    require_fitted,
     update_weights,
 )
 
@@ -63,10 +64,15 @@ class StationaryStructure(MeasurementStructure):
         )
 
     def k(self, A: Tensor, B: Tensor) -> Tensor:
-        return kernel_matrix(self.kernel, A, B, self.lengthscale, self.outputscale)
+        lengthscale, outputscale = self._scales()
+        return kernel_matrix(self.kernel, A, B, lengthscale, outputscale)
 
     def prior_variance(self, A: Tensor) -> Tensor:
-        return torch.full(A.shape[:-1], self.outputscale, dtype=A.dtype, device=A.device)
+        return torch.full(A.shape[:-1], self._scales()[1], dtype=A.dtype, device=A.device)
+
+    def _scales(self) -> tuple[Tensor, float]:
+        """The fitted ``lengthscale (d,)`` and ``outputscale``."""
+        return require_fitted(self.lengthscale, "lengthscale"), require_fitted(self.outputscale, "outputscale")
 
     def pathwise(self, state, n_samples, n_features, generator, grid_dtype=torch.float64) -> "StationaryPaths":
         return StationaryPaths(state, n_samples, n_features, generator, grid_dtype)
@@ -75,8 +81,9 @@ class StationaryStructure(MeasurementStructure):
         if self.kernel != "rbf":
             return super().update_on_grid(state, Uc, Uz, ci, mi, v)
         # separable: exp(-r_c^2/2) exp(-r_z^2/2)
-        Kc = kernel_matrix("rbf", Uc, state.U[:, ci], self.lengthscale[ci], self.outputscale)  # (S', C, n)
-        Kz = kernel_matrix("rbf", Uz, state.U[:, mi], self.lengthscale[mi], 1.0)  # (M, n)
+        lengthscale, outputscale = self._scales()
+        Kc = kernel_matrix("rbf", Uc, state.U[:, ci], lengthscale[ci], outputscale)  # (S', C, n)
+        Kz = kernel_matrix("rbf", Uz, state.U[:, mi], lengthscale[mi], 1.0)  # (M, n)
         return (Kc * v.unsqueeze(1)) @ Kz.T
 
 
@@ -85,6 +92,8 @@ class StationaryPaths(ObservablePaths):
 
     ``grid_dtype``: precision of the feature sums in :meth:`prior_on_grid` (the phases stay double).
     """
+
+    _z_cache: tuple[list[int], Tensor, Tensor, Tensor] | None = None  # the last settings' (mi, Uz, cos, sin)
 
     def __init__(self, state, S: int, F: int, gen: torch.Generator, grid_dtype: torch.dtype = torch.float64):
         self.state = state
@@ -131,7 +140,7 @@ class StationaryPaths(ObservablePaths):
     def _setting_features(self, Uz: Tensor, mi: list[int]) -> tuple[Tensor, Tensor]:
         """``cos`` and ``sin`` ``(M, F)`` of the settings' phases, in ``grid_dtype``. A scan evaluates the same
         settings grid at every refinement step of the minimiser: the last grid's are kept and reused."""
-        key = getattr(self, "_z_cache", None)
+        key = self._z_cache
         if (
             key is not None
             and key[0] == mi
