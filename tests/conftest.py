@@ -32,6 +32,7 @@ def write_distribution(where: Path, dist: str, package: str, source: str, proble
 @pytest.fixture
 def distribution(tmp_path):
     """:func:`write_distribution` into ``tmp_path``; returns the directory to put on ``sys.path``."""
+
     def write(dist: str, package: str, source: str, problems: dict[str, str]) -> Path:
         write_distribution(tmp_path, dist, package, source, problems)
         return tmp_path

@@ -19,6 +19,7 @@ def require_extra(module: str, extra: str):
         return importlib.import_module(module)
     except ImportError as exc:
         if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
-            raise ImportError(f"{module} is missing in CI: scripts/setup.sh installs the {extra!r} extra; "
-                              f"check its output ({exc})") from exc
+            raise ImportError(
+                f"{module} is missing in CI: scripts/setup.sh installs the {extra!r} extra; check its output ({exc})"
+            ) from exc
         pytest.skip(f"{module} not installed (pip install -e '.[{extra}]')", allow_module_level=True)

@@ -1,11 +1,11 @@
 """GP-UCB BO on the full multipoint objective of the toy problems (oracle: their known optimum)."""
 
 import torch
+from multipoint_toys.parabola import ToyParabola
+from multipoint_toys.resonance import ToyResonance
 
 from multipoint.baselines import BOConfig, run_bo
 from multipoint.contract.problem import ObjectiveQuery
-from multipoint_toys.parabola import ToyParabola
-from multipoint_toys.resonance import ToyResonance
 
 
 class FailingResonance(ToyResonance):

@@ -10,11 +10,11 @@ import math
 import numpy as np
 import pytest
 import torch
+from multipoint_toys.parabola import ToyParabola
 from scipy.stats import multivariate_normal
 
 from multipoint.baselines import BOConfig, run_bo
 from multipoint.baselines.bo import PACKAGE_ALPHA, _package_gp, _package_lengthscale
-from multipoint_toys.parabola import ToyParabola
 
 
 def _noisy_data(n=25, seed=0):
@@ -37,7 +37,7 @@ def test_the_lengthscale_maximises_the_marginal_likelihood(one_thread):
     Z = (U * ranges).numpy()
     length = _package_lengthscale(U * ranges, y, torch.Generator().manual_seed(1))
     grid = np.exp(np.linspace(math.log(1e-4), math.log(1.0), 400))  # the data's scale: widths of 0.025-0.04
-    best_on_grid = max(_lml(Z, y.numpy(), l) for l in grid)
+    best_on_grid = max(_lml(Z, y.numpy(), width) for width in grid)
     assert _lml(Z, y.numpy(), length) >= best_on_grid - 1e-3
 
 

@@ -3,11 +3,11 @@
 import math
 
 import torch
+from multipoint_toys.parabola import ToyParabola
 
 from multipoint.baselines import accept_query
 from multipoint.baselines.curve import CurveRecorder
 from multipoint.contract.problem import ObjectiveQuery
-from multipoint_toys.parabola import ToyParabola
 
 
 def _query(value, n=13, **extra):

@@ -1,12 +1,12 @@
 """Nelder-Mead on the full multipoint objective of the toy problems (oracle: their known optimum)."""
 
-import torch
 import pytest
+import torch
+from multipoint_toys.parabola import ToyParabola
+from multipoint_toys.resonance import ToyResonance
 
 from multipoint.baselines import NelderMeadConfig, run_nelder_mead
 from multipoint.contract.problem import ObjectiveQuery
-from multipoint_toys.parabola import ToyParabola
-from multipoint_toys.resonance import ToyResonance
 
 
 class FailingParabola(ToyParabola):
@@ -19,7 +19,9 @@ class FailingParabola(ToyParabola):
         return q
 
 
-@pytest.mark.parametrize("make", [lambda: ToyParabola(noise_std=0.02, seed=3), lambda: ToyResonance(noise_std=0.02, seed=3)])
+@pytest.mark.parametrize(
+    "make", [lambda: ToyParabola(noise_std=0.02, seed=3), lambda: ToyResonance(noise_std=0.02, seed=3)]
+)
 def test_improves_over_its_start_towards_the_optimum(make, one_thread):
     problem = make()
     curve = run_nelder_mead(problem, 1200, NelderMeadConfig(seed=5))

@@ -25,7 +25,6 @@ def test_missing_files_are_one_line_before_any_worker(monkeypatch, capsys):
 def test_the_problem_is_built_with_its_cached_ground_truth(tmp_path, monkeypatch):
     pytest.importorskip("lume_torch")
     import lume_files as lf
-
     from multipoint_emittance.beamline import load_beamline
     from multipoint_emittance.simulator import nn_truth
 

@@ -17,8 +17,14 @@ ROOT = Path(__file__).resolve().parents[2]
 def quick(tmp_path_factory):
     out = tmp_path_factory.mktemp("quick")
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "paper.py"), "--quick", "--out", str(out)],
-                          capture_output=True, text=True, env=env, timeout=600, cwd=ROOT)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / "paper.py"), "--quick", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+        cwd=ROOT,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     return out, json.loads((out / "quick.json").read_text())
 
@@ -26,12 +32,13 @@ def quick(tmp_path_factory):
 def test_every_run_is_there_with_its_files(quick):
     out, data = quick
     keys = {r["key"] for r in data["runs"]}
-    assert keys == {f"{a}/toy-parabola/noise=0.05/seed={s}" for a in ("bax", "bo", "bo-package", "nm")
-                    for s in (0, 1)}
+    assert keys == {f"{a}/toy-parabola/noise=0.05/seed={s}" for a in ("bax", "bo", "bo-package", "nm") for s in (0, 1)}
     # by default the runs go to worker processes of a local cluster on loopback
     assert all(r["ran_on"]["worker"].startswith("tcp://127.0.0.1:") for r in data["runs"])
     assert sorted(Path(p).name for p in data["files"]["figures"]) == [
-        "quick_fig6_toy-parabola_noise0.05.png", "quick_fig7_toy-parabola.png"]
+        "quick_fig6_toy-parabola_noise0.05.png",
+        "quick_fig7_toy-parabola.png",
+    ]
     for p in data["files"]["figures"]:
         assert Path(p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # one row per algorithm in the benchmark's own table and one in the paper's plotting convention
@@ -94,8 +101,10 @@ def test_mean_curve_checkpoints_by_hand():
     # two held curves whose mean is known by hand: A is 1.3 until 60 then 1.02, B 1.2 until 120 then 1.04
     outputs = _outputs_module()
     spec = dict(problem="p", noise=0.1, algorithm="bax", budget=200, observable=None, bax={}, variant=None)
-    runs = [dict(spec=dict(spec, seed=0), measurements=[10, 60], ratio=[1.3, 1.02], wall_time=1.0),
-            dict(spec=dict(spec, seed=1), measurements=[10, 120], ratio=[1.2, 1.04], wall_time=1.0)]
+    runs = [
+        dict(spec=dict(spec, seed=0), measurements=[10, 60], ratio=[1.3, 1.02], wall_time=1.0),
+        dict(spec=dict(spec, seed=1), measurements=[10, 120], ratio=[1.2, 1.04], wall_time=1.0),
+    ]
     (row,) = outputs.summarise(runs)
     assert row["mean_at_50"] == pytest.approx([1.25, 0.05])  # std (ddof 1) 0.0707 / sqrt(2)
     assert row["mean_at_100"] == pytest.approx([1.11, 0.09])
@@ -103,8 +112,9 @@ def test_mean_curve_checkpoints_by_hand():
     assert row["mean_curve_5"] == row["mean_curve_10"] == 120  # at 119 the mean is still 1.11
     assert "1.030 ± 0.010" in outputs.table_markdown([row], {})
     # with a BO run that is at 1.03 from 100 to the end of its 3000: BAX's mean curve gets there at 120
-    bo = dict(spec=dict(spec, algorithm="bo", budget=3000, seed=0), measurements=[18, 100], ratio=[1.2, 1.03],
-              wall_time=1.0)
+    bo = dict(
+        spec=dict(spec, algorithm="bo", budget=3000, seed=0), measurements=[18, 100], ratio=[1.2, 1.03], wall_time=1.0
+    )
     rows = {r["algorithm"]: r for r in outputs.summarise(runs + [bo])}
     assert rows["bax"]["bo_final_mean"] == pytest.approx(1.03)
     assert (rows["bax"]["bo_final_mean_from"], rows["bax"]["bax_to_bo_final_mean"]) == (100, 120)
@@ -148,25 +158,46 @@ def test_bax_config_flag_refuses_fields_the_benchmark_sets_itself():
     with pytest.raises(SystemExit, match="estimate_halflif"):
         paper.parse_bax_config('{"estimate_halflif": 5}')  # a misspelt field, refused before any run
     with pytest.raises(SystemExit, match="JSON object"):
-        paper.parse_bax_config('[1, 2]')
+        paper.parse_bax_config("[1, 2]")
 
 
 def test_a_replay_refuses_settings_that_would_change_the_measurements_before_any_worker(quick, tmp_path):
     out, _ = quick
     paper = _paper_module()
     with pytest.raises(SystemExit, match=r"\['n_features'\]: a replay can only change"):
-        paper.main(["--reestimate", str(out / "quick.json"), "--bax-config", '{"n_features": 64}',
-                    "--out", str(tmp_path)])
+        paper.main(
+            ["--reestimate", str(out / "quick.json"), "--bax-config", '{"n_features": 64}', "--out", str(tmp_path)]
+        )
     assert not list(tmp_path.iterdir())  # nothing started, nothing written
 
 
 def test_reestimate_from_the_command_line(quick, tmp_path):
     out, data = quick
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "paper.py"), "--reestimate", str(out / "quick.json"),
-                           "--bax-config", '{"estimate_samples": 16}', "--variant", "est16", "--workers", "1",
-                           "--no-figures", "--out", str(tmp_path), "--name", "again"],
-                          capture_output=True, text=True, env=env, timeout=600, cwd=ROOT)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "bench" / "paper.py"),
+            "--reestimate",
+            str(out / "quick.json"),
+            "--bax-config",
+            '{"estimate_samples": 16}',
+            "--variant",
+            "est16",
+            "--workers",
+            "1",
+            "--no-figures",
+            "--out",
+            str(tmp_path),
+            "--name",
+            "again",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+        cwd=ROOT,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     again = json.loads((tmp_path / "again.json").read_text())
     recorded = {r["key"]: r for r in data["runs"] if r["spec"]["algorithm"] == "bax"}
@@ -200,16 +231,18 @@ def test_a_relabelled_rerun_takes_the_place_of_the_runs_it_redid(quick, tmp_path
     _, data = quick
     paper = _paper_module()
     old = data["runs"]
-    redo = [dict(r, spec=dict(r["spec"], variant="redo"), ratio=[1.0 + 0.5 * r["spec"]["seed"]] * len(r["ratio"]))
-            for r in old if r["spec"]["algorithm"] == "bax"]
+    redo = [
+        dict(r, spec=dict(r["spec"], variant="redo"), ratio=[1.0 + 0.5 * r["spec"]["seed"]] * len(r["ratio"]))
+        for r in old
+        if r["spec"]["algorithm"] == "bax"
+    ]
     for r in redo:
         r["key"] = paper.RunSpec(**r["spec"]).key
     (tmp_path / "old.json").write_text(json.dumps(dict(settings={"seeds": 2}, runs=old)))
     (tmp_path / "redo.json").write_text(json.dumps(dict(settings={"seeds": 2}, runs=redo)))
     relabel = paper.parse_relabel(["redo=default"])
     assert relabel == {"redo": None}
-    paths = paper.merge([str(tmp_path / "old.json"), str(tmp_path / "redo.json")], str(tmp_path), "m", False,
-                        relabel)
+    paths = paper.merge([str(tmp_path / "old.json"), str(tmp_path / "redo.json")], str(tmp_path), "m", False, relabel)
     merged = {r["key"]: r for r in json.loads(Path(paths["json"]).read_text())["runs"]}
     assert sorted(merged) == sorted(r["key"] for r in old)
     for key, run in merged.items():
@@ -242,13 +275,20 @@ def test_reaverage_with_the_runs_own_halflife_reproduces_its_curve(quick):
         latest = paper.reaverage_one(run, 0, "argmin")
         assert latest["key"].startswith("bax/argmin/") and latest["spec"]["bax"]["config"]["estimate_halflife"] == 0
         assert latest["estimate_controls"] == run["estimate_argmin"] and "points" not in latest
-    moved = [r for r in data["runs"] if r["spec"]["algorithm"] == "bax" and r["estimate_argmin"] != r["estimate_controls"]]
+    moved = [
+        r for r in data["runs"] if r["spec"]["algorithm"] == "bax" and r["estimate_argmin"] != r["estimate_controls"]
+    ]
     assert moved  # the runs' minimisers did move, so the two rules differ
 
 
 def test_reaverage_needs_its_halflife():
-    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "paper.py"), "--reaverage", "x.json"],
-                          capture_output=True, text=True, timeout=120, cwd=ROOT)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / "paper.py"), "--reaverage", "x.json"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+    )
     assert proc.returncode == 2 and "--reaverage and --halflife go together" in proc.stderr
 
 
@@ -275,14 +315,16 @@ def test_problems_that_cannot_be_benchmarked_are_refused_before_any_worker(tmp_p
     common = ["--noise", "0.05", "--seeds", "1", "--algorithms", "nm", "--out", str(tmp_path)]
     with pytest.raises(SystemExit, match=r"--problems no-such-problem: could not be built \(UnknownProblemError: "):
         paper.main(["--problems", "toy-parabola", "no-such-problem", *common])
-    with pytest.raises(SystemExit, match=r"--problems emittance-lcls-nn-files: could not be built \(FileNotFoundError: "
-                                         r"LUME model: none given.*MULTIPOINT_LCLS_NN_DIR"):
+    with pytest.raises(
+        SystemExit,
+        match=r"--problems emittance-lcls-nn-files: could not be built \(FileNotFoundError: "
+        r"LUME model: none given.*MULTIPOINT_LCLS_NN_DIR",
+    ):
         paper.main(["--problems", "emittance-lcls-nn-files", *common])
     # the user's NN files (here a random network in their format) have no measurable emittance: no optimum
     pytest.importorskip("lume_torch")
     sys.path.insert(0, str(ROOT / "tests" / "simulator"))
     import lume_files
-
     from multipoint_emittance.simulator import nn_truth
 
     nn = tmp_path.parent / f"{tmp_path.name}-nn"
@@ -292,7 +334,10 @@ def test_problems_that_cannot_be_benchmarked_are_refused_before_any_worker(tmp_p
     monkeypatch.setattr(nn_truth, "ADAPTIVE_GRID", 2)
     # (with the waist required in every scan: a one-sided fit, the problem's default, finds an emittance there)
     waist = json.dumps({"virtual": {"require_waist": True}, "adaptive": {"require_waist": True}})
-    with pytest.raises(SystemExit, match=r"--problems emittance-lcls-nn-files: could not be built \(ValueError: ground "
-                                         r"truth .*the adaptive scan failed at all 8 grid points"):
+    with pytest.raises(
+        SystemExit,
+        match=r"--problems emittance-lcls-nn-files: could not be built \(ValueError: ground "
+        r"truth .*the adaptive scan failed at all 8 grid points",
+    ):
         paper.main(["--problems", "emittance-lcls-nn-files", "--problem-options", waist, *common])
     assert not list(tmp_path.iterdir())  # nothing started, nothing written

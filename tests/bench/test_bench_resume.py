@@ -14,14 +14,33 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 import paper  # noqa: E402
 
-ARGS = ["--problems", "toy-parabola", "--noise", "0.05", "--algorithms", "nm", "--baseline-budget", "60",
-        "--workers", "1", "--no-figures", "--name", "r"]
+ARGS = [
+    "--problems",
+    "toy-parabola",
+    "--noise",
+    "0.05",
+    "--algorithms",
+    "nm",
+    "--baseline-budget",
+    "60",
+    "--workers",
+    "1",
+    "--no-figures",
+    "--name",
+    "r",
+]
 
 
 def _bench(tmp_path, *extra):
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    return subprocess.run([sys.executable, str(ROOT / "bench" / "paper.py"), *ARGS, "--out", str(tmp_path), *extra],
-                          capture_output=True, text=True, env=env, timeout=600, cwd=ROOT)
+    return subprocess.run(
+        [sys.executable, str(ROOT / "bench" / "paper.py"), *ARGS, "--out", str(tmp_path), *extra],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+        cwd=ROOT,
+    )
 
 
 def test_resume_runs_only_the_missing_runs_and_an_existing_output_is_never_replaced_by_accident(tmp_path):
@@ -37,8 +56,11 @@ def test_resume_runs_only_the_missing_runs_and_an_existing_output_is_never_repla
         paper.main([*ARGS, "--out", str(tmp_path), "--seeds", "2"])
     assert output.read_bytes() == recorded
     # resuming with other settings is refused too: the same keys would hold runs of two different benchmarks
-    with pytest.raises(SystemExit, match=r"run nm/toy-parabola/noise=0\.05/seed=0 .* other settings \(budget: \[60\] "
-                                         r"there, \[80\] now\)"):
+    with pytest.raises(
+        SystemExit,
+        match=r"run nm/toy-parabola/noise=0\.05/seed=0 .* other settings \(budget: \[60\] "
+        r"there, \[80\] now\)",
+    ):
         paper.main([*(("80" if a == "60" else a) for a in ARGS), "--out", str(tmp_path), "--seeds", "2", "--resume"])
     assert output.read_bytes() == recorded
 

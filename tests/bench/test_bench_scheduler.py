@@ -19,9 +19,27 @@ sys.path.insert(0, str(ROOT / "bench"))
 import paper  # noqa: E402
 
 # the runs: one seed of Multipoint-BAX and Nelder-Mead on toy-parabola, small budgets
-RUN_ARGS = ["--problems", "toy-parabola", "--noise", "0.05", "--seeds", "1", "--seed-offset", "1",
-            "--algorithms", "bax", "nm", "--bax-budget", "12", "--bax-initial", "6", "--bax-samples", "8",
-            "--baseline-budget", "60"]
+RUN_ARGS = [
+    "--problems",
+    "toy-parabola",
+    "--noise",
+    "0.05",
+    "--seeds",
+    "1",
+    "--seed-offset",
+    "1",
+    "--algorithms",
+    "bax",
+    "nm",
+    "--bax-budget",
+    "12",
+    "--bax-initial",
+    "6",
+    "--bax-samples",
+    "8",
+    "--baseline-budget",
+    "60",
+]
 
 
 def _wait_for(path: Path, proc: subprocess.Popen, what: str, timeout: float = 120.0) -> None:
@@ -49,14 +67,43 @@ def cluster(tmp_path_factory):
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES="0")
     scheduler_file = where / "scheduler.json"
     common = dict(cwd=where, env=env, stdout=subprocess.DEVNULL, stderr=(where / "log").open("w"))
-    scheduler = subprocess.Popen([sys.executable, "-m", "dask", "scheduler", "--host", "127.0.0.1", "--port", "0",
-                                  "--no-dashboard", "--scheduler-file", str(scheduler_file)], **common)
+    scheduler = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "dask",
+            "scheduler",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            "0",
+            "--no-dashboard",
+            "--scheduler-file",
+            str(scheduler_file),
+        ],
+        **common,
+    )
     processes = [scheduler]
     try:
         _wait_for(scheduler_file, scheduler, "scheduler")
-        processes.append(subprocess.Popen([sys.executable, "-m", "dask", "worker", "--scheduler-file",
-                                           str(scheduler_file), "--nworkers", "2", "--nthreads", "1",
-                                           "--no-dashboard"], **common))
+        processes.append(
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "dask",
+                    "worker",
+                    "--scheduler-file",
+                    str(scheduler_file),
+                    "--nworkers",
+                    "2",
+                    "--nthreads",
+                    "1",
+                    "--no-dashboard",
+                ],
+                **common,
+            )
+        )
         address = json.loads(scheduler_file.read_text())["address"]
         _workers(address)
         yield address
@@ -70,9 +117,25 @@ def test_runs_go_to_the_existing_cluster_and_match_runs_made_here(cluster, tmp_p
     address = cluster
     workers = set(_workers(address))
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "paper.py"), *RUN_ARGS, "--scheduler", address,
-                           "--out", str(tmp_path), "--name", "ext", "--no-figures"],
-                          capture_output=True, text=True, env=env, timeout=600, cwd=ROOT)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "bench" / "paper.py"),
+            *RUN_ARGS,
+            "--scheduler",
+            address,
+            "--out",
+            str(tmp_path),
+            "--name",
+            "ext",
+            "--no-figures",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+        cwd=ROOT,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     runs = {r["key"]: r for r in json.loads((tmp_path / "ext.json").read_text())["runs"]}
     assert set(runs) == {f"{a}/toy-parabola/noise=0.05/seed=1" for a in ("bax", "nm")}
@@ -101,9 +164,25 @@ def test_a_scheduler_that_does_not_answer_is_a_clear_error(tmp_path):
     with socket.socket() as s:  # a loopback port nobody listens on
         s.bind(("127.0.0.1", 0))
         address = f"tcp://127.0.0.1:{s.getsockname()[1]}"
-    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "paper.py"), *RUN_ARGS, "--scheduler", address,
-                           "--scheduler-timeout", "2", "--out", str(tmp_path), "--name", "none"],
-                          capture_output=True, text=True, timeout=300, cwd=ROOT)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "bench" / "paper.py"),
+            *RUN_ARGS,
+            "--scheduler",
+            address,
+            "--scheduler-timeout",
+            "2",
+            "--out",
+            str(tmp_path),
+            "--name",
+            "none",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+    )
     assert proc.returncode == 1
     assert proc.stderr.startswith(f"--scheduler '{address}': no Dask scheduler answered within 2 s"), proc.stderr
     assert "Traceback" not in proc.stderr and not list(tmp_path.iterdir())  # nothing ran, nothing written
@@ -114,9 +193,31 @@ def test_a_run_whose_worker_dies_is_listed_the_others_finish_and_resume_runs_it_
 
     from distributed import Client
 
-    args = [sys.executable, str(ROOT / "bench" / "paper.py"), "--problems", "toy-parabola", "--noise", "0.05",
-            "--seeds", "2", "--algorithms", "bax", "--bax-budget", "14", "--bax-initial", "6", "--bax-samples", "8",
-            "--scheduler", cluster, "--out", str(tmp_path), "--name", "killed", "--no-figures"]
+    args = [
+        sys.executable,
+        str(ROOT / "bench" / "paper.py"),
+        "--problems",
+        "toy-parabola",
+        "--noise",
+        "0.05",
+        "--seeds",
+        "2",
+        "--algorithms",
+        "bax",
+        "--bax-budget",
+        "14",
+        "--bax-initial",
+        "6",
+        "--bax-samples",
+        "8",
+        "--scheduler",
+        cluster,
+        "--out",
+        str(tmp_path),
+        "--name",
+        "killed",
+        "--no-figures",
+    ]
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     bench = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
     with Client(cluster, timeout=60) as client:  # a worker dies mid-run, as if the kernel killed it for memory

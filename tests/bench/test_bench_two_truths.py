@@ -25,10 +25,24 @@ SPEC = dict(problem="p", noise=0.1, algorithm="bax", budget=100, observable=None
 
 def _runs():
     """Two seeds; by the problem's truth both stay within 5% from 40 and 60, by 'network' only seed 0, from 80."""
-    return [dict(spec=dict(SPEC, seed=0), key="a", measurements=[20, 40, 80], ratio=[1.2, 1.04, 1.01], wall_time=1,
-                 truths={"network": dict(optimum=0.5, ratio=[1.3, 1.08, 1.03])}),
-            dict(spec=dict(SPEC, seed=1), key="b", measurements=[20, 60, 80], ratio=[1.3, 1.02, 1.03], wall_time=1,
-                 truths={"network": dict(optimum=0.5, ratio=[1.3, 1.2, 1.1])})]
+    return [
+        dict(
+            spec=dict(SPEC, seed=0),
+            key="a",
+            measurements=[20, 40, 80],
+            ratio=[1.2, 1.04, 1.01],
+            wall_time=1,
+            truths={"network": dict(optimum=0.5, ratio=[1.3, 1.08, 1.03])},
+        ),
+        dict(
+            spec=dict(SPEC, seed=1),
+            key="b",
+            measurements=[20, 60, 80],
+            ratio=[1.3, 1.02, 1.03],
+            wall_time=1,
+            truths={"network": dict(optimum=0.5, ratio=[1.3, 1.2, 1.1])},
+        ),
+    ]
 
 
 def test_each_truth_gets_its_own_summary_and_rows_in_the_table(tmp_path):
@@ -39,16 +53,21 @@ def test_each_truth_gets_its_own_summary_and_rows_in_the_table(tmp_path):
     assert own["stay_5"][1] == 40 and own["reached_5"] == 2 and own["final_ratio_median"] == pytest.approx(1.02)
     assert net["stay_5"] == [80, 80, math.inf] and net["reached_5"] == 1
     assert net["final_ratio_median"] == pytest.approx(1.065)
-    notes = {"p": dict(extra_truths=[dict(name="network", definition="its own emittance", optimum_value=0.5,
-                                          optimum_controls={"x": 0.1})],
-                       outside_value_range=["model input Q used over [-6, 0] kG, outside its value_range"])}
+    notes = {
+        "p": dict(
+            extra_truths=[
+                dict(name="network", definition="its own emittance", optimum_value=0.5, optimum_controls={"x": 0.1})
+            ],
+            outside_value_range=["model input Q used over [-6, 0] kG, outside its value_range"],
+        )
+    }
     paths = outputs.write_outputs(runs, {"name": "t"}, str(tmp_path), "t", figures=False, notes=notes)
     data = json.loads(Path(paths["json"]).read_text())
     assert data["summary_by_truth"]["network"][0]["stay_5"][0] == 80 and data["problem_notes"] == notes
     table = Path(paths["table"]).read_text()
     assert "| p | 0.1 | Multipoint-BAX | 2 | problem | 40 [40, 60] | 2/2 | 1.0200 |" in table
     assert "| p | 0.1 | Multipoint-BAX | 2 | network | 80 [80, never] | 1/2 | 1.0650 |" in table
-    assert "- p, truth `network`: optimum 0.5 at {\"x\": 0.1}; its own emittance" in table
+    assert '- p, truth `network`: optimum 0.5 at {"x": 0.1}; its own emittance' in table
     assert "- p: model input Q used over [-6, 0] kG, outside its value_range" in table
 
 
@@ -66,8 +85,12 @@ def test_truth_curves_are_each_truths_value_over_its_optimum_nan_rows_kept():
     class P:
         class domain:
             dc = 2
-        capabilities = Capabilities(extra_truths=(NamedTruth(
-            "sum", lambda c: c.sum(-1), KnownOptimum(torch.zeros(2, dtype=torch.float64), 2.0), "x + y"),))
+
+        capabilities = Capabilities(
+            extra_truths=(
+                NamedTruth("sum", lambda c: c.sum(-1), KnownOptimum(torch.zeros(2, dtype=torch.float64), 2.0), "x + y"),
+            )
+        )
 
     c = torch.tensor([[1.0, 2.0], [float("nan"), float("nan")], [0.5, 0.5]], dtype=torch.float64)
     got = paper.truth_curves(P(), c)
@@ -83,8 +106,9 @@ def test_truth_curves_are_each_truths_value_over_its_optimum_nan_rows_kept():
 def test_problem_options_are_checked_passed_and_shown_in_keys():
     opts = paper.parse_problem_options('{"scan_range_kg": [-6, 0], "allow_outside_value_range": true}')
     spec = paper.RunSpec("bax", "emittance-lcls-nn-files", 0.1, 3, 30, problem_options=opts)
-    assert spec.key == ("bax/emittance-lcls-nn-files[allow_outside_value_range=true,scan_range_kg=[-6,0]]/noise=0.1/"
-                        "seed=3")
+    assert spec.key == (
+        "bax/emittance-lcls-nn-files[allow_outside_value_range=true,scan_range_kg=[-6,0]]/noise=0.1/seed=3"
+    )
     assert paper.RunSpec("bax", "p", 0.1, 3, 30).key == "bax/p/noise=0.1/seed=3"  # none: the keys as before
     old = {k: v for k, v in paper.asdict(spec).items() if k != "problem_options"}  # a record made before the flag
     assert paper.RunSpec(**old).problem_options is None
@@ -108,8 +132,9 @@ def test_a_run_on_the_trait_network_reports_by_both_truths(tmp_path, monkeypatch
     opts = {"scan_range_kg": [-6, 0], "allow_outside_value_range": True}
     spec = paper.RunSpec("nm", "emittance-lcls-nn-files", 0.1, 0, 60, problem_options=opts)
     with pytest.raises(ValueError, match=r"could not be built .*scan_range_kg \[-6, 0\] kG: outside the value_range"):
-        paper.check_problems([paper.RunSpec("nm", "emittance-lcls-nn-files", 0.1, 0, 60,
-                                            problem_options={"scan_range_kg": [-6, 0]})])
+        paper.check_problems(
+            [paper.RunSpec("nm", "emittance-lcls-nn-files", 0.1, 0, 60, problem_options={"scan_range_kg": [-6, 0]})]
+        )
     notes = paper.check_problems([spec])
     (label,) = notes
     assert label == "emittance-lcls-nn-files[allow_outside_value_range=true,scan_range_kg=[-6,0]]"

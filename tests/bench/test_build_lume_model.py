@@ -33,7 +33,11 @@ def test_a_simulator_network_has_the_emittance_outputs_the_bundled_map_names(tmp
     problem = make_lcls_nn_files(directory=tmp_path, relative_noise=0.0)
     assert problem.source.injector.emittance_outputs == ("norm_emit_x", "norm_emit_y")
     units = {v.name: v.unit for v in problem.source.injector.model.output_variables}
-    assert units == {"OTRS:IN20:571:XRMS": "um", "OTRS:IN20:571:YRMS": "um", "norm_emit_x": "m.rad",
-                     "norm_emit_y": "m.rad"}
+    assert units == {
+        "OTRS:IN20:571:XRMS": "um",
+        "OTRS:IN20:571:YRMS": "um",
+        "norm_emit_x": "m.rad",
+        "norm_emit_y": "m.rad",
+    }
     e = problem.source.injector.network_emittances(torch.tensor([[0.47, 0.0, 0.0]], dtype=torch.float64))
     assert torch.isfinite(e).all() and (e > 0).all()

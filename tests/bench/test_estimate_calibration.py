@@ -13,13 +13,22 @@ from estimate_calibration import interval_of, run_one, summarise, table  # noqa:
 
 
 def row(n, true, mean, std, at_mean=None, fresh=None):
-    return dict(measurements=n, true=true, mean=mean, std=std, at_mean=mean if at_mean is None else at_mean,
-                fresh=fresh or dict(mean=mean, std=std), z_pred_rms=[1.0])
+    return dict(
+        measurements=n,
+        true=true,
+        mean=mean,
+        std=std,
+        at_mean=mean if at_mean is None else at_mean,
+        fresh=fresh or dict(mean=mean, std=std),
+        z_pred_rms=[1.0],
+    )
 
 
 def test_coverage_and_z_are_counted_as_by_hand():
-    runs = [dict(problem="p", seed=0, budget=40, estimates=[row(30, 1.0, 1.1, 0.1), row(40, 1.0, 1.3, 0.1)]),
-            dict(problem="p", seed=1, budget=40, estimates=[row(30, 1.0, 0.95, 0.1), row(40, 1.0, 1.0, float("nan"))])]
+    runs = [
+        dict(problem="p", seed=0, budget=40, estimates=[row(30, 1.0, 1.1, 0.1), row(40, 1.0, 1.3, 0.1)]),
+        dict(problem="p", seed=1, budget=40, estimates=[row(30, 1.0, 0.95, 0.1), row(40, 1.0, 1.0, float("nan"))]),
+    ]
     cell = summarise(runs)["p"]
     # |1 - 1.1| = 1 std, |1 - 1.3| = 3 std, |1 - 0.95| = 0.5 std: 2 of 3 (the NaN std has no interval)
     assert cell["reported"]["coverage"] == pytest.approx(2 / 3) and cell["reported"]["n"] == 3
@@ -34,8 +43,7 @@ def test_coverage_and_z_are_counted_as_by_hand():
 
 @pytest.mark.slow
 def test_a_tiny_run_scores_its_estimates_against_the_closed_form_truth():
-    run = run_one("toy-peak", 0, 16, every=3, after=3, fresh_samples=8, inflate=(),
-                  model={"fit_maxiter": 20})
+    run = run_one("toy-peak", 0, 16, every=3, after=3, fresh_samples=8, inflate=(), model={"fit_maxiter": 20})
     made = [e["measurements"] for e in run["estimates"]]
     assert made and min(made) >= 13 and made[-1] == 16  # n_initial 10 + 3 model-based, and the final one
     for e in run["estimates"]:

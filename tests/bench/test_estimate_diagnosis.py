@@ -28,8 +28,15 @@ def dense_record():
     Y = problem.measure(X).values
     corner = torch.tensor([[-0.9, 0.9]], dtype=torch.float64)
     true_corner = float(problem.true_objective(corner)[0] / problem.optimum.value)
-    return dict(key="bax/toy-parabola/noise=0.01/seed=0", spec=asdict(spec), points=X.tolist(), values=Y.tolist(),
-                measurements=[400], estimate_controls=corner.tolist(), ratio=[true_corner]), true_corner
+    return dict(
+        key="bax/toy-parabola/noise=0.01/seed=0",
+        spec=asdict(spec),
+        points=X.tolist(),
+        values=Y.tolist(),
+        measurements=[400],
+        estimate_controls=corner.tolist(),
+        ratio=[true_corner],
+    ), true_corner
 
 
 def test_a_well_measured_model_sees_the_known_optimum_and_the_bad_estimate(dense_record):
@@ -46,8 +53,12 @@ def test_a_well_measured_model_sees_the_known_optimum_and_the_bad_estimate(dense
 
 def test_it_uses_the_last_estimate_made_with_at_most_that_many_measurements(dense_record):
     record, _ = dense_record
-    record = dict(record, measurements=[100, 400], estimate_controls=[[0.35, -0.25]] + record["estimate_controls"],
-                  ratio=[1.0] + record["ratio"])
+    record = dict(
+        record,
+        measurements=[100, 400],
+        estimate_controls=[[0.35, -0.25]] + record["estimate_controls"],
+        ratio=[1.0] + record["ratio"],
+    )
     out = diagnose(record, at=120, n_samples=16)
     assert (out["measurements"], out["estimate_made_at"], out["true_at_estimate"]) == (120, 100, 1.0)
 
@@ -67,8 +78,13 @@ def test_command_line_prints_one_line_per_bax_run(dense_record, tmp_path):
     record, true_corner = dense_record
     path = tmp_path / "runs.json"
     path.write_text(json.dumps({"runs": [record, dict(record, key="bo/x", spec=dict(record["spec"], algorithm="bo"))]}))
-    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "estimate_diagnosis.py"), str(path), "--samples", "16"],
-                          capture_output=True, text=True, timeout=300, cwd=ROOT)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / "estimate_diagnosis.py"), str(path), "--samples", "16"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     lines = [json.loads(line) for line in proc.stdout.splitlines()]
     assert [line["key"] for line in lines] == [record["key"]]
@@ -102,8 +118,13 @@ def test_command_line_seed_filter_names_what_it_did_not_find(dense_record, tmp_p
     record, _ = dense_record
     path = tmp_path / "runs.json"
     path.write_text(json.dumps({"runs": [record]}))
-    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "estimate_diagnosis.py"), str(path), "--seeds", "7,9"],
-                          capture_output=True, text=True, timeout=300, cwd=ROOT)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / "estimate_diagnosis.py"), str(path), "--seeds", "7,9"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+    )
     assert proc.returncode == 2 and "no Multipoint-BAX runs of seeds [7, 9]" in proc.stderr
 
 

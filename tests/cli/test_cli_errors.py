@@ -20,28 +20,49 @@ def _fails(capsys, argv, *expected):
     return err
 
 
-@pytest.mark.parametrize("argv, expected", [
-    (["run", "toy-parabola", "--measurements", "0"], ["--measurements", "'0'", "expected a positive integer"]),
-    (["run", "toy-parabola", "--seed", "one"], ["--seed", "'one'", "expected an integer"]),
-    (["run", "toy-parabola", "--rerun", "run.txt"], ["--rerun", "'run.txt'", "expected a file name ending in .rrd"]),
-    (["run", "toy-parabola", "--rerun-serve", "70000"], ["--rerun-serve", "'70000'", "from 1 to 65535"]),
-    (["run", "toy-parabola", "--rerun-serve", "p"], ["--rerun-serve", "'p'", "expected a TCP port"]),
-    (["run", "toy-parabola", "--rerun-serve", "9", "--rerun-bind", "localhost:9"],
-     ["--rerun-bind", "'localhost:9'", "expected an IP address"]),
-    (["run", "toy-parabola", "--rerun-bind", "127.0.0.1"], ["--rerun-bind 127.0.0.1", "only used with --rerun-serve"]),
-    # every interface: the viewer stream is exposed to every host that can reach this one, so it needs saying so
-    (["run", "toy-parabola", "--rerun-serve", "9", "--rerun-bind", "0.0.0.0"],
-     ["--rerun-bind 0.0.0.0: not a loopback address", "pass --allow-remote"]),
-    (["run", "toy-parabola", "--rerun-serve", "9", "--rerun-bind", "::"], ["--rerun-bind ::: not a loopback", "--allow-remote"]),
-    (["resume", "/nonexistent/run", "--rerun-serve", "9", "--rerun-bind", "0.0.0.0"], ["--allow-remote"]),
-    (["run", "toy-parabola", "--rerun-serve", "9", "--allow-remote"], ["--allow-remote: only used with --rerun-bind"]),
-    (["run", "no-such-problem"], ["'no-such-problem'", "installed problems: ", "toy-parabola"]),
-    (["run", "emittance-lcls-nn-files", "-o", "directory=/nonexistent/nn"],
-     ["'emittance-lcls-nn-files'", "'/nonexistent/nn'", "missing", "model_config.yaml"]),
-    (["run", "toy-parabola", "--config", "/nonexistent.yaml"], ["--config", "'/nonexistent.yaml'", "no such file"]),
-    (["report", "/nonexistent/run"], ["'/nonexistent/run'", "not a run directory", "run.json"]),
-    (["resume", "/nonexistent/run"], ["'/nonexistent/run'", "not a run directory"]),
-])
+@pytest.mark.parametrize(
+    "argv, expected",
+    [
+        (["run", "toy-parabola", "--measurements", "0"], ["--measurements", "'0'", "expected a positive integer"]),
+        (["run", "toy-parabola", "--seed", "one"], ["--seed", "'one'", "expected an integer"]),
+        (
+            ["run", "toy-parabola", "--rerun", "run.txt"],
+            ["--rerun", "'run.txt'", "expected a file name ending in .rrd"],
+        ),
+        (["run", "toy-parabola", "--rerun-serve", "70000"], ["--rerun-serve", "'70000'", "from 1 to 65535"]),
+        (["run", "toy-parabola", "--rerun-serve", "p"], ["--rerun-serve", "'p'", "expected a TCP port"]),
+        (
+            ["run", "toy-parabola", "--rerun-serve", "9", "--rerun-bind", "localhost:9"],
+            ["--rerun-bind", "'localhost:9'", "expected an IP address"],
+        ),
+        (
+            ["run", "toy-parabola", "--rerun-bind", "127.0.0.1"],
+            ["--rerun-bind 127.0.0.1", "only used with --rerun-serve"],
+        ),
+        # every interface: the viewer stream is exposed to every host that can reach this one, so it needs saying so
+        (
+            ["run", "toy-parabola", "--rerun-serve", "9", "--rerun-bind", "0.0.0.0"],
+            ["--rerun-bind 0.0.0.0: not a loopback address", "pass --allow-remote"],
+        ),
+        (
+            ["run", "toy-parabola", "--rerun-serve", "9", "--rerun-bind", "::"],
+            ["--rerun-bind ::: not a loopback", "--allow-remote"],
+        ),
+        (["resume", "/nonexistent/run", "--rerun-serve", "9", "--rerun-bind", "0.0.0.0"], ["--allow-remote"]),
+        (
+            ["run", "toy-parabola", "--rerun-serve", "9", "--allow-remote"],
+            ["--allow-remote: only used with --rerun-bind"],
+        ),
+        (["run", "no-such-problem"], ["'no-such-problem'", "installed problems: ", "toy-parabola"]),
+        (
+            ["run", "emittance-lcls-nn-files", "-o", "directory=/nonexistent/nn"],
+            ["'emittance-lcls-nn-files'", "'/nonexistent/nn'", "missing", "model_config.yaml"],
+        ),
+        (["run", "toy-parabola", "--config", "/nonexistent.yaml"], ["--config", "'/nonexistent.yaml'", "no such file"]),
+        (["report", "/nonexistent/run"], ["'/nonexistent/run'", "not a run directory", "run.json"]),
+        (["resume", "/nonexistent/run"], ["'/nonexistent/run'", "not a run directory"]),
+    ],
+)
 def test_bad_input_is_named(capsys, argv, expected):
     _fails(capsys, argv, *expected)
 
@@ -58,8 +79,13 @@ def test_busy_port_is_refused_before_the_run(capsys, tmp_path):
         s.bind(("127.0.0.1", 0))
         s.listen()
         port = s.getsockname()[1]
-        _fails(capsys, ["run", "toy-parabola", "--rerun-serve", str(port), "--out", str(tmp_path / "r")],
-               f"--rerun-serve {port}", f"127.0.0.1:{port}", "expected a free port")
+        _fails(
+            capsys,
+            ["run", "toy-parabola", "--rerun-serve", str(port), "--out", str(tmp_path / "r")],
+            f"--rerun-serve {port}",
+            f"127.0.0.1:{port}",
+            "expected a free port",
+        )
     assert not (tmp_path / "r").exists()
 
 
@@ -84,8 +110,21 @@ def test_an_ipv6_viewer_address_is_printed_with_brackets_and_served(capsys, tmp_
             port = s.getsockname()[1]
     except OSError:
         pytest.skip("no IPv6 loopback here")
-    code = main(["run", "toy-parabola", "-n", "1", "--out", str(tmp_path / "r"), "--rerun-serve", str(port),
-                 "--rerun-bind", "::1", "--quiet"])
+    code = main(
+        [
+            "run",
+            "toy-parabola",
+            "-n",
+            "1",
+            "--out",
+            str(tmp_path / "r"),
+            "--rerun-serve",
+            str(port),
+            "--rerun-bind",
+            "::1",
+            "--quiet",
+        ]
+    )
     err = capsys.readouterr().err
     assert code == 3, err  # finished (one measurement gives no estimate: a warning), served on ::1
     assert f"rerun: serving on [::1]:{port}; view it with: rerun rerun+http://[::1]:{port}/proxy" in err

@@ -14,15 +14,23 @@ from pathlib import Path
 import pytest
 import torch
 
-from multipoint.contract import registry
-from multipoint.cli.main import main
 from multipoint.cli.exits import ExitCode, run_warnings
+from multipoint.cli.main import main
+from multipoint.contract import registry
 from multipoint.contract.problem import Measurements
 from multipoint.record.store import read_jsonl
 
-CONFIG = {"bax": {"n_initial": 4, "n_samples": 8, "n_features": 128, "seed": 1, "model": {"fit_maxiter": 40},
-                  "acquisition": {"n_candidates": 64, "n_starts": 2, "steps": 2}},
-          "problem": {"scan_points": 7}}
+CONFIG = {
+    "bax": {
+        "n_initial": 4,
+        "n_samples": 8,
+        "n_features": 128,
+        "seed": 1,
+        "model": {"fit_maxiter": 40},
+        "acquisition": {"n_candidates": 64, "n_starts": 2, "steps": 2},
+    },
+    "problem": {"scan_points": 7},
+}
 
 
 class Wrapped:
@@ -40,7 +48,9 @@ class Wrapped:
         if self.calls == self.stop_at:
             raise KeyboardInterrupt
         if self.fail_every and self.calls % self.fail_every == 0:
-            return Measurements(torch.full((points.shape[0], self.m), math.nan), ["detector timed out"] * points.shape[0])
+            return Measurements(
+                torch.full((points.shape[0], self.m), math.nan), ["detector timed out"] * points.shape[0]
+            )
         return self.inner.measure(points)
 
     def close(self):

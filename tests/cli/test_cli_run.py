@@ -11,9 +11,17 @@ from pathlib import Path
 
 import pytest
 
-FAST = {"bax": {"n_initial": 3, "n_samples": 4, "n_features": 128, "seed": 1, "model": {"fit_maxiter": 40},
-                "acquisition": {"n_candidates": 64, "n_starts": 2, "steps": 2}},
-        "problem": {"scan_points": 7}}
+FAST = {
+    "bax": {
+        "n_initial": 3,
+        "n_samples": 4,
+        "n_features": 128,
+        "seed": 1,
+        "model": {"fit_maxiter": 40},
+        "acquisition": {"n_candidates": 64, "n_starts": 2, "steps": 2},
+    },
+    "problem": {"scan_points": 7},
+}
 
 # the run in a fresh interpreter, so that sys.modules shows what a run without the monitor really imports
 SCRIPT = """
@@ -32,16 +40,34 @@ def cli_run(tmp_path_factory):
     cfg = base / "fast.json"
     cfg.write_text(json.dumps(FAST))
     out = base / "run"
-    proc = subprocess.run([sys.executable, "-c", SCRIPT, "run", "toy-parabola", "--measurements", "4",
-                           "--config", str(cfg), "--out", str(out)],
-                          capture_output=True, text=True, timeout=300, env={**os.environ, "COLUMNS": "100"})
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            SCRIPT,
+            "run",
+            "toy-parabola",
+            "--measurements",
+            "4",
+            "--config",
+            str(cfg),
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "COLUMNS": "100"},
+    )
     return out, proc
 
 
 def test_run_without_monitor_never_imports_rerun(cli_run):
     out, proc = cli_run
     # finished; at 4 measurements the estimate may rest on too few samples for a spread: a warning, exit 3
-    assert proc.returncode == 0 or proc.returncode == 3 and "warning: the estimate's objective" in proc.stderr, proc.stderr
+    assert proc.returncode == 0 or proc.returncode == 3 and "warning: the estimate's objective" in proc.stderr, (
+        proc.stderr
+    )
     assert "LOADED=\n" in proc.stdout  # not rerun, nor any of its modules
     assert not list(out.glob("*.rrd"))
 
@@ -62,7 +88,7 @@ def test_record_files(cli_run):
     for name in ("run.json", "measurements.jsonl", "estimates.jsonl", "steps.jsonl", "diagnostics.jsonl"):
         assert (out / name).exists(), name
     meta = json.loads((out / "run.json").read_text())
-    assert meta["known_optimum"]["value"] == pytest.approx(0.1 ** 0.5)
+    assert meta["known_optimum"]["value"] == pytest.approx(0.1**0.5)
     assert len((out / "measurements.jsonl").read_text().splitlines()) == 4
 
 
@@ -105,7 +131,7 @@ def test_report_shows_the_objective_as_the_record_says(cli_run, tmp_path, capsys
     # a spread of None (too few valid samples) is shown as nan
     mean, std = (1000 * final[k] if final[k] is not None else math.nan for k in ("objective_mean", "objective_std"))
     assert f"Width at the estimate: {mean:.6g} ± {std:.3g} mm over" in summary
-    assert f"× the known optimum {1000 * 0.1 ** 0.5:.6g} mm" in summary
+    assert f"× the known optimum {1000 * 0.1**0.5:.6g} mm" in summary
 
 
 def test_a_run_within_the_initial_design_says_so_before_it_starts(tmp_path, capsys):
@@ -113,7 +139,9 @@ def test_a_run_within_the_initial_design_says_so_before_it_starts(tmp_path, caps
 
     assert main(["run", "toy-parabola", "-n", "3", "--out", str(tmp_path / "run"), "--quiet"]) == 3  # warnings
     printed = capsys.readouterr()
-    assert printed.err.startswith("note: --measurements 3 is within the initial design of 10 random points "
-                                  "(bax.n_initial): no model-based step and no estimate")
+    assert printed.err.startswith(
+        "note: --measurements 3 is within the initial design of 10 random points "
+        "(bax.n_initial): no model-based step and no estimate"
+    )
     assert "warning: no estimate: too few valid measurements" in printed.err
     assert len((tmp_path / "run" / "measurements.jsonl").read_text().splitlines()) == 3

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from multipoint.contract import registry
 from multipoint.cli.main import main
+from multipoint.contract import registry
 from multipoint.record.store import read_jsonl
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "monitor"))
@@ -54,8 +54,9 @@ def _stopping(monkeypatch, at: int, error: BaseException) -> None:
 def test_an_error_mid_run_is_reported_recorded_shown_and_resumable(tmp_path, config, monkeypatch, capsys):
     out, rrd = tmp_path / "run", tmp_path / "run.rrd"
     _stopping(monkeypatch, 5, RuntimeError("detector lost"))
-    code = main(["run", "toy-parabola", "-n", str(N), "--out", str(out), "--config", config, "--rerun", str(rrd),
-                 "--quiet"])
+    code = main(
+        ["run", "toy-parabola", "-n", str(N), "--out", str(out), "--config", config, "--rerun", str(rrd), "--quiet"]
+    )
     assert code == 1
     err = capsys.readouterr().err
     assert f"stopped after 5 of {N} measurements: RuntimeError: detector lost" in err
@@ -64,7 +65,8 @@ def test_an_error_mid_run_is_reported_recorded_shown_and_resumable(tmp_path, con
     assert [r["step"] for r in before] == [0, 1, 2, 3, 4]  # every measurement made is kept
     (stop,) = read_jsonl(out / "stops.jsonl")
     assert {k: stop[k] for k in ("n_measured", "n_measurements", "reason", "interrupted")} == dict(
-        n_measured=5, n_measurements=N, reason="RuntimeError: detector lost", interrupted=False)
+        n_measured=5, n_measurements=N, reason="RuntimeError: detector lost", interrupted=False
+    )
     trace = (out / "error.log").read_text()
     assert trace.startswith("Traceback") and "RuntimeError: detector lost" in trace
     # the recording ends with the reason at ERROR level, on the step of the measurement that was not made
@@ -104,6 +106,7 @@ def test_a_problem_that_cannot_be_set_up_is_one_line(tmp_path, monkeypatch, caps
     monkeypatch.setattr(registry, "make_problem", refuse)
     assert main(["run", "toy-parabola", "--out", str(tmp_path / "run")]) == 2
     err = capsys.readouterr().err
-    assert err == ("error: problem 'toy-parabola' could not be set up: NoAnswer: magnet PVs did not connect: "
-                   "['QUAD:X:1:BCTRL']\n")
+    assert err == (
+        "error: problem 'toy-parabola' could not be set up: NoAnswer: magnet PVs did not connect: ['QUAD:X:1:BCTRL']\n"
+    )
     assert not (tmp_path / "run").exists()

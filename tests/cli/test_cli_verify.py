@@ -11,9 +11,17 @@ import torch
 from multipoint.cli.main import main
 from multipoint.record.store import read_jsonl
 
-FAST = {"bax": {"n_initial": 3, "n_samples": 4, "n_features": 128, "seed": 1, "model": {"fit_maxiter": 40},
-                "acquisition": {"n_candidates": 64, "n_starts": 2, "steps": 2}},
-        "problem": {"scan_points": 7}}
+FAST = {
+    "bax": {
+        "n_initial": 3,
+        "n_samples": 4,
+        "n_features": 128,
+        "seed": 1,
+        "model": {"fit_maxiter": 40},
+        "acquisition": {"n_candidates": 64, "n_starts": 2, "steps": 2},
+    },
+    "problem": {"scan_points": 7},
+}
 
 
 def _run(tmp_path, capsys):

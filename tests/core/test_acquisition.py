@@ -6,9 +6,9 @@ import pytest
 import torch
 
 from multipoint import JointDomain, control, measurement
-from multipoint.optimiser.acquisition import AcquisitionConfig, PathEIG, optimize_acquisition
 from multipoint.model.kernels import kernel_matrix
 from multipoint.model.observable import ExactGPState, ObservableModel
+from multipoint.optimiser.acquisition import AcquisitionConfig, PathEIG, optimize_acquisition
 
 
 def hand_model():
@@ -33,15 +33,21 @@ def brute_force_eig(model, paths, X, jitter):
     for st in model.states:
         k = lambda A, B: kernel_matrix("rbf", A, B, st.lengthscale, st.outputscale)  # noqa: E731
         noise_D = (st.noise + 1e-8 * st.outputscale) * torch.eye(st.n, dtype=torch.float64)
-        v = torch.stack([k(x[None], x[None])[0, 0] - (k(x[None], st.U) @ torch.linalg.solve(
-            k(st.U, st.U) + noise_D, k(st.U, x[None])))[0, 0] for x in X])
+        v = torch.stack(
+            [
+                k(x[None], x[None])[0, 0]
+                - (k(x[None], st.U) @ torch.linalg.solve(k(st.U, st.U) + noise_D, k(st.U, x[None])))[0, 0]
+                for x in X
+            ]
+        )
         entropies_k = []
         for P in paths:
             A = torch.cat([st.U, P])
             noise = torch.block_diag(noise_D, jitter * st.outputscale * torch.eye(P.shape[0], dtype=torch.float64))
             KA = k(A, A) + noise
-            vk = torch.stack([k(x[None], x[None])[0, 0] - (k(x[None], A) @ torch.linalg.solve(KA, k(A, x[None])))[0, 0]
-                              for x in X])
+            vk = torch.stack(
+                [k(x[None], x[None])[0, 0] - (k(x[None], A) @ torch.linalg.solve(KA, k(A, x[None])))[0, 0] for x in X]
+            )
             entropies_k.append(0.5 * torch.log(vk + st.noise))
         total += 0.5 * torch.log(v + st.noise) - torch.stack(entropies_k).mean(0)
     return total
@@ -80,8 +86,9 @@ def test_eig_properties():
 def test_optimizer_finds_the_best_candidate_and_refines():
     dom, model, paths, X = hand_model()
     acq = PathEIG(model, paths)
-    res = optimize_acquisition(acq, dom, AcquisitionConfig(n_candidates=128, n_starts=4, steps=25),
-                               extra_candidates=paths, seed=0)
+    res = optimize_acquisition(
+        acq, dom, AcquisitionConfig(n_candidates=128, n_starts=4, steps=25), extra_candidates=paths, seed=0
+    )
     dense = acq(dom.sobol(4096, seed=1))
     assert res.point.shape == (1, 2) and dom.contains(res.point).all()
     # at least as good as 99.5% of a dense Sobol set, and at least as good as every candidate it started from
@@ -93,8 +100,14 @@ def test_optimizer_finds_the_best_candidate_and_refines():
 def test_fixed_controls_optimise_the_measurement_setting_alone():
     dom, model, paths, X = hand_model()
     acq = PathEIG(model, paths)
-    res = optimize_acquisition(acq, dom, AcquisitionConfig(n_candidates=64, n_starts=4, steps=25),
-                               extra_candidates=paths, seed=0, fixed_controls=torch.tensor([0.3], dtype=torch.float64))
+    res = optimize_acquisition(
+        acq,
+        dom,
+        AcquisitionConfig(n_candidates=64, n_starts=4, steps=25),
+        extra_candidates=paths,
+        seed=0,
+        fixed_controls=torch.tensor([0.3], dtype=torch.float64),
+    )
     assert res.point[0, 0] == 0.3  # exactly: neither the candidates nor the refinement move the control
     line = dom.join(torch.tensor([0.3], dtype=torch.float64), torch.linspace(0, 1, 2001, dtype=torch.float64)[:, None])
     on_line = acq(line)

@@ -18,9 +18,9 @@ import torch
 pytest.importorskip("badger", reason="badger-opt not installed (pip install -e '.[badger]')")
 pytest.importorskip("xopt", reason="xopt not installed (pip install -e '.[xopt]')")
 
+from multipoint.contract.registry import make_problem  # noqa: E402
 from multipoint.optimiser.acquisition import AcquisitionConfig  # noqa: E402
 from multipoint.optimiser.bax import BAXConfig, MultipointBAX  # noqa: E402
-from multipoint.contract.registry import make_problem  # noqa: E402
 
 PLUGIN = "parabola_line"
 PLUGIN_SOURCE = '''
@@ -122,13 +122,24 @@ def test_a_routine_run_through_badgers_loop_is_the_project_loop(env_class, one_t
     from multipoint.interop.badger import make_routine, run_routine
     from multipoint.interop.xopt import MultipointXoptGenerator, xopt_vocs
 
-    options = dict(environment=PLUGIN, controls=["x1", "x2"], measurements=["z"], observables=["size"],
-                   reducer=REDUCER, points_per_dim=13)
+    options = dict(
+        environment=PLUGIN,
+        controls=["x1", "x2"],
+        measurements=["z"],
+        observables=["size"],
+        reducer=REDUCER,
+        points_per_dim=13,
+    )
     problem = _problem(env_class())
     config = BAXConfig(seed=3, **{**CONFIG, "acquisition": AcquisitionConfig(**CONFIG["acquisition"])})
     loop = MultipointBAX.for_problem(problem, config).run(problem, 8)
-    gen = MultipointXoptGenerator(vocs=xopt_vocs(problem), problem="multipoint.interop.badger:make_problem",
-                                  problem_options=options, seed=3, config=CONFIG)
+    gen = MultipointXoptGenerator(
+        vocs=xopt_vocs(problem),
+        problem="multipoint.interop.badger:make_problem",
+        problem_options=options,
+        seed=3,
+        config=CONFIG,
+    )
     routine = run_routine(make_routine(env_class(), gen), 8)
     assert routine.n_data == 8
     torch.testing.assert_close(routine.generator.multipoint.bax.X, loop.X, rtol=0, atol=0)

@@ -9,11 +9,11 @@ import pytest
 import torch
 
 from multipoint import JointDomain, Measurements, MultipointProblem, ScanObjective, control, measurement
-from multipoint.optimiser.acquisition import AcquisitionConfig
-from multipoint.optimiser.bax import BAXConfig, MultipointBAX
 from multipoint.baselines import NelderMeadConfig, run_nelder_mead
 from multipoint.contract.registry import UnknownProblemError, available_problems, make_problem
 from multipoint.contract.virtual import VirtualObjective
+from multipoint.optimiser.acquisition import AcquisitionConfig
+from multipoint.optimiser.bax import BAXConfig, MultipointBAX
 
 BUDGET = 80
 
@@ -45,8 +45,13 @@ def test_bax_within_5_percent_of_the_known_optimum_and_beats_a_full_scan_optimis
 
 
 def small_config(seed):
-    return BAXConfig(seed=seed, n_initial=6, n_samples=8, n_features=256,
-                     acquisition=AcquisitionConfig(n_candidates=128, n_starts=2, steps=5))
+    return BAXConfig(
+        seed=seed,
+        n_initial=6,
+        n_samples=8,
+        n_features=256,
+        acquisition=AcquisitionConfig(n_candidates=128, n_starts=2, steps=5),
+    )
 
 
 def test_same_seed_same_run(one_thread):
@@ -84,8 +89,11 @@ class ThroughFocus(MultipointProblem):
         design = torch.stack([z * z, z, torch.ones_like(z)], -1) * r.unsqueeze(-1)
         a, b, c = torch.linalg.lstsq(design, (y * r).unsqueeze(-1)).solution[..., 0].unbind(-1)
         disc = 4 * a * c - b * b
-        return torch.where((a > 0) & (disc > 0), (disc.clamp_min(1e-30) / (4 * a.clamp_min(1e-30))).sqrt(),
-                           torch.full_like(a, math.nan))
+        return torch.where(
+            (a > 0) & (disc > 0),
+            (disc.clamp_min(1e-30) / (4 * a.clamp_min(1e-30))).sqrt(),
+            torch.full_like(a, math.nan),
+        )
 
     def measure(self, points):
         u, z = points[:, 0], points[:, 1]
@@ -121,7 +129,10 @@ def test_registry_lists_bundled_problems_and_names_unknown_ones():
 
 def test_a_problem_packaged_outside_this_repository_registers_by_entry_point(distribution):
     """An installed distribution (here: a dist-info on sys.path) adds a problem without touching this repo."""
-    tmp_path = distribution("ext-optics", "ext_optics", '''
+    tmp_path = distribution(
+        "ext-optics",
+        "ext_optics",
+        """
         import torch
         from multipoint import JointDomain, Measurements, MultipointProblem, ScanObjective, control, measurement
 
@@ -137,8 +148,10 @@ def test_a_problem_packaged_outside_this_repository_registers_by_entry_point(dis
 
         def make(**options):
             return Cavity(**options)
-    ''', {"ext-cavity": "ext_optics:make"})
-    code = textwrap.dedent(f'''
+    """,
+        {"ext-cavity": "ext_optics:make"},
+    )
+    code = textwrap.dedent(f"""
         import sys; sys.path.insert(0, {str(tmp_path)!r})
         from multipoint.contract.registry import make_problem
         from multipoint.cli.main import main
@@ -146,7 +159,7 @@ def test_a_problem_packaged_outside_this_repository_registers_by_entry_point(dis
         import torch
         print(type(p).__name__, float(p.measure(torch.tensor([[0.0, 0.1]])).values[0, 0]))
         main(["problems"])
-    ''')
+    """)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     lines = out.stdout.splitlines()

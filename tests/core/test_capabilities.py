@@ -5,11 +5,19 @@ from __future__ import annotations
 import pytest
 import torch
 
-from multipoint import (Capabilities, JointDomain, KnownOptimum, Measurements, MultipointProblem, ScanObjective,
-                        control, measurement)
+from multipoint import (
+    Capabilities,
+    JointDomain,
+    KnownOptimum,
+    Measurements,
+    MultipointProblem,
+    ScanObjective,
+    control,
+    measurement,
+)
 from multipoint.baselines.curve import CurveRecorder
-from multipoint.optimiser.bax import MultipointBAX
 from multipoint.contract.problem import ObjectiveQuery
+from multipoint.optimiser.bax import MultipointBAX
 
 
 class Bowl(MultipointProblem):
@@ -88,8 +96,9 @@ def test_extra_truths_are_named_checked_and_looked_up():
     from multipoint import NamedTruth
 
     opt = KnownOptimum(torch.tensor([0.0], dtype=torch.float64), 0.0)
-    other = NamedTruth("other-bowl", lambda c: torch.as_tensor(c, dtype=torch.float64)[:, 0] ** 2, opt,
-                       "x^2, the bowl centred at 0")
+    other = NamedTruth(
+        "other-bowl", lambda c: torch.as_tensor(c, dtype=torch.float64)[:, 0] ** 2, opt, "x^2, the bowl centred at 0"
+    )
     problem = Bowl(extra_truths=[other])
     assert problem.capabilities.extra_truths == (other,)  # a list becomes a tuple: the declaration is frozen
     assert problem.extra_truth("other-bowl") is other

@@ -8,8 +8,8 @@ valid point of the domain. Skipped where torch sees no CUDA device.
 import pytest
 import torch
 
-from multipoint.optimiser.bax import BAXConfig, MultipointBAX
 from multipoint.contract.registry import make_problem
+from multipoint.optimiser.bax import BAXConfig, MultipointBAX
 
 
 def test_a_device_torch_does_not_know_is_refused_by_name():
@@ -25,8 +25,7 @@ def test_cuda_without_a_gpu_is_refused_saying_so():
 
 def _one_step(device: str):
     problem = make_problem("toy-parabola", n_controls=2, seed=3)
-    bax = MultipointBAX.for_problem(problem, BAXConfig(seed=3, n_initial=4, n_samples=4, n_features=64,
-                                                       device=device))
+    bax = MultipointBAX.for_problem(problem, BAXConfig(seed=3, n_initial=4, n_samples=4, n_features=64, device=device))
     X = problem.domain.sobol(12, seed=5)
     bax.observe(X, problem.measure(X).values)
     point = bax.suggest()

@@ -9,18 +9,22 @@ from multipoint import DomainError, JointDomain, Variable, control, measurement
 
 
 def make_domain():
-    return JointDomain([control("sol", 0.46, 0.485, "kG m"), measurement("q", -6.0, 0.0, "kG"),
-                        control("cq", -0.02, 0.02, "kG")])
+    return JointDomain(
+        [control("sol", 0.46, 0.485, "kG m"), measurement("q", -6.0, 0.0, "kG"), control("cq", -0.02, 0.02, "kG")]
+    )
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    (dict(name="a", lower=1.0, upper=1.0), "'a': lower=1.0 must be below upper=1.0"),
-    (dict(name="b", lower=2.0, upper=1.0), "'b': lower=2.0 must be below upper=1.0"),
-    (dict(name="c", lower=-math.inf, upper=1.0), "'c': lower=-inf, expected a finite number"),
-    (dict(name="d", lower=0.0, upper=math.nan), "'d': upper=nan, expected a finite number"),
-    (dict(name="e", lower=0.0, upper=1.0, role="knob"), "'e': role='knob'"),
-    (dict(name="", lower=0.0, upper=1.0), "name=''"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(name="a", lower=1.0, upper=1.0), "'a': lower=1.0 must be below upper=1.0"),
+        (dict(name="b", lower=2.0, upper=1.0), "'b': lower=2.0 must be below upper=1.0"),
+        (dict(name="c", lower=-math.inf, upper=1.0), "'c': lower=-inf, expected a finite number"),
+        (dict(name="d", lower=0.0, upper=math.nan), "'d': upper=nan, expected a finite number"),
+        (dict(name="e", lower=0.0, upper=1.0, role="knob"), "'e': role='knob'"),
+        (dict(name="", lower=0.0, upper=1.0), "name=''"),
+    ],
+)
 def test_bad_variable_names_the_variable(kwargs, message):
     with pytest.raises(DomainError) as err:
         Variable(**kwargs)

@@ -3,12 +3,13 @@
 import pytest
 import torch
 
+from multipoint.contract.registry import make_problem
 from multipoint.optimiser.acquisition import AcquisitionConfig
 from multipoint.optimiser.bax import BAXConfig, MultipointBAX, recency_weighted_mean
-from multipoint.contract.registry import make_problem
 
-CHEAP = dict(n_initial=6, n_samples=8, n_features=256,
-             acquisition=AcquisitionConfig(n_candidates=128, n_starts=2, steps=5))
+CHEAP = dict(
+    n_initial=6, n_samples=8, n_features=256, acquisition=AcquisitionConfig(n_candidates=128, n_starts=2, steps=5)
+)
 HALFLIFE = 3.0
 
 
@@ -17,13 +18,15 @@ def test_recency_weighted_mean_by_hand():
     history = [(10, a), (15, b), (20, c), (60, d)]
     mean, n_eff = recency_weighted_mean(history, 20, 5.0)  # weights 1/4, 1/2, 1; d (made later) not at all
     torch.testing.assert_close(mean, (a / 4 + b / 2 + c) / 1.75, rtol=0, atol=1e-15)
-    assert n_eff == pytest.approx(1.75 ** 2 / (1 / 16 + 1 / 4 + 1))
+    assert n_eff == pytest.approx(1.75**2 / (1 / 16 + 1 / 4 + 1))
     mean, n_eff = recency_weighted_mean(history, 60, 40.0)  # halves every 40: 2^-1.25, 2^-1.125, 2^-1, 1
-    w = torch.tensor([2 ** -1.25, 2 ** -1.125, 0.5, 1.0], dtype=torch.float64)
+    w = torch.tensor([2**-1.25, 2**-1.125, 0.5, 1.0], dtype=torch.float64)
     torch.testing.assert_close(mean, (w[:, None] * torch.stack([a, b, c, d])).sum(0) / w.sum(), rtol=0, atol=1e-15)
     mean, n_eff = recency_weighted_mean(history, 60, 0)  # no averaging: the estimate made at 60 alone
     assert torch.equal(mean, d) and n_eff == 1
-    with pytest.raises(ValueError, match=r"no estimate at 25 measurements in the history \(made at \[10, 15, 20, 60\]\)"):
+    with pytest.raises(
+        ValueError, match=r"no estimate at 25 measurements in the history \(made at \[10, 15, 20, 60\]\)"
+    ):
         recency_weighted_mean(history, 25, 5.0)
 
 

@@ -40,8 +40,9 @@ class Smooth(MultipointProblem):
         return self.a * torch.sin(3 * c + self.b) + 0.5 * z * z + c * z
 
     def measure(self, points, context):
-        y = self.exact(points) + self.noise * torch.randn(points.shape[0], generator=context.generator,
-                                                          dtype=torch.float64)
+        y = self.exact(points) + self.noise * torch.randn(
+            points.shape[0], generator=context.generator, dtype=torch.float64
+        )
         return Measurements(y.unsqueeze(-1))
 
     def true_objective(self, controls):
@@ -51,8 +52,9 @@ class Smooth(MultipointProblem):
 
 
 def fitted(problem, n, seed, config=None):
-    bax = MultipointBAX.for_problem(problem, config or BAXConfig(n_initial=5, n_samples=64, seed=seed,
-                                                                 model={"noise": "fixed"}))
+    bax = MultipointBAX.for_problem(
+        problem, config or BAXConfig(n_initial=5, n_samples=64, seed=seed, model={"noise": "fixed"})
+    )
     X = problem.domain.random(n, generator=torch.Generator().manual_seed(seed))
     context = problem.own_context  # seeded by the problem's own stream
     bax.observe(X, problem.measure(X, context).values)
@@ -91,8 +93,12 @@ def test_mean_plus_minus_two_std_covers_the_truth_in_a_seeded_monte_carlo():
     for rep in range(40):
         a, b = 0.5 + torch.rand((), generator=gen).item(), 6 * torch.rand((), generator=gen).item()
         problem = Smooth(a, b)
-        bax = fitted(problem, 25, seed=100 + rep, config=BAXConfig(n_initial=5, n_samples=32, seed=100 + rep,
-                                                                    model={"noise": "fixed"}))
+        bax = fitted(
+            problem,
+            25,
+            seed=100 + rep,
+            config=BAXConfig(n_initial=5, n_samples=32, seed=100 + rep, model={"noise": "fixed"}),
+        )
         est = bax.estimate()
         true = float(problem.true_objective(est.controls)[0])
         hits.append(abs(true - est.objective_mean) <= 2 * est.objective_std)

@@ -4,14 +4,14 @@ from dataclasses import replace
 
 import pytest
 import torch
-
-from multipoint import Capabilities
-from multipoint.optimiser.acquisition import AcquisitionConfig
-from multipoint.optimiser.bax import BAXConfig, MultipointBAX, _weighted_by_success
-from multipoint.model.feasibility import FeasibilityConfig, FeasibilityModel, LaplaceGPClassifier
-from multipoint.contract.registry import make_problem
 from multipoint_toys.cutoff import REASON, ToyCutoff
 from multipoint_toys.parabola import ToyParabola, parabola_invariant
+
+from multipoint import Capabilities
+from multipoint.contract.registry import make_problem
+from multipoint.model.feasibility import FeasibilityConfig, FeasibilityModel, LaplaceGPClassifier
+from multipoint.optimiser.acquisition import AcquisitionConfig
+from multipoint.optimiser.bax import BAXConfig, MultipointBAX, _weighted_by_success
 
 
 def half_space_labels(U):
@@ -20,8 +20,14 @@ def half_space_labels(U):
 
 
 def small_config(seed, **extra):
-    return BAXConfig(seed=seed, n_initial=6, n_samples=8, n_features=256,
-                     acquisition=AcquisitionConfig(n_candidates=128, n_starts=2, steps=5), **extra)
+    return BAXConfig(
+        seed=seed,
+        n_initial=6,
+        n_samples=8,
+        n_features=256,
+        acquisition=AcquisitionConfig(n_candidates=128, n_starts=2, steps=5),
+        **extra,
+    )
 
 
 def test_laplace_mode_is_the_fixed_point_and_the_classifier_separates_a_half_space(one_thread):
@@ -139,8 +145,9 @@ def test_the_estimate_recommends_the_best_measurable_controls(known, one_thread)
     estimates = {}
     for enabled in (True, False):
         problem = ShelvedParabola(known)
-        bax = MultipointBAX.for_problem(problem, BAXConfig(seed=0, n_samples=16, n_features=512,
-                                                           feasibility={"enabled": enabled}))
+        bax = MultipointBAX.for_problem(
+            problem, BAXConfig(seed=0, n_samples=16, n_features=512, feasibility={"enabled": enabled})
+        )
         X = problem.domain.sobol(96, seed=5)
         bax.observe(X, problem.measure(X, problem.own_context).values)
         estimates[enabled] = float(bax.estimate().argmin[0])

@@ -13,8 +13,11 @@ from gpytorch.priors import LogNormalPrior
 
 from multipoint.model.fit_objective import map_loss, map_loss_closure
 
-KERNELS = {"rbf": lambda **kw: RBFKernel(**kw), "matern52": lambda **kw: MaternKernel(nu=2.5, **kw),
-           "matern32": lambda **kw: MaternKernel(nu=1.5, **kw)}
+KERNELS = {
+    "rbf": lambda **kw: RBFKernel(**kw),
+    "matern52": lambda **kw: MaternKernel(nu=2.5, **kw),
+    "matern32": lambda **kw: MaternKernel(nu=1.5, **kw),
+}
 
 
 def _gp(kernel: str, fixed_noise: bool, n: int = 40, d: int = 3, seed: int = 0):
@@ -22,8 +25,11 @@ def _gp(kernel: str, fixed_noise: bool, n: int = 40, d: int = 3, seed: int = 0):
     g = torch.Generator().manual_seed(seed)
     U = torch.rand(n, d, generator=g, dtype=torch.float64)
     y = (torch.sin(4 * U).sum(-1) + 0.1 * torch.randn(n, generator=g, dtype=torch.float64)).unsqueeze(-1)
-    base = KERNELS[kernel](ard_num_dims=d, lengthscale_prior=LogNormalPrior(1.4, 1.7),
-                           lengthscale_constraint=GreaterThan(2.5e-2, transform=None, initial_value=0.6))
+    base = KERNELS[kernel](
+        ard_num_dims=d,
+        lengthscale_prior=LogNormalPrior(1.4, 1.7),
+        lengthscale_constraint=GreaterThan(2.5e-2, transform=None, initial_value=0.6),
+    )
     covar = ScaleKernel(base, outputscale_prior=LogNormalPrior(0.0, 1.0))
     if fixed_noise:
         yvar = 0.01 + 0.02 * torch.rand(n, 1, generator=g, dtype=torch.float64)  # a noise per point
@@ -89,8 +95,13 @@ def test_fit_with_the_plain_loss_finds_gpytorchs_optimum(fixed_noise, one_thread
     for plain in (False, True):
         gp, mll = _gp("rbf", fixed_noise, n=60, seed=3)
         fit_gpytorch_mll(mll, closure=map_loss_closure(mll) if plain else None)
-        fitted.append((gp.covar_module.base_kernel.lengthscale.detach().reshape(-1),
-                       gp.covar_module.outputscale.item(), gp.likelihood.noise.reshape(-1)[0].item()))
+        fitted.append(
+            (
+                gp.covar_module.base_kernel.lengthscale.detach().reshape(-1),
+                gp.covar_module.outputscale.item(),
+                gp.likelihood.noise.reshape(-1)[0].item(),
+            )
+        )
     (ls0, os0, nz0), (ls1, os1, nz1) = fitted
     torch.testing.assert_close(ls1, ls0, rtol=1e-3, atol=0.0)
     assert os1 == pytest.approx(os0, rel=1e-3) and nz1 == pytest.approx(nz0, rel=1e-3)

@@ -15,13 +15,13 @@ from botorch.exceptions.warnings import OptimizationWarning
 from botorch.optim.core import OptimizationResult, OptimizationStatus
 
 from multipoint import JointDomain, control, measurement
-from multipoint.optimiser.acquisition import AcquisitionConfig
-from multipoint.optimiser.bax import BAXConfig, MultipointBAX
+from multipoint.contract.registry import make_problem
 from multipoint.model.gp_fit import map_objective
 from multipoint.model.observable import ModelConfig, ObservableModel
-from multipoint.views.progress import ProgressPrinter
-from multipoint.contract.registry import make_problem
+from multipoint.optimiser.acquisition import AcquisitionConfig
+from multipoint.optimiser.bax import BAXConfig, MultipointBAX
 from multipoint.record.store import RunRecord, read_jsonl
+from multipoint.views.progress import ProgressPrinter
 
 DOM = JointDomain([control("a", -1.0, 1.0), control("c", 0.0, 1.0), measurement("z", -2.0, 2.0)])
 
@@ -60,8 +60,12 @@ def test_a_fit_that_raises_is_reported_and_keeps_its_start(structure, d, one_thr
     gp = model.gpytorch_models[0]
     assert gp.covar_module.raw_outputscale.item() == -1000.0
     stationary = gp.covar_module.base_kernel if structure == "stationary" else gp.covar_module.base_kernel.kernels[0]
-    torch.testing.assert_close(stationary.lengthscale.reshape(-1),  # the prior holds its mode in float32
-                               torch.full((d,), prior_mode_lengthscale(d), dtype=torch.float64), rtol=1e-7, atol=0)
+    torch.testing.assert_close(
+        stationary.lengthscale.reshape(-1),  # the prior holds its mode in float32
+        torch.full((d,), prior_mode_lengthscale(d), dtype=torch.float64),
+        rtol=1e-7,
+        atol=0,
+    )
 
 
 def test_a_failed_warm_fit_loses_to_the_restart_instead_of_stopping_the_fit(one_thread):
@@ -85,10 +89,14 @@ def _failing_scipy_fit(calls):
 
     def fit(mll, closure=None, **kwargs):
         calls.append(kwargs)
-        warnings.warn("`scipy_minimize` terminated with status OptimizationStatus.FAILURE, displaying original "
-                      "message from `scipy.optimize.minimize`: ABNORMAL_TERMINATION_IN_LNSRCH", OptimizationWarning)
-        return OptimizationResult(step=3, fval=float("nan"), status=OptimizationStatus.FAILURE,
-                                  message="ABNORMAL_TERMINATION_IN_LNSRCH")
+        warnings.warn(
+            "`scipy_minimize` terminated with status OptimizationStatus.FAILURE, displaying original "
+            "message from `scipy.optimize.minimize`: ABNORMAL_TERMINATION_IN_LNSRCH",
+            OptimizationWarning,
+        )
+        return OptimizationResult(
+            step=3, fval=float("nan"), status=OptimizationStatus.FAILURE, message="ABNORMAL_TERMINATION_IN_LNSRCH"
+        )
 
     return fit
 
@@ -147,8 +155,13 @@ def test_restarts_and_the_second_pass_of_relative_noise_are_each_reported(one_th
 
 def test_a_failed_fit_is_in_the_step_the_record_and_the_console(monkeypatch, tmp_path, one_thread):
     problem = make_problem("toy-parabola", seed=1)
-    config = BAXConfig(seed=1, n_initial=4, n_samples=4, n_features=64,
-                       acquisition=AcquisitionConfig(n_candidates=32, n_starts=1, steps=2))
+    config = BAXConfig(
+        seed=1,
+        n_initial=4,
+        n_samples=4,
+        n_features=64,
+        acquisition=AcquisitionConfig(n_candidates=32, n_starts=1, steps=2),
+    )
     bax = MultipointBAX.for_problem(problem, config)
     monkeypatch.setattr("botorch.optim.fit.fit_gpytorch_mll_scipy", _failing_scipy_fit([]))
     console = io.StringIO()

@@ -10,13 +10,13 @@ import math
 
 import pytest
 import torch
-
 from extras_helpers import require_extra
+
+from multipoint.common.seeding import MeasurementContext, measure_with_context
+from multipoint.contract.registry import make_problem
 from multipoint.optimiser.acquisition import AcquisitionConfig
 from multipoint.optimiser.bax import BAXConfig, MultipointBAX
 from multipoint.optimiser.loop import measurement_seed
-from multipoint.contract.registry import make_problem
-from multipoint.common.seeding import MeasurementContext, measure_with_context
 from multipoint.record.store import read_jsonl, read_record
 
 require_extra("gest_api", "gest")
@@ -29,8 +29,13 @@ N = 12  # 6 initial points, then 6 model-based steps
 
 
 def small_config(seed: int) -> BAXConfig:
-    return BAXConfig(seed=seed, n_initial=6, n_samples=8, n_features=256,
-                     acquisition=AcquisitionConfig(n_candidates=128, n_starts=2, steps=5))
+    return BAXConfig(
+        seed=seed,
+        n_initial=6,
+        n_samples=8,
+        n_features=256,
+        acquisition=AcquisitionConfig(n_candidates=128, n_starts=2, steps=5),
+    )
 
 
 def _loop_run(seed: int, n: int = N):
@@ -141,15 +146,22 @@ def test_ids_and_batch_sizes_are_checked():
 def test_its_state_survives_a_restart_and_the_run_goes_on_as_if_uninterrupted(tmp_path, one_thread):
     loop = _loop_run(seed=3)
     problem = make_problem("toy-parabola", seed=4, noise_std=0.02)
-    gen = MultipointGenerator(vocs_for(problem), problem, small_config(3), record_dir=tmp_path,
-                              problem_name="toy-parabola", problem_options={"seed": 4, "noise_std": 0.02},
-                              n_measurements=N)
+    gen = MultipointGenerator(
+        vocs_for(problem),
+        problem,
+        small_config(3),
+        record_dir=tmp_path,
+        problem_name="toy-parabola",
+        problem_options={"seed": 4, "noise_std": 0.02},
+        n_measurements=N,
+    )
     _drive(gen, problem, 8)
     (pending,) = gen.suggest()  # suggested, not yet measured, when the process stops
     del gen
 
-    again = MultipointGenerator(vocs_for(problem), problem, small_config(3), record_dir=tmp_path,
-                                problem_name="toy-parabola", n_measurements=N)
+    again = MultipointGenerator(
+        vocs_for(problem), problem, small_config(3), record_dir=tmp_path, problem_name="toy-parabola", n_measurements=N
+    )
     assert again.bax.n_observations == 8 and again.suggest() == [pending]
     again.ingest([_evaluate(problem, again, pending)])
     _drive(again, problem, N)

@@ -102,8 +102,18 @@ def test_the_run_loop_imports_no_solver():
 def test_the_names_a_user_needs_import_from_the_package():
     import multipoint
 
-    for name in ["MultipointBAX", "BAXConfig", "make_problem", "RunRecord", "RerunMonitor", "resume",
-                 "MultipointProblem", "JointDomain", "ScanObjective", "VirtualObjective"]:
+    for name in [
+        "MultipointBAX",
+        "BAXConfig",
+        "make_problem",
+        "RunRecord",
+        "RerunMonitor",
+        "resume",
+        "MultipointProblem",
+        "JointDomain",
+        "ScanObjective",
+        "VirtualObjective",
+    ]:
         assert name in multipoint.__all__ and getattr(multipoint, name) is not None, name
 
 
@@ -145,8 +155,8 @@ class RandomSearch:
 
 
 def test_the_run_loop_drives_any_solver_with_the_protocols_members(tmp_path):
-    from multipoint.optimiser.loop import run_loop
     from multipoint.contract.registry import make_problem
+    from multipoint.optimiser.loop import run_loop
     from multipoint.record.store import RunRecord, read_jsonl
 
     problem = make_problem("toy-parabola", seed=1)

@@ -89,8 +89,9 @@ def test_quadratic_measurement_kernel_equals_botorch_and_is_a_parabola_in_z():
     dom = JointDomain([control("a", -1.0, 1.0), control("c", 0.0, 1.0), measurement("z", -2.0, 2.0)])
     X = dom.sobol(40, seed=0)
     gen = torch.Generator().manual_seed(0)
-    Y = ((X[:, 2] - X[:, 0]) ** 2 * (1 + X[:, 1]) + 0.3).unsqueeze(-1) + 0.01 * torch.randn(40, 1, generator=gen,
-                                                                                              dtype=torch.float64)
+    Y = ((X[:, 2] - X[:, 0]) ** 2 * (1 + X[:, 1]) + 0.3).unsqueeze(-1) + 0.01 * torch.randn(
+        40, 1, generator=gen, dtype=torch.float64
+    )
     model = ObservableModel(dom, 1, ModelConfig(measurement_kernel="quadratic")).fit(X, Y)
     Xt = dom.sobol(30, seed=5)
     mu, var = model.posterior(Xt)

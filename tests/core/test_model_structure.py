@@ -5,16 +5,14 @@ span of the features (finite differences / least squares), explicit conditioning
 calibration of predictive z-scores under heteroscedastic noise.
 """
 
-import math
-
 import pytest
 import torch
 
 from multipoint import JointDomain, control, measurement
-from multipoint.optimiser.acquisition import PathEIG
 from multipoint.model.observable import ModelConfig, ObservableModel
-from multipoint.model.structures import PolynomialStructure
 from multipoint.model.samples import PathwiseSamples
+from multipoint.model.structures import PolynomialStructure
+from multipoint.optimiser.acquisition import PathEIG
 
 DOM = JointDomain([control("a", -1.0, 1.0), control("c", 0.0, 1.0), measurement("z", -2.0, 2.0)])
 
@@ -49,8 +47,9 @@ def test_polynomial_features_reproduce_the_factor():
 def test_structured_posterior_equals_botorch_and_lies_in_the_span(kernel, extra):
     X = DOM.sobol(40, seed=0)
     Y, _ = noisy(X, 0.02, 1)
-    model = ObservableModel(DOM, 2, ModelConfig(measurement_kernel=kernel, **extra),
-                            measurement_features=quad_features).fit(X, Y)
+    model = ObservableModel(
+        DOM, 2, ModelConfig(measurement_kernel=kernel, **extra), measurement_features=quad_features
+    ).fit(X, Y)
     Xt = DOM.sobol(30, seed=5)
     mu, var = model.posterior(Xt)
     for j, (gp, st) in enumerate(zip(model.gpytorch_models, model.states)):
@@ -156,14 +155,18 @@ def test_features_kernel_needs_the_features_and_one_measurement_variable():
     with pytest.raises(ValueError, match="needs exactly one measurement variable"):
         ObservableModel(dom2, 1, ModelConfig(measurement_kernel="features"), measurement_features=quad_features)
     with pytest.raises(ValueError, match=r"feature\(s\) \[0\] vanish"):
-        ObservableModel(DOM, 2, ModelConfig(measurement_kernel="features"),
-                        measurement_features=lambda z: quad_features(z) * torch.tensor([0.0, 1.0, 1.0]))
+        ObservableModel(
+            DOM,
+            2,
+            ModelConfig(measurement_kernel="features"),
+            measurement_features=lambda z: quad_features(z) * torch.tensor([0.0, 1.0, 1.0]),
+        )
 
 
 def test_max_lengthscale_bounds_every_lengthscale_and_keeps_the_fit():
     # 'c' does nothing here, so an unbounded fit sends its lengthscale far beyond the range
     X = DOM.sobol(40, seed=0)
-    Y = (X[:, :1] + X[:, 2:] ** 2)
+    Y = X[:, :1] + X[:, 2:] ** 2
     free = ObservableModel(DOM, 1).fit(X, Y)
     bounded = ObservableModel(DOM, 1, ModelConfig(max_lengthscale=1.0)).fit(X, Y)
     # beyond the bound below (2.1 at the default fit_ftol; beyond 3 at scipy's 2.2e-9: the MAP is flat there)

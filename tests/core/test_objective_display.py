@@ -25,11 +25,14 @@ def test_the_description_round_trips_and_old_records_get_the_default():
     assert ObjectiveDisplay.from_description(None) == ObjectiveDisplay()
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    (dict(scale=0.0), "ObjectiveDisplay.scale: 0.0, expected a finite number > 0"),
-    (dict(scale=math.inf), "ObjectiveDisplay.scale: inf"),
-    (dict(name=" "), "ObjectiveDisplay.name: empty"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(scale=0.0), "ObjectiveDisplay.scale: 0.0, expected a finite number > 0"),
+        (dict(scale=math.inf), "ObjectiveDisplay.scale: inf"),
+        (dict(name=" "), "ObjectiveDisplay.name: empty"),
+    ],
+)
 def test_bad_display_names_the_field_and_the_value(kwargs, message):
     with pytest.raises(ValueError, match=message.replace("(", r"\(")):
         ObjectiveDisplay(**kwargs)

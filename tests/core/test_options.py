@@ -40,8 +40,11 @@ def test_a_declared_factory_validates_keywords_and_takes_its_model():
     given = Options(width=3)
     assert factory(given) is given
     assert factory.options_model is Options and factory.__name__ == "factory"
-    with pytest.raises(OptionsError, match=r"factory: option 'inner.steps' = -1: Input should be greater than or "
-                                           r"equal to 0"):
+    with pytest.raises(
+        OptionsError,
+        match=r"factory: option 'inner.steps' = -1: Input should be greater than or "
+        r"equal to 0",
+    ):
         factory(inner={"steps": -1})
     with pytest.raises(OptionsError, match="option 'inner.step' = 1: not an option; expected one of: steps"):
         factory(inner={"step": 1})
@@ -52,5 +55,7 @@ def test_a_declared_factory_validates_keywords_and_takes_its_model():
 def test_options_are_described_with_nested_ones_after_their_parent():
     docs = describe_options(Options)
     assert [(d.name, d.type, d.default, d.description) for d in docs] == [
-        ("width", "float > 0", "1.0", "a width"), ("inner", "Inner", "(see below)", ""),
-        ("inner.steps", "int >= 0", "3", "how many")]
+        ("width", "float > 0", "1.0", "a width"),
+        ("inner", "Inner", "(see below)", ""),
+        ("inner.steps", "int >= 0", "3", "how many"),
+    ]

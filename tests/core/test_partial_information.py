@@ -8,15 +8,15 @@ its reason; an estimate exists wherever some of the box yields one.
 import numpy as np
 import pytest
 import torch
+from multipoint_toys.cutoff import ToyCutoff
 
 from multipoint import JointDomain, MinimiserConfig, ScanObjective, control, measurement
+from multipoint.contract.virtual import MeasurableFunctions
+from multipoint.model.feasibility import FeasibilityModel
 from multipoint.optimiser.acquisition import AcquisitionConfig
 from multipoint.optimiser.bax import BAXConfig, MultipointBAX
-from multipoint.model.feasibility import FeasibilityModel
-from multipoint.views.progress import ProgressPrinter
 from multipoint.optimiser.steps import Estimate, StepInfo, StepReport
-from multipoint.contract.virtual import MeasurableFunctions
-from multipoint_toys.cutoff import ToyCutoff
+from multipoint.views.progress import ProgressPrinter
 
 
 @pytest.fixture
@@ -115,16 +115,19 @@ def test_samples_without_a_measurable_scan_are_counted_with_their_reason(domain)
             out[2] = float("nan")
             return out
 
-    vo = ScanObjective(domain, weighted_vertex_value, points_per_dim=9,
-                       minimiser=MinimiserConfig(n_candidates=32, n_starts=2, iterations=2))
+    vo = ScanObjective(
+        domain,
+        weighted_vertex_value,
+        points_per_dim=9,
+        minimiser=MinimiserConfig(n_candidates=32, n_starts=2, iterations=2),
+    )
     view = MeasurableFunctions(Member2Fails(domain), below_cut, domain)
     ex = vo.execute(view, domain, seed=0)
     assert torch.isfinite(ex.best_values[:2]).all() and torch.isnan(ex.best_values[2])
     assert ex.sample_failures == [None, None, "no measurable setting in the scan"]
     assert ex.failure_counts() == {"no measurable setting in the scan": 1}
     # the two measurable members' minimum: the vertex value 1 + s, reached where the vertex z = x is measurable
-    torch.testing.assert_close(ex.best_values[:2], torch.tensor([1.0, 2.0], dtype=torch.float64), atol=1e-6,
-                               rtol=0)
+    torch.testing.assert_close(ex.best_values[:2], torch.tensor([1.0, 2.0], dtype=torch.float64), atol=1e-6, rtol=0)
 
 
 def test_the_fast_mask_agrees_with_the_probability(one_thread):
@@ -144,8 +147,14 @@ def test_the_fast_mask_agrees_with_the_probability(one_thread):
 
 
 def small_config(seed, **extra):
-    return BAXConfig(seed=seed, n_initial=8, n_samples=8, n_features=256,
-                     acquisition=AcquisitionConfig(n_candidates=128, n_starts=2, steps=5), **extra)
+    return BAXConfig(
+        seed=seed,
+        n_initial=8,
+        n_samples=8,
+        n_features=256,
+        acquisition=AcquisitionConfig(n_candidates=128, n_starts=2, steps=5),
+        **extra,
+    )
 
 
 def test_the_optimiser_masks_its_samples_where_the_feasibility_model_predicts_failure(one_thread):
@@ -198,10 +207,22 @@ def test_the_console_says_how_many_samples_failed_and_why():
     out = io.StringIO()
     printer = ProgressPrinter(10, ("q",), stream=out, live=False)
     printer.on_start({"problem": {"name": "p", "observables": ["s"]}})
-    info = StepInfo(3, torch.zeros(1, 2), "eig", sample_failures={"x: waist beyond the scan range": 3,
-                                                                  "y: too few measurable points": 1}, n_samples=32)
-    est = Estimate(torch.zeros(1), float("nan"), float("nan"), float("nan"), torch.full((32,), float("nan")), 0,
-                   fallback="none defined")
+    info = StepInfo(
+        3,
+        torch.zeros(1, 2),
+        "eig",
+        sample_failures={"x: waist beyond the scan range": 3, "y: too few measurable points": 1},
+        n_samples=32,
+    )
+    est = Estimate(
+        torch.zeros(1),
+        float("nan"),
+        float("nan"),
+        float("nan"),
+        torch.full((32,), float("nan")),
+        0,
+        fallback="none defined",
+    )
     printer.on_step(StepReport(3, torch.zeros(2), torch.ones(1), None, info, est, 0.0))
     line = out.getvalue().splitlines()[-1]
     assert "4 of 32 samples failed (x: waist beyond the scan range 3, y: too few measurable points 1)" in line

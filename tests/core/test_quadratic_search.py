@@ -63,8 +63,12 @@ def test_bounds_and_failed_points():
 
 def test_every_start_failed_stays_failed():
     u0 = torch.rand(4, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
-    u, v = quadratic_search(lambda u: torch.full(u.shape[:-1], math.nan, dtype=u.dtype), u0,
-                            torch.full((4,), math.inf, dtype=torch.float64), iterations=3)
+    u, v = quadratic_search(
+        lambda u: torch.full(u.shape[:-1], math.nan, dtype=u.dtype),
+        u0,
+        torch.full((4,), math.inf, dtype=torch.float64),
+        iterations=3,
+    )
     assert torch.isinf(v).all()
     torch.testing.assert_close(u, u0)
 

@@ -61,13 +61,16 @@ def test_no_interval_without_a_declared_noise():
     assert scan_bootstrap_interval(MeanOfScan(), q.points, q.values, float("nan")) is None
 
 
-@pytest.mark.parametrize("name, noise, controls, least", [
-    # a half width fitted with weights from the noisy readings: biased, which the basic interval corrects
-    # (measured 0.97-0.99; the plain percentile interval 0.28-0.44)
-    ("toy-resonance", 0.02, [-0.3, 0.4], 0.92),
-    # the largest reading over a sweep: the basic interval undercovers somewhat (measured 0.85-0.92)
-    ("toy-peak", 0.05, [0.25, -0.2], 0.78),
-])
+@pytest.mark.parametrize(
+    "name, noise, controls, least",
+    [
+        # a half width fitted with weights from the noisy readings: biased, which the basic interval corrects
+        # (measured 0.97-0.99; the plain percentile interval 0.28-0.44)
+        ("toy-resonance", 0.02, [-0.3, 0.4], 0.92),
+        # the largest reading over a sweep: the basic interval undercovers somewhat (measured 0.85-0.92)
+        ("toy-peak", 0.05, [0.25, -0.2], 0.78),
+    ],
+)
 def test_a_nonlinear_scan_objective_is_covered_near_its_nominal_rate(name, noise, controls, least):
     # 200 queries with fresh noise at one setting near the optimum, the truth in closed form; the bounds leave
     # the binomial 2-sigma band at n=200 (+-0.03) around what was measured

@@ -19,17 +19,23 @@ import pytest
 import torch
 
 import multipoint
-from multipoint.optimiser.bax import BAXConfig, MultipointBAX
 from multipoint.cli.main import main
-from multipoint.optimiser.diagnostics import Diagnostics
-from multipoint.record.record_format import LINE_FILES, RECORD_FORMAT, RunHeader
 from multipoint.contract.registry import make_problem
+from multipoint.optimiser.bax import BAXConfig, MultipointBAX
+from multipoint.optimiser.diagnostics import Diagnostics
 from multipoint.optimiser.resuming import ProblemMismatchError
+from multipoint.record.record_format import LINE_FILES, RECORD_FORMAT, RunHeader
 from multipoint.record.store import RecordError, RunRecord, read_jsonl, read_record
 
 RECORDS = Path(__file__).parent / "records"  # written by the code of record format 2 (see its README)
-BAX = dict(seed=1, n_initial=4, n_samples=8, n_features=128, model={"fit_maxiter": 30},
-           acquisition={"n_candidates": 64, "n_starts": 2, "steps": 2})
+BAX = dict(
+    seed=1,
+    n_initial=4,
+    n_samples=8,
+    n_features=128,
+    model={"fit_maxiter": 30},
+    acquisition={"n_candidates": 64, "n_starts": 2, "steps": 2},
+)
 OPTIONS = dict(scan_points=7, seed=0)
 WALL = {"time", "measure_seconds", "timings", "seconds", "created"}  # when and how long: differ run to run
 N = 6
@@ -78,14 +84,16 @@ def test_a_run_recorded_from_python_is_the_command_lines_run(runs):
     header = json.loads((runs / "python" / "run.json").read_text())
     assert header["record_format"] == RECORD_FORMAT and header["problem_name"] == "toy-parabola"
     assert header["problem_options"] == {"n_controls": 2, "noise_std": 0.02, **OPTIONS}  # every option, defaults too
-    assert header["n_measurements"] == N and header["known_optimum"]["value"] == pytest.approx(0.1 ** 0.5)
+    assert header["n_measurements"] == N and header["known_optimum"]["value"] == pytest.approx(0.1**0.5)
 
 
 def test_report_and_resume_of_a_python_run_are_the_command_lines(runs, tmp_path, capsys):
     for name in ("cli", "python"):
         assert main(["report", str(runs / name), "--out", str(tmp_path / f"report-{name}")]) == 0
-    summaries = [_without_timings((tmp_path / f"report-{name}" / "summary.md").read_text(), runs / name)
-                 for name in ("cli", "python")]
+    summaries = [
+        _without_timings((tmp_path / f"report-{name}" / "summary.md").read_text(), runs / name)
+        for name in ("cli", "python")
+    ]
     assert summaries[0] == summaries[1] and "# Run report: toy-parabola" in summaries[0]
     resumed = {}
     for name in ("cli", "python"):
@@ -138,9 +146,26 @@ def test_resume_from_python_continues_a_killed_run_exactly_as_the_command_line(t
     assert cli_run(tmp_path / "full", tmp_path, N + 1) == 0
     cfg = tmp_path / "cfg.json"
     killed = tmp_path / "killed"
-    proc = subprocess.run([sys.executable, "-c", KILL.format(k=4), "run", "toy-parabola", "-n", str(N + 1),
-                           "--config", str(cfg), "--out", str(killed), "--quiet"], capture_output=True, text=True,
-                          env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=600)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            KILL.format(k=4),
+            "run",
+            "toy-parabola",
+            "-n",
+            str(N + 1),
+            "--config",
+            str(cfg),
+            "--out",
+            str(killed),
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+        timeout=600,
+    )
     assert proc.returncode == 9, proc.stderr
     assert len(read_jsonl(killed / "measurements.jsonl")) == 4 and not (killed / "exits.jsonl").exists()
     shutil.copytree(killed, tmp_path / "by-cli")
@@ -191,8 +216,12 @@ def test_a_problem_not_built_by_the_registry_is_reported_and_resumed_from_python
 def _narrower(problem):
     from multipoint.contract.domain import JointDomain, Variable
 
-    problem.domain = JointDomain([Variable(v.name, v.lower, v.upper if v.role == "control" else 2.0, v.role, v.unit)
-                                  for v in problem.domain.variables])
+    problem.domain = JointDomain(
+        [
+            Variable(v.name, v.lower, v.upper if v.role == "control" else 2.0, v.role, v.unit)
+            for v in problem.domain.variables
+        ]
+    )
     return problem
 
 
@@ -207,8 +236,9 @@ def test_a_given_problem_other_than_the_recorded_one_is_refused(runs, tmp_path):
 def test_a_record_can_say_how_to_rebuild_a_problem_built_otherwise(tmp_path):
     from multipoint_toys.parabola import ToyParabola
 
-    python_run(tmp_path / "run", 3, problem=ToyParabola(**OPTIONS), problem_name="toy-parabola",
-               problem_options=OPTIONS)
+    python_run(
+        tmp_path / "run", 3, problem=ToyParabola(**OPTIONS), problem_name="toy-parabola", problem_options=OPTIONS
+    )
     assert read_record(tmp_path / "run").header.problem_options == OPTIONS
     with pytest.raises(ValueError, match="problem_options without problem_name"):
         RunRecord(tmp_path / "other", problem_options=OPTIONS)
@@ -216,13 +246,14 @@ def test_a_record_can_say_how_to_rebuild_a_problem_built_otherwise(tmp_path):
 
 # -- records of earlier formats ------------------------------------------------------------------------------
 
+
 def test_records_of_format_2_read_report_and_resume(tmp_path, capsys):
     """The records of ``tests/core/records``, written by the code of format 2 from the command line (stopped by
     SIGTERM, resumed, verified) and from Python (without its problem's name)."""
     cli, py = read_record(RECORDS / "format2-cli"), read_record(RECORDS / "format2-python")
     assert (cli.header.record_format, py.header.record_format) == (2, 2)
     assert cli.header.problem_name == "toy-parabola" and py.header.problem_name is None
-    assert cli.n_measured == 7 and py.n_measured == 5 and cli.header.known_optimum.value == pytest.approx(0.1 ** 0.5)
+    assert cli.n_measured == 7 and py.n_measured == 5 and cli.header.known_optimum.value == pytest.approx(0.1**0.5)
     assert [len(cli.lines[f]) for f in ("stops.jsonl", "exits.jsonl", "verification.jsonl")] == [1, 2, 1]
     assert all(e.final is False for e in cli.estimates[:-1]) and cli.estimates[-1].final
     # the two records agree where they overlap: the same run (seed, options) made by the same code
@@ -245,8 +276,9 @@ def test_records_of_format_2_read_report_and_resume(tmp_path, capsys):
     named = tmp_path / "format2-python-named"  # the oracle: the same record with its problem's name, by the CLI
     shutil.copytree(RECORDS / "format2-python", named)
     header = json.loads((named / "run.json").read_text())
-    (named / "run.json").write_text(json.dumps(dict(header, problem_name="toy-parabola",
-                                                    problem_options={"scan_points": 5})))
+    (named / "run.json").write_text(
+        json.dumps(dict(header, problem_name="toy-parabola", problem_options={"scan_points": 5}))
+    )
     assert main(["resume", str(named), "-n", "7", "--quiet"]) == 0
     capsys.readouterr()
     multipoint.resume(old, problem=make_problem("toy-parabola", scan_points=5), n_measurements=7)
@@ -275,6 +307,7 @@ def test_a_record_of_format_1_reads_and_reports(tmp_path):
 
 # -- errors name the file, the line, the field, the value and what was expected -----------------------------
 
+
 def _rewrite(path: Path, index: int, **fields) -> None:
     """Set ``fields`` on line ``index`` of a record of format 1 (no checksums to mismatch)."""
     rows = read_jsonl(path)
@@ -282,24 +315,52 @@ def _rewrite(path: Path, index: int, **fields) -> None:
     path.write_text("".join(json.dumps(r) + "\n" for r in rows))
 
 
-@pytest.mark.parametrize("name, index, fields, message", [
-    ("steps.jsonl", 1, dict(samples="x"), 'steps.jsonl, line 2: field samples: "x", expected an integer'),
-    ("steps.jsonl", 3, dict(sample_failures={"no fit": 1.5}),
-     "steps.jsonl, line 4: field sample_failures.no fit: 1.5, expected an integer"),
-    ("estimates.jsonl", 0, dict(fallback=3), "estimates.jsonl, line 1: field fallback: 3, expected a text"),
-    ("estimates.jsonl", 0, dict(objective_mean=True), "field objective_mean: true, expected a number"),
-    ("stops.jsonl", 0, dict(interrupted="yes"),
-     'stops.jsonl, line 1: field interrupted: "yes", expected true or false'),
-    ("exits.jsonl", 1, dict(warnings="none"), 'exits.jsonl, line 2: field warnings: "none", expected a list'),
-    ("diagnostics.jsonl", 4, dict(scan={"variable": "z"}), "diagnostics.jsonl, line 5: field scan.settings is missing"),
-    ("verification.jsonl", 0, dict(points=[[0.1, "a", 0.0]]),
-     'verification.jsonl, line 1: field points[0][1]: "a", expected a number'),
-    ("run.json", None, dict(record_format=RECORD_FORMAT + 1),
-     f"run.json: record_format {RECORD_FORMAT + 1}: written by a newer multipoint"),
-    ("run.json", None, dict(n_measurements=0), "run.json: field n_measurements: 0, expected at least 1"),
-    ("run.json", None, dict(problem={"name": "p", "domain": [], "observables": ["y"]}),
-     "run.json: field problem.domain: [], expected at least 1 entries"),
-])
+@pytest.mark.parametrize(
+    "name, index, fields, message",
+    [
+        ("steps.jsonl", 1, dict(samples="x"), 'steps.jsonl, line 2: field samples: "x", expected an integer'),
+        (
+            "steps.jsonl",
+            3,
+            dict(sample_failures={"no fit": 1.5}),
+            "steps.jsonl, line 4: field sample_failures.no fit: 1.5, expected an integer",
+        ),
+        ("estimates.jsonl", 0, dict(fallback=3), "estimates.jsonl, line 1: field fallback: 3, expected a text"),
+        ("estimates.jsonl", 0, dict(objective_mean=True), "field objective_mean: true, expected a number"),
+        (
+            "stops.jsonl",
+            0,
+            dict(interrupted="yes"),
+            'stops.jsonl, line 1: field interrupted: "yes", expected true or false',
+        ),
+        ("exits.jsonl", 1, dict(warnings="none"), 'exits.jsonl, line 2: field warnings: "none", expected a list'),
+        (
+            "diagnostics.jsonl",
+            4,
+            dict(scan={"variable": "z"}),
+            "diagnostics.jsonl, line 5: field scan.settings is missing",
+        ),
+        (
+            "verification.jsonl",
+            0,
+            dict(points=[[0.1, "a", 0.0]]),
+            'verification.jsonl, line 1: field points[0][1]: "a", expected a number',
+        ),
+        (
+            "run.json",
+            None,
+            dict(record_format=RECORD_FORMAT + 1),
+            f"run.json: record_format {RECORD_FORMAT + 1}: written by a newer multipoint",
+        ),
+        ("run.json", None, dict(n_measurements=0), "run.json: field n_measurements: 0, expected at least 1"),
+        (
+            "run.json",
+            None,
+            dict(problem={"name": "p", "domain": [], "observables": ["y"]}),
+            "run.json: field problem.domain: [], expected at least 1 entries",
+        ),
+    ],
+)
 def test_a_bad_field_is_named_with_its_value_and_what_was_expected(tmp_path, capsys, name, index, fields, message):
     old = tmp_path / "run"
     shutil.copytree(RECORDS / "format2-cli", old)
@@ -323,8 +384,9 @@ def test_a_writer_cannot_write_a_field_the_format_does_not_have():
 
     with pytest.raises(TypeError, match=r"MeasurementLine: fields \['colour'\] are not part of the record format"):
         MeasurementLine.of(step=0, point={"x": 0.0}, values={"y": 1.0}, reason=None, colour="red")
-    line = MeasurementLine.of(step=0, point={"x": 0.0}, values={"y": float("nan")}, reason="lost",
-                              model_state=torch.ones(2))
+    line = MeasurementLine.of(
+        step=0, point={"x": 0.0}, values={"y": float("nan")}, reason="lost", model_state=torch.ones(2)
+    )
     assert line.values == {"y": None} and line.model_state == [1.0, 1.0]  # as it reads back
 
 

@@ -15,9 +15,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from multipoint.optimiser.bax import BAXConfig, MultipointBAX
-from multipoint.contract.registry import make_problem
 from multipoint.common.seeding import MeasurementContext, measurement_noise_seed, step_seed
+from multipoint.contract.registry import make_problem
+from multipoint.optimiser.bax import BAXConfig, MultipointBAX
 from multipoint.record.store import RunRecord, read_jsonl
 
 DOCS = Path(__file__).resolve().parents[2] / "docs" / "plugins.md"
@@ -39,8 +39,9 @@ def test_the_toys_draw_the_noise_they_always_drew(tmp_path):
     bax, rows, meta = _initial_design_run(problem, tmp_path, seed=3)
     for step, row in enumerate(rows):
         gen = torch.Generator().manual_seed(measurement_noise_seed(5, step))
-        expected = problem.exact_size(bax.X[step:step + 1]) + 0.05 * torch.randn(1, 1, generator=gen,
-                                                                                 dtype=torch.float64)
+        expected = problem.exact_size(bax.X[step : step + 1]) + 0.05 * torch.randn(
+            1, 1, generator=gen, dtype=torch.float64
+        )
         assert row["values"]["size"] == pytest.approx(float(expected), rel=0, abs=1e-15)
         assert row["measurement_seed"] == measurement_noise_seed(5, step)
     assert meta["seeds"] == {"optimiser": 3, "measurement": 5, "measurement_from": "the problem's noise_seed"}
@@ -53,7 +54,7 @@ def test_the_simulated_injector_draws_the_noise_it_always_drew(tmp_path):
     bax, rows, _ = _initial_design_run(problem, tmp_path, seed=4)
     for step, row in enumerate(rows):
         gen = torch.Generator().manual_seed(measurement_noise_seed(7, step))
-        controls, q = problem.domain.split(bax.X[step:step + 1])
+        controls, q = problem.domain.split(bax.X[step : step + 1])
         true = problem.source.true_sizes(controls, q[:, 0])
         expected = (true * (1 + 0.1 * torch.randn(true.shape, generator=gen, dtype=torch.float64))) ** 2
         got = torch.tensor([row["values"]["sigma_x^2"], row["values"]["sigma_y^2"]], dtype=torch.float64)
@@ -73,8 +74,11 @@ def test_a_problem_without_a_noise_seed_takes_the_optimisers_and_a_machine_draws
             self.virtual_objective = ScanObjective(self.domain, lambda z, y: y[..., 0].mean(-1), points_per_dim=3)
 
         def measure(self, points, context):
-            extra = torch.rand(points.shape[0], 1, generator=context.generator, dtype=torch.float64) if self.draw \
+            extra = (
+                torch.rand(points.shape[0], 1, generator=context.generator, dtype=torch.float64)
+                if self.draw
                 else torch.zeros(points.shape[0], 1, dtype=torch.float64)
+            )
             return Measurements(points[:, :1] + extra)
 
     _, rows, meta = _initial_design_run(Quiet(True), tmp_path / "a", seed=11, n=3)
@@ -119,22 +123,36 @@ def test_the_resume_warning_says_what_a_problem_that_does_not_use_the_context_me
 
 # -- an outside plugin, written from the plugin guide, killed mid-run and resumed --------------------------
 
-CONFIG = {"bax": {"seed": 2, "n_initial": 4, "n_samples": 8, "n_features": 128, "model": {"fit_maxiter": 30},
-                  "acquisition": {"n_candidates": 64, "n_starts": 2, "steps": 2}}}
+CONFIG = {
+    "bax": {
+        "seed": 2,
+        "n_initial": 4,
+        "n_samples": 8,
+        "n_features": 128,
+        "model": {"fit_maxiter": 30},
+        "acquisition": {"n_candidates": 64, "n_starts": 2, "steps": 2},
+    }
+}
 N, KILL_AFTER = 14, 7
 
 
 def _guide_module() -> str:
-    (module,) = [body for tag, body in FENCE.findall(DOCS.read_text()) if tag == "python" and "def make_problem" in body]
+    (module,) = [
+        body for tag, body in FENCE.findall(DOCS.read_text()) if tag == "python" and "def make_problem" in body
+    ]
     return module
 
 
 def _old_style(module: str) -> str:
     """The guide's module as the guide used to show it: a generator seeded in __init__, measure(points)."""
-    edits = [("        self.noise_std_mm = noise_std\n",
-              "        self.noise_std_mm = noise_std\n        self.generator = torch.Generator().manual_seed(seed)\n"),
-             ("    def measure(self, points, context):", "    def measure(self, points):"),
-             ("generator=context.generator", "generator=self.generator")]
+    edits = [
+        (
+            "        self.noise_std_mm = noise_std\n",
+            "        self.noise_std_mm = noise_std\n        self.generator = torch.Generator().manual_seed(seed)\n",
+        ),
+        ("    def measure(self, points, context):", "    def measure(self, points):"),
+        ("generator=context.generator", "generator=self.generator"),
+    ]
     for old, new in edits:
         assert module.count(old) == 1, old
         module = module.replace(old, new)
@@ -143,8 +161,13 @@ def _old_style(module: str) -> str:
 
 def _cli(path: Path, *args) -> subprocess.Popen:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(path)}
-    return subprocess.Popen([sys.executable, "-m", "multipoint.cli.main", *args], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-m", "multipoint.cli.main", *args],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def _essential(run_dir: Path) -> list[dict]:
@@ -176,12 +199,17 @@ def _noise(rows: list[dict], exact) -> list[float]:
 
 
 @pytest.mark.slow
-def test_a_plugin_written_as_the_guide_shows_resumes_exactly_and_an_old_style_one_is_warned(distribution, tmp_path,
-                                                                                           monkeypatch):
+def test_a_plugin_written_as_the_guide_shows_resumes_exactly_and_an_old_style_one_is_warned(
+    distribution, tmp_path, monkeypatch
+):
     module = _guide_module()
     path = distribution("multipoint-focus", "multipoint_focus", module, {"focus-spot": "multipoint_focus:make_problem"})
-    distribution("multipoint-focus-old", "multipoint_focus_old", _old_style(module),
-                 {"focus-spot-old": "multipoint_focus_old:make_problem"})
+    distribution(
+        "multipoint-focus-old",
+        "multipoint_focus_old",
+        _old_style(module),
+        {"focus-spot-old": "multipoint_focus_old:make_problem"},
+    )
     monkeypatch.syspath_prepend(str(path))
     from multipoint_focus import FocusSpot
 
@@ -190,20 +218,30 @@ def test_a_plugin_written_as_the_guide_shows_resumes_exactly_and_an_old_style_on
     cfg.write_text(json.dumps(CONFIG))
 
     before, after, full, err = _full_killed_resumed(path, "focus-spot", tmp_path, cfg)
-    assert after[:len(before)] == before  # nothing measured was lost or rewritten
+    assert after[: len(before)] == before  # nothing measured was lost or rewritten
     assert "warning" not in err and [r["step"] for r in after] == list(range(N))
     # every measurement, before and after the kill, drew the noise of its own step's context: the one the
     # uninterrupted run drew there (the oracle: the guide's 0.01 * randn from a generator seeded with that seed)
-    assert [r["measurement_seed"] for r in after] == [r["measurement_seed"] for r in full] == \
-        [measurement_noise_seed(0, k) for k in range(N)]
-    drawn = [0.01 * float(torch.randn(1, 1, generator=torch.Generator().manual_seed(measurement_noise_seed(0, k)),
-                                      dtype=torch.float64)) for k in range(N)]
+    assert (
+        [r["measurement_seed"] for r in after]
+        == [r["measurement_seed"] for r in full]
+        == [measurement_noise_seed(0, k) for k in range(N)]
+    )
+    drawn = [
+        0.01
+        * float(
+            torch.randn(
+                1, 1, generator=torch.Generator().manual_seed(measurement_noise_seed(0, k)), dtype=torch.float64
+            )
+        )
+        for k in range(N)
+    ]
     assert _noise(after, exact) == pytest.approx(drawn, rel=0, abs=1e-12)
     assert _noise(full, exact) == pytest.approx(drawn, rel=0, abs=1e-12)
     assert after == full  # so the resumed run measured exactly what the uninterrupted one did
 
     before, after, full, err = _full_killed_resumed(path, "focus-spot-old", tmp_path, cfg)
-    assert after[:len(before)] == before and len(after) == N
+    assert after[: len(before)] == before and len(after) == N
     assert "warning: problem 'focus-spot': measure() takes no measurement context" in err, err
     k = len(before)  # what the warning says: from the kill on, the noise is other noise than the run's
     assert _noise(after, exact)[k] != pytest.approx(_noise(full, exact)[k], rel=0, abs=1e-6)

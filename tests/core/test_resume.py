@@ -13,16 +13,29 @@ import pytest
 
 from multipoint.record.store import JsonLines, read_jsonl
 
-CONFIG = {"bax": {"seed": 3, "n_initial": 6, "n_samples": 8, "n_features": 256,
-                  "acquisition": {"n_candidates": 128, "n_starts": 2, "steps": 5}}}
+CONFIG = {
+    "bax": {
+        "seed": 3,
+        "n_initial": 6,
+        "n_samples": 8,
+        "n_features": 256,
+        "acquisition": {"n_candidates": 128, "n_starts": 2, "steps": 5},
+    }
+}
 N = 16
 KEYS = ("step", "point", "values", "reason", "model_state")
 
 
 def multipoint(*args, **kw):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    return subprocess.Popen([sys.executable, "-m", "multipoint.cli.main", *args], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, **kw)
+    return subprocess.Popen(
+        [sys.executable, "-m", "multipoint.cli.main", *args],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        **kw,
+    )
 
 
 def essential(run_dir: Path) -> list[dict]:
@@ -56,8 +69,10 @@ def test_killed_run_resumes_to_the_uninterrupted_record(tmp_path):
     assert [r["step"] for r in after] == list(range(N))
     # the recommendations average the minimisers of earlier estimates: the resumed run took over the recorded
     # ones, so it recommends what the uninterrupted run did (the last row per step: a step may be re-estimated)
-    recommended = [{r["step"]: (r["controls"], r["n_effective"]) for r in read_jsonl(d / "estimates.jsonl")}
-                   for d in (full, killed)]
+    recommended = [
+        {r["step"]: (r["controls"], r["n_effective"]) for r in read_jsonl(d / "estimates.jsonl")}
+        for d in (full, killed)
+    ]
     assert recommended[0].keys() == recommended[1].keys() and max(v[1] for v in recommended[0].values()) > 1
     for step, (controls, n_effective) in recommended[0].items():
         assert recommended[1][step][1] == pytest.approx(n_effective, rel=1e-12), step
@@ -82,8 +97,16 @@ def test_resume_refuses_a_directory_without_a_run(tmp_path):
 
 # -- a damaged record is refused, naming the file, the line and the field; never a silent drop or duplicate --
 
-SMALL = {"bax": {"seed": 2, "n_initial": 3, "n_samples": 4, "n_features": 128, "model": {"fit_maxiter": 20},
-                 "acquisition": {"n_candidates": 64, "n_starts": 2, "steps": 2}}}
+SMALL = {
+    "bax": {
+        "seed": 2,
+        "n_initial": 3,
+        "n_samples": 4,
+        "n_features": 128,
+        "model": {"fit_maxiter": 20},
+        "acquisition": {"n_candidates": 64, "n_starts": 2, "steps": 2},
+    }
+}
 FILES = ("run.json", "measurements.jsonl", "steps.jsonl", "estimates.jsonl")
 
 
@@ -95,7 +118,10 @@ def record(tmp_path_factory):
     base = tmp_path_factory.mktemp("record")
     cfg = base / "config.json"
     cfg.write_text(json.dumps(SMALL))
-    assert main(["run", "toy-parabola", "-n", "5", "--out", str(base / "run"), "--config", str(cfg), "--quiet"]) in (0, 3)
+    assert main(["run", "toy-parabola", "-n", "5", "--out", str(base / "run"), "--config", str(cfg), "--quiet"]) in (
+        0,
+        3,
+    )
     return base / "run"
 
 
@@ -132,40 +158,79 @@ def _set(path, value):
             del target[keys[-1]]
         else:
             target[keys[-1]] = value
+
     return edit
 
 
 DAMAGE = {
-    "a corrupt middle line": (False, lambda run: (run / "measurements.jsonl").write_text(
-        "".join(x if i != 2 else '{"step": 2, "poi\n' for i, x in enumerate(_lines(run / "measurements.jsonl")))),
-        "measurements.jsonl, line 3: not valid JSON"),
-    "a truncated run.json": (False, lambda run: (run / "run.json").write_text((run / "run.json").read_text()[:200]),
-                             "run.json, line"),
-    "run.json without its configuration": (False, lambda run: (run / "run.json").write_text(json.dumps(
-        {k: v for k, v in json.loads((run / "run.json").read_text()).items() if k != "config"})),
-        "run.json: field config is missing"),
-    "a point outside the domain": (False, lambda run: _edit_line(run / "measurements.jsonl", 1, _set("point.x1", 5.0)),
-                                   "measurements.jsonl, line 2: field 'point': {\"x1\": 5.0"),
-    "a changed value (y = -1)": (False, lambda run: _edit_line(run / "measurements.jsonl", 3, _set("values.y", -1.0)),
-                                 "measurements.jsonl, line 4: field 'values': {"),
-    "a line without its checksums": (False, lambda run: _edit_line(run / "measurements.jsonl", 1, _set("crc", KeyError)),
-                                     "measurements.jsonl, line 2: field crc is missing"),
-    "an older record: a point outside the domain": (True, lambda run: _edit_line(
-        run / "measurements.jsonl", 1, _set("point.x1", 5.0)),
-        "measurements.jsonl, line 2: field point.x1: 5.0, expected a number within [-1.0, 1.0]"),
-    "an older record: a non-numeric point": (True, lambda run: _edit_line(
-        run / "measurements.jsonl", 2, _set("point.x2", "abc")),
-        'measurements.jsonl, line 3: field point.x2: "abc", expected a number'),
-    "an older record: a missing key": (True, lambda run: _edit_line(run / "measurements.jsonl", 1, _set("values", KeyError)),
-                                       "measurements.jsonl, line 2: field values is missing"),
-    "a line recorded twice": (False, lambda run: (run / "measurements.jsonl").write_text(
-        "".join(_lines(run / "measurements.jsonl") + _lines(run / "measurements.jsonl")[2:3])),
-        "measurements.jsonl, line 6: field step: 2, expected 5"),
-    "a line lost": (False, lambda run: (run / "measurements.jsonl").write_text(
-        "".join(x for i, x in enumerate(_lines(run / "measurements.jsonl")) if i != 1)),
-        "measurements.jsonl, line 2: field step: 2, expected 1"),
-    "an empty measurements.jsonl after steps": (False, lambda run: (run / "measurements.jsonl").write_text(""),
-                                                "steps.jsonl, line 1: field step: 0, expected at most -1"),
+    "a corrupt middle line": (
+        False,
+        lambda run: (run / "measurements.jsonl").write_text(
+            "".join(x if i != 2 else '{"step": 2, "poi\n' for i, x in enumerate(_lines(run / "measurements.jsonl")))
+        ),
+        "measurements.jsonl, line 3: not valid JSON",
+    ),
+    "a truncated run.json": (
+        False,
+        lambda run: (run / "run.json").write_text((run / "run.json").read_text()[:200]),
+        "run.json, line",
+    ),
+    "run.json without its configuration": (
+        False,
+        lambda run: (run / "run.json").write_text(
+            json.dumps({k: v for k, v in json.loads((run / "run.json").read_text()).items() if k != "config"})
+        ),
+        "run.json: field config is missing",
+    ),
+    "a point outside the domain": (
+        False,
+        lambda run: _edit_line(run / "measurements.jsonl", 1, _set("point.x1", 5.0)),
+        "measurements.jsonl, line 2: field 'point': {\"x1\": 5.0",
+    ),
+    "a changed value (y = -1)": (
+        False,
+        lambda run: _edit_line(run / "measurements.jsonl", 3, _set("values.y", -1.0)),
+        "measurements.jsonl, line 4: field 'values': {",
+    ),
+    "a line without its checksums": (
+        False,
+        lambda run: _edit_line(run / "measurements.jsonl", 1, _set("crc", KeyError)),
+        "measurements.jsonl, line 2: field crc is missing",
+    ),
+    "an older record: a point outside the domain": (
+        True,
+        lambda run: _edit_line(run / "measurements.jsonl", 1, _set("point.x1", 5.0)),
+        "measurements.jsonl, line 2: field point.x1: 5.0, expected a number within [-1.0, 1.0]",
+    ),
+    "an older record: a non-numeric point": (
+        True,
+        lambda run: _edit_line(run / "measurements.jsonl", 2, _set("point.x2", "abc")),
+        'measurements.jsonl, line 3: field point.x2: "abc", expected a number',
+    ),
+    "an older record: a missing key": (
+        True,
+        lambda run: _edit_line(run / "measurements.jsonl", 1, _set("values", KeyError)),
+        "measurements.jsonl, line 2: field values is missing",
+    ),
+    "a line recorded twice": (
+        False,
+        lambda run: (run / "measurements.jsonl").write_text(
+            "".join(_lines(run / "measurements.jsonl") + _lines(run / "measurements.jsonl")[2:3])
+        ),
+        "measurements.jsonl, line 6: field step: 2, expected 5",
+    ),
+    "a line lost": (
+        False,
+        lambda run: (run / "measurements.jsonl").write_text(
+            "".join(x for i, x in enumerate(_lines(run / "measurements.jsonl")) if i != 1)
+        ),
+        "measurements.jsonl, line 2: field step: 2, expected 1",
+    ),
+    "an empty measurements.jsonl after steps": (
+        False,
+        lambda run: (run / "measurements.jsonl").write_text(""),
+        "steps.jsonl, line 1: field step: 0, expected at most -1",
+    ),
 }
 
 

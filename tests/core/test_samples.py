@@ -23,8 +23,13 @@ def _poly_features(z):
     return torch.stack([phi, phi], -2)
 
 
-KERNELS = [("rbf", "stationary"), ("matern52", "stationary"), ("rbf", "quadratic"), ("rbf", "polynomial"),
-           ("matern52", "features")]
+KERNELS = [
+    ("rbf", "stationary"),
+    ("matern52", "stationary"),
+    ("rbf", "quadratic"),
+    ("rbf", "polynomial"),
+    ("matern52", "features"),
+]
 
 
 def test_same_sample_same_function_in_any_batch():
@@ -138,6 +143,8 @@ def test_scan_evaluator_interpolation_matches_exact_evaluation():
     qq = q.clone().requires_grad_(True)
     ScanEvaluator(f, dom, controls, n_grid=128).values(qq)[..., 0].sum().backward()
     eps = 1e-5
-    fd = (ScanEvaluator(f, dom, controls, None).values(q + eps)[..., 0]
-          - ScanEvaluator(f, dom, controls, None).values(q - eps)[..., 0]) / (2 * eps)
+    fd = (
+        ScanEvaluator(f, dom, controls, None).values(q + eps)[..., 0]
+        - ScanEvaluator(f, dom, controls, None).values(q - eps)[..., 0]
+    ) / (2 * eps)
     assert ((qq.grad - fd).abs() / fd.abs().mean()).max() < 0.05

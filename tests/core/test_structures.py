@@ -13,12 +13,12 @@ import torch
 from pydantic import ValidationError
 
 from multipoint import JointDomain, control, measurement
-from multipoint.optimiser.acquisition import PathEIG
 from multipoint.model.kernels import gpytorch_kernel, kernel_matrix, spectral_frequencies
 from multipoint.model.observable import ModelConfig, ObservableModel
 from multipoint.model.samples import PathwiseSamples
 from multipoint.model.structures import STRUCTURES, MeasurementStructure, ObservablePaths, register_structure
 from multipoint.model.structures.base import control_and_measurement_dims, random_phases, update_weights
+from multipoint.optimiser.acquisition import PathEIG
 
 DOM = JointDomain([control("a", -1.0, 1.0), control("c", 0.0, 1.0), measurement("z", -2.0, 2.0)])
 
@@ -56,9 +56,13 @@ class AdditiveStructure(MeasurementStructure):
 
     def freeze(self, covar):
         kc, kz = covar.kernels
-        ls = torch.cat([kc.base_kernel.lengthscale.detach().reshape(-1), kz.base_kernel.lengthscale.detach().reshape(-1)])
-        return self.fitted(lengthscale=ls.to(torch.float64),
-                           scales=torch.stack([kc.outputscale.detach(), kz.outputscale.detach()]).to(torch.float64))
+        ls = torch.cat(
+            [kc.base_kernel.lengthscale.detach().reshape(-1), kz.base_kernel.lengthscale.detach().reshape(-1)]
+        )
+        return self.fitted(
+            lengthscale=ls.to(torch.float64),
+            scales=torch.stack([kc.outputscale.detach(), kz.outputscale.detach()]).to(torch.float64),
+        )
 
     def _parts(self, A):
         return A[..., self.control_dims], A[..., self.measurement_dims]
@@ -66,8 +70,9 @@ class AdditiveStructure(MeasurementStructure):
     def k(self, A, B):
         (Ac, Az), (Bc, Bz) = self._parts(A), self._parts(B)
         dc = len(self.control_dims)
-        return (kernel_matrix(self.kernel, Ac, Bc, self.lengthscale[:dc], self.scales[0])
-                + kernel_matrix(self.kernel, Az, Bz, self.lengthscale[dc:], self.scales[1]))
+        return kernel_matrix(self.kernel, Ac, Bc, self.lengthscale[:dc], self.scales[0]) + kernel_matrix(
+            self.kernel, Az, Bz, self.lengthscale[dc:], self.scales[1]
+        )
 
     def prior_variance(self, A):
         return torch.full(A.shape[:-1], self.outputscale, dtype=A.dtype)
@@ -83,8 +88,10 @@ class AdditivePaths(ObservablePaths):
         self.state = st = state
         q = st.structure
         dc = len(q.control_dims)
-        self.W = [spectral_frequencies(st.kernel, F, dc, q.lengthscale[:dc], gen),
-                  spectral_frequencies(st.kernel, F, len(q.measurement_dims), q.lengthscale[dc:], gen)]
+        self.W = [
+            spectral_frequencies(st.kernel, F, dc, q.lengthscale[:dc], gen),
+            spectral_frequencies(st.kernel, F, len(q.measurement_dims), q.lengthscale[dc:], gen),
+        ]
         self.b = [random_phases(F, gen), random_phases(F, gen)]
         self.w = torch.randn(2, S, F, generator=gen, dtype=torch.float64)
         self.amp = (2.0 * q.scales / F).sqrt()
@@ -134,8 +141,11 @@ def test_a_new_structure_is_one_registered_class(additive, one_thread):
 
 
 def test_structure_names_are_checked():
-    with pytest.raises(ValidationError, match=r"measurement_kernel='cubic': expected one of the registered "
-                                              r"measurement structures \(stationary, polynomial, quadratic, features"):
+    with pytest.raises(
+        ValidationError,
+        match=r"measurement_kernel='cubic': expected one of the registered "
+        r"measurement structures \(stationary, polynomial, quadratic, features",
+    ):
         ModelConfig(measurement_kernel="cubic")
 
     @dataclass
@@ -149,6 +159,8 @@ def test_structure_names_are_checked():
         dom2 = JointDomain([control("a", 0, 1), measurement("z1", 0, 1), measurement("z2", 0, 1)])
         ObservableModel(dom2, 1, ModelConfig(measurement_kernel="polynomial"))
     # "quadratic" is the polynomial structure of degree 2, whatever measurement_degree says
-    degree = {k: ObservableModel(DOM, 1, ModelConfig(measurement_kernel=k, measurement_degree=5)).structures[0].power
-              for k in ("quadratic", "polynomial")}
+    degree = {
+        k: ObservableModel(DOM, 1, ModelConfig(measurement_kernel=k, measurement_degree=5)).structures[0].power
+        for k in ("quadratic", "polynomial")
+    }
     assert degree == {"quadratic": 2, "polynomial": 5}

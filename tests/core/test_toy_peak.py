@@ -27,8 +27,12 @@ def test_the_virtual_objective_on_the_exact_signal_is_the_closed_form(problem):
     controls = problem.domain.sobol_controls(200, seed=1)  # (200, 2)
     got = problem.virtual_objective.evaluate(Exact(problem), controls)[0]
     # independent oracle: the largest of the exact readings at the 25 sweep settings, one by one
-    brute = torch.stack([problem.exact_signal(torch.cat([controls, torch.full((200, 1), float(z))], -1))[:, 0]
-                         for z in torch.linspace(-3, 3, 25)]).amax(0)
+    brute = torch.stack(
+        [
+            problem.exact_signal(torch.cat([controls, torch.full((200, 1), float(z))], -1))[:, 0]
+            for z in torch.linspace(-3, 3, 25)
+        ]
+    ).amax(0)
     assert torch.allclose(got, brute, rtol=0, atol=1e-12)
     assert torch.allclose(problem.true_objective(controls), brute, rtol=0, atol=1e-12)
 
@@ -45,8 +49,9 @@ def test_the_optimum_is_the_closed_form_one(problem):
     near = grid[values < 1.25]
     assert float((near - problem.x_star).norm(dim=-1).max()) < 0.35
     # the continuous maximum over z (a fine sweep) is never below the sweep's, and equal at x*
-    fine = problem.exact_signal(torch.cat([problem.x_star.expand(6001, 2),
-                                           torch.linspace(-3, 3, 6001, dtype=torch.float64)[:, None]], -1))
+    fine = problem.exact_signal(
+        torch.cat([problem.x_star.expand(6001, 2), torch.linspace(-3, 3, 6001, dtype=torch.float64)[:, None]], -1)
+    )
     assert float(fine.max()) == pytest.approx(1.2, abs=1e-12)
 
 

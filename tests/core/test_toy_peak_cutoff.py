@@ -1,9 +1,9 @@
 """``toy-peak-cutoff``: its closed-form objective against the procedure on the instrument, and its cutoff."""
 
 import torch
+from multipoint_toys.peak_cutoff import REASON
 
 from multipoint.contract.registry import make_problem
-from multipoint_toys.peak_cutoff import REASON
 
 
 def test_the_closed_form_is_the_largest_measured_reading_and_the_optimum_is_toy_peaks():

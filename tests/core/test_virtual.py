@@ -3,14 +3,23 @@
 import pytest
 import torch
 
-from multipoint import (Execution, ExecutionShapeError, JointDomain, MinimiserConfig, ScanObjective, control,
-                        measurement, minimise_batched)
+from multipoint import (
+    Execution,
+    ExecutionShapeError,
+    JointDomain,
+    MinimiserConfig,
+    ScanObjective,
+    control,
+    measurement,
+    minimise_batched,
+)
 
 
 @pytest.fixture
 def domain():
-    return JointDomain([control("a", -1.0, 1.0), control("b", -1.0, 1.0), control("c", -1.0, 1.0),
-                        measurement("q", -2.0, 2.0)])
+    return JointDomain(
+        [control("a", -1.0, 1.0), control("b", -1.0, 1.0), control("c", -1.0, 1.0), measurement("q", -2.0, 2.0)]
+    )
 
 
 def test_execution_shapes_are_validated(domain):
@@ -26,7 +35,9 @@ def test_execution_shapes_are_validated(domain):
     with pytest.raises(ExecutionShapeError, match=r"best_controls: shape \(1, 3\)"):
         Execution(torch.zeros(1, 3), torch.zeros(S), torch.zeros(S, N, 4), torch.zeros(S, N, 2)).validate(S, domain, 2)
     with pytest.raises(ExecutionShapeError, match=r"best_values: shape \(3, 1\)"):
-        Execution(torch.zeros(S, 3), torch.zeros(S, 1), torch.zeros(S, N, 4), torch.zeros(S, N, 2)).validate(S, domain, 2)
+        Execution(torch.zeros(S, 3), torch.zeros(S, 1), torch.zeros(S, N, 4), torch.zeros(S, N, 2)).validate(
+            S, domain, 2
+        )
 
 
 class ShiftedBowls:
@@ -49,8 +60,12 @@ def min_over_scan(settings, obs):
 def test_scan_objective_minimises_each_member_separately(domain):
     centres = torch.tensor([[0.5, -0.2, 0.1], [-0.6, 0.4, 0.0], [0.2, 0.2, -0.7]], dtype=torch.float64)
     f = ShiftedBowls(centres)
-    vo = ScanObjective(domain, min_over_scan, points_per_dim=41,
-                       minimiser=MinimiserConfig(n_candidates=256, n_starts=4, steps=60, lr=0.03))
+    vo = ScanObjective(
+        domain,
+        min_over_scan,
+        points_per_dim=41,
+        minimiser=MinimiserConfig(n_candidates=256, n_starts=4, steps=60, lr=0.03),
+    )
     ex = vo.execute(f, domain, seed=0)
     # each member's own optimum: no mixing of samples
     torch.testing.assert_close(ex.best_controls, centres, atol=0.03, rtol=0)
@@ -72,8 +87,9 @@ def test_minimiser_refines_beyond_the_candidates(domain):
         return ((c - target[:, None, :]) ** 2).sum(-1)
 
     coarse, _ = minimise_batched(obj, 2, domain, MinimiserConfig(n_candidates=16, iterations=0), seed=0)
-    adam, val_adam = minimise_batched(obj, 2, domain, MinimiserConfig(n_candidates=16, method="adam", steps=150,
-                                                                      lr=0.02), seed=0)
+    adam, val_adam = minimise_batched(
+        obj, 2, domain, MinimiserConfig(n_candidates=16, method="adam", steps=150, lr=0.02), seed=0
+    )
     quad, val_quad = minimise_batched(obj, 2, domain, MinimiserConfig(n_candidates=16, iterations=6), seed=0)
     for fine, val in ((adam, val_adam), (quad, val_quad)):
         assert (fine - target).abs().max() < 0.01 < (coarse - target).abs().max()
@@ -120,8 +136,8 @@ def test_the_estimate_reuses_the_steps_candidate_values_and_gets_what_it_would_c
     """The step's execute and the estimate after it evaluate the same candidates on the same samples: the
     second evaluation is the first's values (kept by the objective); the oracle is the estimate computed with
     nothing kept."""
-    from multipoint.optimiser.bax import BAXConfig, MultipointBAX
     from multipoint.contract.registry import make_problem
+    from multipoint.optimiser.bax import BAXConfig, MultipointBAX
 
     problem = make_problem("toy-parabola", n_controls=2, seed=2)
     bax = MultipointBAX.for_problem(problem, BAXConfig(seed=2, n_initial=4, n_samples=4, n_features=64))
@@ -139,5 +155,6 @@ def test_the_estimate_reuses_the_steps_candidate_values_and_gets_what_it_would_c
     # other controls, or other samples, are evaluated anew
     other = problem.domain.sobol_controls(8, seed=9).unsqueeze(0)
     with torch.no_grad():
-        torch.testing.assert_close(vo.evaluate(bax.samples, other), vo.scan(bax.samples, other).values,
-                                   equal_nan=True)  # NaN: the scan's fit fails there
+        torch.testing.assert_close(
+            vo.evaluate(bax.samples, other), vo.scan(bax.samples, other).values, equal_nan=True
+        )  # NaN: the scan's fit fails there

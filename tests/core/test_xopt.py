@@ -9,11 +9,11 @@ from __future__ import annotations
 import pytest
 import torch
 import yaml
-
 from extras_helpers import require_extra
+
+from multipoint.contract.registry import make_problem
 from multipoint.optimiser.acquisition import AcquisitionConfig
 from multipoint.optimiser.bax import BAXConfig, MultipointBAX
-from multipoint.contract.registry import make_problem
 
 require_extra("xopt", "xopt")
 from xopt import Evaluator, Xopt  # noqa: E402
@@ -43,8 +43,9 @@ def _loop(seed: int = 3, n: int = N):
 
 def _xopt(seed: int = 3, **kw) -> Xopt:
     problem = _problem()
-    gen = MultipointXoptGenerator(vocs=xopt_vocs(problem), problem="toy-parabola", problem_options=OPTIONS,
-                                  seed=seed, config=CONFIG)
+    gen = MultipointXoptGenerator(
+        vocs=xopt_vocs(problem), problem="toy-parabola", problem_options=OPTIONS, seed=seed, config=CONFIG
+    )
     return Xopt(generator=gen, evaluator=Evaluator(function=evaluator_function(problem)), **kw)
 
 
@@ -75,8 +76,11 @@ def test_a_yaml_round_trip_builds_the_same_generator_and_it_goes_on_exactly(one_
     text = X.yaml()
     assert "name: multipoint_bax" in text and "problem: toy-parabola" in text
     forget_evaluators()
-    again = Xopt.from_yaml(text.replace("multipoint.interop.xopt.evaluator_function.<locals>.evaluate_point",
-                                        "multipoint.interop.xopt.evaluate"))
+    again = Xopt.from_yaml(
+        text.replace(
+            "multipoint.interop.xopt.evaluator_function.<locals>.evaluate_point", "multipoint.interop.xopt.evaluate"
+        )
+    )
     gen = again.generator
     assert isinstance(gen, MultipointXoptGenerator) and again.n_data == N
     torch.testing.assert_close(gen.multipoint.bax.X, loop.X[:N], rtol=0, atol=0)  # exact: from its state
@@ -144,14 +148,20 @@ def test_failed_rows_are_failures_with_their_reason():
     assert {r for r in reasons if r} == {"beam lost on the screen"}
     assert torch.isnan(X.generator.multipoint.bax.Y[torch.tensor(failed)]).all()
     # Xopt's strict default stops at a failed evaluation, as for any generator
-    strict = Xopt(generator=MultipointXoptGenerator(vocs=xopt_vocs(problem), problem="toy-parabola",
-                                                    problem_options=OPTIONS, seed=1),
-                  evaluator=Evaluator(function=lambda inputs: 1 / 0))
+    strict = Xopt(
+        generator=MultipointXoptGenerator(
+            vocs=xopt_vocs(problem), problem="toy-parabola", problem_options=OPTIONS, seed=1
+        ),
+        evaluator=Evaluator(function=lambda inputs: 1 / 0),
+    )
     with pytest.raises(XoptError, match="ZeroDivisionError"):
         strict.step()
     # a failed row as a YAML file holds it keeps its reason through the round trip
     config = yaml.safe_load(X.yaml())
-    config["evaluator"] = {"function": "multipoint.interop.xopt.evaluate", "function_kwargs": {"problem": "toy-parabola"}}
+    config["evaluator"] = {
+        "function": "multipoint.interop.xopt.evaluate",
+        "function_kwargs": {"problem": "toy-parabola"},
+    }
     back = Xopt.from_yaml(yaml.dump(config))
     assert back.generator.multipoint.bax.reasons == reasons
 
@@ -164,8 +174,11 @@ def test_a_vocs_that_does_not_fit_the_problem_is_refused_naming_what():
     def build(**vocs):
         from gest_api.vocs import VOCS
 
-        return MultipointXoptGenerator(vocs=VOCS(**{"variables": variables, "observables": ["size"], **vocs}),
-                                       problem="toy-parabola", problem_options=OPTIONS)
+        return MultipointXoptGenerator(
+            vocs=VOCS(**{"variables": variables, "observables": ["size"], **vocs}),
+            problem="toy-parabola",
+            problem_options=OPTIONS,
+        )
 
     with pytest.raises(ValueError, match=r"missing \['z'\]"):
         build(variables={k: v for k, v in variables.items() if k != "z"})
@@ -194,8 +207,9 @@ def test_constants_go_to_the_evaluator_and_not_to_the_optimiser():
         seen.append(inputs["screen"])
         return measure(inputs)
 
-    gen = MultipointXoptGenerator(vocs=xopt_vocs(problem, constants={"screen": 2.0}), problem="toy-parabola",
-                                  problem_options=OPTIONS)
+    gen = MultipointXoptGenerator(
+        vocs=xopt_vocs(problem, constants={"screen": 2.0}), problem="toy-parabola", problem_options=OPTIONS
+    )
     X = Xopt(generator=gen, evaluator=Evaluator(function=evaluate))
     X.step()
     assert seen == [2.0] and X.generator.multipoint.bax.X.shape == (1, 3)

@@ -39,14 +39,27 @@ def test_the_docs_exist():
 def lcls_ioc(tmp_path):
     """The simulated LCLS IOC (caproto) on free loopback ports, stopped by its pid afterwards."""
     import epics
-
     from multipoint_emittance.machine import ca_env
 
     port, repeater = ca_env.free_port(), ca_env.free_port()
-    cmd = [sys.executable, "-m", "multipoint_emittance.machine.ioc_cli", "--machine", "lcls", "--port", str(port),
-           "--repeater-port", str(repeater), "--backend", "analytic", "--ramp-delay", "0.01"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    cmd = [
+        sys.executable,
+        "-m",
+        "multipoint_emittance.machine.ioc_cli",
+        "--machine",
+        "lcls",
+        "--port",
+        str(port),
+        "--repeater-port",
+        str(repeater),
+        "--backend",
+        "analytic",
+        "--ramp-delay",
+        "0.01",
+    ]
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"}
+    )
     try:
         line = proc.stdout.readline()
         assert line.startswith("READY"), line
@@ -97,8 +110,8 @@ def _commands():
 
 @pytest.mark.parametrize("line", list(_commands()))
 def test_shell_commands_parse(line):
-    from multipoint.contract import registry
     from multipoint.cli.main import build_parser
+    from multipoint.contract import registry
 
     argv = shlex.split(line)[1:]
     args = build_parser().parse_args(argv)  # exits on a bad flag or value
@@ -118,13 +131,30 @@ def test_outside_package_from_the_plugin_guide(tmp_path):
     (src / "pyproject.toml").write_text(toml[0])
     (src / "multipoint_focus" / "__init__.py").write_text(module[0])
     target = tmp_path / "site"
-    pip = subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation",
-                          "--no-index", "--target", str(target), str(src)], capture_output=True, text=True,
-                         timeout=180)
+    pip = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "--quiet",
+            "--no-deps",
+            "--no-build-isolation",
+            "--no-index",
+            "--target",
+            str(target),
+            str(src),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
     assert pip.returncode == 0, pip.stderr
     env = {**os.environ, "PYTHONPATH": str(target)}
-    script = ("from multipoint.cli.main import main; from multipoint.contract.registry import make_problem; import sys;"
-              "main(['problems']); p = make_problem('focus-spot', seed=3); print('BUILT', p.name, p.domain.d)")
+    script = (
+        "from multipoint.cli.main import main; from multipoint.contract.registry import make_problem; import sys;"
+        "main(['problems']); p = make_problem('focus-spot', seed=3); print('BUILT', p.name, p.domain.d)"
+    )
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=120)
     assert out.returncode == 0, out.stderr
     assert re.search(r"^focus-spot\s+multipoint_focus:make_problem\s+\(multipoint-focus\)$", out.stdout, re.M)

@@ -1,7 +1,6 @@
 """Fixtures of the emittance tests: the WS02 beamline and its optics."""
 
 import pytest
-
 from multipoint_emittance.beamline import load_beamline
 
 

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-
 from multipoint_emittance.optics import ScanOptics
 
 

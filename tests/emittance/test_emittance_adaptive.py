@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 import torch
-
 from multipoint_emittance.adaptive_scan import AdaptiveScanConfig, adaptive_scan, convex_region, fine_window
 from multipoint_emittance.analytic import AnalyticBeam
 from multipoint_emittance.source import BeamSizes
@@ -11,9 +10,11 @@ from multipoint_emittance.source import BeamSizes
 
 def _measure_from(fn_x, fn_y, rel_err=0.03):
     """A measure() with sizes sigma_x = fn_x(q), sigma_y = fn_y(q) (m) and relative errors."""
+
     def measure(q):
         sig = torch.tensor(np.stack([fn_x(q), fn_y(q)], -1))
         return BeamSizes(sig, [None] * len(q), rel_err * sig if rel_err else None)
+
     return measure
 
 

@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 import torch
-
 from emittance_helpers import BEAM_X, BEAM_Y, ExactBatch, beam_matrix, exact_sizes
-from multipoint.contract.domain import JointDomain, control, measurement
 from multipoint_emittance.analytic import AnalyticBeam
 from multipoint_emittance.batched_fit import fit_batched
 from multipoint_emittance.fit import fit_emittance
 from multipoint_emittance.virtual_emittance import VirtualEmittance, VirtualScanConfig
+
+from multipoint.contract.domain import JointDomain, control, measurement
 
 
 def test_batched_fit_equals_one_scan_fit(optics):
@@ -19,8 +19,14 @@ def test_batched_fit_equals_one_scan_fit(optics):
     clean = np.stack([exact_sizes(optics, sx, q, "x"), exact_sizes(optics, sy, q, "y")], -1)
     sig = clean * (1 + 0.03 * rng.standard_normal((3, 4) + clean.shape))  # (S, C, N, 2)
     err = 0.03 * clean * np.ones_like(sig)
-    b = fit_batched(torch.tensor(q), torch.tensor(sig**2), optics, inv_std=torch.tensor(1 / (2 * sig * err)),
-                    with_bmag=True, with_errors=True)
+    b = fit_batched(
+        torch.tensor(q),
+        torch.tensor(sig**2),
+        optics,
+        inv_std=torch.tensor(1 / (2 * sig * err)),
+        with_bmag=True,
+        with_errors=True,
+    )
     for i in range(3):
         for k in range(4):
             one = fit_emittance(q, sig[i, k], err[i, k], optics, weights="measured", errors="linear")
@@ -59,8 +65,9 @@ def _problem_parts(optics):
     return src, dom
 
 
-@pytest.mark.parametrize("mode, observable", [("adaptive", "sigma"), ("dense", "sigma"), ("adaptive", "sigma2"),
-                                              ("adaptive", "log_sigma")])
+@pytest.mark.parametrize(
+    "mode, observable", [("adaptive", "sigma"), ("dense", "sigma"), ("adaptive", "sigma2"), ("adaptive", "log_sigma")]
+)
 def test_virtual_emittance_on_exact_function_is_true_emittance(optics, mode, observable):
     src, dom = _problem_parts(optics)
     ve = VirtualEmittance(dom, optics, observable=observable, scan=VirtualScanConfig(mode=mode))

@@ -2,7 +2,6 @@
 
 import pytest
 import yaml
-
 from multipoint_emittance.beamline import BeamlineConfigError, available_beamlines, load_beamline
 
 # (drift m, energy MeV, design beta, alpha) from the reference table

@@ -3,7 +3,6 @@ the definition: P(lo <= D <= hi) = 0.683 for every true D >= 0, the bound includ
 
 import numpy as np
 import pytest
-
 from multipoint_emittance.bmag_interval import bmag_interval, distance_interval
 
 

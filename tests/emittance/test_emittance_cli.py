@@ -8,7 +8,6 @@ import warnings
 import numpy as np
 import pytest
 import torch
-
 from multipoint_emittance import cli
 from multipoint_emittance.analytic import AnalyticBeam
 from multipoint_emittance.fit import fit_emittance
@@ -63,8 +62,22 @@ def test_malformed_files(tmp_path, optics, capsys, rows, message):
 
 def test_module_entry_point(tmp_path, optics):
     path, *_ = _scan_csv(tmp_path, optics)
-    r = subprocess.run([sys.executable, "-m", "multipoint_emittance.cli", "fit", str(path), "--beamline", "lcls-ws02",
-                        "--size-unit", "um"], capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "multipoint_emittance.cli",
+            "fit",
+            str(path),
+            "--beamline",
+            "lcls-ws02",
+            "--size-unit",
+            "um",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 0, r.stderr
     assert "geometric mean eps_n" in r.stdout
 
@@ -83,8 +96,9 @@ def _run_fit(tmp_path, content: bytes | str, *extra):
 
 def _lines(tmp_path, optics, scale=1.0):
     _, q, sig, err = _scan_csv(tmp_path, optics)
-    return [HEADER] + [f"{q[i]},{sig[i, 0] * scale},{sig[i, 1] * scale},{err[i, 0] * scale},{err[i, 1] * scale}"
-                       for i in range(len(q))]
+    return [HEADER] + [
+        f"{q[i]},{sig[i, 0] * scale},{sig[i, 1] * scale},{err[i, 0] * scale},{err[i, 1] * scale}" for i in range(len(q))
+    ]
 
 
 def test_sizes_in_um_without_the_unit_are_refused_with_the_hint(tmp_path, optics, capsys):
@@ -98,8 +112,11 @@ def test_sizes_in_um_without_the_unit_are_refused_with_the_hint(tmp_path, optics
 
 def test_a_file_that_is_not_utf8_is_refused(tmp_path, optics, capsys):
     lines = _lines(tmp_path, optics)
-    content = ("\n".join(lines[:1]) + "\n").encode() + b"# sizes measured on WS02, \xb5m\n" + \
-        ("\n".join(lines[1:]) + "\n").encode()
+    content = (
+        ("\n".join(lines[:1]) + "\n").encode()
+        + b"# sizes measured on WS02, \xb5m\n"
+        + ("\n".join(lines[1:]) + "\n").encode()
+    )
     assert _run_fit(tmp_path, content) == 2  # before: a UnicodeDecodeError traceback
     assert "line 2: byte 0xb5 at offset" in capsys.readouterr().err
 
@@ -116,8 +133,10 @@ def test_a_setting_outside_the_beamlines_range_is_refused(tmp_path, optics, caps
     lines = _lines(tmp_path, optics)
     lines[3] = "-9.5," + lines[3].split(",", 1)[1]
     assert _run_fit(tmp_path, "\n".join(lines) + "\n") == 2  # before: fitted silently
-    assert "line 4, column q_kg: -9.5, expected a setting inside the scan quad's range [-8, 2] kG" in \
-        capsys.readouterr().err
+    assert (
+        "line 4, column q_kg: -9.5, expected a setting inside the scan quad's range [-8, 2] kG"
+        in capsys.readouterr().err
+    )
 
 
 def test_a_repeated_column_is_refused(tmp_path, optics, capsys):
@@ -129,8 +148,16 @@ def test_a_repeated_column_is_refused(tmp_path, optics, capsys):
 
 def test_fast_reader_agrees_with_the_csv_module(tmp_path):
     # numpy's C parser reads plain files; the csv module (the reference) everything else
-    rows = ["# a scan", "sigma_y_err,q_kg,note,sigma_x,sigma_y,sigma_x_err", "", "# comment",
-            "2e-6,-6,a,1e-4,2e-4,1e-6", "2e-6,-5,,1.1e-4,,1e-6", "2e-6,-4,b,,1.9e-4,", "3e-6,-3,c,1.2e-4,2.1e-4,2e-6"]
+    rows = [
+        "# a scan",
+        "sigma_y_err,q_kg,note,sigma_x,sigma_y,sigma_x_err",
+        "",
+        "# comment",
+        "2e-6,-6,a,1e-4,2e-4,1e-6",
+        "2e-6,-5,,1.1e-4,,1e-6",
+        "2e-6,-4,b,,1.9e-4,",
+        "3e-6,-3,c,1.2e-4,2.1e-4,2e-6",
+    ]
     text = "\r\n".join(rows) + "\r\n"
     header, offset = cli._header_row(tmp_path, text)
     idx = cli._header(tmp_path, header)

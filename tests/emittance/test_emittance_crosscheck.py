@@ -11,7 +11,6 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-
 from emittance_helpers import BEAM_X, BEAM_Y, beam_matrix, exact_sizes
 from extras_helpers import require_extra
 from multipoint_emittance.beamline import load_beamline
@@ -149,8 +148,9 @@ def test_geometric_mean_error_is_twice_first_order_in_pyemittance():
     sig, err = _noisy(optics, 0.05, 3)
     ours = fit_emittance(Q, sig, err, optics, weights="measured", errors="linear")
     theirs = pyemittance_fit(Q, sig, err, optics)
-    first_order = 0.5 * np.hypot(theirs.x.norm_emittance_err / theirs.x.norm_emittance,
-                                 theirs.y.norm_emittance_err / theirs.y.norm_emittance)
+    first_order = 0.5 * np.hypot(
+        theirs.x.norm_emittance_err / theirs.x.norm_emittance, theirs.y.norm_emittance_err / theirs.y.norm_emittance
+    )
     assert theirs.geometric_mean == pytest.approx(ours.geometric_mean, rel=1e-4)
     assert theirs.geometric_mean_err / theirs.geometric_mean == pytest.approx(2 * first_order, rel=1e-9)
     assert ours.geometric_mean_err / ours.geometric_mean == pytest.approx(first_order, rel=1e-3)

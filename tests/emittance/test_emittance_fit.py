@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-
 from emittance_helpers import BEAM_X, BEAM_Y, beam_matrix, exact_sizes
 from multipoint_emittance import twiss as tw
 from multipoint_emittance.fit import fit_emittance, fit_plane_arrays
@@ -71,8 +70,12 @@ def test_twiss_gradients_by_finite_differences(name):
     for _ in range(5):
         s = beam_matrix(rng.uniform(1, 5), rng.uniform(0.5, 20), rng.uniform(-5, 5))
         g = tw.twiss_jacobian(s)[name]
-        fd = np.array([(tw.twiss(s + h)[name] - tw.twiss(s - h)[name]) / (2 * h[i])
-                       for i, h in enumerate(np.eye(3) * 1e-6 * np.abs(s).max())])
+        fd = np.array(
+            [
+                (tw.twiss(s + h)[name] - tw.twiss(s - h)[name]) / (2 * h[i])
+                for i, h in enumerate(np.eye(3) * 1e-6 * np.abs(s).max())
+            ]
+        )
         assert np.allclose(g, fd, rtol=1e-6, atol=1e-9 * np.abs(g).max())
 
 
@@ -152,9 +155,14 @@ def test_bad_arguments_raise(optics, kwargs, match):
         fit_emittance(optics=optics, **args)
 
 
-@pytest.mark.parametrize("kwargs, match", [(dict(weights="true"), "weights='true': expected 'fitted' or 'measured'"),
-                                           (dict(errors="mc"), "errors='mc': expected 'bootstrap' or 'linear'"),
-                                           (dict(n_bootstrap=11), "n_bootstrap=11: expected an even number")])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(weights="true"), "weights='true': expected 'fitted' or 'measured'"),
+        (dict(errors="mc"), "errors='mc': expected 'bootstrap' or 'linear'"),
+        (dict(n_bootstrap=11), "n_bootstrap=11: expected an even number"),
+    ],
+)
 def test_bad_fit_options_raise(optics, kwargs, match):
     with pytest.raises(ValueError, match=match):
         fit_plane_arrays(np.zeros(3), np.ones(3), np.ones(3), optics, "x", **kwargs)

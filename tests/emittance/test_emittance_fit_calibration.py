@@ -10,7 +10,6 @@ bench/fit_calibration.py runs the full grid of beams, noise levels and point cou
 
 import numpy as np
 import pytest
-
 from emittance_helpers import beam_matrix, exact_sizes, true_bmag
 from multipoint_emittance.fit import combine_arrays, fit_plane_arrays
 

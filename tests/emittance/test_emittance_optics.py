@@ -4,9 +4,14 @@ import math
 
 import pytest
 import torch
-
 from multipoint_emittance.optics import (
-    ScanOptics, drift, integrated_strength, plane_sign, relativistic_beta_gamma, thick_quad, thin_quad,
+    ScanOptics,
+    drift,
+    integrated_strength,
+    plane_sign,
+    relativistic_beta_gamma,
+    thick_quad,
+    thin_quad,
 )
 
 

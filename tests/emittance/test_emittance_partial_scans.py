@@ -2,13 +2,13 @@
 
 import numpy as np
 import torch
-
 from emittance_helpers import BEAM_X, BEAM_Y, ExactBatch, beam_matrix, exact_sizes
-from multipoint.contract.domain import JointDomain, control, measurement
-from multipoint.contract.virtual import MeasurableFunctions
 from multipoint_emittance.analytic import AnalyticBeam
 from multipoint_emittance.batched_fit import FIT_FAILURES, fit_batched
 from multipoint_emittance.virtual_emittance import VirtualEmittance, VirtualScanConfig
+
+from multipoint.contract.domain import JointDomain, control, measurement
+from multipoint.contract.virtual import MeasurableFunctions
 
 
 def _sig2(optics, q):

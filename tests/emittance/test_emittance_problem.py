@@ -2,10 +2,10 @@
 
 import pytest
 import torch
-
-from multipoint.contract.domain import control
 from multipoint_emittance.analytic import AnalyticBeam
 from multipoint_emittance.problem import make_emittance_problem
+
+from multipoint.contract.domain import control
 
 
 def _problem(ws02, **kw):
@@ -86,8 +86,9 @@ def test_the_problem_declares_what_its_source_is(ws02):
     live = make_emittance_problem(ws02, Machine(), controls=controls)
     caps = live.capabilities
     assert not caps.true_objective and caps.optimum is None and caps.noise_seed is None
-    torch.testing.assert_close(caps.relative_noise_std, torch.full((2,), 2 * DEFAULT_RELATIVE_NOISE,
-                                                                   dtype=torch.float64))
+    torch.testing.assert_close(
+        caps.relative_noise_std, torch.full((2,), 2 * DEFAULT_RELATIVE_NOISE, dtype=torch.float64)
+    )
     with pytest.raises(NotImplementedError, match="no true_beam_matrices"):
         live.true_objective(torch.zeros(1, 2))
     assert live.measure(torch.zeros(1, 3, dtype=torch.float64)).values.shape == (1, 2)  # no context needed

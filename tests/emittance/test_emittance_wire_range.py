@@ -24,8 +24,9 @@ def test_a_quarter_of_the_papers_box_is_unmeasurable_and_only_the_range_changed(
     assert all(("outside the wire" in r) == bool(f) for r, f in zip((r or "" for r in res.reasons), failed))
     # the plain problem measures all of it, and the known optimum's scan stays mostly measurable
     assert bool(torch.isfinite(plain.measure(X, plain.own_context).values).all())
-    scan = problem.domain.join(problem.optimum.controls.expand(101, 3),
-                               torch.linspace(-8, 2, 101, dtype=torch.float64)[:, None])
+    scan = problem.domain.join(
+        problem.optimum.controls.expand(101, 3), torch.linspace(-8, 2, 101, dtype=torch.float64)[:, None]
+    )
     assert float(torch.isfinite(problem.measure(scan, problem.own_context).values).all(-1).double().mean()) > 0.8
 
 

@@ -9,7 +9,6 @@ harmless here: the repeater only relays server beacons, and no test depends on t
 import pytest
 from extras_helpers import require_extra
 from ioc_helpers import SERVERS, client_config, start_ioc, stop_ioc, use_ioc
-
 from multipoint_emittance.machine import ca_env
 
 # Before any CA use in this process: never the default ports, never anything but loopback.

@@ -27,11 +27,26 @@ from multipoint_emittance.machine.config import MachineConfig, _merge, load_mach
 # Tiny waits so that the suite is fast; the logic is the same as with the real machine's seconds.
 # The analytic beam is the tests' oracle (a test that wants the simulator passes --backend simulator).
 WIRE_SCAN_S = 0.05  # s a simulated wire scan runs
-FAST_IOC_ARGS = ["--backend", "analytic", "--ramp-delay", "0.01", "--ramp-rate", "200",
-                 "--wire-scan-time", str(WIRE_SCAN_S), "--frame-period", "0.02"]
+FAST_IOC_ARGS = [
+    "--backend",
+    "analytic",
+    "--ramp-delay",
+    "0.01",
+    "--ramp-rate",
+    "200",
+    "--wire-scan-time",
+    str(WIRE_SCAN_S),
+    "--frame-period",
+    "0.02",
+]
 FAST_OVERRIDES = {
-    "timing": {"settle_s": 0.0, "magnet_timeout_s": 1.0, "poll_s": 0.01, "connection_timeout_s": 1.0,
-               "put_timeout_s": 2.0},
+    "timing": {
+        "settle_s": 0.0,
+        "magnet_timeout_s": 1.0,
+        "poll_s": 0.01,
+        "connection_timeout_s": 1.0,
+        "put_timeout_s": 2.0,
+    },
     "beam_state": {"wait_s": 0.1, "poll_s": 0.02},
 }
 
@@ -61,7 +76,8 @@ def fast_config(machine: str, **extra) -> MachineConfig:
     """The bundled configuration with the test timings (``extra`` merged on top)."""
     over = {k: dict(v) for k, v in FAST_OVERRIDES.items()}
     over["diagnostics"] = {
-        name: {"scan_timeout_s": 2.0, "start_timeout_s": 1.0, "after_scan_s": 0.0, "poll_s": 0.01} if d.type == "wire"
+        name: {"scan_timeout_s": 2.0, "start_timeout_s": 1.0, "after_scan_s": 0.0, "poll_s": 0.01}
+        if d.type == "wire"
         else {"frame_timeout_s": 1.0, "poll_s": 0.01}
         for name, d in load_machine_config(machine).diagnostics.items()
     }
@@ -106,8 +122,24 @@ def start_ioc(machine: str, tmp: Path, *args: str, server: str = "caproto") -> I
     port, repeater = ca_env.free_port(), ca_env.free_port()
     put_log = tmp / f"puts-{machine}-{port}.jsonl"
     omit = [a for pv in softioc_omitted(machine) for a in ("--omit-pv", pv)] if server == "softioc" else []
-    cmd = [sys.executable, "-m", _MODULES[server], "--machine", machine, "--port", str(port),
-           "--repeater-port", str(repeater), "--put-log", str(put_log), "--seed", "1", *FAST_IOC_ARGS, *omit, *args]
+    cmd = [
+        sys.executable,
+        "-m",
+        _MODULES[server],
+        "--machine",
+        machine,
+        "--port",
+        str(port),
+        "--repeater-port",
+        str(repeater),
+        "--put-log",
+        str(put_log),
+        "--seed",
+        "1",
+        *FAST_IOC_ARGS,
+        *omit,
+        *args,
+    ]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)
     line = proc.stdout.readline()  # blocks until READY or exit

@@ -8,14 +8,13 @@ from __future__ import annotations
 
 import pytest
 import torch
-
 from ioc_helpers import WIRE_SCAN_S, caget, caput, client_config, fast_config
 from multipoint_emittance.machine.adapter import MachineAdapter
 from multipoint_emittance.machine.backend import analytic_backend, true_sizes
 from multipoint_emittance.machine.config import load_machine_config
-from multipoint_emittance.machine.ioc import WIRE_PICKUP_S
 from multipoint_emittance.machine.errors import MachineUnsafe
 from multipoint_emittance.machine.events import MemoryEventLog
+from multipoint_emittance.machine.ioc import WIRE_PICKUP_S
 
 CONTROLS = [0.47, 0.004, -0.003]
 FAULT = "SIM:LCLS:FAULT:"
@@ -121,8 +120,9 @@ def test_no_beam_fails_each_measurement_with_its_reason_and_the_run_goes_on(lcls
             caput(FAULT + "NO_BEAM", 0)
         after = machine.beam_sizes(*_rows(-3.0))
     # read as its state string: "0 Hz" is the enum's index 1, which a number check (>= 1 Hz) took for beam
-    assert all(r.startswith("no beam: IOC:BSY0:MP01:PC_RATE='0 Hz' (rate), expected one of ['120 Hz']")
-               for r in out.reasons)
+    assert all(
+        r.startswith("no beam: IOC:BSY0:MP01:PC_RATE='0 Hz' (rate), expected one of ['120 Hz']") for r in out.reasons
+    )
     assert torch.isnan(out.sigma).all() and after.reasons == [None]
     _assert_restored(lcls_server, cfg)
 
@@ -165,8 +165,9 @@ def test_slow_wire_scan_times_out_is_aborted_and_the_next_scan_works(lcls_ioc):
         finally:
             caput(FAULT + "WIRE_DELAY", 0.0)
         after = machine.beam_sizes(*_rows(-3.0))
-    assert out.reasons == ["wire scan did not finish within 0.3 s (aborted: WIRE:IN20:561:MOTR.STOP=1); "
-                           "SIOC:SYS0:ML01:AO020 reads 2"]
+    assert out.reasons == [
+        "wire scan did not finish within 0.3 s (aborted: WIRE:IN20:561:MOTR.STOP=1); SIOC:SYS0:ML01:AO020 reads 2"
+    ]
     assert any(p["pv"] == "WIRE:IN20:561:MOTR.STOP" for p in lcls_ioc.puts())
     assert after.reasons == [None]
 
@@ -204,8 +205,10 @@ def test_a_wire_scan_that_never_starts_fails_naming_the_pv_and_the_value_read(lc
             caput(FAULT + "WIRE_NO_START", 0)
             caput(wire.scan_pv, wire.idle_value)  # the request left pending: as the shared IOC was before
         after = machine.beam_sizes(*_rows(-3.0))
-    reason = ("wire scan did not start: SIOC:SYS0:ML01:AO020 never read 2 (running) within 1 s of the request; "
-              "SIOC:SYS0:ML01:AO020 reads 1")
+    reason = (
+        "wire scan did not start: SIOC:SYS0:ML01:AO020 never read 2 (running) within 1 s of the request; "
+        "SIOC:SYS0:ML01:AO020 reads 1"
+    )
     assert out.reasons == [reason] and torch.isnan(out.sigma).all()  # a start failure is not retried (not bad beam)
     assert after.reasons == [None]
     _assert_restored(lcls_ioc, cfg)
@@ -262,8 +265,10 @@ def test_a_put_the_server_clips_is_caught_by_reading_the_setpoint_back(lcls_serv
             out = machine.beam_sizes(*_rows(-7.0))
     finally:
         caput("QUAD:IN20:525:BCTRL.DRVL", cfg.simulation.drive_limits["Q5"][0])
-    assert out.reasons == ["Q5: wrote -7 to QUAD:IN20:525:BCTRL but it reads back -6 (refused or clipped by the server); "
-                           "the batch was put back"]
+    assert out.reasons == [
+        "Q5: wrote -7 to QUAD:IN20:525:BCTRL but it reads back -6 (refused or clipped by the server); "
+        "the batch was put back"
+    ]
     _assert_restored(lcls_server, cfg)
 
 
@@ -312,8 +317,12 @@ def test_a_stop_signal_during_the_restore_is_held_until_every_magnet_is_back(lcl
 
     def interrupt_at_first_restore_put(event):
         # The first put of SOL1's starting value is the restore's first write.
-        if (event["op"] == "put" and event["pv"] == sol1.setpoint_pv
-                and event["value"] == cfg.simulation.initial["SOL1"] and not sent):
+        if (
+            event["op"] == "put"
+            and event["pv"] == sol1.setpoint_pv
+            and event["value"] == cfg.simulation.initial["SOL1"]
+            and not sent
+        ):
             sent.append(True)
             os.kill(os.getpid(), signum)
 

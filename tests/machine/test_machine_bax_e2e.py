@@ -4,18 +4,17 @@ from __future__ import annotations
 
 import pytest
 import torch
-
 from ioc_helpers import caget, fast_config
 
 bax_mod = pytest.importorskip("multipoint.optimiser.bax")
 problem_mod = pytest.importorskip("multipoint_emittance.problem")
 
-from multipoint.optimiser.acquisition import AcquisitionConfig  # noqa: E402
-from multipoint.model.observable import ModelConfig  # noqa: E402
-from multipoint.contract.virtual import MinimiserConfig  # noqa: E402
 from multipoint_emittance.machine.adapter import MachineAdapter  # noqa: E402
 from multipoint_emittance.machine.events import MemoryEventLog  # noqa: E402
 
+from multipoint.contract.virtual import MinimiserConfig  # noqa: E402
+from multipoint.model.observable import ModelConfig  # noqa: E402
+from multipoint.optimiser.acquisition import AcquisitionConfig  # noqa: E402
 
 
 def test_short_bax_run_measures_through_the_machine_and_restores_it(lcls_ioc, one_thread):
@@ -25,10 +24,16 @@ def test_short_bax_run_measures_through_the_machine_and_restores_it(lcls_ioc, on
     with MachineAdapter(cfg, event_log=events) as machine:
         # Small settings: the subject here is the machine path, not the optimiser's quality.
         problem = problem_mod.make_emittance_problem(
-            "lcls-ws02", machine, minimiser=MinimiserConfig(n_candidates=64, n_starts=2, steps=5))
-        config = bax_mod.BAXConfig(n_initial=6, n_samples=4, n_features=128, seed=3,
-                                   model=ModelConfig(fit_maxiter=20),
-                                   acquisition=AcquisitionConfig(n_candidates=128, n_starts=2, steps=5))
+            "lcls-ws02", machine, minimiser=MinimiserConfig(n_candidates=64, n_starts=2, steps=5)
+        )
+        config = bax_mod.BAXConfig(
+            n_initial=6,
+            n_samples=4,
+            n_features=128,
+            seed=3,
+            model=ModelConfig(fit_maxiter=20),
+            acquisition=AcquisitionConfig(n_candidates=128, n_starts=2, steps=5),
+        )
         bax = bax_mod.MultipointBAX.for_problem(problem, config)
         result = bax.run(problem, n_measurements=8)
     assert result.X.shape == (8, 4) and result.reasons == [None] * 8

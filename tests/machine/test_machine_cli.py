@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 
 import pytest
-
 from ioc_helpers import caget, fast_config, start_ioc, stop_ioc
 from multipoint_emittance.machine.ioc_cli import add_ioc_command, main, run
 
@@ -52,7 +51,8 @@ def test_the_wire_fault_flags_reach_the_simulated_injector():
     from multipoint_emittance.machine.ioc_cli import build, configure_parser
 
     args = configure_parser(argparse.ArgumentParser()).parse_args(
-        ["--backend", "analytic", "--fault-wire-no-start", "--fault-wire-delay", "2.5"])
+        ["--backend", "analytic", "--fault-wire-no-start", "--fault-wire-delay", "2.5"]
+    )
     faults = build(args).faults
     assert (faults.wire_no_start, faults.wire_delay) == (1, 2.5)
 
@@ -104,9 +104,27 @@ def test_the_printed_client_line_reaches_the_ioc_and_undelivered_beacons_are_one
     port, repeater = ca_env.free_port(), ca_env.free_port()
     err_path = tmp_path / "ioc.err"
     with err_path.open("w") as err:
-        ioc = subprocess.Popen([sys.executable, "-m", "multipoint.cli.main", "emittance", "ioc", "--machine", "lcls",
-                                "--port", str(port), "--repeater-port", str(repeater), "--backend", "analytic"],
-                               stdout=subprocess.PIPE, stderr=err, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        ioc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "multipoint.cli.main",
+                "emittance",
+                "ioc",
+                "--machine",
+                "lcls",
+                "--port",
+                str(port),
+                "--repeater-port",
+                str(repeater),
+                "--backend",
+                "analytic",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=err,
+            text=True,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
     try:
         assert ioc.stdout.readline() == f"READY {port}\n"
         deadline = time.monotonic() + 60
@@ -120,8 +138,13 @@ def test_the_printed_client_line_reaches_the_ioc_and_undelivered_beacons_are_one
         # a fresh client with only those variables (none of this test's CA settings) reads the solenoid
         sol = fast_config("lcls").magnets[0]
         env = {k: v for k, v in os.environ.items() if not k.startswith("EPICS_")} | client_env
-        read = subprocess.run([sys.executable, "-c", f"import epics; print(epics.caget({sol.readback_pv!r}, timeout=10))"],
-                              capture_output=True, text=True, env=env, timeout=120)
+        read = subprocess.run(
+            [sys.executable, "-c", f"import epics; print(epics.caget({sol.readback_pv!r}, timeout=10))"],
+            capture_output=True,
+            text=True,
+            env=env,
+            timeout=120,
+        )
         assert float(read.stdout.split()[-1]) == fast_config("lcls").simulation.initial[sol.name], read.stderr
         time.sleep(1.0)  # let more beacons go undelivered
         text = err_path.read_text()

@@ -13,14 +13,21 @@ import time
 
 import pytest
 import yaml
-
 from ioc_helpers import caget, caput, fast_config
+
 from multipoint.cli.main import main
 
-SMALL = {"bax": {"n_initial": 4, "n_samples": 4, "n_features": 128, "seed": 1,
-                 "model": {"fit_maxiter": 20},
-                 "acquisition": {"n_candidates": 64, "n_starts": 2, "steps": 3}},
-         "problem": {"minimiser": None}}
+SMALL = {
+    "bax": {
+        "n_initial": 4,
+        "n_samples": 4,
+        "n_features": 128,
+        "seed": 1,
+        "model": {"fit_maxiter": 20},
+        "acquisition": {"n_candidates": 64, "n_starts": 2, "steps": 3},
+    },
+    "problem": {"minimiser": None},
+}
 
 
 def write_inputs(tmp_path, **machine):
@@ -37,8 +44,21 @@ def test_dry_run_is_the_default_and_writes_nothing(lcls_ioc, tmp_path, one_threa
     cfg, machine_yaml, run_yaml = write_inputs(tmp_path)
     n_puts = len(lcls_ioc.puts())
     out = tmp_path / "dry"
-    code = main(["run", "emittance-lcls-machine", "-n", "3", "--out", str(out), "--config", str(run_yaml),
-                 "-o", f"config={machine_yaml}", "--quiet"])
+    code = main(
+        [
+            "run",
+            "emittance-lcls-machine",
+            "-n",
+            "3",
+            "--out",
+            str(out),
+            "--config",
+            str(run_yaml),
+            "-o",
+            f"config={machine_yaml}",
+            "--quiet",
+        ]
+    )
     assert code == 0  # a dry run that went through: nothing measured, as asked
     assert "dry run: 3 points checked, nothing written" in capsys.readouterr().out
     assert len(lcls_ioc.puts()) == n_puts  # not a single put reached the IOC
@@ -52,8 +72,23 @@ def test_a_real_run_measures_restores_and_logs_every_put(lcls_ioc, tmp_path, one
     cfg, machine_yaml, run_yaml = write_inputs(tmp_path)
     n_puts = len(lcls_ioc.puts())
     out = tmp_path / "live"
-    code = main(["run", "emittance-lcls-machine", "-n", "6", "--out", str(out), "--config", str(run_yaml),
-                 "-o", f"config={machine_yaml}", "-o", "dry_run=false", "--quiet"])
+    code = main(
+        [
+            "run",
+            "emittance-lcls-machine",
+            "-n",
+            "6",
+            "--out",
+            str(out),
+            "--config",
+            str(run_yaml),
+            "-o",
+            f"config={machine_yaml}",
+            "-o",
+            "dry_run=false",
+            "--quiet",
+        ]
+    )
     # finished (3: the tiny test model may give no usable spread; the IOC's noise depends on its uptime)
     assert code in (0, 3)
     rows = [json.loads(line) for line in (out / "measurements.jsonl").read_text().splitlines()]
@@ -87,7 +122,9 @@ def test_the_readmes_dry_run_example_runs_to_its_end_and_writes_nothing(lcls_ioc
     (out,) = (tmp_path / "runs").iterdir()
     rows = [json.loads(x) for x in (out / "measurements.jsonl").read_text().splitlines()]
     n = int(line.split()[-1])
-    assert n > 10 and len(rows) == n and all(r["reason"].startswith("dry-run: nothing written (would set") for r in rows)
+    assert (
+        n > 10 and len(rows) == n and all(r["reason"].startswith("dry-run: nothing written (would set") for r in rows)
+    )
     assert f"dry run: {n} points checked, nothing written" in capsys.readouterr().out
     assert len(lcls_ioc.puts()) == n_puts
 
@@ -98,10 +135,28 @@ def test_bad_machine_options_are_named(tmp_path):
 
 def _live_run_past_three_rows(out, n: int, machine_yaml, run_yaml):
     """``multipoint run`` of n live measurements in its own process, once it has recorded three of them."""
-    args = ["run", "emittance-lcls-machine", "-n", str(n), "--out", str(out), "--config", str(run_yaml),
-            "-o", f"config={machine_yaml}", "-o", "dry_run=false", "--quiet"]
-    run = subprocess.Popen([sys.executable, "-m", "multipoint.cli.main", *args], env={**os.environ, "OMP_NUM_THREADS": "1"},
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    args = [
+        "run",
+        "emittance-lcls-machine",
+        "-n",
+        str(n),
+        "--out",
+        str(out),
+        "--config",
+        str(run_yaml),
+        "-o",
+        f"config={machine_yaml}",
+        "-o",
+        "dry_run=false",
+        "--quiet",
+    ]
+    run = subprocess.Popen(
+        [sys.executable, "-m", "multipoint.cli.main", *args],
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     record = out / "measurements.jsonl"
     deadline = time.monotonic() + 300
     while not (record.exists() and len(record.read_text().splitlines()) >= 3):
@@ -110,8 +165,9 @@ def _live_run_past_three_rows(out, n: int, machine_yaml, run_yaml):
     return run, record
 
 
-def test_beam_lost_midway_stops_the_run_restores_the_magnets_keeps_the_record_and_resumes(own_lcls_ioc, tmp_path,
-                                                                                       one_thread):
+def test_beam_lost_midway_stops_the_run_restores_the_magnets_keeps_the_record_and_resumes(
+    own_lcls_ioc, tmp_path, one_thread
+):
     cfg, machine_yaml, run_yaml = write_inputs(tmp_path, safety={"max_consecutive_failures": 2})
     out, n = tmp_path / "live", 8
     run, record = _live_run_past_three_rows(out, n, machine_yaml, run_yaml)
@@ -134,7 +190,7 @@ def test_beam_lost_midway_stops_the_run_restores_the_magnets_keeps_the_record_an
     assert main(["resume", str(out), "--quiet"]) in (0, 3)
     after = [json.loads(line) for line in record.read_text().splitlines()]
     assert after[: len(rows)] == rows and [r["step"] for r in after] == list(range(n))
-    assert all(r["reason"] is None for r in after[len(rows):])
+    assert all(r["reason"] is None for r in after[len(rows) :])
     for m in cfg.magnets:
         assert caget(m.setpoint_pv) == cfg.simulation.initial[m.name]
 
@@ -156,13 +212,30 @@ def test_kill_or_a_closed_terminal_stops_the_run_as_ctrl_c_does(own_lcls_ioc, tm
         assert caget(m.setpoint_pv) == cfg.simulation.initial[m.name]
 
 
-def test_a_verified_run_measures_a_whole_quad_scan_at_the_estimate_and_still_restores(lcls_ioc, tmp_path, one_thread,
-                                                                                   capsys):
+def test_a_verified_run_measures_a_whole_quad_scan_at_the_estimate_and_still_restores(
+    lcls_ioc, tmp_path, one_thread, capsys
+):
     cfg, machine_yaml, run_yaml = write_inputs(tmp_path)
     n_puts = len(lcls_ioc.puts())
     out = tmp_path / "verified"
-    code = main(["run", "emittance-lcls-machine", "-n", "6", "--out", str(out), "--config", str(run_yaml),
-                 "-o", f"config={machine_yaml}", "-o", "dry_run=false", "--quiet", "--verify"])
+    code = main(
+        [
+            "run",
+            "emittance-lcls-machine",
+            "-n",
+            "6",
+            "--out",
+            str(out),
+            "--config",
+            str(run_yaml),
+            "-o",
+            f"config={machine_yaml}",
+            "-o",
+            "dry_run=false",
+            "--quiet",
+            "--verify",
+        ]
+    )
     assert code in (0, 3)
     (row,) = [json.loads(line) for line in (out / "verification.jsonl").read_text().splitlines()]
     final = [json.loads(line) for line in (out / "estimates.jsonl").read_text().splitlines()][-1]

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pytest
 import yaml
-
 from multipoint_emittance.machine.config import CONFIG_DIR, ConfigError, available_machines, load_machine_config
 
 
@@ -13,7 +12,11 @@ def test_bundled_machines_load_with_the_reference_pv_names():
     lcls = load_machine_config("lcls")
     assert lcls.control_names == ("SOL1", "CQ1", "SQ1")
     assert [m.setpoint_pv for m in lcls.magnets] == [
-        "SOLN:IN20:121:BCTRL", "QUAD:IN20:121:BCTRL", "QUAD:IN20:122:BCTRL", "QUAD:IN20:525:BCTRL"]
+        "SOLN:IN20:121:BCTRL",
+        "QUAD:IN20:121:BCTRL",
+        "QUAD:IN20:122:BCTRL",
+        "QUAD:IN20:525:BCTRL",
+    ]
     assert lcls.selected_diagnostic.type == "wire" and lcls.beam_state.rate.pv == "IOC:BSY0:MP01:PC_RATE"
     facet = load_machine_config("facet2")
     assert facet.scan_quad.readback_pv == "QUAD:IN10:525:BACT"
@@ -32,8 +35,14 @@ def _write(tmp_path, mutate):
 @pytest.mark.parametrize(
     "mutate, expected",
     [
-        (lambda d: d["controls"][1].update(bounds=[0.02, -0.02]), ["controls.1.bounds", "[0.02, -0.02]", "lower < upper"]),
-        (lambda d: d["controls"][0].update(setpoint_pv="SOLN IN20"), ["controls.0.setpoint_pv", "'SOLN IN20'", "EPICS PV name"]),
+        (
+            lambda d: d["controls"][1].update(bounds=[0.02, -0.02]),
+            ["controls.1.bounds", "[0.02, -0.02]", "lower < upper"],
+        ),
+        (
+            lambda d: d["controls"][0].update(setpoint_pv="SOLN IN20"),
+            ["controls.0.setpoint_pv", "'SOLN IN20'", "EPICS PV name"],
+        ),
         (lambda d: d["timing"].update(settle_s=-1), ["timing.settle_s", "-1", "greater than or equal to 0"]),
         (lambda d: d.update(colour="blue"), ["colour", "'blue'", "Extra inputs are not permitted"]),
         (lambda d: d.update(diagnostic="WS99"), ["'WS99'", "expected one of ['OTR2', 'WS02']"]),
@@ -41,10 +50,14 @@ def _write(tmp_path, mutate):
         (lambda d: d["scan_quad"].pop("length_m"), ["scan_quad.length_m", "missing"]),
         (lambda d: d["simulation"]["initial"].pop("Q5"), ["simulation.initial keys", "expected exactly"]),
         (lambda d: d["simulation"]["drive_limits"].update(CQ1=[-0.01, 0.01]), ["CQ1 bounds", "drive_limits"]),
-        (lambda d: d["diagnostics"]["WS02"].update(idle_value=2), ["diagnostics.WS02.wire.idle_value", "got 2",
-                                                                     "a value other than running_value=2"]),
-        (lambda d: d["diagnostics"]["WS02"].update(running_value=1), ["diagnostics.WS02.wire.running_value", "got 1",
-                                                                        "a value other than request_value=1"]),
+        (
+            lambda d: d["diagnostics"]["WS02"].update(idle_value=2),
+            ["diagnostics.WS02.wire.idle_value", "got 2", "a value other than running_value=2"],
+        ),
+        (
+            lambda d: d["diagnostics"]["WS02"].update(running_value=1),
+            ["diagnostics.WS02.wire.running_value", "got 1", "a value other than request_value=1"],
+        ),
     ],
 )
 def test_bad_files_name_field_value_and_expectation(tmp_path, mutate, expected):

@@ -6,7 +6,6 @@ Each test has its own IOC: pyepics would otherwise wait out its search back-off 
 from __future__ import annotations
 
 import pytest
-
 from ioc_helpers import caput, fast_config
 from multipoint_emittance.machine.adapter import MachineAdapter
 from multipoint_emittance.machine.errors import MachineUnsafe

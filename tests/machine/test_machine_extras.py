@@ -12,8 +12,9 @@ sys.modules["caproto"] = None  # and caproto
 
 
 def _run(code: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-c", BLOCK + textwrap.dedent(code)], capture_output=True, text=True,
-                          timeout=300)
+    return subprocess.run(
+        [sys.executable, "-c", BLOCK + textwrap.dedent(code)], capture_output=True, text=True, timeout=300
+    )
 
 
 def test_problems_and_simulators_run_without_the_machine_extras():
@@ -38,5 +39,7 @@ def test_the_machine_adapter_names_the_extra_it_needs():
             print(e)
     """)
     assert out.returncode == 0, out.stderr
-    assert "pyepics is not installed; it comes with the 'machine' extra: pip install 'multipoint-bax[machine]'" \
+    assert (
+        "pyepics is not installed; it comes with the 'machine' extra: pip install 'multipoint-bax[machine]'"
         in out.stdout
+    )

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import pytest
 import torch
-
 from ioc_helpers import fast_config, start_ioc, stop_ioc
 from multipoint_emittance.machine.adapter import MachineAdapter
 from multipoint_emittance.machine.backend import make_backend, true_sizes

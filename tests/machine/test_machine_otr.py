@@ -4,9 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from multipoint_emittance.machine.otr import (
-    BadImage, average_subtracted, beam_size_px, border_level, fit_gaussian_linear, image_from_array)
+    BadImage,
+    average_subtracted,
+    beam_size_px,
+    border_level,
+    fit_gaussian_linear,
+    image_from_array,
+)
 
 
 def _image(rng, sx, sy, h=96, w=128, amp=1500.0, noise=8.0, cx=70.3, cy=44.6):

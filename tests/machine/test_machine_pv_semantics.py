@@ -13,7 +13,6 @@ import logging
 
 import pytest
 import torch
-
 from ioc_helpers import _with_pv, caput, client_config, fast_config
 from multipoint_emittance.machine.adapter import MachineAdapter
 from multipoint_emittance.machine.config import ConfigError, load_machine_config
@@ -38,7 +37,9 @@ def test_served_records_have_the_real_types(lcls_server):
     assert "double" in _info(wire.scan_pv)[0]  # an ao record (matlab support PVs are SIOC:SYS0:ML01:AOnnn)
     assert "double" in _info(wire.x_rms_pv)[0] and "double" in _info(wire.y_rms_pv)[0]
     kind, count = _info(otr.image_pv)
-    assert ("long" in kind or "int" in kind) and count == cfg.simulation.image_width * cfg.simulation.image_height  # waveform
+    assert (
+        "long" in kind or "int" in kind
+    ) and count == cfg.simulation.image_width * cfg.simulation.image_height  # waveform
 
 
 def test_enum_states_are_read_as_strings_not_indices(lcls_server):
@@ -81,8 +82,12 @@ def test_wire_scan_follows_the_pyemittance_procedure(lcls_server):
 def test_a_live_run_refuses_unverified_pvs_unless_overridden(lcls_ioc, caplog):
     cfg = fast_config("lcls").with_diagnostic("OTR2")
     unverified = cfg.unverified_pvs()
-    assert unverified == ["OTRS:IN20:571:Image:ArraySize0_RBV", "OTRS:IN20:571:Image:ArraySize1_RBV",
-                          "OTRS:IN20:571:Image:ArrayCounter_RBV", "OTRS:IN20:571:BACKGROUND"]
+    assert unverified == [
+        "OTRS:IN20:571:Image:ArraySize0_RBV",
+        "OTRS:IN20:571:Image:ArraySize1_RBV",
+        "OTRS:IN20:571:Image:ArrayCounter_RBV",
+        "OTRS:IN20:571:BACKGROUND",
+    ]
     n_puts = len(lcls_ioc.puts())
     with pytest.raises(MachineUnsafe, match="live run refused: .*" + ", ".join(unverified) + ".*allow_unverified_pvs"):
         MachineAdapter(cfg).open()
@@ -105,7 +110,6 @@ def test_machine_problem_refuses_before_connecting_and_takes_the_override():
 
 def test_every_pv_carries_its_source_or_verified_false(tmp_path):
     import yaml
-
     from multipoint_emittance.machine.config import CONFIG_DIR
 
     for machine in ("lcls", "facet2"):

@@ -12,12 +12,12 @@ import signal
 
 import pytest
 import yaml
-
 from ioc_helpers import caget, caput
-from multipoint.contract import registry
-from multipoint.cli.main import main
-from multipoint.record.store import read_jsonl
 from test_machine_cli_run import _live_run_past_three_rows, write_inputs
+
+from multipoint.cli.main import main
+from multipoint.contract import registry
+from multipoint.record.store import read_jsonl
 
 FAULT = "SIM:LCLS:FAULT:"
 
@@ -46,8 +46,22 @@ def _fault_after(monkeypatch, at: int, fault) -> None:
 
 
 def _live(out, n, machine_yaml, run_yaml, *extra):
-    return ["run", "emittance-lcls-machine", "-n", str(n), "--out", str(out), "--config", str(run_yaml),
-            "-o", f"config={machine_yaml}", "-o", "dry_run=false", "--quiet", *extra]
+    return [
+        "run",
+        "emittance-lcls-machine",
+        "-n",
+        str(n),
+        "--out",
+        str(out),
+        "--config",
+        str(run_yaml),
+        "-o",
+        f"config={machine_yaml}",
+        "-o",
+        "dry_run=false",
+        "--quiet",
+        *extra,
+    ]
 
 
 def _setpoints(cfg) -> dict[str, float]:
@@ -56,13 +70,16 @@ def _setpoints(cfg) -> dict[str, float]:
 
 @pytest.mark.parametrize("fault, magnet", [("STUCK", "Q5"), ("DISCONNECT", "SOL1")])
 def test_a_magnet_not_verified_back_at_the_end_is_exit_4_named_on_the_console_and_in_the_record(
-        own_lcls_ioc, tmp_path, monkeypatch, capsys, one_thread, fault, magnet):
+    own_lcls_ioc, tmp_path, monkeypatch, capsys, one_thread, fault, magnet
+):
     """Q5's readback sticks (it stays where the last measurement put it), or SOL1's readback PV drops out,
     between the last measurement and the restore."""
     cfg, machine_yaml, run_yaml = write_inputs(tmp_path)
     readback = {m.name: m.readback_pv for m in cfg.magnets}[magnet]
-    value, what = {"STUCK": (magnet, f"readback {readback}="),
-                   "DISCONNECT": (readback, f"PV {readback} did not answer: not verified")}[fault]
+    value, what = {
+        "STUCK": (magnet, f"readback {readback}="),
+        "DISCONNECT": (readback, f"PV {readback} did not answer: not verified"),
+    }[fault]
     out, n = tmp_path / "live", 3
     _fault_after(monkeypatch, n, lambda: caput(FAULT + fault, value))
     try:
@@ -84,8 +101,9 @@ def test_a_magnet_not_verified_back_at_the_end_is_exit_4_named_on_the_console_an
         assert rb == pytest.approx(caget(cfg.scan_quad.readback_pv), abs=1e-4) and abs(rb - (-3.0)) > 0.01
 
 
-def test_a_stop_whose_restore_fails_tries_it_once_and_exits_4(own_lcls_ioc, tmp_path, monkeypatch, capsys, caplog,
-                                                              one_thread):
+def test_a_stop_whose_restore_fails_tries_it_once_and_exits_4(
+    own_lcls_ioc, tmp_path, monkeypatch, capsys, caplog, one_thread
+):
     """Q5 sticks after the second measurement; the next two do not settle, the adapter stops the run and
     restores: Q5 cannot come back. One restore (one "not restored" line), the stop and the exit recorded."""
     cfg, machine_yaml, run_yaml = write_inputs(tmp_path)
@@ -109,7 +127,8 @@ def test_a_stop_whose_restore_fails_tries_it_once_and_exits_4(own_lcls_ioc, tmp_
 
 
 def test_after_kill_9_the_record_keeps_the_original_setpoints_restore_shows_them_and_resume_returns_to_them(
-        own_lcls_ioc, tmp_path, capsys, one_thread):
+    own_lcls_ioc, tmp_path, capsys, one_thread
+):
     cfg, machine_yaml, run_yaml = write_inputs(tmp_path)
     initial = dict(cfg.simulation.initial)
     out, n = tmp_path / "live", 12
@@ -144,15 +163,20 @@ def test_after_kill_9_the_record_keeps_the_original_setpoints_restore_shows_them
     assert "every magnet is back at its starting setpoint" in capsys.readouterr().out
     events = [json.loads(x) for x in (out / "machine-events.jsonl").read_text().splitlines()]
     assert events[-1]["op"] == "get" and any(
-        e["op"] == "put" and e["pv"] == cfg.controls[1].setpoint_pv and e["value"] == 0.0 for e in events[-20:])
+        e["op"] == "put" and e["pv"] == cfg.controls[1].setpoint_pv and e["value"] == 0.0 for e in events[-20:]
+    )
 
 
-@pytest.mark.parametrize("field, index, named", [
-    ("bounds", 1, "domain[0].upper"),  # SOL1's upper bound: the problem's domain changes (the core's check)
-    ("atol", None, "controls[0].atol"),  # a readback tolerance: only the machine configuration changes
-])
+@pytest.mark.parametrize(
+    "field, index, named",
+    [
+        ("bounds", 1, "domain[0].upper"),  # SOL1's upper bound: the problem's domain changes (the core's check)
+        ("atol", None, "controls[0].atol"),  # a readback tolerance: only the machine configuration changes
+    ],
+)
 def test_resume_refuses_a_machine_configuration_that_changed_and_names_the_change(
-        lcls_ioc, tmp_path, capsys, one_thread, field, index, named):
+    lcls_ioc, tmp_path, capsys, one_thread, field, index, named
+):
     cfg, machine_yaml, run_yaml = write_inputs(tmp_path)
     out = tmp_path / "live"
     assert main(_live(out, 2, machine_yaml, run_yaml)) == 3  # finished: two measurements give no estimate
@@ -189,7 +213,8 @@ def test_a_typo_in_a_diagnostic_pv_refuses_the_live_run_before_any_write(lcls_io
 
 
 def test_a_record_made_before_machine_start_json_resumes_back_to_the_setpoints_its_event_log_shows(
-        own_lcls_ioc, tmp_path, one_thread):
+    own_lcls_ioc, tmp_path, one_thread
+):
     """Such a record kept its originals only in machine-events.jsonl: the resume takes them from there (each
     setpoint as read before its first write), not from where the killed run left the magnets."""
     cfg, machine_yaml, run_yaml = write_inputs(tmp_path)

@@ -13,7 +13,6 @@ import subprocess
 import sys
 
 import pytest
-
 from extras_helpers import require_extra
 from ioc_helpers import _with_pv, caget, caput, client_config
 
@@ -88,8 +87,17 @@ def test_faults_it_cannot_serve_are_refused(softioc):
 
 
 def test_a_field_of_a_record_outside_epics_base_is_refused_naming_the_pv():
-    cmd = [sys.executable, "-m", "multipoint_emittance.machine.softioc_ioc", "--machine", "lcls", "--port", "45999",
-           "--backend", "analytic"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "multipoint_emittance.machine.softioc_ioc",
+        "--machine",
+        "lcls",
+        "--port",
+        "45999",
+        "--backend",
+        "analytic",
+    ]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env={**os.environ})
     assert out.returncode == 2 and out.stdout == ""
     assert "WIRE:IN20:561:MOTR.STOP" in out.stderr and "--omit-pv WIRE:IN20:561:MOTR.STOP" in out.stderr

@@ -17,6 +17,19 @@ def recorded_run(tmp_path_factory):
     cfg = base / "fast.yaml"
     cfg.write_text(yaml.safe_dump(FAST_CONFIG))
     run_dir, rrd = base / "run", base / "rec" / "run.rrd"
-    rc = main(["run", "toy-parabola", "--measurements", str(N_MEASUREMENTS), "--config", str(cfg),
-               "--out", str(run_dir), "--rerun", str(rrd), "--quiet"])
+    rc = main(
+        [
+            "run",
+            "toy-parabola",
+            "--measurements",
+            str(N_MEASUREMENTS),
+            "--config",
+            str(cfg),
+            "--out",
+            str(run_dir),
+            "--rerun",
+            str(rrd),
+            "--quiet",
+        ]
+    )
     return run_dir, rrd, rc

@@ -8,8 +8,14 @@ from pathlib import Path
 
 # small enough for seconds per step on a shared machine; 3 model-based steps after 4 random points
 FAST_CONFIG = {
-    "bax": {"n_initial": 4, "n_samples": 8, "n_features": 256, "seed": 3,
-            "model": {"fit_maxiter": 60}, "acquisition": {"n_candidates": 128, "n_starts": 2, "steps": 3}},
+    "bax": {
+        "n_initial": 4,
+        "n_samples": 8,
+        "n_features": 256,
+        "seed": 3,
+        "model": {"fit_maxiter": 60},
+        "acquisition": {"n_candidates": 128, "n_starts": 2, "steps": 3},
+    },
     "problem": {"scan_points": 7, "seed": 5},
 }
 N_MEASUREMENTS = 7
@@ -34,5 +40,3 @@ def read_recording(path: Path) -> dict[str, list[tuple[int | None, dict]]]:
 
 def read_jsonl(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines()]
-
-

@@ -11,11 +11,11 @@ import torch
 from rrd_helpers import read_jsonl, read_recording
 
 from multipoint import Measurements
-from multipoint.optimiser.bax import BAXConfig, MultipointBAX
-from multipoint.views.monitor import RerunMonitor
 from multipoint.contract.registry import make_problem
-from multipoint.record.store import RunRecord
 from multipoint.contract.virtual import MinimiserConfig
+from multipoint.optimiser.bax import BAXConfig, MultipointBAX
+from multipoint.record.store import RunRecord
+from multipoint.views.monitor import RerunMonitor
 
 
 class FlakyBeam:

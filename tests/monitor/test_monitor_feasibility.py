@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pytest
 import yaml
-
 from rrd_helpers import FAST_CONFIG, read_jsonl, read_recording
 
 SCALARS = "Scalars:scalars"
@@ -20,11 +19,28 @@ def cutoff_run(tmp_path_factory):
     config = {"bax": dict(FAST_CONFIG["bax"]), "problem": {"scan_points": 7, "seed": 5, "cutoff_at_0": 0.0}}
     cfg.write_text(yaml.safe_dump(config))
     run_dir, rrd = base / "run", base / "rec" / "run.rrd"
-    rc = main(["run", "toy-cutoff", "--measurements", "10", "--config", str(cfg), "--out", str(run_dir),
-               "--rerun", str(rrd), "--quiet"])
+    rc = main(
+        [
+            "run",
+            "toy-cutoff",
+            "--measurements",
+            "10",
+            "--config",
+            str(cfg),
+            "--out",
+            str(run_dir),
+            "--rerun",
+            str(rrd),
+            "--quiet",
+        ]
+    )
     assert rc in (0, 3)
-    return dict(dir=run_dir, rec=read_recording(rrd), steps={r["step"]: r for r in read_jsonl(run_dir / "steps.jsonl")},
-                measurements=read_jsonl(run_dir / "measurements.jsonl"))
+    return dict(
+        dir=run_dir,
+        rec=read_recording(rrd),
+        steps={r["step"]: r for r in read_jsonl(run_dir / "steps.jsonl")},
+        measurements=read_jsonl(run_dir / "measurements.jsonl"),
+    )
 
 
 def test_p_success_of_each_chosen_point_is_the_records(cutoff_run):
@@ -40,7 +56,7 @@ def test_p_success_of_each_chosen_point_is_the_records(cutoff_run):
 def test_p_success_slice_beside_the_eig_slice(cutoff_run):
     import numpy as np
 
-    rec, steps = cutoff_run["rec"], cutoff_run["steps"]
+    rec = cutoff_run["rec"]
     eig_steps = [s for s, _ in rec["/eig/slice"] if s is not None]
     p_rows = [(s, row) for s, row in rec["/feasibility/slice"] if s is not None]
     assert eig_steps and [s for s, _ in p_rows] == eig_steps  # one P(success) image per EIG image
@@ -75,8 +91,22 @@ def test_report_of_a_run_without_failures_has_no_feasibility_figure(tmp_path):
 
     cfg = tmp_path / "fast.yaml"
     cfg.write_text(yaml.safe_dump({"bax": dict(FAST_CONFIG["bax"]), "problem": {"scan_points": 7, "seed": 5}}))
-    assert main(["run", "toy-parabola", "--measurements", "5", "--config", str(cfg), "--out", str(tmp_path / "r"),
-                 "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "run",
+                "toy-parabola",
+                "--measurements",
+                "5",
+                "--config",
+                str(cfg),
+                "--out",
+                str(tmp_path / "r"),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     written = write_report(tmp_path / "r")
     assert not any(p.name == "feasibility.png" for p in written)
 
@@ -89,8 +119,10 @@ def test_the_record_console_and_report_count_the_samples_the_procedure_failed_on
     from multipoint.views.report import write_report
 
     cfg = tmp_path / "fast.yaml"
-    config = {"bax": dict(FAST_CONFIG["bax"]), "problem": {"scan_points": 7, "seed": 5, "cutoff_at_0": -1.5,
-                                                             "cutoff_slope": 0.0, "known_constraint": True}}
+    config = {
+        "bax": dict(FAST_CONFIG["bax"]),
+        "problem": {"scan_points": 7, "seed": 5, "cutoff_at_0": -1.5, "cutoff_slope": 0.0, "known_constraint": True},
+    }
     cfg.write_text(yaml.safe_dump(config))
     rc = main(["run", "toy-cutoff", "--measurements", "8", "--config", str(cfg), "--out", str(tmp_path / "r")])
     assert rc == 3  # finished with warnings: most measurements failed, no estimate

@@ -6,7 +6,6 @@ import math
 
 import pytest
 import rerun as rr
-
 from rrd_helpers import N_MEASUREMENTS, read_jsonl, read_recording
 
 SCALARS = "Scalars:scalars"
@@ -17,7 +16,9 @@ def run(recorded_run):
     run_dir, rrd, rc = recorded_run
     assert rc == 0
     return dict(
-        dir=run_dir, rrd=rrd, rec=read_recording(rrd),
+        dir=run_dir,
+        rrd=rrd,
+        rec=read_recording(rrd),
         measurements=read_jsonl(run_dir / "measurements.jsonl"),
         steps={r["step"]: r for r in read_jsonl(run_dir / "steps.jsonl")},
         estimates=read_jsonl(run_dir / "estimates.jsonl"),
@@ -36,17 +37,32 @@ def _same(a, b):
 
 def test_entity_paths(run):
     expected = {
-        "/run/info", "/measurements/values/size", "/measurements/log",
+        "/run/info",
+        "/measurements/values/size",
+        "/measurements/log",
         *(f"/measurements/point/{n}" for n in ("x1", "x2", "z")),
         *(f"/controls/{c}/{k}" for c in ("x1", "x2") for k in ("measured", "estimate", "argmin")),
-        *(f"/estimate/objective/{k}" for k in ("mean", "plus_std", "minus_std", "at_posterior_mean", "samples", "true")),
+        *(
+            f"/estimate/objective/{k}"
+            for k in ("mean", "plus_std", "minus_std", "at_posterior_mean", "samples", "true")
+        ),
         "/estimate/valid_samples",
-        "/posterior_scan/size/data", "/posterior_scan/size/data/samples", "/posterior_scan/size/data/mean",
-        "/posterior_scan/size/data/measured", "/posterior_scan/size/axes", "/posterior_scan/size/axes/ticks",
-        "/eig/slice", "/eig/slice/chosen", "/eig/slice/path", "/eig/value",
-        "/convergence/prediction_error/size", "/convergence/z_score/size",
-        *(f"/timing/{k}" for k in ("fit", "sampling", "virtual_objective", "acquisition", "total", "measure",
-                                   "step", "monitor")),
+        "/posterior_scan/size/data",
+        "/posterior_scan/size/data/samples",
+        "/posterior_scan/size/data/mean",
+        "/posterior_scan/size/data/measured",
+        "/posterior_scan/size/axes",
+        "/posterior_scan/size/axes/ticks",
+        "/eig/slice",
+        "/eig/slice/chosen",
+        "/eig/slice/path",
+        "/eig/value",
+        "/convergence/prediction_error/size",
+        "/convergence/z_score/size",
+        *(
+            f"/timing/{k}"
+            for k in ("fit", "sampling", "virtual_objective", "acquisition", "total", "measure", "step", "monitor")
+        ),
     }
     missing = expected - set(run["rec"])
     assert not missing, f"not in the recording: {sorted(missing)}"
@@ -72,8 +88,11 @@ def test_one_measurement_per_step_equal_to_the_record(run):
 def test_wall_clock_timeline_is_the_measurement_time(run):
     import pyarrow as pa
 
-    chunks = [c for c in rr.chunk.RrdReader(str(run["rrd"])).stream().to_chunks()
-              if c.entity_path == "/measurements/values/size" and not c.is_static]
+    chunks = [
+        c
+        for c in rr.chunk.RrdReader(str(run["rrd"])).stream().to_chunks()
+        if c.entity_path == "/measurements/values/size" and not c.is_static
+    ]
     wall = []
     for c in chunks:
         b = c.to_record_batch()

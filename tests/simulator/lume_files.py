@@ -17,13 +17,18 @@ from pathlib import Path
 import torch
 import yaml
 from botorch.models.transforms.input import AffineInputTransform
-from torch import nn
 
 # the published config's inputs: (PV name, unit, default, value_range, read_only, machine -> simulation factor)
 from multipoint_emittance.simulator.trait_network import INPUTS, NAMES
+from torch import nn
 
-OUTPUTS = [("OTRS:IN20:571:XRMS", "um"), ("OTRS:IN20:571:YRMS", "um"), ("sigma_z", "m"), ("norm_emit_x", "m.rad"),
-           ("norm_emit_y", "m.rad")]
+OUTPUTS = [
+    ("OTRS:IN20:571:XRMS", "um"),
+    ("OTRS:IN20:571:YRMS", "um"),
+    ("sigma_z", "m"),
+    ("norm_emit_x", "m.rad"),
+    ("norm_emit_y", "m.rad"),
+]
 PV_TO_SIM = torch.tensor([i[5] for i in INPUTS], dtype=torch.float64)
 OUT_PV_TO_SIM = torch.tensor([1e-6, 1e-6, 1.0, 1.0, 1.0], dtype=torch.float64)  # um -> m for the sizes
 # output min-max in simulation units (m, m, m, m rad, m rad): sizes ~ 300 um +- 100 um for O(1) network outputs
@@ -47,15 +52,26 @@ def sim_minmax() -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def config_dict(units_typo: bool = True) -> dict:
-    inputs = {name: dict(variable_class="TorchScalarVariable", default_value=default, read_only=ro,
-                         value_range=list(rng), unit=unit) for name, unit, default, rng, ro, _ in INPUTS}
+    inputs = {
+        name: dict(
+            variable_class="TorchScalarVariable", default_value=default, read_only=ro, value_range=list(rng), unit=unit
+        )
+        for name, unit, default, rng, ro, _ in INPUTS
+    }
     outputs = {name: dict(variable_class="TorchScalarVariable", unit=unit) for name, unit in OUTPUTS}
     if units_typo:
         outputs["norm_emit_y"] = dict(variable_class="TorchScalarVariable", units="m.rad")
-    return dict(model_class="TorchModel", input_variables=inputs, output_variables=outputs, model="model.pt",
-                input_transformers=["input_pv_to_sim.pt", "input_sim_to_nn.pt"],
-                output_transformers=["output_sim_to_nn.pt", "output_pv_to_sim.pt"], output_format="tensor",
-                device="cpu", fixed_model=True)
+    return dict(
+        model_class="TorchModel",
+        input_variables=inputs,
+        output_variables=outputs,
+        model="model.pt",
+        input_transformers=["input_pv_to_sim.pt", "input_sim_to_nn.pt"],
+        output_transformers=["output_sim_to_nn.pt", "output_pv_to_sim.pt"],
+        output_format="tensor",
+        device="cpu",
+        fixed_model=True,
+    )
 
 
 def published_architecture(seed: int = 0) -> nn.Sequential:
@@ -66,8 +82,9 @@ def published_architecture(seed: int = 0) -> nn.Sequential:
     return lcls_nn_architecture()
 
 
-def write_published_format(directory: Path, network: nn.Module | None = None, seed: int = 0,
-                           config: dict | None = None) -> dict:
+def write_published_format(
+    directory: Path, network: nn.Module | None = None, seed: int = 0, config: dict | None = None
+) -> dict:
     """Write model_config.yaml, model.pt and the four transforms into ``directory``; return the parts."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
@@ -107,8 +124,9 @@ class ParabolicBeam(nn.Module):
     quad entrance; sizes at the screen from :class:`~multipoint_emittance.optics.ScanOptics` of the beamline.
     """
 
-    def __init__(self, optics, eps0=(2.0e-9, 1.6e-9), beta0=(5.0, 8.0), alpha0=(5.7, -3.3), sol1_best=0.4725,
-                 width=0.02):
+    def __init__(
+        self, optics, eps0=(2.0e-9, 1.6e-9), beta0=(5.0, 8.0), alpha0=(5.7, -3.3), sol1_best=0.4725, width=0.02
+    ):
         super().__init__()
         self.optics, self.eps0, self.beta0, self.alpha0 = optics, eps0, beta0, alpha0
         self.sol1_best, self.width = sol1_best, width

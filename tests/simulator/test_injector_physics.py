@@ -7,7 +7,6 @@ import math
 import numpy as np
 import pytest
 import torch
-
 from multipoint_emittance.simulator import FACET2, LCLS, InjectorOptics
 from multipoint_emittance.simulator.coupled_optics import solenoid, symplectic_form, thin_quad4
 
@@ -119,7 +118,9 @@ def test_bound_reached_without_coupling_and_exceeded_with_it():
     sol1 = torch.linspace(0.40, 0.55, 7, dtype=torch.float64)
     cancel = torch.stack([sol1, torch.full_like(sol1, 0.006), torch.full_like(sol1, -0.008)], -1)
     e0 = LCLS.bunch.slice_emittance_m
-    torch.testing.assert_close(optics.true_emittance(cancel), torch.full((7, 2), e0, dtype=torch.float64), rtol=1e-9, atol=0)
+    torch.testing.assert_close(
+        optics.true_emittance(cancel), torch.full((7, 2), e0, dtype=torch.float64), rtol=1e-9, atol=0
+    )
     # A residual skew error couples the planes: Fischer's inequality becomes strict.
     skewed = cancel.clone()
     skewed[:, 2] += 0.01

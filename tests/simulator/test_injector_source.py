@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import pytest
 import torch
-from pydantic import ValidationError
-
 from multipoint_emittance.simulator import LCLS, InjectorConfig, InjectorSimulator, search_optimum, stored_optimum
 from multipoint_emittance.source import BeamSizeSource
+from pydantic import ValidationError
 
 
 def _at_optimum(sim: InjectorSimulator, n: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -94,8 +93,12 @@ def test_fresh_search_reproduces_stored_optimum(machine):
     stored = sim.optimum
     assert fresh.value == pytest.approx(stored.value, rel=1e-9)
     cfg = sim.config
-    widths = [cfg.sol1_bounds.upper - cfg.sol1_bounds.lower] + [cfg.corrector_bounds.upper - cfg.corrector_bounds.lower] * 2
+    widths = [cfg.sol1_bounds.upper - cfg.sol1_bounds.lower] + [
+        cfg.corrector_bounds.upper - cfg.corrector_bounds.lower
+    ] * 2
     for a, b, w in zip(fresh.controls, stored.controls, widths):
         assert abs(a - b) < 1e-4 * w
     # the stored value is the objective at the stored controls
-    assert sim.true_objective(torch.tensor([stored.controls], dtype=torch.float64)).item() == pytest.approx(stored.value, rel=1e-12)
+    assert sim.true_objective(torch.tensor([stored.controls], dtype=torch.float64)).item() == pytest.approx(
+        stored.value, rel=1e-12
+    )

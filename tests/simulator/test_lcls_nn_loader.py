@@ -16,7 +16,6 @@ import yaml
 lume_torch = pytest.importorskip("lume_torch")
 
 import lume_files as lf  # noqa: E402
-
 from multipoint_emittance.simulator.problems import make_lcls_nn_files  # noqa: E402
 
 # the LUME module's names are imported where used, so that the regression tests above them also run (and fail)
@@ -29,9 +28,17 @@ def LumeModelError():  # noqa: N802 - the exception class, looked up when a test
 
     return cls
 
-SOL1, CQ1, SQ1, QE04, QE01 = (lf.NAMES.index(n) for n in ("SOLN:IN20:121:BCTRL", "QUAD:IN20:121:BCTRL",
-                                                             "QUAD:IN20:122:BCTRL", "QUAD:IN20:525:BCTRL",
-                                                             "QUAD:IN20:425:BCTRL"))
+
+SOL1, CQ1, SQ1, QE04, QE01 = (
+    lf.NAMES.index(n)
+    for n in (
+        "SOLN:IN20:121:BCTRL",
+        "QUAD:IN20:121:BCTRL",
+        "QUAD:IN20:122:BCTRL",
+        "QUAD:IN20:525:BCTRL",
+        "QUAD:IN20:425:BCTRL",
+    )
+)
 
 
 def _controls(row: torch.Tensor) -> torch.Tensor:
@@ -65,7 +72,7 @@ def test_transform_direction_of_a_chosen_input(tmp_path):
     got = src.true_sizes(_controls(row), row[[QE04]])[0]
     torch.testing.assert_close(got, lf.hand_sizes_m(parts, row), rtol=1e-9, atol=0)
     wrong = row.clone()
-    wrong[SOL1] = 0.48 / 0.51427 ** 2  # what the inverse factor would feed the network
+    wrong[SOL1] = 0.48 / 0.51427**2  # what the inverse factor would feed the network
     assert not torch.allclose(got, lf.hand_sizes_m(parts, wrong), rtol=1e-9, atol=0)
 
 
@@ -76,8 +83,9 @@ def test_fixed_inputs_at_their_defaults_and_overridden_by_pv_name(tmp_path):
     moved = make_lcls_nn_files(directory=tmp_path, relative_noise=0.0, fixed={"QUAD:IN20:425:BCTRL": -2.0}).source
     row = lf.defaults()
     row[QE01] = -2.0
-    torch.testing.assert_close(moved.true_sizes(_controls(row), row[[QE04]])[0], lf.hand_sizes_m(parts, row),
-                               rtol=1e-9, atol=0)
+    torch.testing.assert_close(
+        moved.true_sizes(_controls(row), row[[QE04]])[0], lf.hand_sizes_m(parts, row), rtol=1e-9, atol=0
+    )
     with pytest.raises(LumeModelError(), match=r"fixed.CAMR:IN20:186:R_DIST=400.*read_only.*423.868"):
         make_lcls_nn_files(directory=tmp_path, fixed={"CAMR:IN20:186:R_DIST": 400.0})
     with pytest.raises(LumeModelError(), match=r"fixed.QUAD:IN20:425:BCTRL=0.*value_range \[-7.55976, -1.08076\] kG"):
@@ -100,8 +108,11 @@ def test_scan_range_is_inside_the_scan_quads_value_range(tmp_path):
 
 def test_a_control_bound_outside_the_value_range_is_refused(tmp_path):
     lf.write_published_format(tmp_path)
-    with pytest.raises(LumeModelError(), match=r"control SOL1 bounds \[0.3, 0.48\] kG m: outside the value_range "
-                                             r"\[0.37741, 0.49838\] kG\*m of model input SOLN:IN20:121:BCTRL"):
+    with pytest.raises(
+        LumeModelError(),
+        match=r"control SOL1 bounds \[0.3, 0.48\] kG m: outside the value_range "
+        r"\[0.37741, 0.49838\] kG\*m of model input SOLN:IN20:121:BCTRL",
+    ):
         make_lcls_nn_files(directory=tmp_path, control_bounds={"SOL1": (0.30, 0.48)})
 
 
@@ -140,8 +151,11 @@ def test_refuses_classes_outside_the_allow_list(tmp_path):
     from multipoint_emittance.beamline import load_beamline
 
     lf.write_published_format(tmp_path, network=lf.ParabolicBeam(load_beamline("lcls-otr2").optics()))
-    with pytest.raises(LumeModelError(), match=r"model.pt: could not be read with torch.load\(weights_only=True\): it holds lume_files.ParabolicBeam.*"
-                                             r"trust_pickles=True"):
+    with pytest.raises(
+        LumeModelError(),
+        match=r"model.pt: could not be read with torch.load\(weights_only=True\): it holds lume_files.ParabolicBeam.*"
+        r"trust_pickles=True",
+    ):
         make_lcls_nn_files(directory=tmp_path)
 
 
@@ -160,8 +174,9 @@ def test_a_model_written_by_lume_torch_itself(tmp_path):
     assert "input_pv_to_sim" not in text and "injector_model.pt" in text  # lume-torch's names, not the published
     src = make_lcls_nn_files(directory=tmp_path / "dumped" / "injector.yml", relative_noise=0.0).source
     row = lf.defaults()
-    torch.testing.assert_close(src.true_sizes(_controls(row), row[[QE04]])[0], lf.hand_sizes_m(parts, row),
-                               rtol=1e-9, atol=0)
+    torch.testing.assert_close(
+        src.true_sizes(_controls(row), row[[QE04]])[0], lf.hand_sizes_m(parts, row), rtol=1e-9, atol=0
+    )
 
 
 def test_ground_truth_is_the_noise_free_adaptive_scan_and_is_cached(tmp_path, monkeypatch):
@@ -177,9 +192,12 @@ def test_ground_truth_is_the_noise_free_adaptive_scan_and_is_cached(tmp_path, mo
     assert problem.optimum.value == pytest.approx(beam.true_emittance(0.4725), rel=1e-6)
     assert float(problem.optimum.controls[0]) == pytest.approx(0.4725)
     c = torch.tensor([[0.48, 0.01, -0.01], [0.465, 0.0, 0.0]], dtype=torch.float64)
-    torch.testing.assert_close(problem.true_objective(c), torch.tensor([beam.true_emittance(0.48),
-                                                                          beam.true_emittance(0.465)],
-                                                                         dtype=torch.float64), rtol=1e-6, atol=0)
+    torch.testing.assert_close(
+        problem.true_objective(c),
+        torch.tensor([beam.true_emittance(0.48), beam.true_emittance(0.465)], dtype=torch.float64),
+        rtol=1e-6,
+        atol=0,
+    )
     cached = list((tmp_path / "cache" / "lume-truth").glob("*.json"))
     assert len(cached) == 1 and "adaptive scan" in yaml.safe_load(cached[0].read_text())["definition"]
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pytest
 import torch
-
 from multipoint_emittance.simulator import LCLS, InjectorOptics, stored_optimum
 from multipoint_emittance.simulator.nn_truth import brute_force_minimum, procedural_objective, stored_truth
 from multipoint_emittance.simulator.surrogate import Surrogate, bundled_path, lcls_surrogate_source

@@ -37,12 +37,18 @@ def cache(tmp_path, monkeypatch):
 
 
 def test_a_scan_range_beyond_the_value_range_is_refused_naming_input_range_and_request(files):
-    with pytest.raises(LumeModelError, match=r"scan_range_kg \[-6, 0\] kG: outside the value_range "
-                                             r"\[-7.55793, -1.08003\] kG of model input QUAD:IN20:525:BCTRL .*"
-                                             r"allow_outside_value_range=true"):
+    with pytest.raises(
+        LumeModelError,
+        match=r"scan_range_kg \[-6, 0\] kG: outside the value_range "
+        r"\[-7.55793, -1.08003\] kG of model input QUAD:IN20:525:BCTRL .*"
+        r"allow_outside_value_range=true",
+    ):
         make_lcls_nn_files(directory=files, scan_range_kg=(-6, 0))
-    with pytest.raises(LumeModelError, match=r"scan_range_kg \[-9, -2\] kG: outside the setting range \[-8, 2\] kG "
-                                             r"of scan quad Q525 in beamline 'lcls-otr2'"):
+    with pytest.raises(
+        LumeModelError,
+        match=r"scan_range_kg \[-9, -2\] kG: outside the setting range \[-8, 2\] kG "
+        r"of scan quad Q525 in beamline 'lcls-otr2'",
+    ):
         make_lcls_nn_files(directory=files, scan_range_kg=(-9, -2), allow_outside_value_range=True)
     with pytest.raises(LumeModelError, match=r"scan_range_kg=\[-2.0, -4.0\]: expected \[lower, upper\]"):
         make_lcls_nn_files(directory=files, scan_range_kg=(-2, -4))
@@ -53,8 +59,10 @@ def test_the_opt_in_scans_the_papers_range_and_names_every_input_outside_its_val
         warnings.simplefilter("always")
         problem = make_lcls_nn_files(directory=files, scan_range_kg=(-6, 0), allow_outside_value_range=True)
     said = [str(w.message) for w in caught if issubclass(w.category, ExtrapolationWarning)]
-    line = ("model input QUAD:IN20:525:BCTRL used over [-6, 0] kG, outside its value_range [-7.55793, -1.08003] kG "
-            "(allow_outside_value_range): the network extrapolates there")
+    line = (
+        "model input QUAD:IN20:525:BCTRL used over [-6, 0] kG, outside its value_range [-7.55793, -1.08003] kG "
+        "(allow_outside_value_range): the network extrapolates there"
+    )
     assert said == [line]  # the scan quad, the only input outside; once
     assert problem.describe()["lume"]["outside_value_range"] == [line]  # and in the run's record
     assert problem.domain.measurement_bounds[:, 0].tolist() == [-6.0, 0.0]
@@ -77,8 +85,9 @@ def test_a_scan_range_inside_the_value_range_needs_no_opt_in_and_says_nothing(fi
 def test_ground_truth_gives_the_network_truth_next_to_the_procedures(files, cache):
     """The extra truth 'network' is the network's own sqrt(eps_nx eps_ny): the closed form's to the network's
     accuracy, and its optimum the closed form's minimum (a grid of 21 would miss it by a grid step)."""
-    problem = make_lcls_nn_files(directory=files, relative_noise=0.1, ground_truth=True, scan_range_kg=(-6, 0),
-                                 allow_outside_value_range=True)
+    problem = make_lcls_nn_files(
+        directory=files, relative_noise=0.1, ground_truth=True, scan_range_kg=(-6, 0), allow_outside_value_range=True
+    )
     assert problem.capabilities.true_objective and problem.optimum is not None  # the procedure's, as before
     truth = problem.extra_truth("network")
     assert [t.name for t in problem.capabilities.extra_truths] == ["network"]
@@ -110,8 +119,11 @@ def test_the_minimum_is_a_grid_then_a_refinement_and_is_deterministic(files):
 
 def test_without_emittance_outputs_in_the_map_nothing_changes(files, cache, tmp_path):
     sizes_only = tmp_path / "sizes-only.yaml"
-    sizes_only.write_text(yaml.safe_dump(dict(beamline="lcls-otr2", scan_quad=QE04,
-                                              sizes=dict(x="OTRS:IN20:571:XRMS", y="OTRS:IN20:571:YRMS"))))
+    sizes_only.write_text(
+        yaml.safe_dump(
+            dict(beamline="lcls-otr2", scan_quad=QE04, sizes=dict(x="OTRS:IN20:571:XRMS", y="OTRS:IN20:571:YRMS"))
+        )
+    )
     paper = dict(scan_range_kg=(-6, 0), allow_outside_value_range=True)  # the procedure needs both waists
     plain = make_lcls_nn_files(directory=files, map=str(sizes_only), ground_truth=True, **paper)
     assert plain.capabilities.extra_truths == () and plain.source.injector.emittance_outputs is None
@@ -126,9 +138,19 @@ def test_without_emittance_outputs_in_the_map_nothing_changes(files, cache, tmp_
 
 def test_a_map_naming_emittance_outputs_the_model_lacks_is_refused(files, tmp_path):
     bad = tmp_path / "bad.yaml"
-    bad.write_text(yaml.safe_dump(dict(beamline="lcls-otr2", scan_quad=QE04,
-                                       sizes=dict(x="OTRS:IN20:571:XRMS", y="OTRS:IN20:571:YRMS"),
-                                       emittance=dict(x="norm_emit_x", y="emit_y"))))
-    with pytest.raises(LumeModelError, match=r"map emittance.y='emit_y': not an output of the model; outputs: \[.*"
-                                             r"'norm_emit_y'.*\] \(a map without 'emittance' uses the sizes alone\)"):
+    bad.write_text(
+        yaml.safe_dump(
+            dict(
+                beamline="lcls-otr2",
+                scan_quad=QE04,
+                sizes=dict(x="OTRS:IN20:571:XRMS", y="OTRS:IN20:571:YRMS"),
+                emittance=dict(x="norm_emit_x", y="emit_y"),
+            )
+        )
+    )
+    with pytest.raises(
+        LumeModelError,
+        match=r"map emittance.y='emit_y': not an output of the model; outputs: \[.*"
+        r"'norm_emit_y'.*\] \(a map without 'emittance' uses the sizes alone\)",
+    ):
         make_lcls_nn_files(directory=files, map=str(bad))

@@ -4,13 +4,17 @@ from __future__ import annotations
 
 import pytest
 import torch
-
 from multipoint_emittance.simulator.problems import make_facet2_sim, make_lcls_nn, make_lcls_sim
 
 
-@pytest.mark.parametrize("factory, name", [(make_lcls_sim, "emittance-lcls-sim"),
-                                           (make_facet2_sim, "emittance-facet2-sim"),
-                                           (make_lcls_nn, "emittance-lcls-nn")])
+@pytest.mark.parametrize(
+    "factory, name",
+    [
+        (make_lcls_sim, "emittance-lcls-sim"),
+        (make_facet2_sim, "emittance-facet2-sim"),
+        (make_lcls_nn, "emittance-lcls-nn"),
+    ],
+)
 def test_problem_truth_and_measurement(factory, name):
     problem = factory(relative_noise=0.1, seed=4)
     assert problem.name == name
@@ -44,8 +48,9 @@ def test_beam_matrix_features_span_the_simulated_scan_exactly():
             assert s[0] * s[2] - s[1] ** 2 > 0
 
 
-@pytest.mark.parametrize("observable, relative, absolute", [("sigma", 0.1, None), ("sigma2", 0.2, None),
-                                                            ("log_sigma", None, 0.1)])
+@pytest.mark.parametrize(
+    "observable, relative, absolute", [("sigma", 0.1, None), ("sigma2", 0.2, None), ("log_sigma", None, 0.1)]
+)
 def test_known_relative_noise_becomes_each_observables_noise(observable, relative, absolute):
     problem = make_lcls_sim(observable=observable, relative_noise=0.1)
     if relative is None:

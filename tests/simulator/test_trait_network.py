@@ -18,7 +18,6 @@ import yaml
 pytest.importorskip("lume_torch")
 
 import lume_files as lf  # noqa: E402
-
 from multipoint_emittance.fit import fit_emittance  # noqa: E402
 from multipoint_emittance.simulator import trait_network as tn  # noqa: E402
 from multipoint_emittance.simulator.lume_model import LumeModelError  # noqa: E402
@@ -59,22 +58,30 @@ def test_the_files_are_in_the_published_format(network):
         assert var["default_value"] == pytest.approx(default, rel=1e-4) and var["value_range"] == pytest.approx(rng)
     assert {k: v["unit"] for k, v in cfg["output_variables"].items()} == dict(lf.OUTPUTS)
     assert (cfg["model"], cfg["input_transformers"], cfg["output_transformers"]) == (
-        "model.pt", ["input_pv_to_sim.pt", "input_sim_to_nn.pt"], ["output_sim_to_nn.pt", "output_pv_to_sim.pt"])
+        "model.pt",
+        ["input_pv_to_sim.pt", "input_sim_to_nn.pt"],
+        ["output_sim_to_nn.pt", "output_pv_to_sim.pt"],
+    )
     from multipoint_emittance.simulator.lume_model import SAFE_CLASSES
 
     with torch.serialization.safe_globals(SAFE_CLASSES):  # no code runs: the published files load so too
-        t = {n: torch.load(d / f"{n}.pt", weights_only=True) for n in
-             ("input_pv_to_sim", "input_sim_to_nn", "output_sim_to_nn", "output_pv_to_sim")}
+        t = {
+            n: torch.load(d / f"{n}.pt", weights_only=True)
+            for n in ("input_pv_to_sim", "input_sim_to_nn", "output_sim_to_nn", "output_pv_to_sim")
+        }
         model = torch.load(d / "model.pt", weights_only=True)
     assert [t[n].reverse for n in t] == [True, False, False, True]
-    assert t["input_pv_to_sim"].coefficient.dtype == torch.float32 and t["input_sim_to_nn"].coefficient.dtype == \
-        torch.float64
+    assert (
+        t["input_pv_to_sim"].coefficient.dtype == torch.float32
+        and t["input_sim_to_nn"].coefficient.dtype == torch.float64
+    )
     torch.testing.assert_close(t["input_pv_to_sim"].coefficient.reshape(-1).double(), lf.PV_TO_SIM, rtol=1e-6, atol=0)
     lo, width = lf.sim_minmax()  # min-max over each value_range in simulation units
     torch.testing.assert_close(t["input_sim_to_nn"].offset.reshape(-1), lo, rtol=1e-4, atol=1e-9)
     torch.testing.assert_close(t["input_sim_to_nn"].coefficient.reshape(-1), width, rtol=1e-4, atol=1e-9)
-    torch.testing.assert_close(t["output_pv_to_sim"].coefficient.reshape(-1).double(), lf.OUT_PV_TO_SIM, rtol=1e-6,
-                               atol=0)
+    torch.testing.assert_close(
+        t["output_pv_to_sim"].coefficient.reshape(-1).double(), lf.OUT_PV_TO_SIM, rtol=1e-6, atol=0
+    )
     assert isinstance(model, torch.nn.Sequential) and model[0].weight.dtype == torch.float64
 
 
@@ -137,8 +144,11 @@ def test_trait_a_the_x_waist_lies_beyond_the_upper_end_of_qe04s_value_range(netw
     assert (lo, hi) == pytest.approx((-7.55793, -1.08003))
     assert tuple(problem.domain.measurement_bounds[:, 0].tolist()) == pytest.approx((lo, hi))
     beyond, x_fit_fails, waist_in_paper_range = trait_a(problem)
-    assert min(beyond, x_fit_fails, waist_in_paper_range) >= 0.8 * N_CONTROLS, (beyond, x_fit_fails,
-                                                                                  waist_in_paper_range)
+    assert min(beyond, x_fit_fails, waist_in_paper_range) >= 0.8 * N_CONTROLS, (
+        beyond,
+        x_fit_fails,
+        waist_in_paper_range,
+    )
 
 
 def test_trait_b_sigma2_is_a_few_percent_off_a_parabola_in_q5(network):
@@ -177,8 +187,9 @@ def test_the_loader_reads_the_emittance_outputs_in_m_rad(network, tmp_path):
     d, _, problem = network
     c = paper_box_controls(5, seed=1)
     got = problem.source.injector.network_emittances(c)
-    raw = TorchModel(str(d / "model_config.yaml")).evaluate(problem.source.injector.input_dict(
-        c, torch.full((5,), -3.2184, dtype=torch.float64)))  # the scan quad at its default_value
+    raw = TorchModel(str(d / "model_config.yaml")).evaluate(
+        problem.source.injector.input_dict(c, torch.full((5,), -3.2184, dtype=torch.float64))
+    )  # the scan quad at its default_value
     raw = torch.stack([raw["norm_emit_x"].reshape(-1), raw["norm_emit_y"].reshape(-1)], -1).double()
     torch.testing.assert_close(got, raw, rtol=1e-12, atol=0)
     torch.testing.assert_close(got, tn.TraitBeam().own_emittance(c), rtol=0.05, atol=0)
@@ -189,8 +200,11 @@ def test_the_loader_reads_the_emittance_outputs_in_m_rad(network, tmp_path):
         cfg["output_variables"]["norm_emit_y"]["unit"] = unit
         (tmp_path / unit / "model_config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
         if factor is None:
-            with pytest.raises(LumeModelError, match=r"output norm_emit_y: unit 'um' \(length\) cannot be converted "
-                                                     r"to 'm rad' \(emittance\)"):
+            with pytest.raises(
+                LumeModelError,
+                match=r"output norm_emit_y: unit 'um' \(length\) cannot be converted "
+                r"to 'm rad' \(emittance\)",
+            ):
                 make_lcls_nn_files(directory=tmp_path / unit)
             continue
         other = make_lcls_nn_files(directory=tmp_path / unit).source.injector.network_emittances(c)

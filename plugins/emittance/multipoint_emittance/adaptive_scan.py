@@ -36,7 +36,6 @@ class WindowConfig(StrictConfig):
     min_width_kg: limits of the window; require_waist: a fit whose waist is not inside its data fails.
     """
 
-
     level: float = Field(default=2.0, gt=1.0)
     max_half_width_kg: float = Field(default=2.5, gt=0)
     min_width_kg: float = Field(default=1.0, gt=0)
@@ -106,8 +105,14 @@ def fit_into_bounds(centre: float, half: float, bounds: tuple[float, float], min
     return lo, lo + width
 
 
-def fine_window(q: np.ndarray, sig2: np.ndarray, bounds: tuple[float, float], level: float = 2.0,
-                max_half_width: float = 2.5, min_width: float = 1.0) -> tuple[float, float]:
+def fine_window(
+    q: np.ndarray,
+    sig2: np.ndarray,
+    bounds: tuple[float, float],
+    level: float = 2.0,
+    max_half_width: float = 2.5,
+    min_width: float = 1.0,
+) -> tuple[float, float]:
     """The fine-scan window ``(lo, hi)`` (kG) for one plane from a rough scan ``q (n,)``, ``sig2 (n,)`` (m^2).
 
     Convex parabola: between the two settings where it reaches ``level`` x its minimum (a real pair by
@@ -181,8 +186,11 @@ class _Recorder:
             return
         res = self.measure(np.array(todo))
         sig = torch.as_tensor(res.sigma, dtype=torch.float64).numpy().reshape(len(todo), 2)
-        err = (np.full_like(sig, np.nan) if res.sigma_err is None
-               else torch.as_tensor(res.sigma_err, dtype=torch.float64).numpy().reshape(len(todo), 2))
+        err = (
+            np.full_like(sig, np.nan)
+            if res.sigma_err is None
+            else torch.as_tensor(res.sigma_err, dtype=torch.float64).numpy().reshape(len(todo), 2)
+        )
         reasons = list(res.reasons) if res.reasons else [None] * len(todo)
         for i, q in enumerate(todo):
             self.q.append(q)
@@ -237,8 +245,10 @@ def adaptive_scan(measure: Measure, optics: ScanOptics, config: AdaptiveScanConf
             ok = np.isfinite(sig[:, j])
             if ok.sum() >= 1:
                 centre = float(q[ok][np.argmin(sig[ok, j])])
-                rec.request(_mirror_points(q[ok], centre, windows[p], cfg.reuse_tol_kg, cfg.max_symmetry_points),
-                            f"symmetry-{p}")
+                rec.request(
+                    _mirror_points(q[ok], centre, windows[p], cfg.reuse_tol_kg, cfg.max_symmetry_points),
+                    f"symmetry-{p}",
+                )
 
     regions = {p: (-np.inf, np.inf) for p in PLANES}
     for j, p in enumerate(PLANES):
@@ -262,8 +272,9 @@ def adaptive_scan(measure: Measure, optics: ScanOptics, config: AdaptiveScanConf
     have_err = np.isfinite(err)
     # points without an error: fit without weights if none has one, else drop them (never invent an error)
     fit_err = None if not have_err.any() else err
-    fit = fit_emittance(q, sig, fit_err, optics, use=use, require_waist=cfg.require_waist,
-                        max_relative_error=cfg.max_relative_error)
+    fit = fit_emittance(
+        q, sig, fit_err, optics, use=use, require_waist=cfg.require_waist, max_relative_error=cfg.max_relative_error
+    )
     if fit_err is not None and not have_err.all():
         fit.notes.append(f"{int((~have_err & np.isfinite(sig)).sum())} beam sizes without an error were not used")
     return AdaptiveScan(q, sig, err, rec.reasons, rec.steps, use, windows, fit)

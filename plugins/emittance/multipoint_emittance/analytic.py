@@ -21,9 +21,9 @@ from torch import Tensor
 
 from multipoint.contract.problem import KnownOptimum
 
-from .source import BeamSizes
-from .optics import ScanOptics
 from .fit import PLANES
+from .optics import ScanOptics
+from .source import BeamSizes
 
 
 class AnalyticBeam:
@@ -63,9 +63,13 @@ class AnalyticBeam:
         self.centre, self.width = t(centre), t(width)
         self.eps0, self.beta0, self.alpha0 = t(eps0), t(beta0), t(alpha0)
         self.growth, self.beta_slope, self.alpha_slope = t(growth), t(beta_slope), t(alpha_slope)
-        for name, v, shape in (("centre", self.centre, (dc,)), ("width", self.width, (dc,)),
-                               ("growth", self.growth, (2, dc)), ("beta_slope", self.beta_slope, (2, dc)),
-                               ("alpha_slope", self.alpha_slope, (2, dc))):
+        for name, v, shape in (
+            ("centre", self.centre, (dc,)),
+            ("width", self.width, (dc,)),
+            ("growth", self.growth, (2, dc)),
+            ("beta_slope", self.beta_slope, (2, dc)),
+            ("alpha_slope", self.alpha_slope, (2, dc)),
+        ):
             if tuple(v.shape) != shape:
                 raise ValueError(f"{name}: shape {tuple(v.shape)}, expected {shape} for {dc} controls")
         self.noise = float(noise)

@@ -21,9 +21,13 @@ from . import twiss as tw
 from .fit import _BMAG_GRID, PLANES
 from .optics import ScanOptics
 
-
-FIT_FAILURES = ("", "too few measurable points", "degenerate settings", "non-physical beam matrix",
-                "waist beyond the scan range")
+FIT_FAILURES = (
+    "",
+    "too few measurable points",
+    "degenerate settings",
+    "non-physical beam matrix",
+    "waist beyond the scan range",
+)
 """Why a plane's fit failed, by the code in :attr:`BatchedFit.failure` (0: it did not): fewer than three valid
 points; settings that do not determine the three beam-matrix elements; a fitted beam matrix that is not
 positive definite; (``require_waist``) a fitted sigma^2(q) that does not turn inside the data's range."""

@@ -143,8 +143,10 @@ class Beamline(FrozenConfig):
         """A copy whose scan range is cut to ``[lower, upper]`` kG (rough scan: 4 settings evenly over the cut)."""
         lo, hi = max(self.scan_quad.bounds_kg[0], lower), min(self.scan_quad.bounds_kg[1], upper)
         if not lo < hi:
-            raise BeamlineConfigError(f"beamline {self.name!r}: scan range {list(self.scan_quad.bounds_kg)} kG and "
-                                      f"[{lower:g}, {upper:g}] kG do not overlap")
+            raise BeamlineConfigError(
+                f"beamline {self.name!r}: scan range {list(self.scan_quad.bounds_kg)} kG and "
+                f"[{lower:g}, {upper:g}] kG do not overlap"
+            )
         if (lo, hi) == tuple(self.scan_quad.bounds_kg):
             return self
         data = self.model_dump()
@@ -160,8 +162,9 @@ class Beamline(FrozenConfig):
             quad_bounds_kg=tuple(self.scan_quad.bounds_kg),
             polarity=float(self.scan_quad.polarity),
             thin=thin,
-            design_twiss={p: (getattr(self.design_twiss, p).beta, getattr(self.design_twiss, p).alpha)
-                          for p in ("x", "y")},
+            design_twiss={
+                p: (getattr(self.design_twiss, p).beta, getattr(self.design_twiss, p).alpha) for p in ("x", "y")
+            },
             design_quad_kg=self.design_twiss.quad_kg,
         )
 

@@ -49,8 +49,10 @@ def _decode(path: Path) -> str:
         return raw.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
         line = raw[: exc.start].count(b"\n") + 1
-        raise ScanFileError(f"{path}, line {line}: byte 0x{raw[exc.start]:02x} at offset {exc.start} is not UTF-8; "
-                            "expected a UTF-8 (or ASCII) text CSV: save it as UTF-8") from None
+        raise ScanFileError(
+            f"{path}, line {line}: byte 0x{raw[exc.start]:02x} at offset {exc.start} is not UTF-8; "
+            "expected a UTF-8 (or ASCII) text CSV: save it as UTF-8"
+        ) from None
 
 
 def _header(path: Path, header: list[str]) -> list[int]:
@@ -62,8 +64,10 @@ def _header(path: Path, header: list[str]) -> list[int]:
     for c in COLUMNS:
         at = [i + 1 for i, h in enumerate(header) if h == c]
         if len(at) > 1:
-            raise ScanFileError(f"{path}: header: column {c!r} appears {len(at)} times (columns {at}); expected "
-                                "each column once (which one holds the data?)")
+            raise ScanFileError(
+                f"{path}: header: column {c!r} appears {len(at)} times (columns {at}); expected "
+                "each column once (which one holds the data?)"
+            )
     return [header.index(c) for c in COLUMNS]
 
 
@@ -148,16 +152,19 @@ def _parse_csv(path: Path, text: str, offset: int, n_fields: int, idx: list[int]
         rows = [r for r in chunk if _is_data(r)]
         bad = [k for k, r in enumerate(rows) if len(r) != n_fields]
         if bad:
-            raise ScanFileError(f"{path}, line {_line_of(text, first + bad[0])}: {len(rows[bad[0]])} fields, expected "
-                                f"{n_fields} as in the header")
+            raise ScanFileError(
+                f"{path}, line {_line_of(text, first + bad[0])}: {len(rows[bad[0]])} fields, expected "
+                f"{n_fields} as in the header"
+            )
         columns = list(zip(*rows)) or [()] * n_fields
         v = []
         for c, i in zip(COLUMNS, idx):
             x = _floats(columns[i])
             if x is None:
                 k = next(k for k, cell in enumerate(columns[i]) if _floats((cell,)) is None)
-                raise ScanFileError(f"{path}, line {_line_of(text, first + k)}, column {c}: {columns[i][k]!r} is not a "
-                                    "number")
+                raise ScanFileError(
+                    f"{path}, line {_line_of(text, first + k)}, column {c}: {columns[i][k]!r} is not a number"
+                )
             v.append(x)
         parts.append(np.stack(v, -1))
         first += len(rows)
@@ -176,8 +183,9 @@ def _line_of(text: str, k: int) -> int:
     return reader.line_num
 
 
-def read_scan_csv(path: str | Path, size_unit: str = "m",
-                  bounds_kg: tuple[float, float] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def read_scan_csv(
+    path: str | Path, size_unit: str = "m", bounds_kg: tuple[float, float] | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Read a quad scan: settings ``(n,)`` kG, sizes ``(n, 2)`` and errors ``(n, 2)`` in metres.
 
     Refused, naming the file, line and column: a file that is not UTF-8 text, a missing or repeated column,
@@ -204,8 +212,9 @@ def read_scan_csv(path: str | Path, size_unit: str = "m",
     checks = [(0, ~np.isfinite(q), "a finite setting in kG")]
     if bounds_kg is not None:
         lo, hi = bounds_kg
-        checks.append((0, (q < lo) | (q > hi), f"a setting inside the scan quad's range [{lo:g}, {hi:g}] kG of the "
-                                               "beamline"))
+        checks.append(
+            (0, (q < lo) | (q > hi), f"a setting inside the scan quad's range [{lo:g}, {hi:g}] kG of the beamline")
+        )
     # NaN compares False: a failed measurement passes
     checks += [(j, a[:, j] <= 0, "a positive value (or empty for a failed measurement)") for j in range(1, 5)]
     scale = UNITS[size_unit]
@@ -213,13 +222,19 @@ def read_scan_csv(path: str | Path, size_unit: str = "m",
     fits = [u for u, f in UNITS.items() if lo <= float(np.nanmedian(a[:, 1:3])) * f <= hi]
     hint = f"; the sizes fit --size-unit {fits[0]}" if fits and fits[0] != size_unit else ""
     for j in (1, 2):
-        checks.append((j, (a[:, j] * scale < lo) | (a[:, j] * scale > hi),
-                       f"a beam size between {lo:g} and {hi:g} m (read in {size_unit}{hint})"))
+        checks.append(
+            (
+                j,
+                (a[:, j] * scale < lo) | (a[:, j] * scale > hi),
+                f"a beam size between {lo:g} and {hi:g} m (read in {size_unit}{hint})",
+            )
+        )
     for j, bad, expected in checks:
         if bad.any():
             k = int(np.flatnonzero(bad)[0])
-            raise ScanFileError(f"{path}, line {_line_of(text, k)}, column {COLUMNS[j]}: {float(a[k, j])!r}, "
-                                f"expected {expected}")
+            raise ScanFileError(
+                f"{path}, line {_line_of(text, k)}, column {COLUMNS[j]}: {float(a[k, j])!r}, expected {expected}"
+            )
     return q, a[:, 1:3] * scale, a[:, 3:5] * scale
 
 
@@ -238,7 +253,9 @@ def format_fit(fit: EmittanceFit) -> str:
             f"[{f.n_points} points]"
         )
     if fit.ok:
-        lines.append(f"geometric mean eps_n = {fit.geometric_mean * 1e6:.4f} +- {fit.geometric_mean_err * 1e6:.4f} mm mrad")
+        lines.append(
+            f"geometric mean eps_n = {fit.geometric_mean * 1e6:.4f} +- {fit.geometric_mean_err * 1e6:.4f} mm mrad"
+        )
     else:
         lines.append(f"geometric mean: not available ({fit.reason})")
     lines += [f"note: {n}" for n in fit.notes]
@@ -263,8 +280,9 @@ def plot_scan(path: str | Path, q, sigma, sigma_err, fit: EmittanceFit, optics) 
         ax.errorbar(q, sigma[:, j] * 1e6, yerr=sigma_err[:, j] * 1e6, fmt="o", label="measured")
         f = fit.plane(p)
         if f.ok:
-            ax.plot(grid, fitted_sizes(f, grid, optics) * 1e6,
-                    label=f"fit: eps_n = {f.norm_emittance * 1e6:.3f} mm mrad")
+            ax.plot(
+                grid, fitted_sizes(f, grid, optics) * 1e6, label=f"fit: eps_n = {f.norm_emittance * 1e6:.3f} mm mrad"
+            )
         else:
             ax.set_title(f"{p}: fit failed: {f.reason}", fontsize=8)
         ax.set_xlabel("scan quad (kG)")
@@ -296,8 +314,9 @@ def add_fit_command(sub: argparse._SubParsersAction) -> None:
     """``emittance fit``."""
     p = sub.add_parser("fit", help="fit a measured quad scan (CSV) and print emittance, Twiss, bmag")
     p.add_argument("scan", help=f"CSV with columns {', '.join(COLUMNS)}")
-    p.add_argument("--beamline", required=True,
-                   help=f"configuration name ({', '.join(available_beamlines())}) or a YAML file")
+    p.add_argument(
+        "--beamline", required=True, help=f"configuration name ({', '.join(available_beamlines())}) or a YAML file"
+    )
     p.add_argument("--plot", help="write a PNG of the data, fits and fine-scan windows here")
     p.add_argument("--size-unit", choices=sorted(UNITS), default="m", help="unit of sizes and errors in the CSV")
     p.add_argument("--thin", action="store_true", help="thin-lens scan quad")
@@ -306,6 +325,7 @@ def add_fit_command(sub: argparse._SubParsersAction) -> None:
 
 def _machine_command(module: str, adder: str) -> Callable[[argparse._SubParsersAction], None]:
     """A hook adding a machine command (``adder`` of ``multipoint_emittance.machine.<module>``), if installed."""
+
     def add_command(sub: argparse._SubParsersAction) -> None:
         try:
             mod = importlib.import_module(f"multipoint_emittance.machine.{module}")
@@ -319,7 +339,10 @@ def _machine_command(module: str, adder: str) -> Callable[[argparse._SubParsersA
 
 
 COMMAND_HOOKS: list[Callable[[argparse._SubParsersAction], None]] = [
-    add_fit_command, _machine_command("ioc_cli", "add_ioc_command"), _machine_command("restore", "add_restore_command")]
+    add_fit_command,
+    _machine_command("ioc_cli", "add_ioc_command"),
+    _machine_command("restore", "add_restore_command"),
+]
 """Functions that add a subcommand to ``multipoint emittance``; append to add more."""
 
 

@@ -78,7 +78,8 @@ def _emit_calc():
     except ImportError as exc:  # pragma: no cover - exercised only without the extra
         raise CrosscheckUnavailable(
             "pyemittance is not installed: the cross-check needs the 'crosscheck' extra "
-            "(pip install -e '.[crosscheck]', which installs pyemittance==1.1.4)") from exc
+            "(pip install -e '.[crosscheck]', which installs pyemittance==1.1.4)"
+        ) from exc
     return EmitCalc
 
 
@@ -97,8 +98,7 @@ def pyemittance_beamline_info(optics: ScanOptics) -> dict:
         "energy": float(optics.energy_ev),
         "rMatx": [float(v) for row in optics.downstream["x"] for v in row],
         "rMaty": [float(v) for row in optics.downstream["y"] for v in row],
-        "Twiss0": [1e-6, 1e-6, float(twiss["x"][0]), float(twiss["y"][0]), float(twiss["x"][1]),
-                   float(twiss["y"][1])],
+        "Twiss0": [1e-6, 1e-6, float(twiss["x"][0]), float(twiss["y"][0]), float(twiss["x"][1]), float(twiss["y"][1])],
     }
 
 
@@ -161,9 +161,13 @@ def pyemittance_fit(q_kg, sigma, sigma_err, optics: ScanOptics, bmag: bool = Fal
             continue
         s11, s12, s22 = (float(raw[f"sigma_{i}"]) for i in (i11, i12, i22))
         planes[p] = PyEmittancePlane(
-            plane=p, ok=True,
-            norm_emittance=float(raw[f"norm_emit_{p}"]), norm_emittance_err=float(raw[f"norm_emit_{p}_err"]),
-            emittance=float(raw[f"emit_{p}"]), beta=float(raw[f"beta_{p}"]), alpha=float(raw[f"alpha_{p}"]),
+            plane=p,
+            ok=True,
+            norm_emittance=float(raw[f"norm_emit_{p}"]),
+            norm_emittance_err=float(raw[f"norm_emit_{p}_err"]),
+            emittance=float(raw[f"emit_{p}"]),
+            beta=float(raw[f"beta_{p}"]),
+            alpha=float(raw[f"alpha_{p}"]),
             beam_matrix=np.array([[s11, s12], [s12, s22]]),
             bmag=float(raw[f"screen_bmag{p}"]) if bmag else None,
         )

@@ -227,9 +227,17 @@ def _solve_normal(A: np.ndarray, y: np.ndarray, w: np.ndarray) -> tuple[np.ndarr
     det = c00 + b * c01 + c * c02
     full_rank = det > 1e-13
     rs = r / d / np.where(full_rank, det, 1.0)[..., None]
-    s = np.stack([c00 * rs[..., 0] + c01 * rs[..., 1] + c02 * rs[..., 2],
-                  c01 * rs[..., 0] + c11 * rs[..., 1] + c12 * rs[..., 2],
-                  c02 * rs[..., 0] + c12 * rs[..., 1] + c22 * rs[..., 2]], -1) / d
+    s = (
+        np.stack(
+            [
+                c00 * rs[..., 0] + c01 * rs[..., 1] + c02 * rs[..., 2],
+                c01 * rs[..., 0] + c11 * rs[..., 1] + c12 * rs[..., 2],
+                c02 * rs[..., 0] + c12 * rs[..., 1] + c22 * rs[..., 2],
+            ],
+            -1,
+        )
+        / d
+    )
     return s, full_rank
 
 
@@ -440,11 +448,22 @@ def _bootstrap_draws(A, s, rho, valid, waist_rows, optics, plane, n, seed) -> di
         sig = mu_f[a:b, None] * (1.0 + rho_f[a:b, None] * z)
         ok_pts = valid_f[a:b, None] & (sig > 0)
         Ab, At = A_f[a:b], np.swapaxes(A_f[a:b], -1, -2)
-        sb, rank = _fitted_weights_fit(sig, rho_f[a:b, None], ok_pts, lambda s_: np.matmul(s_, At),
-                                       lambda y_, w_: _solve_normal(Ab, y_, w_), _BOOTSTRAP_STEPS, None)
+        sb, rank = _fitted_weights_fit(
+            sig,
+            rho_f[a:b, None],
+            ok_pts,
+            lambda s_: np.matmul(s_, At),
+            lambda y_, w_: _solve_normal(Ab, y_, w_),
+            _BOOTSTRAP_STEPS,
+            None,
+        )
         t = tw.twiss(sb)
-        qty = dict(norm_emittance=optics.beta_gamma * t["emittance"], beta=t["beta"], alpha=t["alpha"],
-                   bmag=_bmag_values(sb, optics, plane))
+        qty = dict(
+            norm_emittance=optics.beta_gamma * t["emittance"],
+            beta=t["beta"],
+            alpha=t["alpha"],
+            bmag=_bmag_values(sb, optics, plane),
+        )
         failed = np.zeros(sb.shape[:-1], bool)
         for mask, _ in _failures(ok_pts, sb, rank, None if rows_f is None else rows_f[a:b, None]):
             failed |= mask
@@ -553,8 +572,15 @@ def fit_plane_arrays(
         s, cov, full_rank = _solve(A, y2, w)
     else:
         rho = relative_errors(sig, err, valid)
-        s, cov, full_rank = _fitted_weights_fit(sig, rho, valid, lambda s_: (A * s_[..., None, :]).sum(-1),
-                                                lambda y_, w_: _solve(A, y_, w_), _IRLS_MAX_STEPS, _IRLS_TOL)
+        s, cov, full_rank = _fitted_weights_fit(
+            sig,
+            rho,
+            valid,
+            lambda s_: (A * s_[..., None, :]).sum(-1),
+            lambda y_, w_: _solve(A, y_, w_),
+            _IRLS_MAX_STEPS,
+            _IRLS_TOL,
+        )
     full_rank &= n_valid >= 3
     fitted2 = (A * s[..., None, :]).sum(-1)
     if rho is None:  # residuals of sigma^2 in the fit's own weights
@@ -623,7 +649,9 @@ def combine_arrays(x: dict, y: dict) -> tuple[np.ndarray, np.ndarray]:
         d = np.sqrt(dx[..., :n] * dy[..., :n])
         both = np.isfinite(d)
         mean = _masked_mean(d)
-        root = np.sqrt(_masked_mean(np.where(both, dx[..., :n], np.nan)) * _masked_mean(np.where(both, dy[..., :n], np.nan)))
+        root = np.sqrt(
+            _masked_mean(np.where(both, dx[..., :n], np.nan)) * _masked_mean(np.where(both, dy[..., :n], np.nan))
+        )
         have = both.any(-1)
         g_c = g * root / mean
         g_c_err = _masked_quantile(np.abs(d - mean[..., None]), COVERAGE) * g_c / mean
@@ -647,8 +675,10 @@ def _check_args(q_kg, sigma, sigma_err, use) -> tuple[np.ndarray, np.ndarray, np
         raise ValueError(f"q_kg[{i}]={float(q[i])!r}: expected a finite setting in kG")
     if (sig <= 0).any():
         i, j = np.argwhere(sig <= 0)[0]
-        raise ValueError(f"sigma[{i}, {j}]={float(sig[i, j])!r}: expected a positive beam size in metres (or NaN "
-                         "for a failed measurement)")
+        raise ValueError(
+            f"sigma[{i}, {j}]={float(sig[i, j])!r}: expected a positive beam size in metres (or NaN "
+            "for a failed measurement)"
+        )
     err = None
     if sigma_err is not None:
         err = np.asarray(sigma_err, dtype=np.float64)
@@ -699,8 +729,9 @@ def fit_emittance(
     for j, p in enumerate(PLANES):
         sj = np.where(mask[:, j], sig[:, j], np.nan)
         ej = None if err is None else err[:, j]
-        arrays[p] = fit_plane_arrays(q, sj, ej, optics, p, require_waist, max_relative_error, weights, errors,
-                                     n_bootstrap, seed + j)
+        arrays[p] = fit_plane_arrays(
+            q, sj, ej, optics, p, require_waist, max_relative_error, weights, errors, n_bootstrap, seed + j
+        )
     planes = {p: _plane_from_arrays(p, a, err is None) for p, a in arrays.items()}
     g, g_err = combine_arrays(arrays["x"], arrays["y"])
     return _combine(planes["x"], planes["y"], float(g), float(g_err))
@@ -710,17 +741,26 @@ def _plane_from_arrays(plane: str, a: dict, from_residuals: bool) -> PlaneFit:
     arrays = ("beam_matrix", "covariance", "reason", "n_points", "norm_emittance_draws")
     scalars = {k: float(v) for k, v in a.items() if k not in arrays}
     draws = a["norm_emittance_draws"]
-    return PlaneFit(plane=plane, beam_matrix=np.asarray(a["beam_matrix"]), covariance=np.asarray(a["covariance"]),
-                    n_points=int(a["n_points"]), reason=a["reason"].item(), errors_from_residuals=from_residuals,
-                    norm_emittance_draws=None if draws is None else np.asarray(draws), **scalars)
+    return PlaneFit(
+        plane=plane,
+        beam_matrix=np.asarray(a["beam_matrix"]),
+        covariance=np.asarray(a["covariance"]),
+        n_points=int(a["n_points"]),
+        reason=a["reason"].item(),
+        errors_from_residuals=from_residuals,
+        norm_emittance_draws=None if draws is None else np.asarray(draws),
+        **scalars,
+    )
 
 
 def _combine(x: PlaneFit, y: PlaneFit, g: float, g_err: float) -> EmittanceFit:
     notes = ["errors estimated from the fit residuals (no beam-size errors given)"] if x.errors_from_residuals else []
     for p in (x, y):
         if p.ok and p.bootstrap_failed > 0.1:
-            notes.append(f"{p.plane}: {p.bootstrap_failed:.0%} of the bootstrap's refits failed: the scan barely "
-                         "determines the beam; the errors are rough")
+            notes.append(
+                f"{p.plane}: {p.bootstrap_failed:.0%} of the bootstrap's refits failed: the scan barely "
+                "determines the beam; the errors are rough"
+            )
     if not (x.ok and y.ok):
         why = "; ".join(f"{p.plane}: {p.reason}" for p in (x, y) if not p.ok)
         return EmittanceFit(x, y, float("nan"), float("nan"), why, notes)
@@ -729,6 +769,7 @@ def _combine(x: PlaneFit, y: PlaneFit, g: float, g_err: float) -> EmittanceFit:
 
 def combine_planes(x: PlaneFit, y: PlaneFit) -> EmittanceFit:
     """Both planes' fits as one :class:`EmittanceFit` (geometric mean as in :func:`combine_arrays`)."""
+
     def arrays(p: PlaneFit) -> dict:
         keys = ("norm_emittance", "norm_emittance_err", "norm_emittance_fitted")
         return {k: np.asarray(getattr(p, k)) for k in keys} | {"norm_emittance_draws": p.norm_emittance_draws}

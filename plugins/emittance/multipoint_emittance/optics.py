@@ -141,9 +141,7 @@ class ScanOptics:
 
     energy_ev: float
     quad_length: float
-    downstream: dict = field(
-        default_factory=lambda: {"x": ((1.0, 0.0), (0.0, 1.0)), "y": ((1.0, 0.0), (0.0, 1.0))}
-    )
+    downstream: dict = field(default_factory=lambda: {"x": ((1.0, 0.0), (0.0, 1.0)), "y": ((1.0, 0.0), (0.0, 1.0))})
     quad_bounds_kg: tuple[float, float] = (-10.0, 10.0)
     polarity: float = 1.0
     thin: bool = False

@@ -5,7 +5,8 @@ bounds from the beamline). Observables are the squared sizes ``("sigma_x^2", "si
 default, ``observable="sigma2"``: smooth in the scan quad, no cusp at the waist; with a known relative size
 error the model weights each point by it), the sizes ``("sigma_x", "sigma_y")`` in metres
 (``observable="sigma"``), or ``log(sigma / 1 m)`` (``observable="log_sigma"``: a relative noise becomes
-constant). ``bench/results/NOTES.md`` has the measurements behind the default. ``measure`` asks the source; ``query_objective``
+constant). ``bench/results/NOTES.md`` has the measurements behind the default. ``measure`` asks the source;
+``query_objective``
 runs the machine-side adaptive scan on the source (what a black-box baseline pays, about 18 beam sizes);
 the virtual objective is :class:`~multipoint_emittance.virtual_emittance.VirtualEmittance`.
 
@@ -20,20 +21,24 @@ argument's, else the source's). A machine adapter is neither.
 from __future__ import annotations
 
 import math
-
 from typing import Sequence
 
 import numpy as np
 import torch
-from torch import Tensor
-
 from pydantic import Field
+from torch import Tensor
 
 from multipoint.common.config import StrictConfig
 from multipoint.common.seeding import MeasurementContext
 from multipoint.contract.domain import JointDomain, Variable, control, measurement
-from multipoint.contract.problem import (Capabilities, KnownOptimum, Measurements, MultipointProblem, ObjectiveDisplay,
-                                ObjectiveQuery)
+from multipoint.contract.problem import (
+    Capabilities,
+    KnownOptimum,
+    Measurements,
+    MultipointProblem,
+    ObjectiveDisplay,
+    ObjectiveQuery,
+)
 from multipoint.contract.virtual import MinimiserConfig
 
 from .adaptive_scan import AdaptiveScanConfig, adaptive_scan
@@ -45,32 +50,52 @@ from .virtual_emittance import Objective, Observable, VirtualEmittance, VirtualS
 DEFAULT_RELATIVE_NOISE = 0.1
 """Relative rms error of one beam-size measurement assumed when neither the caller nor the source gives one."""
 
-OBSERVABLES = {"sigma": ("sigma_x", "sigma_y"), "sigma2": ("sigma_x^2", "sigma_y^2"),
-               "log_sigma": ("log_sigma_x", "log_sigma_y")}
+OBSERVABLES = {
+    "sigma": ("sigma_x", "sigma_y"),
+    "sigma2": ("sigma_x^2", "sigma_y^2"),
+    "log_sigma": ("log_sigma_x", "log_sigma_y"),
+}
 
 
 class EmittanceOptions(StrictConfig):
     """The options every registered emittance problem takes (``-o KEY=VALUE``): the JSON-ready arguments of
     :class:`EmittanceProblem` (the beamline, the source and the controls are the factory's own)."""
 
-    observable: Observable = Field("sigma2", description="what the model learns: the squared sizes 'sigma2' "
-                                   "(m^2), the sizes 'sigma' (m) or 'log_sigma'")
-    objective: Objective = Field("emittance", description="'emittance': the geometric mean of the normalised "
-                                 "emittances; 'emittance_bmag': each times its plane's bmag")
-    virtual: VirtualScanConfig = Field(default_factory=VirtualScanConfig,
-                                       description="the virtual scan run on the posterior samples")
-    adaptive: AdaptiveScanConfig = Field(default_factory=AdaptiveScanConfig,
-                                         description="the machine-side adaptive scan of a full query (baselines)")
-    minimiser: MinimiserConfig = Field(default_factory=MinimiserConfig,
-                                       description="how the virtual emittance is minimised over the controls")
-    failure_penalty: float | None = Field(None, description="objective of a failed virtual fit (None: left out of "
-                                          "the argmin)")
-    max_relative_error: float | None = Field(0.7, gt=0, description="machine-side fits with a larger relative "
-                                             "emittance error fail (the paper: 0.7); None: no limit")
-    noise_std: tuple[float, float] | None = Field(None, description="known measurement noise per observable, in "
-                                                  "its units (None: from relative_noise)")
-    relative_noise: float | None = Field(None, gt=0, description="relative error of one beam-size measurement "
-                                         "the model assumes (0.1: 10%); None: the source's, else 0.1")
+    observable: Observable = Field(
+        "sigma2",
+        description="what the model learns: the squared sizes 'sigma2' (m^2), the sizes 'sigma' (m) or 'log_sigma'",
+    )
+    objective: Objective = Field(
+        "emittance",
+        description="'emittance': the geometric mean of the normalised "
+        "emittances; 'emittance_bmag': each times its plane's bmag",
+    )
+    virtual: VirtualScanConfig = Field(
+        default_factory=VirtualScanConfig, description="the virtual scan run on the posterior samples"
+    )
+    adaptive: AdaptiveScanConfig = Field(
+        default_factory=AdaptiveScanConfig, description="the machine-side adaptive scan of a full query (baselines)"
+    )
+    minimiser: MinimiserConfig = Field(
+        default_factory=MinimiserConfig, description="how the virtual emittance is minimised over the controls"
+    )
+    failure_penalty: float | None = Field(
+        None, description="objective of a failed virtual fit (None: left out of the argmin)"
+    )
+    max_relative_error: float | None = Field(
+        0.7,
+        gt=0,
+        description="machine-side fits with a larger relative emittance error fail (the paper: 0.7); None: no limit",
+    )
+    noise_std: tuple[float, float] | None = Field(
+        None, description="known measurement noise per observable, in its units (None: from relative_noise)"
+    )
+    relative_noise: float | None = Field(
+        None,
+        gt=0,
+        description="relative error of one beam-size measurement "
+        "the model assumes (0.1: 10%); None: the source's, else 0.1",
+    )
     thin: bool = Field(False, description="thin-lens scan quad instead of the thick-lens matrices")
 
     def problem_arguments(self, exclude: Sequence[str] = ()) -> dict:
@@ -94,7 +119,8 @@ class EmittanceProblem(MultipointProblem):
             paper ignored emittances above 70% uncertainty).
         noise_std: ``(2,)`` measurement noise per observable, if known; optimum: the known optimum.
         relative_noise: the relative error of one beam-size measurement (0.1: 10%); default: the source's
-            ``relative_noise`` if it is a :class:`SimulatedSource` with noise, else :data:`DEFAULT_RELATIVE_NOISE` (a machine: the
+            ``relative_noise`` if it is a :class:`SimulatedSource` with noise, else :data:`DEFAULT_RELATIVE_NOISE` (a
+            machine: the
             model's noise prior, as the paper's noise level estimated offline). It sets the problem's noise per
             observable: ``relative_noise_std`` = r for sigma, 2 r for sigma^2 (first order), and ``noise_std``
             = r for log(sigma), whose noise is then constant. A model with ``noise="learned"`` ignores it.
@@ -160,13 +186,18 @@ class EmittanceProblem(MultipointProblem):
         if optimum is not None and not isinstance(optimum, KnownOptimum):  # e.g. a simulator's InjectorOptimum
             optimum = KnownOptimum(torch.as_tensor(optimum.controls, dtype=torch.float64), float(optimum.value))
         self.capabilities = Capabilities(
-            optimum=optimum, true_objective=truth, noise_std=noise, relative_noise_std=relative_std,
+            optimum=optimum,
+            true_objective=truth,
+            noise_std=noise,
+            relative_noise_std=relative_std,
             # sigma^2 at the screen is linear in the beam matrix at the scan quad: a model can use that exactly
             measurement_features=self.beam_matrix_features if observable == "sigma2" else None,
-            noise_seed=source.seed if self.simulated else None)
+            noise_seed=source.seed if self.simulated else None,
+        )
         # normalised emittances (m rad) read in µm (mm mrad), as at the console
         self.objective_display = ObjectiveDisplay(
-            "emittance" if objective == "emittance" else "emittance x bmag", "µm", 1e6)
+            "emittance" if objective == "emittance" else "emittance x bmag", "µm", 1e6
+        )
 
     def _variable(self, c: str | Variable) -> Variable:
         if isinstance(c, Variable):
@@ -175,7 +206,9 @@ class EmittanceProblem(MultipointProblem):
             if cv.name == c:
                 return control(cv.name, cv.lower, cv.upper, cv.unit)
         known = [cv.name for cv in self.beamline.controls]
-        raise ValueError(f"controls: {c!r} is not a control of beamline {self.beamline.name!r}; expected one of {known}")
+        raise ValueError(
+            f"controls: {c!r} is not a control of beamline {self.beamline.name!r}; expected one of {known}"
+        )
 
     def beam_matrix_features(self, settings: Tensor) -> Tensor:
         """Features ``(..., 2, 3)`` of sigma_x^2, sigma_y^2 at scan-quad settings ``settings (..., 1)`` (kG).
@@ -275,13 +308,10 @@ class EmittanceProblem(MultipointProblem):
 
     def describe(self) -> dict:
         out = super().describe()
-        out.update(beamline=self.beamline.name, objective=self.virtual_objective.objective,
-                   observable=self.observable)
+        out.update(beamline=self.beamline.name, objective=self.virtual_objective.objective, observable=self.observable)
         return out
 
 
 def make_emittance_problem(beamline: Beamline | str, source: BeamSizeSource, **kwargs) -> EmittanceProblem:
     """Factory: an :class:`EmittanceProblem` (see its arguments)."""
     return EmittanceProblem(beamline, source, **kwargs)
-
-

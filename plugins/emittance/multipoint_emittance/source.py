@@ -58,8 +58,7 @@ class SimulatedSource(BeamSizeSource, Protocol):
     relative_noise: float
     seed: int
 
-    def beam_sizes(self, controls: Tensor, quad_kg: Tensor, generator: torch.Generator | None = None) -> BeamSizes:
-        ...
+    def beam_sizes(self, controls: Tensor, quad_kg: Tensor, generator: torch.Generator | None = None) -> BeamSizes: ...
 
 
 @runtime_checkable
@@ -73,5 +72,4 @@ class GroundTruthSource(Protocol):
 
     optimum: object
 
-    def true_beam_matrices(self, controls: Tensor) -> Tensor:
-        ...
+    def true_beam_matrices(self, controls: Tensor) -> Tensor: ...

@@ -51,12 +51,17 @@ class VirtualScanConfig(WindowConfig):
     fit_on: Literal["window", "all"] = "window"
     weighting: Literal["relative", "uniform"] = "relative"
     path: Literal["fit", "all"] = Field(
-        default="fit", description="execution path given to the EIG: 'fit' the window points the fit uses "
-        "(a cropped path: measurements go where the emittance is decided), 'all' the rough scan too")
+        default="fit",
+        description="execution path given to the EIG: 'fit' the window points the fit uses "
+        "(a cropped path: measurements go where the emittance is decided), 'all' the rough scan too",
+    )
     interpolation_grid: int | None = Field(
-        default=64, ge=4, description="dense quad grid the samples are evaluated on, then interpolated at the "
+        default=64,
+        ge=4,
+        description="dense quad grid the samples are evaluated on, then interpolated at the "
         "scan's settings (fast; 64 moves the samples' minimisers by ~1e-7 of the control range from 256); None "
-        "evaluates every setting exactly")
+        "evaluates every setting exactly",
+    )
 
 
 class VirtualEmittance(ScanObjective):
@@ -143,8 +148,9 @@ class VirtualEmittance(ScanObjective):
         base = torch.where(m > 0, m, ymin)
         hw = torch.sqrt(torch.clamp((cfg.level * base - m) / a_safe, min=1e-12))
         centre = torch.where(convex, mid + span * vertex, q[imin])
-        half = torch.where(convex, torch.clamp(span * hw, max=cfg.max_half_width_kg),
-                           torch.full_like(hw, cfg.max_half_width_kg))
+        half = torch.where(
+            convex, torch.clamp(span * hw, max=cfg.max_half_width_kg), torch.full_like(hw, cfg.max_half_width_kg)
+        )
         width = torch.clamp(2 * half, min=cfg.min_width_kg, max=hi_b - lo_b)
         lo = torch.minimum(torch.clamp(centre - width / 2, min=lo_b), hi_b - width)
         return lo, lo + width
@@ -156,8 +162,9 @@ class VirtualEmittance(ScanObjective):
         """
         return self.scan_with_fit(f, controls)[2]
 
-    def scan_with_fit(self, f: FunctionBatch, controls: Tensor, with_errors: bool = False
-                      ) -> tuple[Tensor, BatchedFit, ScanResult]:
+    def scan_with_fit(
+        self, f: FunctionBatch, controls: Tensor, with_errors: bool = False
+    ) -> tuple[Tensor, BatchedFit, ScanResult]:
         """As :meth:`scan`, also returning the :class:`BatchedFit` (errors assume 1/std weights if asked)."""
         cfg = self.config
         S, (S1, C, _) = f.n_samples, controls.shape
@@ -190,6 +197,7 @@ class VirtualEmittance(ScanObjective):
 
                 def pts() -> Tensor:  # noqa: F811 - the cropped path replaces the full one
                     return query.points(q1)
+
             if cfg.fit_on == "all":
                 q_fit = torch.cat([q0.expand(S, C, -1), qw.reshape(S, C, -1)], -1)
                 sig2_fit = self._sig2(torch.cat([obs0, obs1], 2))
@@ -202,13 +210,19 @@ class VirtualEmittance(ScanObjective):
             # constant relative noise in sigma: std(sigma^2) is proportional to sigma^2
             mag = sig2_fit.detach().abs()
             inv_std = 1.0 / (mag + 1e-3 * mag.mean(-2, keepdim=True) + 1e-300)
-        fit = fit_batched(q_fit, sig2_fit, self.optics, inv_std=inv_std, require_waist=cfg.require_waist,
-                          with_bmag=self.objective == "emittance_bmag", with_errors=with_errors)
+        fit = fit_batched(
+            q_fit,
+            sig2_fit,
+            self.optics,
+            inv_std=inv_std,
+            require_waist=cfg.require_waist,
+            with_bmag=self.objective == "emittance_bmag",
+            with_errors=with_errors,
+        )
         values = self.values_from_fit(fit)
         return values, fit, ScanResult(values, pts, obs, self._failures(values, fit))
 
-    failure_reasons = ("",) + tuple(f"{p}: {r}" for p in "xy" for r in FIT_FAILURES[1:]) + (
-        "bmag not computed",)
+    failure_reasons = ("",) + tuple(f"{p}: {r}" for p in "xy" for r in FIT_FAILURES[1:]) + ("bmag not computed",)
 
     def _failures(self, values: Tensor, fit: BatchedFit) -> Tensor:
         """Why each scan ``(S, C)`` gave no value: an index into :attr:`failure_reasons` (x's reason first)."""
@@ -227,7 +241,9 @@ class VirtualEmittance(ScanObjective):
             one = torch.ones_like(fit.bmag)
             eff = torch.where(ok, fit.norm_emittance, one) * torch.where(ok, fit.bmag, one)
             both = ok.all(-1)
-            values = torch.where(both, torch.sqrt(eff[..., 0] * eff[..., 1]), torch.full_like(eff[..., 0], float("nan")))
+            values = torch.where(
+                both, torch.sqrt(eff[..., 0] * eff[..., 1]), torch.full_like(eff[..., 0], float("nan"))
+            )
         if self.failure_penalty is not None:
             values = torch.where(torch.isfinite(values), values, torch.full_like(values, self.failure_penalty))
         return values

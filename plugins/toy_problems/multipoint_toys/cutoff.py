@@ -28,8 +28,8 @@ from torch import Tensor
 
 from multipoint import Measurements, ScanObjective
 from multipoint.common.config import StrictConfig
-from multipoint.contract.options import problem_factory
 from multipoint.common.seeding import MeasurementContext
+from multipoint.contract.options import problem_factory
 
 from .common import weighted_quadratic_fit
 from .parabola import ToyParabola
@@ -49,15 +49,23 @@ def finite_rows_invariant(z: Tensor, size: Tensor) -> Tensor:
     A, B, C = weighted_quadratic_fit(z, w, torch.where(ok_row, y, torch.zeros_like(y))).unbind(-1)
     disc = 4 * A * C - B * B
     ok = (A > 0) & (disc > 0) & (ok_row.sum(-1) >= 3)
-    return torch.where(ok, torch.sqrt(torch.where(ok, disc, torch.ones_like(disc))) / 2,
-                       torch.full_like(disc, float("nan")))
+    return torch.where(
+        ok, torch.sqrt(torch.where(ok, disc, torch.ones_like(disc))) / 2, torch.full_like(disc, float("nan"))
+    )
 
 
 class ToyCutoff(ToyParabola):
     """See the module docstring."""
 
-    def __init__(self, noise_std: float = 0.02, seed: int = 0, scan_points: int = 13, cutoff_at_0: float = 1.8,
-                 cutoff_slope: float = 1.2, known_constraint: bool = False):
+    def __init__(
+        self,
+        noise_std: float = 0.02,
+        seed: int = 0,
+        scan_points: int = 13,
+        cutoff_at_0: float = 1.8,
+        cutoff_slope: float = 1.2,
+        known_constraint: bool = False,
+    ):
         super().__init__(2, noise_std, seed, scan_points)
         self.name = "toy-cutoff"
         self.cutoff_at_0, self.cutoff_slope = float(cutoff_at_0), float(cutoff_slope)
@@ -83,7 +91,7 @@ class ToyCutoff(ToyParabola):
         """Noisy sizes at joint points ``(n, 3)``; NaN with the reason above the cutoff."""
         points = self.domain.check_points(torch.as_tensor(points, dtype=torch.float64))
         res = super().measure(points, context)  # the noise is drawn for every row: the stream does not depend
-        ok = self.feasible(points)              # on where the cutoff lies
+        ok = self.feasible(points)  # on where the cutoff lies
         values = torch.where(ok[:, None], res.values, torch.full_like(res.values, float("nan")))
         return Measurements(values, [None if bool(o) else REASON for o in ok])
 
@@ -96,12 +104,21 @@ class CutoffOptions(StrictConfig):
     scan_points: int = Field(13, ge=3, description="settings of z per scan of the virtual objective")
     cutoff_at_0: float = Field(1.8, description="the highest measurable z at x1 = 0")
     cutoff_slope: float = Field(1.2, description="how far the cutoff moves down per unit of x1")
-    known_constraint: bool = Field(False, description="declare the cutoff in closed form (Capabilities.feasible) "
-                                   "instead of learning it from the failures")
+    known_constraint: bool = Field(
+        False,
+        description="declare the cutoff in closed form (Capabilities.feasible) "
+        "instead of learning it from the failures",
+    )
 
 
 @problem_factory(CutoffOptions)
 def make_problem(options: CutoffOptions) -> ToyCutoff:
     """``toy-cutoff``: toy-parabola whose upper sweep gives no signal in 20% of the domain (optimum known)."""
-    return ToyCutoff(options.noise_std, options.seed, options.scan_points, options.cutoff_at_0,
-                     options.cutoff_slope, options.known_constraint)
+    return ToyCutoff(
+        options.noise_std,
+        options.seed,
+        options.scan_points,
+        options.cutoff_at_0,
+        options.cutoff_slope,
+        options.known_constraint,
+    )

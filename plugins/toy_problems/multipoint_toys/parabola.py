@@ -22,11 +22,19 @@ import torch
 from pydantic import Field
 from torch import Tensor
 
-from multipoint import (Capabilities, JointDomain, KnownOptimum, Measurements, MultipointProblem, ScanObjective, control,
-                        measurement)
+from multipoint import (
+    Capabilities,
+    JointDomain,
+    KnownOptimum,
+    Measurements,
+    MultipointProblem,
+    ScanObjective,
+    control,
+    measurement,
+)
 from multipoint.common.config import StrictConfig
-from multipoint.contract.options import problem_factory
 from multipoint.common.seeding import MeasurementContext
+from multipoint.contract.options import problem_factory
 
 from .common import NoisyMeasurements, weighted_quadratic_fit
 
@@ -47,7 +55,9 @@ def parabola_invariant(z: Tensor, size: Tensor) -> Tensor:
     A, B, C = weighted_quadratic_fit(z, torch.ones_like(z), y).unbind(-1)
     disc = 4 * A * C - B * B
     ok = (A > 0) & (disc > 0)
-    return torch.where(ok, torch.sqrt(torch.where(ok, disc, torch.ones_like(disc))) / 2, torch.full_like(disc, float("nan")))
+    return torch.where(
+        ok, torch.sqrt(torch.where(ok, disc, torch.ones_like(disc))) / 2, torch.full_like(disc, float("nan"))
+    )
 
 
 class ToyParabola(MultipointProblem):
@@ -63,8 +73,12 @@ class ToyParabola(MultipointProblem):
         self.observable_names = ("size",)
         self._noise = NoisyMeasurements(noise_std)
         self.x_star = torch.tensor(X_STAR[:k], dtype=torch.float64)
-        self.capabilities = Capabilities(optimum=KnownOptimum(self.x_star.clone(), math.sqrt(C0)), true_objective=True,
-                                         noise_std=[noise_std], noise_seed=int(seed))
+        self.capabilities = Capabilities(
+            optimum=KnownOptimum(self.x_star.clone(), math.sqrt(C0)),
+            true_objective=True,
+            noise_std=[noise_std],
+            noise_seed=int(seed),
+        )
         self.virtual_objective = ScanObjective(self.domain, parabola_invariant, points_per_dim=scan_points)
 
     def _a_c_z0(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:

@@ -31,11 +31,19 @@ import torch
 from pydantic import Field
 from torch import Tensor
 
-from multipoint import (Capabilities, JointDomain, KnownOptimum, Measurements, MultipointProblem, ScanObjective, control,
-                        measurement)
+from multipoint import (
+    Capabilities,
+    JointDomain,
+    KnownOptimum,
+    Measurements,
+    MultipointProblem,
+    ScanObjective,
+    control,
+    measurement,
+)
 from multipoint.common.config import StrictConfig
-from multipoint.contract.options import problem_factory
 from multipoint.common.seeding import MeasurementContext
+from multipoint.contract.options import problem_factory
 
 from .common import NoisyMeasurements
 
@@ -57,17 +65,24 @@ class ToyPeak(MultipointProblem):
 
     def __init__(self, noise_std: float = 0.05, seed: int = 0, scan_points: int = 25):
         if (scan_points - 1) % 12:
-            raise ValueError(f"scan_points={scan_points!r}: expected 12 k + 1 (13, 25, 37, ...), so that the "
-                             f"optimum's line centre z = {Z_STAR} is a sweep setting")
+            raise ValueError(
+                f"scan_points={scan_points!r}: expected 12 k + 1 (13, 25, 37, ...), so that the "
+                f"optimum's line centre z = {Z_STAR} is a sweep setting"
+            )
         self.name = "toy-peak"
-        self.domain = JointDomain([control("x1", -1.0, 1.0), control("x2", -1.0, 1.0),
-                                   measurement("detuning", *Z_RANGE)])
+        self.domain = JointDomain(
+            [control("x1", -1.0, 1.0), control("x2", -1.0, 1.0), measurement("detuning", *Z_RANGE)]
+        )
         self.observable_names = ("signal",)
         self._noise = NoisyMeasurements(noise_std)
         self.x_star = torch.tensor(X_STAR, dtype=torch.float64)
         self.sweep = torch.linspace(*Z_RANGE, scan_points, dtype=torch.float64)
-        self.capabilities = Capabilities(optimum=KnownOptimum(self.x_star.clone(), BACKGROUND + A0), true_objective=True,
-                                         noise_std=[noise_std], noise_seed=int(seed))
+        self.capabilities = Capabilities(
+            optimum=KnownOptimum(self.x_star.clone(), BACKGROUND + A0),
+            true_objective=True,
+            noise_std=[noise_std],
+            noise_seed=int(seed),
+        )
         self.virtual_objective = ScanObjective(self.domain, sweep_maximum, grid=self.sweep.unsqueeze(-1))
 
     def height_and_centre(self, x: Tensor) -> tuple[Tensor, Tensor]:
@@ -102,8 +117,9 @@ class PeakOptions(StrictConfig):
 
     noise_std: float = Field(0.05, ge=0, description="std of the additive Gaussian noise on each reading")
     seed: int = Field(0, description="seed of the simulated measurement noise")
-    scan_points: int = Field(25, ge=13, description="detuning settings per sweep, 12 k + 1 (the optimum's line "
-                             "centre is one of them)")
+    scan_points: int = Field(
+        25, ge=13, description="detuning settings per sweep, 12 k + 1 (the optimum's line centre is one of them)"
+    )
 
 
 @problem_factory(PeakOptions)

@@ -27,8 +27,8 @@ import torch
 from torch import Tensor
 
 from multipoint import Measurements, ScanObjective
-from multipoint.contract.options import problem_factory
 from multipoint.common.seeding import MeasurementContext
+from multipoint.contract.options import problem_factory
 
 from .peak import X_STAR, PeakOptions, ToyPeak
 

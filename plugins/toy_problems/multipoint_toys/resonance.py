@@ -20,11 +20,19 @@ import torch
 from pydantic import Field
 from torch import Tensor
 
-from multipoint import (Capabilities, JointDomain, KnownOptimum, Measurements, MultipointProblem, ScanObjective, control,
-                        measurement)
+from multipoint import (
+    Capabilities,
+    JointDomain,
+    KnownOptimum,
+    Measurements,
+    MultipointProblem,
+    ScanObjective,
+    control,
+    measurement,
+)
 from multipoint.common.config import StrictConfig
-from multipoint.contract.options import problem_factory
 from multipoint.common.seeding import MeasurementContext
+from multipoint.contract.options import problem_factory
 
 from .common import NoisyMeasurements, weighted_quadratic_fit
 
@@ -42,8 +50,9 @@ def lorentzian_half_width(z: Tensor, power: Tensor) -> Tensor:
     disc = 4 * a * c - b * b
     ok = (a > 0) & (disc > 0)
     safe = torch.where(ok, disc, torch.ones_like(disc))
-    return torch.where(ok, torch.sqrt(safe) / (2 * torch.where(ok, a, torch.ones_like(a))),
-                       torch.full_like(disc, float("nan")))
+    return torch.where(
+        ok, torch.sqrt(safe) / (2 * torch.where(ok, a, torch.ones_like(a))), torch.full_like(disc, float("nan"))
+    )
 
 
 class ToyResonance(MultipointProblem):
@@ -51,13 +60,18 @@ class ToyResonance(MultipointProblem):
 
     def __init__(self, noise_std: float = 0.02, seed: int = 0, scan_points: int = 33):
         self.name = "toy-resonance"
-        self.domain = JointDomain([control("x1", -1.0, 1.0), control("x2", -1.0, 1.0),
-                                   measurement("detuning", -5.0, 5.0)])
+        self.domain = JointDomain(
+            [control("x1", -1.0, 1.0), control("x2", -1.0, 1.0), measurement("detuning", -5.0, 5.0)]
+        )
         self.observable_names = ("power",)
         self._noise = NoisyMeasurements(noise_std)
         self.x_star = torch.tensor(X_STAR, dtype=torch.float64)
-        self.capabilities = Capabilities(optimum=KnownOptimum(self.x_star.clone(), G_STAR), true_objective=True,
-                                         noise_std=[noise_std], noise_seed=int(seed))
+        self.capabilities = Capabilities(
+            optimum=KnownOptimum(self.x_star.clone(), G_STAR),
+            true_objective=True,
+            noise_std=[noise_std],
+            noise_seed=int(seed),
+        )
         self.virtual_objective = ScanObjective(self.domain, lorentzian_half_width, points_per_dim=scan_points)
 
     def half_width(self, x: Tensor) -> Tensor:

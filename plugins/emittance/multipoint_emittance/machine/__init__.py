@@ -11,8 +11,15 @@ Submodules that need pyepics, caproto or torch are imported on use, not here.
 from .config import ConfigError, MachineConfig, available_machines, load_machine_config
 from .errors import MachineUnsafe, MeasurementFailed
 
-__all__ = ["ConfigError", "MachineAdapter", "MachineConfig", "MachineUnsafe", "MeasurementFailed",
-           "available_machines", "load_machine_config"]
+__all__ = [
+    "ConfigError",
+    "MachineAdapter",
+    "MachineConfig",
+    "MachineUnsafe",
+    "MeasurementFailed",
+    "available_machines",
+    "load_machine_config",
+]
 
 
 def __getattr__(name: str):

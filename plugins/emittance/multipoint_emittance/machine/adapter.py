@@ -57,8 +57,14 @@ class MachineAdapter:
         unverified_pvs: the PVs of this run marked ``verified: false`` (a dry run reads them and says so).
     """
 
-    def __init__(self, config: MachineConfig, diagnostic: str | None = None, dry_run: bool = False,
-                 event_log: EventSink | str | Path | None = None, allow_unverified_pvs: bool = False):
+    def __init__(
+        self,
+        config: MachineConfig,
+        diagnostic: str | None = None,
+        dry_run: bool = False,
+        event_log: EventSink | str | Path | None = None,
+        allow_unverified_pvs: bool = False,
+    ):
         if diagnostic is not None and diagnostic != config.diagnostic:
             config = config.with_diagnostic(diagnostic)
         self.config = config
@@ -128,9 +134,15 @@ class MachineAdapter:
             raise MachineUnsafe(
                 f"live run refused: these PVs it writes or trusts are verified: false in the machine configuration's "
                 f"pv_sources: {listed}. Check them on the machine, then pass allow_unverified_pvs=true "
-                "(-o allow_unverified_pvs=true); nothing written", restored=True)
-        log.warning("%s uses PVs that no public source confirms (verified: false): %s%s", self.config.name, listed,
-                    "" if self.dry_run else " (allowed by allow_unverified_pvs)")
+                "(-o allow_unverified_pvs=true); nothing written",
+                restored=True,
+            )
+        log.warning(
+            "%s uses PVs that no public source confirms (verified: false): %s%s",
+            self.config.name,
+            listed,
+            "" if self.dry_run else " (allowed by allow_unverified_pvs)",
+        )
 
     def pvs(self) -> list[str]:
         """Every PV a measurement reads or writes: magnets (setpoint, readback, drive limits), beam state, and
@@ -168,8 +180,11 @@ class MachineAdapter:
     def __exit__(self, exc_type, exc, tb) -> None:
         ok = self.close()
         if not ok and exc_type is None:
-            raise MachineUnsafe("the starting setpoints could not be restored and verified: "
-                                + "; ".join(f"{k}: {v}" for k, v in self.not_restored.items()), restored=False)
+            raise MachineUnsafe(
+                "the starting setpoints could not be restored and verified: "
+                + "; ".join(f"{k}: {v}" for k, v in self.not_restored.items()),
+                restored=False,
+            )
 
     def restore(self) -> bool:
         """Write the starting setpoints (BCTRL, never BACT) back and wait for the readbacks, once.

@@ -82,8 +82,9 @@ def _simulator_backend(config: MachineConfig, diagnostic: str) -> BeamSizeSource
         preset = preset.model_copy(update={"screen_drift_m": drift})
     backend = simulator(preset, relative_noise=0.0)
     if tuple(backend.control_names) != config.control_names:
-        log.warning("simulator controls %s differ from %s; using the analytic beam", backend.control_names,
-                    config.control_names)
+        log.warning(
+            "simulator controls %s differ from %s; using the analytic beam", backend.control_names, config.control_names
+        )
         return None
     return backend
 

@@ -202,7 +202,6 @@ class OtrConfig(FrozenConfig):
     design_beta_m: float | None = None
     design_alpha: float | None = None
 
-
     def read_pvs(self) -> list[str]:
         """Every PV the adapter reads (for connection checks)."""
         pvs = [self.image_pv, self.width_pv, self.height_pv, self.counter_pv, self.resolution_pv, self.background_pv]
@@ -262,8 +261,13 @@ class SimulationConfig(FrozenConfig):
     ramp_delay_s: float = Field(default=0.2, ge=0)
     ramp_rate: float = Field(default=5.0, gt=0, description="machine units per second")
     readback_noise: float = Field(default=0.0, ge=0, description="rms, machine units")
-    wire_scan_s: float = Field(default=18.0, ge=0, description=(
-        "s a wire scan runs (plus its pickup, at most 0.05 s): a scan can be shorter than the adapter's poll_s"))
+    wire_scan_s: float = Field(
+        default=18.0,
+        ge=0,
+        description=(
+            "s a wire scan runs (plus its pickup, at most 0.05 s): a scan can be shorter than the adapter's poll_s"
+        ),
+    )
     wire_noise: float = Field(default=0.03, ge=0, description="relative rms size error")
     frame_period_s: float = Field(default=0.1, gt=0)
     image_width: int = Field(default=128, ge=16)
@@ -272,10 +276,14 @@ class SimulationConfig(FrozenConfig):
     image_amplitude: float = Field(default=1500.0, gt=0, description="counts at the beam centre")
     image_noise: float = Field(default=8.0, ge=0, description="counts rms")
     image_background: float = Field(default=100.0, ge=0, description="counts")
-    enum_states: dict[str, tuple[str, ...]] = Field(default_factory=dict, description=(
-        "state strings of each enum PV served (the beam-state PVs): the simulation's own order"))
-    no_beam_states: dict[str, str] = Field(default_factory=dict, description=(
-        "the state each beam-state PV shows without beam (default: its first state not accepted)"))
+    enum_states: dict[str, tuple[str, ...]] = Field(
+        default_factory=dict,
+        description=("state strings of each enum PV served (the beam-state PVs): the simulation's own order"),
+    )
+    no_beam_states: dict[str, str] = Field(
+        default_factory=dict,
+        description=("the state each beam-state PV shows without beam (default: its first state not accepted)"),
+    )
 
     _bounds = field_validator("drive_limits")(lambda v: {k: _check_interval(b) for k, b in v.items()})
 
@@ -346,12 +354,16 @@ class MachineConfig(FrozenConfig):
                     continue
                 states = sim.enum_states.get(check.pv, ())
                 if not set(check.accepted) <= set(states) or all(st in check.accepted for st in states):
-                    raise ValueError(f"simulation.enum_states[{check.pv!r}]={states!r}: expected the states "
-                                     f"{list(check.accepted)} and at least one other (the no-beam state)")
+                    raise ValueError(
+                        f"simulation.enum_states[{check.pv!r}]={states!r}: expected the states "
+                        f"{list(check.accepted)} and at least one other (the no-beam state)"
+                    )
                 off = sim.no_beam_states.get(check.pv)
                 if off is not None and (off not in states or off in check.accepted):
-                    raise ValueError(f"simulation.no_beam_states[{check.pv!r}]={off!r}: expected one of "
-                                     f"{[st for st in states if st not in check.accepted]}")
+                    raise ValueError(
+                        f"simulation.no_beam_states[{check.pv!r}]={off!r}: expected one of "
+                        f"{[st for st in states if st not in check.accepted]}"
+                    )
         return self
 
     def all_pvs(self) -> list[str]:
@@ -414,8 +426,9 @@ def _format_errors(err: ValidationError, source: str) -> str:
 
 def _validate(data: Any, source: str) -> MachineConfig:
     if not isinstance(data, dict):
-        raise ConfigError(f"invalid machine configuration {source}: expected a mapping at the top level, "
-                          f"got {type(data).__name__}")
+        raise ConfigError(
+            f"invalid machine configuration {source}: expected a mapping at the top level, got {type(data).__name__}"
+        )
     try:
         return MachineConfig.model_validate(data)
     except ValidationError as err:

@@ -57,23 +57,36 @@ def _wire_once(io: EpicsIO, cfg: WireConfig) -> Sizes:
     # Subscribed before the request: a scan over within a poll interval still shows every state it went through.
     with io.subscribe(cfg.scan_pv) as updates:
         io.put(cfg.scan_pv, cfg.request_value)
-        _wait_for_state(io, cfg, updates, cfg.running_value, cfg.start_timeout_s,
-                        f"wire scan did not start: {cfg.scan_pv} never read {cfg.running_value:g} (running) "
-                        f"within {cfg.start_timeout_s:g} s of the request", abort=False)
-        _wait_for_state(io, cfg, updates, cfg.idle_value, cfg.scan_timeout_s,
-                        f"wire scan did not finish within {cfg.scan_timeout_s:g} s", abort=True)
+        _wait_for_state(
+            io,
+            cfg,
+            updates,
+            cfg.running_value,
+            cfg.start_timeout_s,
+            f"wire scan did not start: {cfg.scan_pv} never read {cfg.running_value:g} (running) "
+            f"within {cfg.start_timeout_s:g} s of the request",
+            abort=False,
+        )
+        _wait_for_state(
+            io,
+            cfg,
+            updates,
+            cfg.idle_value,
+            cfg.scan_timeout_s,
+            f"wire scan did not finish within {cfg.scan_timeout_s:g} s",
+            abort=True,
+        )
     if cfg.after_scan_s > 0:
         time.sleep(cfg.after_scan_s)
     sigma = np.array([io.get_float(cfg.x_rms_pv), io.get_float(cfg.y_rms_pv)]) * SIZE_UNITS[cfg.size_unit]
     if not (np.all(np.isfinite(sigma)) and np.all(sigma >= cfg.min_size_m) and np.all(sigma <= cfg.max_size_m)):
-        raise BadBeam(
-            f"bad beam: wire sizes {sigma.tolist()} m outside [{cfg.min_size_m:g}, {cfg.max_size_m:g}] m"
-        )
+        raise BadBeam(f"bad beam: wire sizes {sigma.tolist()} m outside [{cfg.min_size_m:g}, {cfg.max_size_m:g}] m")
     return sigma, cfg.relative_error * sigma
 
 
-def _wait_for_state(io: EpicsIO, cfg: WireConfig, updates: Subscription, target: float, timeout_s: float,
-                    failure: str, abort: bool) -> None:
+def _wait_for_state(
+    io: EpicsIO, cfg: WireConfig, updates: Subscription, target: float, timeout_s: float, failure: str, abort: bool
+) -> None:
     """Wait until ``cfg.scan_pv`` shows ``target``: in its next monitor updates, or in a direct read whenever
     the monitor has been quiet for ``cfg.poll_s``. After ``timeout_s``, the updates still queued and one last
     read decide; then abort (if asked and configured) and fail naming the value read."""
@@ -128,8 +141,9 @@ def _otr_once(io: EpicsIO, cfg: OtrConfig) -> Sizes:
         # Wait for a fresh frame each time, so that N images are N different shots.
         count = _next_frame(io, cfg, count)
         images.append(otr.image_from_array(io.get(cfg.image_pv, as_array=True), width, height, cfg.order))
-    image = otr.average_of_good_frames(images, background, cfg.border_px, cfg.min_snr, cfg.min_sigma_px,
-                                       cfg.max_sigma_fraction)
+    image = otr.average_of_good_frames(
+        images, background, cfg.border_px, cfg.min_snr, cfg.min_sigma_px, cfg.max_sigma_fraction
+    )
     fx, fy = otr.beam_size_px(image, cfg.min_snr, cfg.min_sigma_px, cfg.max_sigma_fraction)
     sigma = np.array([fx.sigma, fy.sigma]) * resolution_m
     err = np.array([fx.sigma_err, fy.sigma_err]) * resolution_m

@@ -31,8 +31,9 @@ class EpicsIO:
         put_timeout: seconds to wait for a put to complete.
     """
 
-    def __init__(self, sink: EventSink, dry_run: bool = False, connection_timeout: float = 5.0,
-                 put_timeout: float = 5.0):
+    def __init__(
+        self, sink: EventSink, dry_run: bool = False, connection_timeout: float = 5.0, put_timeout: float = 5.0
+    ):
         from .extras import require
 
         self._epics = require("epics")  # deferred: libca reads the EPICS_CA_* environment at its first use
@@ -166,8 +167,13 @@ class Subscription:
         self.first: Any = None
         self._updates: queue.SimpleQueue = queue.SimpleQueue()
         # A PV object of its own: pyepics shares the channel with the unmonitored one that get() uses.
-        self.pv = io._epics.PV(name, auto_monitor=True, callback=self._on_update,
-                               connection_callback=self._on_connection, connection_timeout=io.connection_timeout)
+        self.pv = io._epics.PV(
+            name,
+            auto_monitor=True,
+            callback=self._on_update,
+            connection_callback=self._on_connection,
+            connection_timeout=io.connection_timeout,
+        )
 
     def _on_update(self, value: Any = None, **_: Any) -> None:
         self._updates.put((time.time(), value))

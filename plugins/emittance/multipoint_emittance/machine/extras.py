@@ -20,5 +20,7 @@ def require(module: str) -> ModuleType:
     except ModuleNotFoundError as e:
         if e.name != module:
             raise
-        raise ModuleNotFoundError(f"{package} is not installed; it comes with the '{extra}' extra: "
-                                  f"pip install 'multipoint-bax[{extra}]'", name=module) from None
+        raise ModuleNotFoundError(
+            f"{package} is not installed; it comes with the '{extra}' extra: pip install 'multipoint-bax[{extra}]'",
+            name=module,
+        ) from None

@@ -113,8 +113,14 @@ class SimulatedInjector:
         seed: of the noise generator (images, wire errors, readbacks).
     """
 
-    def __init__(self, config: MachineConfig, backends: dict[str, BeamSizeSource], faults: Faults | None = None,
-                 put_log: str | Path | None = None, seed: int = 0):
+    def __init__(
+        self,
+        config: MachineConfig,
+        backends: dict[str, BeamSizeSource],
+        faults: Faults | None = None,
+        put_log: str | Path | None = None,
+        seed: int = 0,
+    ):
         if config.simulation is None:
             raise ValueError(f"machine {config.name!r} has no 'simulation' section: cannot serve it")
         self.config = config
@@ -262,8 +268,10 @@ class SimulatedInjector:
 
     def readbacks(self) -> tuple[list[float], float]:
         """Control readbacks (in ``config.controls`` order) and the scan-quad readback, machine units."""
-        return ([float(self._ch(m.readback_pv).value) for m in self.config.controls],
-                float(self._ch(self.config.scan_quad.readback_pv).value))
+        return (
+            [float(self._ch(m.readback_pv).value) for m in self.config.controls],
+            float(self._ch(self.config.scan_quad.readback_pv).value),
+        )
 
     def beam_on(self) -> bool:
         return not self.faults.no_beam
@@ -340,7 +348,9 @@ class SimulatedInjector:
             if math.isfinite(sx) and math.isfinite(sy) and sx > 0 and sy > 0:
                 x = np.arange(w) - (0.5 * w + 1.3)
                 y = np.arange(h) - (0.5 * h - 2.1)
-                image = image + sim.image_amplitude * np.outer(np.exp(-0.5 * (y / sy) ** 2), np.exp(-0.5 * (x / sx) ** 2))
+                image = image + sim.image_amplitude * np.outer(
+                    np.exp(-0.5 * (y / sy) ** 2), np.exp(-0.5 * (x / sx) ** 2)
+                )
         return np.clip(image, 0, 4095)
 
     async def _camera_loop(self, name: str, o: OtrConfig) -> None:

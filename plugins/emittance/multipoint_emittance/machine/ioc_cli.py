@@ -48,16 +48,21 @@ def _port(text: str) -> int:
 
 def configure_parser(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the IOC's options to ``p``."""
-    p.add_argument("--machine", default="lcls",
-                   help=f"machine name ({', '.join(available_machines())}) or path to a machine YAML")
+    p.add_argument(
+        "--machine", default="lcls", help=f"machine name ({', '.join(available_machines())}) or path to a machine YAML"
+    )
     p.add_argument("--port", type=_port, default=6064, help="CA server port (default 6064, not the standard 5064)")
     p.add_argument("--repeater-port", type=_port, default=None, help="CA repeater port (default port + 1)")
     p.add_argument("--bind", default="127.0.0.1", help="address to serve on (default 127.0.0.1)")
     p.add_argument("--allow-remote", action="store_true", help="allow a non-loopback --bind address")
     p.add_argument("--put-log", default=None, help="append every put received as a JSON line to this file")
     p.add_argument("--seed", type=int, default=0, help="seed of the simulated noise")
-    p.add_argument("--backend", choices=("auto", "analytic", "simulator"), default="auto",
-                   help="beam physics: the injector simulator if available (auto), or the analytic beam")
+    p.add_argument(
+        "--backend",
+        choices=("auto", "analytic", "simulator"),
+        default="auto",
+        help="beam physics: the injector simulator if available (auto), or the analytic beam",
+    )
     t = p.add_argument_group("timing (override the machine's simulation section)")
     t.add_argument("--ramp-delay", type=_positive("--ramp-delay"), default=None, help="s before a readback moves")
     t.add_argument("--ramp-rate", type=_positive("--ramp-rate"), default=None, help="machine units per s")
@@ -67,12 +72,17 @@ def configure_parser(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     f.add_argument("--fault-disconnect", metavar="PV", default="", help="this PV is not served")
     f.add_argument("--fault-stuck", metavar="MAGNET", default="", help="this magnet's readback never moves")
     f.add_argument("--fault-no-beam", action="store_true", help="no beam (rate and permit 0)")
-    f.add_argument("--fault-corrupt-images", metavar="N", type=int, default=0,
-                   help="the next N image reads get garbage (-1: all)")
-    f.add_argument("--fault-wire-delay", metavar="S", type=_positive("--fault-wire-delay"), default=0.0,
-                   help="extra seconds per wire scan")
-    f.add_argument("--fault-wire-no-start", action="store_true",
-                   help="wire-scan requests are taken but no scan starts")
+    f.add_argument(
+        "--fault-corrupt-images", metavar="N", type=int, default=0, help="the next N image reads get garbage (-1: all)"
+    )
+    f.add_argument(
+        "--fault-wire-delay",
+        metavar="S",
+        type=_positive("--fault-wire-delay"),
+        default=0.0,
+        help="extra seconds per wire scan",
+    )
+    f.add_argument("--fault-wire-no-start", action="store_true", help="wire-scan requests are taken but no scan starts")
     return p
 
 
@@ -81,11 +91,17 @@ def build(args: argparse.Namespace, injector_class=None):
 
     ``injector_class``: a subclass to build instead (the EPICS base IOC's, :mod:`.softioc_ioc`)."""
     if not is_loopback(args.bind) and not args.allow_remote:
-        raise CliError(f"--bind={args.bind!r}: expected a loopback address (127.0.0.1); "
-                       f"pass --allow-remote to serve on another interface")
+        raise CliError(
+            f"--bind={args.bind!r}: expected a loopback address (127.0.0.1); "
+            f"pass --allow-remote to serve on another interface"
+        )
     overrides = {}
-    for opt, key in (("ramp_delay", "ramp_delay_s"), ("ramp_rate", "ramp_rate"), ("wire_scan_time", "wire_scan_s"),
-                     ("frame_period", "frame_period_s")):
+    for opt, key in (
+        ("ramp_delay", "ramp_delay_s"),
+        ("ramp_rate", "ramp_rate"),
+        ("wire_scan_time", "wire_scan_s"),
+        ("frame_period", "frame_period_s"),
+    ):
         if getattr(args, opt) is not None:
             overrides[key] = getattr(args, opt)
     config = load_machine_config(args.machine, {"simulation": overrides} if overrides else None)
@@ -105,9 +121,14 @@ def build(args: argparse.Namespace, injector_class=None):
 
     torch.set_num_threads(1)  # one small evaluation per readback change: threads only contend
 
-    faults = Faults(disconnect=args.fault_disconnect, stuck=args.fault_stuck, no_beam=int(args.fault_no_beam),
-                    corrupt_images=args.fault_corrupt_images, wire_delay=args.fault_wire_delay,
-                    wire_no_start=int(args.fault_wire_no_start))
+    faults = Faults(
+        disconnect=args.fault_disconnect,
+        stuck=args.fault_stuck,
+        no_beam=int(args.fault_no_beam),
+        corrupt_images=args.fault_corrupt_images,
+        wire_delay=args.fault_wire_delay,
+        wire_no_start=int(args.fault_wire_no_start),
+    )
     backends = {name: make_backend(config, name, args.backend) for name in config.diagnostics}
     cls = injector_class or SimulatedInjector
     return cls(config, backends, faults, put_log=args.put_log, seed=args.seed)
@@ -125,8 +146,12 @@ class BeaconNotice(logging.Filter):
         if not str(record.msg).startswith("Failed to send beacon"):
             return True
         if not self.told:
-            print(f"note: no CA repeater listens on port {self.repeater_port}, so beacons are dropped "
-                  "(harmless: clients find the PVs by search)", file=sys.stderr, flush=True)
+            print(
+                f"note: no CA repeater listens on port {self.repeater_port}, so beacons are dropped "
+                "(harmless: clients find the PVs by search)",
+                file=sys.stderr,
+                flush=True,
+            )
             self.told = True
         return False
 
@@ -135,8 +160,11 @@ def client_hint(port: int, repeater_port: int, address: str, machine: str) -> st
     """The line that tells a user how to point a CA client (``multipoint run``, caget) at this IOC served on
     ``address``: for a wildcard (``0.0.0.0``), which no client can search, this host's own address."""
     env = " ".join(f"{k}={v}" for k, v in ca_env.client_env(port, repeater_port, client_address(address)).items())
-    problem = (f"emittance-{machine}-machine" if machine in available_machines()
-               else f"emittance-<lcls|facet2>-machine --option config={machine}")
+    problem = (
+        f"emittance-{machine}-machine"
+        if machine in available_machines()
+        else f"emittance-<lcls|facet2>-machine --option config={machine}"
+    )
     return f"clients: {env} multipoint run {problem} ..."
 
 
@@ -164,8 +192,12 @@ def run(args: argparse.Namespace) -> int:
 
 def add_ioc_command(subparsers) -> None:
     """Add the ``ioc`` command to an argparse ``subparsers`` object (the ``emittance`` group's)."""
-    p = subparsers.add_parser("ioc", help="serve a simulated injector over Channel Access (loopback)",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser(
+        "ioc",
+        help="serve a simulated injector over Channel Access (loopback)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     configure_parser(p)
     p.set_defaults(func=run)
 

@@ -5,7 +5,8 @@ every magnet when the run first opened the machine. It is written (atomically, f
 directory, before the first write to any magnet. A resumed run finds it and adopts those starting setpoints,
 so every restore goes back to them (not to wherever a killed run left the magnets), and refuses a machine
 configuration that changed since, naming each change. A record made before this file existed gets it from
-``machine-events.jsonl`` (each magnet's setpoint read before its first write), or is not resumed. ``multipoint emittance restore RUN_DIR`` puts the
+``machine-events.jsonl`` (each magnet's setpoint read before its first write), or is not resumed. ``multipoint
+emittance restore RUN_DIR`` puts the
 magnets back to them by hand (:mod:`.restore`).
 
 Closing restores the magnets once and returns each magnet it could not verify back, which the command line
@@ -46,10 +47,16 @@ def read_start(run_dir: str | Path) -> tuple[MachineConfig, dict[str, float], di
     except ValueError as exc:
         raise RecordError(f"{path}: field config: not the machine configuration the run used ({exc})") from None
     setpoints, names = start.get("setpoints"), [m.name for m in config.magnets]
-    if not isinstance(setpoints, dict) or sorted(setpoints) != sorted(names) or not all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in setpoints.values()):
-        raise RecordError(f"{path}: field setpoints: {json.dumps(setpoints)[:120]}, expected a number for each "
-                          f"magnet {names}")
+    if (
+        not isinstance(setpoints, dict)
+        or sorted(setpoints) != sorted(names)
+        or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in setpoints.values()
+        )
+    ):
+        raise RecordError(
+            f"{path}: field setpoints: {json.dumps(setpoints)[:120]}, expected a number for each magnet {names}"
+        )
     return config, {k: float(v) for k, v in setpoints.items()}, start["config"]
 
 
@@ -71,8 +78,14 @@ def start_from_events(run_dir: str | Path, config: MachineConfig) -> dict[str, f
         pv = event.get("pv")
         if event.get("op") == "put" and not event.get("skipped"):
             written.add(pv)
-        elif (event.get("op") == "get" and event.get("ok") and pv in magnet_of and pv not in written
-              and magnet_of[pv] not in found and isinstance(event.get("value"), (int, float))):
+        elif (
+            event.get("op") == "get"
+            and event.get("ok")
+            and pv in magnet_of
+            and pv not in written
+            and magnet_of[pv] not in found
+            and isinstance(event.get("value"), (int, float))
+        ):
             found[magnet_of[pv]] = float(event["value"])
     return found if len(found) == len(magnet_of) else None
 
@@ -113,7 +126,8 @@ class MachineProblem(EmittanceProblem):
                     f"{'s' if len(changes) > 1 else ''}: {'; '.join(changes[:8])}{'; ...' if len(changes) > 8 else ''})"
                     f"; a resumed run uses the configuration it was started with ({path}): put the file back as it "
                     "was, or start a new run. Nothing was written; the magnets are where the run left them "
-                    f"(multipoint emittance restore {run_dir} shows them)")
+                    f"(multipoint emittance restore {run_dir} shows them)"
+                )
             self.adapter.adopt_start(setpoints)
         else:
             cfg = self.adapter.config
@@ -122,14 +136,25 @@ class MachineProblem(EmittanceProblem):
             if measured.exists() and measured.stat().st_size:  # a record made before this file was written
                 start = start_from_events(run_dir, cfg)
                 if start is None:
-                    raise ValueError(f"{path}: missing, and machine-events.jsonl does not show every magnet's setpoint "
-                                     "before its first write: the run's original setpoints are unknown, so it is not "
-                                     "resumed (the magnets are where it left them; nothing was written)")
+                    raise ValueError(
+                        f"{path}: missing, and machine-events.jsonl does not show every magnet's setpoint "
+                        "before its first write: the run's original setpoints are unknown, so it is not "
+                        "resumed (the magnets are where it left them; nothing was written)"
+                    )
                 self.adapter.adopt_start(start)
                 extra = dict(recovered_from="machine-events.jsonl")
-            write_json_atomic(path, dict(
-                machine=cfg.name, dry_run=self.dry_run, setpoints=self.adapter.start_setpoints,
-                setpoint_pvs={m.name: m.setpoint_pv for m in cfg.magnets}, time=time.time(), config=config, **extra))
+            write_json_atomic(
+                path,
+                dict(
+                    machine=cfg.name,
+                    dry_run=self.dry_run,
+                    setpoints=self.adapter.start_setpoints,
+                    setpoint_pvs={m.name: m.setpoint_pv for m in cfg.magnets},
+                    time=time.time(),
+                    config=config,
+                    **extra,
+                ),
+            )
         super().bind_run_dir(run_dir)
         self.run_dir = run_dir
 

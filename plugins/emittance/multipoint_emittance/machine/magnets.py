@@ -55,8 +55,13 @@ def check_setpoint(io: EpicsIO, magnet: MagnetConfig, value: float, use_bounds: 
         )
 
 
-def apply_setpoints(io: EpicsIO, targets: list[tuple[MagnetConfig, float]], timing: TimingConfig,
-                    use_bounds: bool = True, settle: bool = True) -> list[str]:
+def apply_setpoints(
+    io: EpicsIO,
+    targets: list[tuple[MagnetConfig, float]],
+    timing: TimingConfig,
+    use_bounds: bool = True,
+    settle: bool = True,
+) -> list[str]:
     """Set several magnets together and wait until all have arrived; a batch is all or nothing.
 
     Steps: check every target (nothing written if one fails); write those whose setpoint differs; read each
@@ -119,8 +124,9 @@ def _put_back(io: EpicsIO, written: list[tuple[MagnetConfig, float]], before: di
             raise PVDisconnected(magnet.setpoint_pv, f"did not take back {before[magnet.name]:.6g} (reads {now:.6g})")
 
 
-def _await_readbacks(io: EpicsIO, targets: list[tuple[MagnetConfig, float]], timing: TimingConfig,
-                     lost: dict[str, str] | None = None) -> list[tuple[MagnetConfig, float, float]]:
+def _await_readbacks(
+    io: EpicsIO, targets: list[tuple[MagnetConfig, float]], timing: TimingConfig, lost: dict[str, str] | None = None
+) -> list[tuple[MagnetConfig, float, float]]:
     """Poll the readbacks of ``targets`` until each is within tolerance or ``timing.magnet_timeout_s`` passes.
 
     Returns ``(magnet, target, last readback)`` of each magnet still outside tolerance (empty: all arrived).
@@ -148,8 +154,9 @@ def _await_readbacks(io: EpicsIO, targets: list[tuple[MagnetConfig, float]], tim
         time.sleep(timing.poll_s)
 
 
-def restore_setpoints(io: EpicsIO, targets: list[tuple[MagnetConfig, float]], timing: TimingConfig
-                      ) -> dict[str, str | None]:
+def restore_setpoints(
+    io: EpicsIO, targets: list[tuple[MagnetConfig, float]], timing: TimingConfig
+) -> dict[str, str | None]:
     """Put magnets back to ``targets`` (e.g. their starting setpoints) and verify them: one attempt, each magnet
     tried whatever happens to the others.
 
@@ -170,8 +177,10 @@ def restore_setpoints(io: EpicsIO, targets: list[tuple[MagnetConfig, float]], ti
             if not io.dry_run:
                 now = io.get_float(magnet.setpoint_pv)
                 if not _same_setpoint(now, value):
-                    report[magnet.name] = (f"setpoint {magnet.setpoint_pv}={now:.6g} {magnet.units}, not {value:.6g} "
-                                           "(refused or clipped by the server)")
+                    report[magnet.name] = (
+                        f"setpoint {magnet.setpoint_pv}={now:.6g} {magnet.units}, not {value:.6g} "
+                        "(refused or clipped by the server)"
+                    )
                     continue
         except (SetpointRefused, PVDisconnected) as err:
             report[magnet.name] = f"{err} (start {value:.6g} {magnet.units})"
@@ -184,7 +193,9 @@ def restore_setpoints(io: EpicsIO, targets: list[tuple[MagnetConfig, float]], ti
     for name, why in lost.items():
         report[name] = f"{why}: not verified (setpoint written)"
     for magnet, value, rb in late:
-        report[magnet.name] = (f"readback {magnet.readback_pv}={rb:.6g} {magnet.units}, not within {magnet.atol:g} + "
-                               f"{magnet.rtol:g}*|set| of the start {value:.6g} after {timing.magnet_timeout_s:g} s "
-                               "(setpoint written)")
+        report[magnet.name] = (
+            f"readback {magnet.readback_pv}={rb:.6g} {magnet.units}, not within {magnet.atol:g} + "
+            f"{magnet.rtol:g}*|set| of the start {value:.6g} after {timing.magnet_timeout_s:g} s "
+            "(setpoint written)"
+        )
     return {m.name: report.get(m.name) for m, _ in targets}

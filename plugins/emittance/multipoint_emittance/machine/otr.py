@@ -64,7 +64,8 @@ def border_level(image: np.ndarray, border_px: int) -> float:
 
 
 def average_subtracted(images: list[np.ndarray], background: np.ndarray | None, border_px: int = 4) -> np.ndarray:
-    """Mean of ``images`` (each ``(h, w)``) after subtracting ``background`` (``(h, w)``) or each image's border level."""
+    """Mean of ``images`` (each ``(h, w)``) after subtracting ``background`` (``(h, w)``) or each image's border
+    level."""
     if not images:
         raise BadImage("no images")
     shape = images[0].shape
@@ -163,8 +164,9 @@ def fit_gaussian_linear(profile: np.ndarray, max_iter: int = 200) -> ProjectionF
     return ProjectionFit(float(a), float(mu), float(s), float(c0), float(c1), s_err, noise, snr)
 
 
-def check_fit(fit: ProjectionFit, n_pixels: int, plane: str, min_snr: float, min_sigma_px: float,
-              max_sigma_fraction: float) -> None:
+def check_fit(
+    fit: ProjectionFit, n_pixels: int, plane: str, min_snr: float, min_sigma_px: float, max_sigma_fraction: float
+) -> None:
     """Reject bad beam: low signal, a width out of range, or a centre off the screen.
 
     Raises:
@@ -182,8 +184,9 @@ def check_fit(fit: ProjectionFit, n_pixels: int, plane: str, min_snr: float, min
         raise BadImage(f"bad beam in {plane}: sigma error undefined")
 
 
-def beam_size_px(image: np.ndarray, min_snr: float = 5.0, min_sigma_px: float = 1.0,
-                 max_sigma_fraction: float = 0.35) -> tuple[ProjectionFit, ProjectionFit]:
+def beam_size_px(
+    image: np.ndarray, min_snr: float = 5.0, min_sigma_px: float = 1.0, max_sigma_fraction: float = 0.35
+) -> tuple[ProjectionFit, ProjectionFit]:
     """Fit the x (column sums) and y (row sums) projections of a background-subtracted image ``(h, w)``.
 
     Returns ``(fit_x, fit_y)`` in pixels. Raises :class:`BadImage` for bad beam.
@@ -195,9 +198,14 @@ def beam_size_px(image: np.ndarray, min_snr: float = 5.0, min_sigma_px: float = 
     return fx, fy
 
 
-def average_of_good_frames(images: list[np.ndarray], background: np.ndarray | None, border_px: int = 4,
-                           min_snr: float = 5.0, min_sigma_px: float = 1.0,
-                           max_sigma_fraction: float = 0.35) -> np.ndarray:
+def average_of_good_frames(
+    images: list[np.ndarray],
+    background: np.ndarray | None,
+    border_px: int = 4,
+    min_snr: float = 5.0,
+    min_sigma_px: float = 1.0,
+    max_sigma_fraction: float = 0.35,
+) -> np.ndarray:
     """Background-subtract each frame, check that each shows a good beam, and return their mean ``(h, w)``.
 
     Checking frame by frame catches one corrupted frame that the average would dilute.

@@ -39,20 +39,26 @@ from .machine_problem import MachineProblem
 # which physics beamline (optics from the scan quad to the diagnostic) goes with each diagnostic
 BEAMLINE_OF_DIAGNOSTIC = {("lcls", "WS02"): "lcls-ws02", ("lcls", "OTR2"): "lcls-otr2", ("facet2", "OTR"): "facet-ii"}
 
+
 class MachineOptions(EmittanceOptions):
     """Options of the machine problems: which configuration and diagnostic, whether to write to the machine,
     and every emittance option. Validated before the machine is connected to."""
 
-    config: str | None = Field(None, description="machine configuration: a bundled name or a YAML path (None: "
-                               "the machine's own)")
+    config: str | None = Field(
+        None, description="machine configuration: a bundled name or a YAML path (None: the machine's own)"
+    )
     diagnostic: str | None = Field(None, description="the diagnostic to measure on (None: the configuration's)")
-    dry_run: StrictBool = Field(True, description="true: read the machine only; false: write the magnets and "
-                                "measure beam (restored at the end)")
+    dry_run: StrictBool = Field(
+        True, description="true: read the machine only; false: write the magnets and measure beam (restored at the end)"
+    )
     allow_unverified_pvs: StrictBool = Field(
-        False, description="let a live run start although PVs it writes or trusts are 'verified: false' in the "
-        "machine YAML's pv_sources (check them on the machine first); a dry run only lists them")
-    event_log: str | None = Field(None, description="where every get and put is logged (None: "
-                                  "machine-events.jsonl in the run directory)")
+        False,
+        description="let a live run start although PVs it writes or trusts are 'verified: false' in the "
+        "machine YAML's pv_sources (check them on the machine first); a dry run only lists them",
+    )
+    event_log: str | None = Field(
+        None, description="where every get and put is logged (None: machine-events.jsonl in the run directory)"
+    )
     beamline: str | None = Field(None, description="beamline name or path (None: the diagnostic's default)")
 
 
@@ -63,13 +69,20 @@ def _machine_problem(machine: str, name: str, options: MachineOptions) -> Emitta
     if beamline is None:
         key = (machine, diag)
         if key not in BEAMLINE_OF_DIAGNOSTIC:
-            raise ValueError(f"diagnostic={diag!r}: no default beamline for {machine}; pass beamline=NAME or PATH "
-                             f"(known: {sorted(d for m, d in BEAMLINE_OF_DIAGNOSTIC if m == machine)})")
+            raise ValueError(
+                f"diagnostic={diag!r}: no default beamline for {machine}; pass beamline=NAME or PATH "
+                f"(known: {sorted(d for m, d in BEAMLINE_OF_DIAGNOSTIC if m == machine)})"
+            )
         beamline = BEAMLINE_OF_DIAGNOSTIC[key]
     controls = [control(m.name, *m.bounds, m.units) for m in cfg.magnets if m.name in cfg.control_names]
     beamline = load_beamline(beamline).with_scan_bounds(*cfg.scan_quad.bounds)
-    adapter = MachineAdapter(cfg, diagnostic=diag, dry_run=options.dry_run, event_log=options.event_log,
-                             allow_unverified_pvs=options.allow_unverified_pvs)
+    adapter = MachineAdapter(
+        cfg,
+        diagnostic=diag,
+        dry_run=options.dry_run,
+        event_log=options.event_log,
+        allow_unverified_pvs=options.allow_unverified_pvs,
+    )
     adapter.open()
     try:
         problem = MachineProblem(beamline, adapter, controls=controls, **options.problem_arguments())

@@ -56,36 +56,58 @@ def restore_run(run_dir: str | Path, write: bool = False, out: TextIO | None = N
     t = config.timing
     io = EpicsIO(log, dry_run=not write, connection_timeout=t.connection_timeout_s, put_timeout=t.put_timeout_s)
     try:
-        pvs = [pv for m in config.magnets
-               for pv in (m.setpoint_pv, m.readback_pv, *(m.drive_limit_pvs if m.read_drive_limits else ()))]
+        pvs = [
+            pv
+            for m in config.magnets
+            for pv in (m.setpoint_pv, m.readback_pv, *(m.drive_limit_pvs if m.read_drive_limits else ()))
+        ]
         missing = io.connect(pvs)
         if len(missing) == len(pvs):
-            print(f"error: no magnet PV of {config.name} connected ({', '.join(missing[:4])}, ...); nothing written",
-                  file=sys.stderr)
+            print(
+                f"error: no magnet PV of {config.name} connected ({', '.join(missing[:4])}, ...); nothing written",
+                file=sys.stderr,
+            )
             return ExitCode.REFUSED
         targets = [(m, setpoints[m.name]) for m in config.magnets]
         print(f"{run_dir}: the starting setpoints of {config.name}, recorded before the run's first write", file=out)
         moved = []
         for m, value in targets:
             now, rb = _read(io, m.setpoint_pv), _read(io, m.readback_pv)
-            change = "unchanged" if now is not None and within(now, value, 0.0, 1e-9) else (
-                f"change {value - now:+.6g}" if now is not None else "setpoint unknown")
+            change = (
+                "unchanged"
+                if now is not None and within(now, value, 0.0, 1e-9)
+                else (f"change {value - now:+.6g}" if now is not None else "setpoint unknown")
+            )
             if change != "unchanged" or rb is None or not within(rb, value, m.atol, m.rtol):
                 moved.append(m.name)
-            print(f"  {m.name:<5} {m.setpoint_pv}: now {_show(now)} (readback {_show(rb)}), start {value:.6g} "
-                  f"{m.units}: {change}", file=out)
+            print(
+                f"  {m.name:<5} {m.setpoint_pv}: now {_show(now)} (readback {_show(rb)}), start {value:.6g} "
+                f"{m.units}: {change}",
+                file=out,
+            )
         if not write:
-            print(f"dry run: nothing written; {len(moved)} magnet(s) not at their start"
-                  + (f" ({', '.join(moved)}); add --write to put them back" if moved else ""), file=out)
+            print(
+                f"dry run: nothing written; {len(moved)} magnet(s) not at their start"
+                + (f" ({', '.join(moved)}); add --write to put them back" if moved else ""),
+                file=out,
+            )
             return ExitCode.OK
         with hold_stop_signals():
             report = restore_setpoints(io, targets, config.timing)
         left = {k: v for k, v in report.items() if v is not None}
         for name, why in report.items():
-            print(f"  {name}: " + ("verified back at its starting setpoint" if why is None else f"NOT RESTORED: {why}"),
-                  file=out)
-        print(("every magnet is back at its starting setpoint" if not left else
-               f"{len(left)} magnet(s) not verified back: {', '.join(left)}; check them before going on"), file=out)
+            print(
+                f"  {name}: " + ("verified back at its starting setpoint" if why is None else f"NOT RESTORED: {why}"),
+                file=out,
+            )
+        print(
+            (
+                "every magnet is back at its starting setpoint"
+                if not left
+                else f"{len(left)} magnet(s) not verified back: {', '.join(left)}; check them before going on"
+            ),
+            file=out,
+        )
         return ExitCode.NOT_RESTORED if left else ExitCode.OK
     finally:
         io.disconnect()
@@ -98,9 +120,12 @@ def _run(args: argparse.Namespace) -> int:
 
 def add_restore_command(subparsers) -> None:
     """Add the ``restore`` command to an argparse ``subparsers`` object (the ``emittance`` group's)."""
-    p = subparsers.add_parser("restore", help="put the magnets back to a run's recorded starting setpoints "
-                              "(dry unless --write)", description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser(
+        "restore",
+        help="put the magnets back to a run's recorded starting setpoints (dry unless --write)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("run_dir", help="the run directory (with machine-start.json)")
     p.add_argument("--write", action="store_true", help="write the setpoints (default: show the change only)")
     p.set_defaults(func=_run)

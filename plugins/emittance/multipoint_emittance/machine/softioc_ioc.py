@@ -170,8 +170,10 @@ class SoftIocInjector(SimulatedInjector):
             raise SoftIocUnsupported(f"--omit-pv {unknown}: not PVs of machine {self.config.name!r}")
         for field in UNSUPPORTED_FAULTS:
             if getattr(self.faults, field):
-                raise SoftIocUnsupported(f"fault {field.upper()}={getattr(self.faults, field)!r}: an EPICS base IOC "
-                                         "cannot serve it (see multipoint_emittance.machine.softioc_ioc)")
+                raise SoftIocUnsupported(
+                    f"fault {field.upper()}={getattr(self.faults, field)!r}: an EPICS base IOC "
+                    "cannot serve it (see multipoint_emittance.machine.softioc_ioc)"
+                )
         self._create_records()
 
     # -- the PV database as records ----------------------------------------------------------------------
@@ -207,22 +209,29 @@ class SoftIocInjector(SimulatedInjector):
             if not isinstance(proxy, _Field):
                 continue
             owner = self._specs.get(proxy.record_name)
-            if not (isinstance(owner, _Record) and isinstance(owner.spec, HDouble) and owner.on_write is not None
-                    and proxy.field in ("DRVL", "DRVH")):
+            if not (
+                isinstance(owner, _Record)
+                and isinstance(owner.spec, HDouble)
+                and owner.on_write is not None
+                and proxy.field in ("DRVL", "DRVH")
+            ):
                 raise SoftIocUnsupported(
                     f"{name}: no EPICS base record served here has a field {proxy.field!r} (it is a field of a record "
                     "type outside EPICS base, e.g. a motor record's STOP); serve the machine without it (--omit-pv "
-                    f"{name}) and leave it out of the clients' configuration")
+                    f"{name}) and leave it out of the clients' configuration"
+                )
             proxy.bound = owner
             fields[proxy.record_name][proxy.field] = float(proxy.spec.value)
-        accepted = {c.pv: set(c.accepted) for c in (self.config.beam_state.rate, self.config.beam_state.permit)
-                    if c is not None}
+        accepted = {
+            c.pv: set(c.accepted) for c in (self.config.beam_state.rate, self.config.beam_state.permit) if c is not None
+        }
         for name, proxy in self._specs.items():
             if isinstance(proxy, _Record):
                 proxy.record = self._make_record(builder, alarm, proxy, fields.get(name, {}), accepted.get(name))
 
-    def _make_record(self, builder: Any, alarm: Any, p: _Record, fields: dict[str, float],
-                     accepted: set[str] | None) -> Any:
+    def _make_record(
+        self, builder: Any, alarm: Any, p: _Record, fields: dict[str, float], accepted: set[str] | None
+    ) -> Any:
         spec, out = p.spec, p.on_write is not None
         kw: dict[str, Any] = {}
         if out:
@@ -245,8 +254,15 @@ class SoftIocInjector(SimulatedInjector):
         units = spec.units or None
         prec = spec.precision or None
         if out:
-            return builder.aOut(p.pvname, initial_value=float(spec.value), EGU=units, PREC=prec,
-                                DRVL=fields.get("DRVL"), DRVH=fields.get("DRVH"), **kw)
+            return builder.aOut(
+                p.pvname,
+                initial_value=float(spec.value),
+                EGU=units,
+                PREC=prec,
+                DRVL=fields.get("DRVL"),
+                DRVH=fields.get("DRVH"),
+                **kw,
+            )
         return builder.aIn(p.pvname, initial_value=float(spec.value), EGU=units, PREC=prec)
 
     # -- running -----------------------------------------------------------------------------------------
@@ -287,11 +303,16 @@ def run(args: Any) -> int:
     from .config import ConfigError
     from .ioc_cli import CliError, build, client_hint
 
-    for flag, value in (("--fault-disconnect", args.fault_disconnect), ("--fault-corrupt-images",
-                                                                          args.fault_corrupt_images)):
+    for flag, value in (
+        ("--fault-disconnect", args.fault_disconnect),
+        ("--fault-corrupt-images", args.fault_corrupt_images),
+    ):
         if value:
-            print(f"error: {flag}={value!r}: an EPICS base IOC cannot serve this fault; use the caproto IOC "
-                  "(multipoint emittance ioc)", file=sys.stderr)
+            print(
+                f"error: {flag}={value!r}: an EPICS base IOC cannot serve this fault; use the caproto IOC "
+                "(multipoint emittance ioc)",
+                file=sys.stderr,
+            )
             return 2
     repeater = args.repeater_port or args.port + 1
     # before EPICS is loaded: RSRV reads these at iocInit, the IOC's own CA client at its first use
@@ -320,11 +341,21 @@ def main(argv: list[str] | None = None) -> int:
 
     from .ioc_cli import configure_parser
 
-    p = configure_parser(argparse.ArgumentParser(prog="multipoint-emittance-softioc", description=__doc__,
-                                                 formatter_class=argparse.RawDescriptionHelpFormatter))
-    p.add_argument("--omit-pv", action="append", default=[], metavar="PV",
-                   help="a PV of the configuration not to serve (one an EPICS base IOC cannot: a field of a record "
-                        "type outside base, e.g. WIRE:IN20:561:MOTR.STOP); repeatable")
+    p = configure_parser(
+        argparse.ArgumentParser(
+            prog="multipoint-emittance-softioc",
+            description=__doc__,
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
+    )
+    p.add_argument(
+        "--omit-pv",
+        action="append",
+        default=[],
+        metavar="PV",
+        help="a PV of the configuration not to serve (one an EPICS base IOC cannot: a field of a record "
+        "type outside base, e.g. WIRE:IN20:561:MOTR.STOP); repeatable",
+    )
     return run(p.parse_args(argv))
 
 

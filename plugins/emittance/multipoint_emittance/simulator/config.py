@@ -81,9 +81,7 @@ class DiagnosticConfig(FrozenConfig):
     @model_validator(mode="after")
     def _range(self) -> "DiagnosticConfig":
         if not self.min_sigma_m < self.max_sigma_m:
-            raise ValueError(
-                f"min_sigma_m={self.min_sigma_m!r} must be below max_sigma_m={self.max_sigma_m!r}"
-            )
+            raise ValueError(f"min_sigma_m={self.min_sigma_m!r} must be below max_sigma_m={self.max_sigma_m!r}")
         return self
 
 
@@ -92,7 +90,8 @@ class MatchConfig(FrozenConfig):
 
     The section from the linac exit to the scan quad (the matching quads) is a fixed uncoupled map, built
     once so that the beam at ``design_sol1_kgm`` with the quad error cancelled arrives with these Twiss
-    parameters, with phase advances ``phase_x_deg`` / ``phase_y_deg``; other control settings arrive mismatched, which moves the waist along the scan.
+    parameters, with phase advances ``phase_x_deg`` / ``phase_y_deg``; other control settings arrive mismatched, which
+    moves the waist along the scan.
     """
 
     beta_x: float = Field(gt=0.0)

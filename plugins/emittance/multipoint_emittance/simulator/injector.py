@@ -87,14 +87,20 @@ class InjectorOptics:
     def __init__(self, config: InjectorConfig):
         self.config = config
         b = config.bunch
-        zeta = torch.linspace(-1.0, 1.0, b.n_slices, dtype=torch.float64) if b.n_slices > 1 else torch.zeros(1, dtype=torch.float64)
+        zeta = (
+            torch.linspace(-1.0, 1.0, b.n_slices, dtype=torch.float64)
+            if b.n_slices > 1
+            else torch.zeros(1, dtype=torch.float64)
+        )
         w = torch.exp(-0.5 * (zeta / b.weight_width) ** 2)
         self.zeta = zeta
         self.weights = w / w.sum()  # (S,)
         p1, p2 = b.momentum_offset
         delta = p1 * zeta + p2 * zeta**2
         if bool((delta <= -0.5).any()):
-            raise ValueError(f"bunch.momentum_offset={b.momentum_offset!r}: slice momenta drop below half the reference")
+            raise ValueError(
+                f"bunch.momentum_offset={b.momentum_offset!r}: slice momenta drop below half the reference"
+            )
         self.bg_gun = _beta_gamma(config.gun_energy_ev) * (1.0 + delta)  # (S,) beta*gamma per slice
         r1, r2 = b.solenoid_response
         self.response = 1.0 + r1 * zeta + r2 * zeta**2  # (S,) space-charge stand-in, multiplies k_sol
@@ -223,9 +229,7 @@ class InjectorOptics:
         """2x2 maps ``(n, 2, 2)`` for x and y from the quad entrance to the screen at settings ``(n,)`` kG."""
         cfg = self.config
         d = drift(torch.tensor(cfg.screen_drift_m, dtype=torch.float64))
-        return tuple(
-            scan_matrices(quad_kg, p, cfg.quad_energy_ev, cfg.quad_length_m, d) for p in ("x", "y")
-        )  # type: ignore[return-value]
+        return tuple(scan_matrices(quad_kg, p, cfg.quad_energy_ev, cfg.quad_length_m, d) for p in ("x", "y"))  # type: ignore[return-value]
 
     def sizes(self, controls: Tensor, quad_kg: Tensor) -> Tensor:
         """Noise-free rms beam sizes ``(n, 2)`` (m) at the screen for controls ``(n, 3)`` and quads ``(n,)``."""

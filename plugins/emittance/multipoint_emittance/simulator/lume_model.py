@@ -63,8 +63,23 @@ CONFIG_NAME = "model_config.yaml"
 DEFAULT_MAP = "lcls-cu-injector"
 
 #: module classes a model or transformer file may hold (``torch.load(weights_only=True)`` refuses others)
-SAFE_CLASSES = [nn.Sequential, nn.ModuleList, nn.Linear, nn.ELU, nn.ReLU, nn.LeakyReLU, nn.Tanh, nn.Sigmoid,
-                nn.SiLU, nn.GELU, nn.Softplus, nn.Dropout, nn.Identity, AffineInputTransform, Normalize]
+SAFE_CLASSES = [
+    nn.Sequential,
+    nn.ModuleList,
+    nn.Linear,
+    nn.ELU,
+    nn.ReLU,
+    nn.LeakyReLU,
+    nn.Tanh,
+    nn.Sigmoid,
+    nn.SiLU,
+    nn.GELU,
+    nn.Softplus,
+    nn.Dropout,
+    nn.Identity,
+    AffineInputTransform,
+    Normalize,
+]
 
 #: unit strings by quantity, with the factor to the quantity's reference unit (first entry)
 UNITS: dict[str, dict[str, float]] = {
@@ -72,8 +87,20 @@ UNITS: dict[str, dict[str, float]] = {
     "integrated gradient": {"kG": 1.0, "T": 10.0},  # a quadrupole's BCTRL (SLAC: kG)
     "integrated field": {"kG*m": 1.0, "kG m": 1.0, "kG.m": 1.0, "kGm": 1.0, "T*m": 10.0, "T m": 10.0, "T.m": 10.0},
     # a normalised emittance; the published config writes "m.rad" (µm alone is a length here, never an emittance)
-    "emittance": {"m rad": 1.0, "m.rad": 1.0, "m*rad": 1.0, "mm mrad": 1e-6, "mm.mrad": 1e-6, "mm*mrad": 1e-6,
-                  "um rad": 1e-6, "um.rad": 1e-6, "um*rad": 1e-6, "nm rad": 1e-9, "nm.rad": 1e-9, "nm*rad": 1e-9},
+    "emittance": {
+        "m rad": 1.0,
+        "m.rad": 1.0,
+        "m*rad": 1.0,
+        "mm mrad": 1e-6,
+        "mm.mrad": 1e-6,
+        "mm*mrad": 1e-6,
+        "um rad": 1e-6,
+        "um.rad": 1e-6,
+        "um*rad": 1e-6,
+        "nm rad": 1e-9,
+        "nm.rad": 1e-9,
+        "nm*rad": 1e-9,
+    },
 }
 
 
@@ -117,18 +144,23 @@ def resolve_config(path: str | os.PathLike | None = None) -> Path:
     """The model config from a folder (holding ``model_config.yaml``), a config path, or ``$MULTIPOINT_LCLS_NN_DIR``."""
     raw = path if path is not None else os.environ.get(ENV_VAR)
     if not raw:
-        raise FileNotFoundError(f"LUME model: none given; pass directory=FOLDER_OR_CONFIG or set {ENV_VAR} to the "
-                                f"folder holding {CONFIG_NAME} and the files it names")
+        raise FileNotFoundError(
+            f"LUME model: none given; pass directory=FOLDER_OR_CONFIG or set {ENV_VAR} to the "
+            f"folder holding {CONFIG_NAME} and the files it names"
+        )
     p = Path(raw).expanduser()
     if p.is_dir():
         if not (p / CONFIG_NAME).is_file():
             found = sorted(x.name for x in p.glob("*.yaml")) + sorted(x.name for x in p.glob("*.yml"))
-            raise FileNotFoundError(f"LUME model folder {str(p)!r}: no {CONFIG_NAME} (YAML files there: {found}); "
-                                    "pass the config's path instead")
+            raise FileNotFoundError(
+                f"LUME model folder {str(p)!r}: no {CONFIG_NAME} (YAML files there: {found}); "
+                "pass the config's path instead"
+            )
         p = p / CONFIG_NAME
     if not p.is_file():
-        raise FileNotFoundError(f"LUME model {str(p)!r}: missing; expected the folder holding {CONFIG_NAME} or the "
-                                "config's path")
+        raise FileNotFoundError(
+            f"LUME model {str(p)!r}: missing; expected the folder holding {CONFIG_NAME} or the config's path"
+        )
     return p
 
 
@@ -204,19 +236,27 @@ def load_torch_model(config: str | os.PathLike | None = None, trust_pickles: boo
     path = resolve_config(config)
     data = _read_config(path)
     d = path.parent
-    files = {"model": data["model"], "input_transformers": data.get("input_transformers") or [],
-             "output_transformers": data.get("output_transformers") or []}
+    files = {
+        "model": data["model"],
+        "input_transformers": data.get("input_transformers") or [],
+        "output_transformers": data.get("output_transformers") or [],
+    }
     if trust_pickles:
-        data.update(model=str(d / files["model"]),
-                    input_transformers=[str(d / f) for f in files["input_transformers"]],
-                    output_transformers=[str(d / f) for f in files["output_transformers"]])
+        data.update(
+            model=str(d / files["model"]),
+            input_transformers=[str(d / f) for f in files["input_transformers"]],
+            output_transformers=[str(d / f) for f in files["output_transformers"]],
+        )
     else:
-        data.update(model=_safe_load(d / files["model"]),
-                    input_transformers=[_safe_load(d / f) for f in files["input_transformers"]],
-                    output_transformers=[_safe_load(d / f) for f in files["output_transformers"]])
+        data.update(
+            model=_safe_load(d / files["model"]),
+            input_transformers=[_safe_load(d / f) for f in files["input_transformers"]],
+            output_transformers=[_safe_load(d / f) for f in files["output_transformers"]],
+        )
         if not isinstance(data["model"], nn.Module):
-            raise LumeModelError(f"{d / files['model']}: holds a {type(data['model']).__name__}, expected a "
-                                 "torch.nn.Module")
+            raise LumeModelError(
+                f"{d / files['model']}: holds a {type(data['model']).__name__}, expected a torch.nn.Module"
+            )
     try:
         return TorchModel(**parse_config(data))
     except (ValidationError, ValueError, TypeError, KeyError) as exc:
@@ -273,8 +313,11 @@ def load_lume_map(name_or_path: str | os.PathLike | None = None) -> LumeMap:
     if path.suffix not in (".yaml", ".yml"):
         bundled = resources.files("multipoint_emittance").joinpath("simulator", "lume_maps", f"{raw}.yaml")
         if not bundled.is_file():
-            names = sorted(p.name[:-5] for p in resources.files("multipoint_emittance").joinpath(
-                "simulator", "lume_maps").iterdir() if p.name.endswith(".yaml"))
+            names = sorted(
+                p.name[:-5]
+                for p in resources.files("multipoint_emittance").joinpath("simulator", "lume_maps").iterdir()
+                if p.name.endswith(".yaml")
+            )
             raise LumeModelError(f"map={raw!r}: not a YAML path and not a bundled map; expected one of {names}")
         path = Path(str(bundled))
     try:
@@ -334,9 +377,15 @@ class LumeInjector:
             ``value_range``, ``used``: ranges in the model's units); empty unless allowed.
     """
 
-    def __init__(self, model, mapping: LumeMap, fixed: dict[str, float] | None = None,
-                 control_bounds: dict[str, tuple[float, float]] | None = None,
-                 scan_range_kg: tuple[float, float] | None = None, allow_outside_value_range: bool = False):
+    def __init__(
+        self,
+        model,
+        mapping: LumeMap,
+        fixed: dict[str, float] | None = None,
+        control_bounds: dict[str, tuple[float, float]] | None = None,
+        scan_range_kg: tuple[float, float] | None = None,
+        allow_outside_value_range: bool = False,
+    ):
         self.model = model
         self.mapping = mapping
         self.inputs = {v.name: _input_info(v) for v in model.input_variables}
@@ -353,23 +402,31 @@ class LumeInjector:
                 raise LumeModelError(f"map {name}={var!r}: not an input of the model; inputs: {sorted(self.inputs)}")
         for plane, var in (("x", mapping.sizes.x), ("y", mapping.sizes.y)):
             if var not in outputs:
-                raise LumeModelError(f"map sizes.{plane}={var!r}: not an output of the model; outputs: "
-                                     f"{sorted(outputs)}")
+                raise LumeModelError(
+                    f"map sizes.{plane}={var!r}: not an output of the model; outputs: {sorted(outputs)}"
+                )
         if mapping.emittance is not None:
             for plane, var in (("x", mapping.emittance.x), ("y", mapping.emittance.y)):
                 if var not in outputs:
-                    raise LumeModelError(f"map emittance.{plane}={var!r}: not an output of the model; outputs: "
-                                         f"{sorted(outputs)} (a map without 'emittance' uses the sizes alone)")
+                    raise LumeModelError(
+                        f"map emittance.{plane}={var!r}: not an output of the model; outputs: "
+                        f"{sorted(outputs)} (a map without 'emittance' uses the sizes alone)"
+                    )
         self.control_inputs = tuple(controls[n] for n in self.control_names)
         # problem units -> model units (inputs); model units -> metres (outputs)
-        self.control_factors = tuple(unit_factor(known[n].unit, self._unit(controls[n], self.inputs), f"input {controls[n]}")
-                                     for n in self.control_names)
+        self.control_factors = tuple(
+            unit_factor(known[n].unit, self._unit(controls[n], self.inputs), f"input {controls[n]}")
+            for n in self.control_names
+        )
         self.quad_factor = unit_factor("kG", self._unit(mapping.scan_quad, self.inputs), f"input {mapping.scan_quad}")
         self.size_outputs = (mapping.sizes.x, mapping.sizes.y)
         self.size_factors = tuple(unit_factor(self._unit(o, outputs), "m", f"output {o}") for o in self.size_outputs)
         self.emittance_outputs = None if mapping.emittance is None else (mapping.emittance.x, mapping.emittance.y)
-        self.emittance_factors = None if self.emittance_outputs is None else tuple(
-            unit_factor(self._unit(o, outputs), "m rad", f"output {o}") for o in self.emittance_outputs)
+        self.emittance_factors = (
+            None
+            if self.emittance_outputs is None
+            else tuple(unit_factor(self._unit(o, outputs), "m rad", f"output {o}") for o in self.emittance_outputs)
+        )
         self.fixed_values = self._fixed({**mapping.fixed, **(fixed or {})})
         self._units = {n: known[n].unit for n in self.control_names}
         bounds = control_bounds or {c.name: (c.lower, c.upper) for c in base.controls}
@@ -400,11 +457,14 @@ class LumeInjector:
             v = float(value)
             lo, hi = info.value_range
             if not (math.isfinite(v) and lo <= v <= hi):
-                raise LumeModelError(f"fixed.{name}={value!r}: expected inside its value_range [{lo:g}, {hi:g}] "
-                                     f"{info.unit or ''}".rstrip())
+                raise LumeModelError(
+                    f"fixed.{name}={value!r}: expected inside its value_range [{lo:g}, {hi:g}] "
+                    f"{info.unit or ''}".rstrip()
+                )
             if info.read_only and v != info.default:
-                raise LumeModelError(f"fixed.{name}={value!r}: the model config marks it read_only at its "
-                                     f"default_value {info.default:g}")
+                raise LumeModelError(
+                    f"fixed.{name}={value!r}: the model config marks it read_only at its default_value {info.default:g}"
+                )
             if v != info.default:
                 out[name] = v
         return out
@@ -435,24 +495,31 @@ class LumeInjector:
                 raise LumeModelError(f"scan quad {info.name}: its value_range [{rlo:g}, {rhi:g}] kG: {exc}") from None
         lo, hi = (float(v) for v in requested)
         if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
-            raise LumeModelError(f"scan_range_kg={list(requested)!r}: expected [lower, upper] in kG, finite, lower < "
-                                 "upper")
+            raise LumeModelError(
+                f"scan_range_kg={list(requested)!r}: expected [lower, upper] in kG, finite, lower < upper"
+            )
         blo, bhi = base.scan_quad.bounds_kg
         if lo < blo or hi > bhi:
-            raise LumeModelError(f"scan_range_kg [{lo:g}, {hi:g}] kG: outside the setting range [{blo:g}, {bhi:g}] kG "
-                                 f"of scan quad {base.scan_quad.name} in beamline {base.name!r}")
+            raise LumeModelError(
+                f"scan_range_kg [{lo:g}, {hi:g}] kG: outside the setting range [{blo:g}, {bhi:g}] kG "
+                f"of scan quad {base.scan_quad.name} in beamline {base.name!r}"
+            )
         if (lo < rlo or hi > rhi) and not allow:
             raise LumeModelError(
                 f"scan_range_kg [{lo:g}, {hi:g}] kG: outside the value_range [{rlo:g}, {rhi:g}] kG of model input "
                 f"{info.name} (the network was not trained there and would extrapolate); pass "
-                "allow_outside_value_range=true to scan there anyway, or a range inside it")
+                "allow_outside_value_range=true to scan there anyway, or a range inside it"
+            )
         return base.with_scan_bounds(lo, hi)
 
     def _outside_value_range(self, bounds: dict[str, tuple[float, float]]) -> tuple[dict, ...]:
         """Every input whose used range (model units) leaves its ``value_range``: the scan quad over the scan
         range, each control over its bounds (refused before this, so never listed), each fixed input."""
-        used = {var: sorted(b * f for b in bounds[n]) for n, var, f in
-                zip(self.control_names, self.control_inputs, self.control_factors) if n in bounds}
+        used = {
+            var: sorted(b * f for b in bounds[n])
+            for n, var, f in zip(self.control_names, self.control_inputs, self.control_factors)
+            if n in bounds
+        }
         used[self.mapping.scan_quad] = sorted(b * self.quad_factor for b in self.beamline.scan_quad.bounds_kg)
         used.update({name: [v, v] for name, v in self.fixed_values.items()})
         out = []
@@ -465,18 +532,24 @@ class LumeInjector:
 
     def _check_at_operating_point(self) -> None:
         """Sizes at the defaults must be finite and positive: a wrong unit or file shows up here, at load."""
-        c = torch.tensor([[self.inputs[i].default / f for i, f in zip(self.control_inputs, self.control_factors)]],
-                         dtype=torch.float64)
+        c = torch.tensor(
+            [[self.inputs[i].default / f for i, f in zip(self.control_inputs, self.control_factors)]],
+            dtype=torch.float64,
+        )
         q = torch.tensor([self.inputs[self.mapping.scan_quad].default / self.quad_factor], dtype=torch.float64)
         s = self.sizes(c, q)
         if not (torch.isfinite(s).all() and (s > 0).all()):
-            raise LumeModelError(f"model outputs {self.size_outputs} at the config's defaults: {s[0].tolist()} m; "
-                                 "expected finite positive beam sizes")
+            raise LumeModelError(
+                f"model outputs {self.size_outputs} at the config's defaults: {s[0].tolist()} m; "
+                "expected finite positive beam sizes"
+            )
         if self.emittance_outputs is not None:
             e = self.network_emittances(c)
             if not (torch.isfinite(e).all() and (e > 0).all()):
-                raise LumeModelError(f"model outputs {self.emittance_outputs} at the config's defaults: "
-                                     f"{e[0].tolist()} m rad; expected finite positive emittances")
+                raise LumeModelError(
+                    f"model outputs {self.emittance_outputs} at the config's defaults: "
+                    f"{e[0].tolist()} m rad; expected finite positive emittances"
+                )
 
     def input_dict(self, controls: Tensor, quad_kg: Tensor) -> dict[str, Tensor]:
         """The model inputs by name ``(n,)`` each, model units, for controls ``(n, dc)`` and settings ``(n,)`` kG."""
@@ -491,8 +564,10 @@ class LumeInjector:
         controls = torch.as_tensor(controls, dtype=torch.float64)
         quad_kg = torch.as_tensor(quad_kg, dtype=torch.float64).reshape(-1)
         if controls.ndim != 2 or controls.shape[1] != len(self.control_names) or controls.shape[0] != quad_kg.shape[0]:
-            raise ValueError(f"controls {tuple(controls.shape)}, quad_kg {tuple(quad_kg.shape)}: expected (n, "
-                             f"{len(self.control_names)}) columns {self.control_names} and (n,)")
+            raise ValueError(
+                f"controls {tuple(controls.shape)}, quad_kg {tuple(quad_kg.shape)}: expected (n, "
+                f"{len(self.control_names)}) columns {self.control_names} and (n,)"
+            )
         with torch.no_grad():
             out = self.model.evaluate(self.input_dict(controls, quad_kg))
         cols = [out[name].reshape(-1).to(torch.float64) * f for name, f in zip(self.size_outputs, self.size_factors)]
@@ -508,19 +583,25 @@ class LumeInjector:
             LumeModelError: the map names no emittance outputs.
         """
         if self.emittance_outputs is None:
-            raise LumeModelError(f"map: no 'emittance' outputs named (model outputs: "
-                                 f"{sorted(v.name for v in self.model.output_variables)}); the network's own "
-                                 "emittance needs emittance: {x: OUTPUT, y: OUTPUT}")
+            raise LumeModelError(
+                f"map: no 'emittance' outputs named (model outputs: "
+                f"{sorted(v.name for v in self.model.output_variables)}); the network's own "
+                "emittance needs emittance: {x: OUTPUT, y: OUTPUT}"
+            )
         controls = torch.as_tensor(controls, dtype=torch.float64)
         if controls.ndim != 2 or controls.shape[1] != len(self.control_names):
-            raise ValueError(f"controls {tuple(controls.shape)}: expected (n, {len(self.control_names)}) columns "
-                             f"{self.control_names}")
-        q = torch.full((controls.shape[0],), self.inputs[self.mapping.scan_quad].default / self.quad_factor,
-                       dtype=torch.float64)
+            raise ValueError(
+                f"controls {tuple(controls.shape)}: expected (n, {len(self.control_names)}) columns "
+                f"{self.control_names}"
+            )
+        q = torch.full(
+            (controls.shape[0],), self.inputs[self.mapping.scan_quad].default / self.quad_factor, dtype=torch.float64
+        )
         with torch.no_grad():
             out = self.model.evaluate(self.input_dict(controls, q))
-        cols = [out[n].reshape(-1).to(torch.float64) * f
-                for n, f in zip(self.emittance_outputs, self.emittance_factors)]
+        cols = [
+            out[n].reshape(-1).to(torch.float64) * f for n, f in zip(self.emittance_outputs, self.emittance_factors)
+        ]
         return torch.stack(cols, -1)
 
     def operating_point(self) -> dict[str, float]:
@@ -533,5 +614,7 @@ def outside_message(entry: dict) -> str:
     (allow_outside_value_range): the network extrapolates there"``."""
     unit = f" {entry['unit']}" if entry.get("unit") else ""
     (lo, hi), (rlo, rhi) = entry["used"], entry["value_range"]
-    return (f"model input {entry['input']} used over [{lo:g}, {hi:g}]{unit}, outside its value_range "
-            f"[{rlo:g}, {rhi:g}]{unit} (allow_outside_value_range): the network extrapolates there")
+    return (
+        f"model input {entry['input']} used over [{lo:g}, {hi:g}]{unit}, outside its value_range "
+        f"[{rlo:g}, {rhi:g}]{unit} (allow_outside_value_range): the network extrapolates there"
+    )

@@ -71,11 +71,17 @@ class LumeSource(NNInjectorSource):
         return measure
 
 
-def lcls_nn_files_source(directory: str | os.PathLike | None = None, fixed: dict[str, float] | None = None,
-                         mapping: str | os.PathLike | None = None, relative_noise: float = 0.1, seed: int = 0,
-                         control_bounds: dict[str, tuple[float, float]] | None = None,
-                         trust_pickles: bool = False, scan_range_kg: tuple[float, float] | None = None,
-                         allow_outside_value_range: bool = False) -> LumeSource:
+def lcls_nn_files_source(
+    directory: str | os.PathLike | None = None,
+    fixed: dict[str, float] | None = None,
+    mapping: str | os.PathLike | None = None,
+    relative_noise: float = 0.1,
+    seed: int = 0,
+    control_bounds: dict[str, tuple[float, float]] | None = None,
+    trust_pickles: bool = False,
+    scan_range_kg: tuple[float, float] | None = None,
+    allow_outside_value_range: bool = False,
+) -> LumeSource:
     """A beam-size source over the user's LUME model files, with the paper's noise model at the map's screen.
 
     Args:
@@ -89,7 +95,8 @@ def lcls_nn_files_source(directory: str | os.PathLike | None = None, fixed: dict
             ``value_range`` (:class:`~.lume_model.LumeInjector`).
     """
     model = load_torch_model(directory, trust_pickles=trust_pickles)
-    injector = LumeInjector(model, load_lume_map(mapping), fixed, control_bounds, scan_range_kg,
-                            allow_outside_value_range)
+    injector = LumeInjector(
+        model, load_lume_map(mapping), fixed, control_bounds, scan_range_kg, allow_outside_value_range
+    )
     diag = OTR2.model_copy(update={"relative_noise": DiagnosticConfig(relative_noise=relative_noise).relative_noise})
     return LumeSource(injector, diag, seed)

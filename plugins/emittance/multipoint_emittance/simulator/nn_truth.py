@@ -43,9 +43,12 @@ def scan_optics() -> ScanOptics:
     """The WS02 scan line of the LCLS preset, as the fit sees it."""
     d = LCLS.screen_drift_m
     drift = ((1.0, d), (0.0, 1.0))
-    return ScanOptics(energy_ev=LCLS.quad_energy_ev, quad_length=LCLS.quad_length_m,
-                      downstream={"x": drift, "y": drift},
-                      quad_bounds_kg=(LCLS.scan_bounds.lower, LCLS.scan_bounds.upper))
+    return ScanOptics(
+        energy_ev=LCLS.quad_energy_ev,
+        quad_length=LCLS.quad_length_m,
+        downstream={"x": drift, "y": drift},
+        quad_bounds_kg=(LCLS.scan_bounds.lower, LCLS.scan_bounds.upper),
+    )
 
 
 def procedural_beam_matrices(sizes_fn, controls: Tensor, chunk: int = 2048) -> Tensor:
@@ -87,9 +90,13 @@ def brute_force_minimum(sizes_fn) -> dict:
         controls=dict(zip(CONTROL_NAMES, grid[best].tolist())),
         value=float(values[best]),
         valid_fraction=float(valid.double().mean()),
-        procedure=dict(n_scan=N_SCAN, scan_kg=[LCLS.scan_bounds.lower, LCLS.scan_bounds.upper], grid_per_axis=GRID,
-                       fit="unweighted thick-quad least squares, waist inside the scan",
-                       sigma_range_m=[LCLS.diagnostic.min_sigma_m, LCLS.diagnostic.max_sigma_m]),
+        procedure=dict(
+            n_scan=N_SCAN,
+            scan_kg=[LCLS.scan_bounds.lower, LCLS.scan_bounds.upper],
+            grid_per_axis=GRID,
+            fit="unweighted thick-quad least squares, waist inside the scan",
+            sigma_range_m=[LCLS.diagnostic.min_sigma_m, LCLS.diagnostic.max_sigma_m],
+        ),
     )
 
 
@@ -156,12 +163,19 @@ def adaptive_truth_minimum(problem, grid: int | None = None) -> dict:
     values = problem.true_objective(points)
     valid = torch.isfinite(values)
     if not valid.any():
-        raise ValueError(f"ground truth of {problem.name}: the adaptive scan failed at all {points.shape[0]} grid "
-                         "points; the network has no measurable emittance in this control box")
+        raise ValueError(
+            f"ground truth of {problem.name}: the adaptive scan failed at all {points.shape[0]} grid "
+            "points; the network has no measurable emittance in this control box"
+        )
     best = int(torch.where(valid, values, torch.full_like(values, float("inf"))).argmin())
-    return dict(controls=dict(zip(problem.domain.control_names, points[best].tolist())), value=float(values[best]),
-                valid_fraction=float(valid.double().mean()), grid_per_axis=grid, version=ADAPTIVE_TRUTH_VERSION,
-                definition=adaptive_truth_doc())
+    return dict(
+        controls=dict(zip(problem.domain.control_names, points[best].tolist())),
+        value=float(values[best]),
+        valid_fraction=float(valid.double().mean()),
+        grid_per_axis=grid,
+        version=ADAPTIVE_TRUTH_VERSION,
+        definition=adaptive_truth_doc(),
+    )
 
 
 # -- a user's network: its own emittance outputs, a second truth ----------------------------------------------
@@ -221,8 +235,10 @@ def network_minimum(injector, lower, upper, grid: int = NETWORK_GRID, starts: in
     values = network_objective(injector, lo + unit * span)
     valid = torch.isfinite(values)
     if not valid.any():
-        raise ValueError(f"network truth: the network's own emittance is undefined (not finite and positive) at "
-                         f"all {unit.shape[0]} grid points of the control box [{lo.tolist()}, {hi.tolist()}]")
+        raise ValueError(
+            f"network truth: the network's own emittance is undefined (not finite and positive) at "
+            f"all {unit.shape[0]} grid points of the control box [{lo.tolist()}, {hi.tolist()}]"
+        )
     ranked = torch.where(valid, values, torch.full_like(values, float("inf"))).argsort()
     best_u, best_v = unit[ranked[0]].clone(), float(values[ranked[0]])
     grid_value = best_v
@@ -232,17 +248,25 @@ def network_minimum(injector, lower, upper, grid: int = NETWORK_GRID, starts: in
         v = float(network_objective(injector, (lo + torch.as_tensor(u, dtype=torch.float64) * span)[None])[0])
         return 1e6 * v if v == v else penalty
 
-    for i in ranked[:min(starts, int(valid.sum()))].tolist():
-        res = minimize(fun, unit[i].numpy(), method="L-BFGS-B", bounds=[(0.0, 1.0)] * lo.shape[0],
-                       options=dict(maxiter=200))
+    for i in ranked[: min(starts, int(valid.sum()))].tolist():
+        res = minimize(
+            fun, unit[i].numpy(), method="L-BFGS-B", bounds=[(0.0, 1.0)] * lo.shape[0], options=dict(maxiter=200)
+        )
         u = torch.as_tensor(res.x, dtype=torch.float64)
         v = float(network_objective(injector, (lo + u * span)[None])[0])
         if v == v and v < best_v:
             best_u, best_v = u, v
     controls = lo + best_u * span
-    return dict(controls=dict(zip(injector.control_names, controls.tolist())), value=best_v, grid_value=grid_value,
-                valid_fraction=float(valid.double().mean()), grid_per_axis=grid, starts=starts,
-                version=NETWORK_TRUTH_VERSION, definition=network_truth_doc(grid, starts))
+    return dict(
+        controls=dict(zip(injector.control_names, controls.tolist())),
+        value=best_v,
+        grid_value=grid_value,
+        valid_fraction=float(valid.double().mean()),
+        grid_per_axis=grid,
+        starts=starts,
+        version=NETWORK_TRUTH_VERSION,
+        definition=network_truth_doc(grid, starts),
+    )
 
 
 def network_truth(problem, grid: int = NETWORK_GRID, starts: int = NETWORK_STARTS):
@@ -254,10 +278,13 @@ def network_truth(problem, grid: int = NETWORK_GRID, starts: int = NETWORK_START
     injector = problem.source.injector
     lo, hi = problem.domain.control_bounds
     result = network_minimum(injector, lo, hi, grid, starts)
-    optimum = KnownOptimum(torch.tensor([result["controls"][n] for n in problem.domain.control_names],
-                                        dtype=torch.float64), result["value"])
-    return NamedTruth("network", lambda controls: network_objective(injector, controls), optimum,
-                      result["definition"]), result
+    optimum = KnownOptimum(
+        torch.tensor([result["controls"][n] for n in problem.domain.control_names], dtype=torch.float64),
+        result["value"],
+    )
+    return NamedTruth(
+        "network", lambda controls: network_objective(injector, controls), optimum, result["definition"]
+    ), result
 
 
 def cache_dir() -> Path:

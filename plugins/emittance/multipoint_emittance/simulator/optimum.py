@@ -65,8 +65,14 @@ def search_optimum(optics: InjectorOptics, points_per_dim: int = 25, n_starts: i
 
     best = None
     for u0 in starts.numpy():
-        res = minimize(fun, u0, jac=True, method="L-BFGS-B", bounds=[(0.0, 1.0)] * 3,
-                       options=dict(ftol=1e-15, gtol=1e-12, maxiter=500))
+        res = minimize(
+            fun,
+            u0,
+            jac=True,
+            method="L-BFGS-B",
+            bounds=[(0.0, 1.0)] * 3,
+            options=dict(ftol=1e-15, gtol=1e-12, maxiter=500),
+        )
         if best is None or res.fun < best.fun:
             best = res
     controls = box[0] + torch.tensor(best.x, dtype=torch.float64) * span

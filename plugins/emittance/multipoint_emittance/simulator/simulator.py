@@ -38,7 +38,9 @@ class InjectorSimulator:
         else:
             raise TypeError(f"machine: got {type(machine).__name__}, expected a preset name or InjectorConfig")
         if relative_noise is not None:
-            diag = config.diagnostic.model_validate({**config.diagnostic.model_dump(), "relative_noise": relative_noise})
+            diag = config.diagnostic.model_validate(
+                {**config.diagnostic.model_dump(), "relative_noise": relative_noise}
+            )
             config = config.model_copy(update={"diagnostic": diag})
         self.config = config
         self.optics = InjectorOptics(config)

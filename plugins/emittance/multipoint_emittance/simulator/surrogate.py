@@ -62,7 +62,9 @@ class Surrogate:
         return torch.exp(y * self.out_std + self.out_mean)
 
 
-def lcls_surrogate_source(relative_noise: float = 0.1, seed: int = 0, path: str | Path | None = None) -> NNInjectorSource:
+def lcls_surrogate_source(
+    relative_noise: float = 0.1, seed: int = 0, path: str | Path | None = None
+) -> NNInjectorSource:
     """A beam-size source over the bundled surrogate, with the LCLS wire's noise model and range."""
     diag = LCLS.diagnostic.model_validate({**LCLS.diagnostic.model_dump(), "relative_noise": relative_noise})
     return NNInjectorSource(Surrogate(path).sizes, diag, seed)

@@ -4,7 +4,8 @@
     python -m multipoint_emittance.simulator.train_surrogate --write    # also overwrite the bundled file
 
 Deterministic for a given seed and thread count (the bundled file was written with OMP_NUM_THREADS=1, in
-about 30 s; torch's CPU kernels may differ in the last bits across thread counts). Inputs are drawn uniformly over the control box widened by 10 % and Q5 over the scan range
+about 30 s; torch's CPU kernels may differ in the last bits across thread counts). Inputs are drawn uniformly over the
+control box widened by 10 % and Q5 over the scan range
 widened by 1 kG, so that a scan's edges are not extrapolation; targets are the noise-free sizes.
 """
 
@@ -22,10 +23,24 @@ from .surrogate import INPUT_NAMES, bundled_path, surrogate_network
 
 def training_box(widen: float = 0.1, quad_margin_kg: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
     """Lower and upper input bounds ``(4,)`` (SOL1, CQ1, SQ1, Q5) in machine units."""
-    lo = torch.tensor([LCLS.sol1_bounds.lower, LCLS.corrector_bounds.lower, LCLS.corrector_bounds.lower,
-                       LCLS.scan_bounds.lower - quad_margin_kg], dtype=torch.float64)
-    hi = torch.tensor([LCLS.sol1_bounds.upper, LCLS.corrector_bounds.upper, LCLS.corrector_bounds.upper,
-                       LCLS.scan_bounds.upper + quad_margin_kg], dtype=torch.float64)
+    lo = torch.tensor(
+        [
+            LCLS.sol1_bounds.lower,
+            LCLS.corrector_bounds.lower,
+            LCLS.corrector_bounds.lower,
+            LCLS.scan_bounds.lower - quad_margin_kg,
+        ],
+        dtype=torch.float64,
+    )
+    hi = torch.tensor(
+        [
+            LCLS.sol1_bounds.upper,
+            LCLS.corrector_bounds.upper,
+            LCLS.corrector_bounds.upper,
+            LCLS.scan_bounds.upper + quad_margin_kg,
+        ],
+        dtype=torch.float64,
+    )
     pad = widen * (hi - lo) / 2
     pad[3] = 0.0
     return lo - pad, hi + pad
@@ -39,8 +54,16 @@ def make_data(n: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.T
     return x, torch.log(sizes)
 
 
-def train(seed: int = 0, n_train: int = 40_000, n_val: int = 10_000, steps: int = 6000,
-          hidden: int = 64, depth: int = 3, batch: int = 1024, lr: float = 3e-3) -> dict:
+def train(
+    seed: int = 0,
+    n_train: int = 40_000,
+    n_val: int = 10_000,
+    steps: int = 6000,
+    hidden: int = 64,
+    depth: int = 3,
+    batch: int = 1024,
+    lr: float = 3e-3,
+) -> dict:
     """Train the surrogate; returns the file contents (state dict, scalings, validation errors)."""
     torch.manual_seed(seed)
     g = torch.Generator().manual_seed(seed)
@@ -68,9 +91,19 @@ def train(seed: int = 0, n_train: int = 40_000, n_val: int = 10_000, steps: int 
         "p95": rel.quantile(0.95, dim=0).tolist(),
         "max": rel.max(0).values.tolist(),
     }
-    return dict(state_dict=net.state_dict(), hidden=hidden, depth=depth, input_lower=lo, input_upper=hi,
-                output_mean=mean, output_std=std, input_names=list(INPUT_NAMES), seed=seed, steps=steps,
-                validation_relative_error=errors)
+    return dict(
+        state_dict=net.state_dict(),
+        hidden=hidden,
+        depth=depth,
+        input_lower=lo,
+        input_upper=hi,
+        output_mean=mean,
+        output_std=std,
+        input_names=list(INPUT_NAMES),
+        seed=seed,
+        steps=steps,
+        validation_relative_error=errors,
+    )
 
 
 def main() -> None:

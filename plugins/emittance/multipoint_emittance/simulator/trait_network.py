@@ -93,8 +93,13 @@ INPUTS = [
 ]
 NAMES = [i[0] for i in INPUTS]
 #: the published outputs in order: (name, unit, machine -> simulation factor of output_pv_to_sim)
-OUTPUTS = [("OTRS:IN20:571:XRMS", "um", 1e-6), ("OTRS:IN20:571:YRMS", "um", 1e-6), ("sigma_z", "m", 1.0),
-           ("norm_emit_x", "m.rad", 1.0), ("norm_emit_y", "m.rad", 1.0)]
+OUTPUTS = [
+    ("OTRS:IN20:571:XRMS", "um", 1e-6),
+    ("OTRS:IN20:571:YRMS", "um", 1e-6),
+    ("sigma_z", "m", 1.0),
+    ("norm_emit_x", "m.rad", 1.0),
+    ("norm_emit_y", "m.rad", 1.0),
+]
 #: the inputs the network depends on (the controls, then the scan quad); the others have zero weights
 CONTROL_PVS = ("SOLN:IN20:121:BCTRL", "QUAD:IN20:121:BCTRL", "QUAD:IN20:122:BCTRL")
 SCAN_PV = "QUAD:IN20:525:BCTRL"
@@ -146,8 +151,10 @@ class TraitBeam:
     growth_cq: float = 0.1
     own_ratio: float = 0.5
     waist_kg: tuple[float, float] = (-0.7, -4.2)
-    waist_slope_kg: tuple[tuple[float, float, float], tuple[float, float, float]] = ((0.45, 0.15, 0.0),
-                                                                                      (0.5, 0.0, -0.15))
+    waist_slope_kg: tuple[tuple[float, float, float], tuple[float, float, float]] = (
+        (0.45, 0.15, 0.0),
+        (0.5, 0.0, -0.15),
+    )
     waist_width_kg: tuple[float, float] = (0.67, 0.555)
     distortion: tuple[float, float] = (0.1, 0.1)
     distortion_half_period_kg: tuple[float, float] = (3.0, 3.0)
@@ -159,8 +166,9 @@ class TraitBeam:
     # -- coordinates -------------------------------------------------------------------------------------
     def t_affine(self) -> tuple[Tensor, Tensor]:
         """``(M (3, 3), c (3,))`` with ``t = controls @ M.T + c`` (controls SOL1, CQ1, SQ1 in machine units)."""
-        M = torch.diag(torch.tensor([1 / self.sol1_half, 1 / self.corrector_half, 1 / self.corrector_half],
-                                    dtype=torch.float64))
+        M = torch.diag(
+            torch.tensor([1 / self.sol1_half, 1 / self.corrector_half, 1 / self.corrector_half], dtype=torch.float64)
+        )
         c = torch.tensor([-self.sol1_centre / self.sol1_half, 0.0, 0.0], dtype=torch.float64)
         return M, c
 
@@ -260,13 +268,24 @@ def _machine_to_z(pv_to_sim: AffineInputTransform, sim_to_nn: AffineInputTransfo
 
 def config_dict() -> dict:
     """``model_config.yaml`` in the published layout (variables keyed by name)."""
-    inputs = {name: dict(variable_class="TorchScalarVariable", default_value=default, read_only=ro,
-                         value_range=list(rng), unit=unit) for name, unit, default, rng, ro, _ in INPUTS}
+    inputs = {
+        name: dict(
+            variable_class="TorchScalarVariable", default_value=default, read_only=ro, value_range=list(rng), unit=unit
+        )
+        for name, unit, default, rng, ro, _ in INPUTS
+    }
     outputs = {name: dict(variable_class="TorchScalarVariable", unit=unit) for name, unit, _ in OUTPUTS}
-    return dict(model_class="TorchModel", input_variables=inputs, output_variables=outputs, model="model.pt",
-                input_transformers=["input_pv_to_sim.pt", "input_sim_to_nn.pt"],
-                output_transformers=["output_sim_to_nn.pt", "output_pv_to_sim.pt"], output_format="tensor",
-                device="cpu", fixed_model=True)
+    return dict(
+        model_class="TorchModel",
+        input_variables=inputs,
+        output_variables=outputs,
+        model="model.pt",
+        input_transformers=["input_pv_to_sim.pt", "input_sim_to_nn.pt"],
+        output_transformers=["output_sim_to_nn.pt", "output_pv_to_sim.pt"],
+        output_format="tensor",
+        device="cpu",
+        fixed_model=True,
+    )
 
 
 def sample_inputs(n: int, generator: torch.Generator) -> tuple[Tensor, Tensor]:
@@ -289,8 +308,9 @@ def _features(beam: TraitBeam, n_u: int, n_c: int, generator: torch.Generator) -
     for p in range(2):  # u_p = Q5 - waist_kg_p - slope_p . (M x + c)
         du = torch.cat([-(slope[p] @ M), torch.ones(1, dtype=torch.float64)])
         u0 = -beam.waist_kg[p] - float(slope[p] @ c)
-        centres = torch.linspace(Q_SAMPLE_KG[0] - beam.waist_kg[p] - 2.0, Q_SAMPLE_KG[1] - beam.waist_kg[p] + 2.0,
-                                 n_u, dtype=torch.float64)
+        centres = torch.linspace(
+            Q_SAMPLE_KG[0] - beam.waist_kg[p] - 2.0, Q_SAMPLE_KG[1] - beam.waist_kg[p] + 2.0, n_u, dtype=torch.float64
+        )
         scales = torch.tensor([0.25, 0.5, 1.0, 2.0], dtype=torch.float64).repeat(n_u // 4 + 1)[:n_u]
         for centre, scale in zip(centres, scales):
             rows.append(du / scale)
@@ -303,8 +323,14 @@ def _features(beam: TraitBeam, n_u: int, n_c: int, generator: torch.Generator) -
     return torch.stack(rows), torch.stack([torch.as_tensor(b, dtype=torch.float64) for b in bias])
 
 
-def build_network(beam: TraitBeam | None = None, seed: int = 0, n_u: int = 64, n_c: int = 96,
-                  n_train: int = 8000, ridge: float = 1e-10) -> tuple[nn.Sequential, dict]:
+def build_network(
+    beam: TraitBeam | None = None,
+    seed: int = 0,
+    n_u: int = 64,
+    n_c: int = 96,
+    n_train: int = 8000,
+    ridge: float = 1e-10,
+) -> tuple[nn.Sequential, dict]:
     """The network and its four transforms (``parts``): see the module docstring.
 
     Args:
@@ -338,8 +364,10 @@ def build_network(beam: TraitBeam | None = None, seed: int = 0, n_u: int = 64, n
     coef = torch.linalg.solve(A, F.T @ target)  # (H + 1, 4)
     h = F @ coef
     if not bool((h < 0).all()):
-        raise RuntimeError(f"trait network: a fitted log-output reached {float(h.max()):.3g} >= 0 on its own sample; "
-                           "the ELU would leave its exponential side (raise the margin in build_network)")
+        raise RuntimeError(
+            f"trait network: a fitted log-output reached {float(h.max()):.3g} >= 0 on its own sample; "
+            "the ELU would leave its exponential side (raise the margin in build_network)"
+        )
     H = W4.shape[0]
     first = nn.Linear(16, H).double()
     second = nn.Linear(H, 4).double()
@@ -353,8 +381,16 @@ def build_network(beam: TraitBeam | None = None, seed: int = 0, n_u: int = 64, n
         second.weight.copy_(coef[:-1].T)
         second.bias.copy_(coef[-1] + 0.0)
         # values in simulation units (m, m, m, m rad, m rad) and their min-max
-        values = torch.stack([torch.exp(logs[:, 0]), torch.exp(logs[:, 1]), torch.full((n_train,), SIGMA_Z_M,
-                              dtype=torch.float64), own[:, 0], own[:, 1]], -1)
+        values = torch.stack(
+            [
+                torch.exp(logs[:, 0]),
+                torch.exp(logs[:, 1]),
+                torch.full((n_train,), SIGMA_Z_M, dtype=torch.float64),
+                own[:, 0],
+                own[:, 1],
+            ],
+            -1,
+        )
         off = values.min(0).values
         width = values.max(0).values - off
         width = torch.where(width > 0, width, torch.full_like(width, SIGMA_Z_M))
@@ -369,9 +405,13 @@ def build_network(beam: TraitBeam | None = None, seed: int = 0, n_u: int = 64, n
         last.bias.copy_(lb)
     net = nn.Sequential(first, nn.Tanh(), second, nn.ELU(), last).double().eval()
     out_factor = torch.tensor([o[2] for o in OUTPUTS], dtype=torch.float64)
-    parts = dict(model=net, input_pv_to_sim=pv_to_sim, input_sim_to_nn=sim_to_nn,
-                 output_sim_to_nn=_affine(width, off, False, torch.float64),
-                 output_pv_to_sim=_affine(out_factor, torch.zeros(5), True, torch.float32))
+    parts = dict(
+        model=net,
+        input_pv_to_sim=pv_to_sim,
+        input_sim_to_nn=sim_to_nn,
+        output_sim_to_nn=_affine(width, off, False, torch.float64),
+        output_pv_to_sim=_affine(out_factor, torch.zeros(5), True, torch.float32),
+    )
     return net, parts
 
 
@@ -386,8 +426,15 @@ def write(directory: str | Path, parts: dict) -> Path:
     return path
 
 
-def build_trait_network(directory: str | Path, beam: TraitBeam | None = None, seed: int = 0, n_u: int = 64,
-                        n_c: int = 96, n_train: int = 8000, n_check: int = 2000) -> dict:
+def build_trait_network(
+    directory: str | Path,
+    beam: TraitBeam | None = None,
+    seed: int = 0,
+    n_u: int = 64,
+    n_c: int = 96,
+    n_train: int = 8000,
+    n_check: int = 2000,
+) -> dict:
     """Build (:func:`build_network`), write (:func:`write`) and check the network through the LUME loader.
 
     The check reads the files back with :func:`.lume_model.load_torch_model` (``weights_only=True``) and
@@ -409,9 +456,19 @@ def build_trait_network(directory: str | Path, beam: TraitBeam | None = None, se
     rel_e = (injector.network_emittances(controls) / beam.own_emittance(controls) - 1).abs()
 
     def stats(r: Tensor) -> dict:
-        return dict(median=r.median(0).values.tolist(), p99=r.quantile(0.99, dim=0).tolist(),
-                    max=r.max(0).values.tolist())
+        return dict(
+            median=r.median(0).values.tolist(), p99=r.quantile(0.99, dim=0).tolist(), max=r.max(0).values.tolist()
+        )
 
-    return dict(config=str(config), seed=seed, n_u=n_u, n_c=n_c, n_train=n_train, build_s=round(seconds, 2),
-                size_rel_error=stats(rel_s), emittance_rel_error=stats(rel_e), beam=asdict(beam),
-                controls=list(CONTROL_NAMES))
+    return dict(
+        config=str(config),
+        seed=seed,
+        n_u=n_u,
+        n_c=n_c,
+        n_train=n_train,
+        build_s=round(seconds, 2),
+        size_rel_error=stats(rel_s),
+        emittance_rel_error=stats(rel_e),
+        beam=asdict(beam),
+        controls=list(CONTROL_NAMES),
+    )
