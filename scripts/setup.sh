@@ -14,7 +14,7 @@ if ! "$VENV/bin/python" -c "import torch, sys; sys.exit(0 if torch.__version__.s
     "$VENV/bin/pip" install --quiet --disable-pip-version-check "torch==2.13.0"
 fi
 # the test extra and the optional extras whose tests run in CI (EXTRAS overrides the list)
-EXTRAS="${EXTRAS:-test,crosscheck,softioc,gest,xopt,badger}"
+EXTRAS="${EXTRAS:-test,crosscheck,softioc,gest,xopt,badger,libensemble}"
 stamp="$VENV/.multipoint-installed"
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || [ scripts/setup.sh -nt "$stamp" ] \
         || [ "$(cat "$stamp")" != "$EXTRAS" ]; then

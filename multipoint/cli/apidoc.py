@@ -49,6 +49,7 @@ MODULES = (
     "multipoint.interop.generator",
     "multipoint.interop.xopt",
     "multipoint.interop.badger",
+    "multipoint.interop.libensemble",
     "multipoint.views",
     "multipoint.views.monitor",
     "multipoint.views.progress",

@@ -9,7 +9,8 @@ keeps its state in the project's run record (:mod:`multipoint.record.store`), so
 
 - :meth:`~MultipointGenerator.suggest` returns the next joint query's point: every control and measurement
   variable by its VOCS name (physical units), with an ``"_id"`` (the measurement's index). Multipoint-BAX
-  chooses one point at a time from all the data before it, so ``num_points`` is 1 (or ``None``);
+  chooses one point at a time from all the data before it, so ``num_points`` is 1 (or ``None``), except during
+  the initial design, whose remaining points can be asked for (and measured in parallel) at once;
 - :meth:`~MultipointGenerator.ingest` takes evaluated points (the variables and every observable). A point
   whose observable is missing, ``None`` or NaN, or whose ``"xopt_error"`` is true (Xopt's convention for a
   failed evaluation) is a failure, with the reason ``"xopt_error_str"`` gives (else one naming what is
@@ -174,32 +175,44 @@ class MultipointGenerator(_GestGenerator):
                 )
 
     def suggest(self, num_points: int | None = None) -> list[dict]:
-        """The next point to measure, ``[{variable: value, ..., "_id": n}]`` (``n``: the measurement's index).
+        """The next points to measure, ``[{variable: value, ..., "_id": n}, ...]`` (``n``: the measurement's index).
 
-        Asked again before that point is ingested, the same point (and ``_id``) comes back.
+        One point (``num_points`` 1 or ``None``): Multipoint-BAX chooses each model-based point from every
+        measurement before it. During the initial design ``num_points`` may be up to
+        :attr:`MultipointBAX.initial_points_left <multipoint.optimiser.bax.MultipointBAX.initial_points_left>`:
+        those points depend on the seed and their index alone, so they can be measured at once (in parallel);
+        ingested in ``_id`` order they are what the run loop measures one by one.
+        Asked again before they are ingested, the same points (and ``_id``) come back.
 
         Raises:
-            ValueError: ``num_points`` other than 1 or ``None`` (one joint point at a time).
+            ValueError: ``num_points`` other than 1 or ``None`` outside the initial design, or more than the
+                initial design has left (gest-api: a generator gives exactly ``num_points`` or refuses).
         """
-        if num_points not in (None, 1):
+        k = 1 if num_points is None else num_points
+        left = self.bax.initial_points_left
+        if not isinstance(k, int) or isinstance(k, bool) or k < 1 or (k > 1 and k > left):
             raise ValueError(
                 f"num_points={num_points!r}: expected 1 or None (Multipoint-BAX suggests one joint point "
-                "at a time, from every measurement before it)"
+                f"at a time, from every measurement before it), or during the initial design at most the "
+                f"{left} initial points left"
             )
         n = self.bax.n_observations
-        if n in self._pending:
-            return [dict(self._pending[n]["point"], _id=n)]
-        x = self.bax.suggest()
-        info = self.bax.last_step
-        if info is None:  # pragma: no cover - suggest always sets it
-            raise RuntimeError("MultipointBAX.suggest() left last_step None")
-        est = None
-        if info.kind != "initial":  # as the run loop: the estimate with the data before this measurement
-            est = self._estimate_at(n)
-        point = dict(zip(self.names, (float(v) for v in x[0])))
-        self._pending[n] = dict(point=point, info=info, estimate=est)
+        if n not in self._pending:
+            x = self.bax.suggest()
+            info = self.bax.last_step
+            if info is None:  # pragma: no cover - suggest always sets it
+                raise RuntimeError("MultipointBAX.suggest() left last_step None")
+            est = None
+            if info.kind != "initial":  # as the run loop: the estimate with the data before this measurement
+                est = self._estimate_at(n)
+            self._pending[n] = dict(point=dict(zip(self.names, (float(v) for v in x[0]))), info=info, estimate=est)
+        for m in range(n + 1, n + k):  # initial points beyond the next: the ones the loop draws at those steps
+            if m not in self._pending:
+                info = self.bax.initial_step(m)
+                point = dict(zip(self.names, (float(v) for v in info.point[0])))
+                self._pending[m] = dict(point=point, info=info, estimate=None)
         self._save_pending()
-        return [dict(point, _id=n)]
+        return [dict(self._pending[m]["point"], _id=m) for m in range(n, n + k)]
 
     def ingest(self, results: list[dict]) -> None:
         """Take evaluated points in: each with every VOCS variable and observable (see the module docstring
@@ -220,7 +233,8 @@ class MultipointGenerator(_GestGenerator):
                     f"results[{i}]: _id={pid!r} was not suggested by this generator (pending: "
                     f"{sorted(self._pending)}); ingest a point measured elsewhere without _id"
                 )
-        for r in results:
+        # points this generator suggested go in by _id (the order the run loop measures them), after the rest
+        for r in sorted(results, key=lambda r: (r.get("_id") is not None, r.get("_id") or 0)):
             self._ingest_one(r)
         self._save_pending()
 
@@ -296,8 +310,9 @@ class MultipointGenerator(_GestGenerator):
             y = [math.nan] * len(y)  # a failed evaluation's numbers are not trusted
         values = torch.tensor([y], dtype=torch.float64)
         self.bax.observe(x, values, [reason])
-        # a later suggestion for this index was made without this point: drop it (it is recomputed)
-        self._pending = {k: v for k, v in self._pending.items() if k > n}
+        # a model-based suggestion for this index was made without this point: drop it (it is recomputed);
+        # initial-design points do not depend on the data and stay suggested
+        self._pending = {k: v for k, v in self._pending.items() if k > n or v["info"].kind == "initial"}
         if self.record is not None:
             info = pending["info"] if pending is not None else StepInfo(step=n, point=x[0], kind="external")
             est = pending["estimate"] if pending is not None else None
@@ -344,11 +359,15 @@ class MultipointGenerator(_GestGenerator):
         n = self.bax.n_observations
         path = d / PENDING_FILE
         if path.exists():
-            for k, point in read_json(path).get("pending", {}).items():
-                if int(k) == n:  # the suggestion for the next measurement: made again, it is the same point
-                    self.suggest()
-                    if self._pending[n]["point"] != point:
-                        raise ValueError(
-                            f"{path}: the pending suggestion {point} is not the one this generator "
-                            f"makes again ({self._pending[n]['point']}): the record was changed"
-                        )
+            # the suggestions not yet measured: made again (the next one, and initial points after it), they
+            # are the same points
+            saved = {int(k): p for k, p in read_json(path).get("pending", {}).items() if int(k) >= n}
+            if saved:
+                count = max(saved) - n + 1
+                self.suggest(count if count <= self.bax.initial_points_left else 1)
+            for k, point in saved.items():
+                if k in self._pending and self._pending[k]["point"] != point:
+                    raise ValueError(
+                        f"{path}: the pending suggestion {point} is not the one this generator "
+                        f"makes again ({self._pending[k]['point']}): the record was changed"
+                    )

@@ -310,19 +310,34 @@ class MultipointBAX:
         return int(finite.all(-1).sum()) >= self.config.n_initial and bool((finite.sum(0) >= 2).all())
 
     # -- ask -----------------------------------------------------------------------------------------
+    @property
+    def initial_points_left(self) -> int:
+        """Initial-design points still to measure (0 once the model is ready): so many valid measurements are
+        missing, and whatever comes back, the next so many suggestions are initial points."""
+        if self.model_ready:
+            return 0
+        return max(1, self.config.n_initial - int(torch.isfinite(self.Y).all(-1).sum()))
+
+    def initial_step(self, step: int) -> StepInfo:
+        """The initial-design point of measurement ``step`` (``StepInfo.point`` ``(1, d)``, physical units): uniform
+        over the joint domain from the step's own seed, redrawn (at most 100 times) until a known constraint is
+        met. It depends on ``step`` and the seed alone, not on the data, so the points of several initial steps
+        can be known, and measured, at once; :meth:`suggest` gives the same point at that step."""
+        gen = torch.Generator().manual_seed(step_seed(self.config.seed, int(step), int(SeedStream.INITIAL_DESIGN)))
+        x = self.domain.random(1, generator=gen)
+        if self.feasibility.known is not None:  # a known constraint: redraw (at most 100 times) until met
+            for _ in range(100):
+                if bool(self.feasibility.known_feasible(x).all()):
+                    break
+                x = self.domain.random(1, generator=gen)
+        return StepInfo(int(step), x, "initial", p_success=float(self.feasibility.probability(x)[0]))
+
     def suggest(self) -> Tensor:
         """The next joint point to measure, ``(1, d)`` in physical units."""
         step = self.n_observations
         if not self.model_ready:
-            gen = torch.Generator().manual_seed(self._step_seed(SeedStream.INITIAL_DESIGN))
-            x = self.domain.random(1, generator=gen)
-            if self.feasibility.known is not None:  # a known constraint: redraw (at most 100 times) until met
-                for _ in range(100):
-                    if bool(self.feasibility.known_feasible(x).all()):
-                        break
-                    x = self.domain.random(1, generator=gen)
-            self.last_step = StepInfo(step, x, "initial", p_success=float(self.feasibility.probability(x)[0]))
-            return x
+            self.last_step = self.initial_step(step)
+            return self.last_step.point
         t = {}
         t0 = time.perf_counter()
         self.fit()

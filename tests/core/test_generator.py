@@ -104,6 +104,27 @@ def test_by_hand_it_suggests_what_the_run_loop_measures_and_recommends_the_same(
     assert gen.estimate() == est  # asked again: the same estimate, not a new one
 
 
+def test_the_initial_design_asked_at_once_is_what_the_run_loop_measures_one_by_one(tmp_path, one_thread):
+    loop = _loop_run(seed=3)
+    problem = make_problem("toy-parabola", seed=4, noise_std=0.02)
+    options = dict(record_dir=tmp_path, problem_name="toy-parabola", n_measurements=N)
+    gen = MultipointGenerator(vocs_for(problem), problem, small_config(3), **options)
+    assert gen.bax.initial_points_left == 6
+    batch = gen.suggest(6)
+    assert [p["_id"] for p in batch] == list(range(6)) and gen.suggest(6) == batch  # asked again: the same
+    del gen  # a restart with the whole batch pending: the same points, the same _id
+    gen = MultipointGenerator(vocs_for(problem), problem, small_config(3), **options)
+    assert gen.suggest(6) == batch
+    gen.ingest([_evaluate(problem, gen, p) for p in reversed(batch)])  # in any order: taken in by _id
+    assert gen.bax.initial_points_left == 0 and gen.bax.n_observations == 6
+    with pytest.raises(ValueError, match="num_points=2"):
+        gen.suggest(2)  # model-based points: one at a time
+    _drive(gen, problem, N)
+    torch.testing.assert_close(gen.bax.X, loop.X, rtol=0, atol=0)
+    torch.testing.assert_close(gen.bax.Y, loop.Y, rtol=0, atol=0)
+    assert list(gen.estimate()["controls"].values()) == loop.estimate.controls.tolist()
+
+
 def test_reading_the_estimate_between_steps_changes_nothing(one_thread):
     loop = _loop_run(seed=3)
     problem = make_problem("toy-parabola", seed=4, noise_std=0.02)
@@ -132,8 +153,10 @@ def test_ids_and_batch_sizes_are_checked():
     gen = MultipointGenerator(vocs_for(problem), problem, small_config(0))
     (p,) = gen.suggest()
     assert gen.suggest(1) == [p]  # asked again before it is ingested: the same point, the same _id
-    with pytest.raises(ValueError, match="num_points=2"):
-        gen.suggest(2)
+    with pytest.raises(ValueError, match="num_points=7: .* at most the 6 initial points left"):
+        gen.suggest(7)  # the initial design has 6 points
+    with pytest.raises(ValueError, match="num_points=0"):
+        gen.suggest(0)
     with pytest.raises(ValueError, match="_id=7 was not suggested"):
         gen.ingest([dict(p, _id=7, size=1.0)])
     with pytest.raises(ValueError, match="variables"):
