@@ -33,6 +33,7 @@ generator once every point it suggested is measured); MPI comms were not tried (
 
 from __future__ import annotations
 
+import json
 import math
 import os
 
@@ -62,7 +63,7 @@ _PROBLEMS: dict[tuple, MultipointProblem] = {}  # per worker process: (name, opt
 
 
 def _problem(name: str, options: dict) -> MultipointProblem:
-    key = (name, tuple(sorted(options.items())))
+    key = (name, json.dumps(options, sort_keys=True, default=str))
     if key not in _PROBLEMS:
         _PROBLEMS[key] = make_problem(name, **options)
     return _PROBLEMS[key]
@@ -106,12 +107,24 @@ def ensemble_specs(
     which worker measured each point.
 
     Raises:
-        ValueError: ``n_measurements`` or ``nworkers`` below 1.
+        ValueError: ``n_measurements`` or ``nworkers`` below 1, or a problem that ``problem_name`` and
+            ``problem_options`` build other than the generator's (its description or noise seed, named).
     """
     if n_measurements < 1:
         raise ValueError(f"n_measurements={n_measurements!r}: expected at least 1")
     if nworkers < 1:
         raise ValueError(f"nworkers={nworkers!r}: expected at least 1")
+    built = make_problem(problem_name, **dict(problem_options or {}))  # what each worker measures
+    ours = generator.problem
+    for what, got, expected in (
+        ("description", built.describe(), ours.describe()),
+        ("noise seed", built.capabilities.noise_seed, ours.capabilities.noise_seed),
+    ):
+        if got != expected:
+            raise ValueError(
+                f"problem_name={problem_name!r}, problem_options={problem_options!r}: the problem they build "
+                f"has the {what} {got!r}, the generator's problem {expected!r}; expected the generator's problem"
+            )
     vocs = generator.vocs
     failure_fields = [(FAILED_KEY, bool), (REASON_KEY, f"U{REASON_CHARS}")]
     sim_specs = SimSpecs(

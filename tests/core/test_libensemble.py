@@ -101,3 +101,12 @@ def test_bad_settings_are_refused_naming_the_field(field, value):
     kwargs = dict(n_measurements=4, nworkers=2) | {field: value}
     with pytest.raises(ValueError, match=f"{field}={value}"):
         ensemble_specs(gen, "toy-parabola", PARABOLA, **kwargs)
+
+
+def test_a_problem_other_than_the_generators_is_refused():
+    problem = make_problem("toy-parabola", **PARABOLA)
+    gen = MultipointGenerator(vocs_for(problem), problem, small_config(0))
+    with pytest.raises(ValueError, match="noise seed 5, the generator's problem 4"):
+        ensemble_specs(gen, "toy-parabola", dict(PARABOLA, seed=5), 4)
+    with pytest.raises(ValueError, match="problem_name='toy-cutoff'.* description"):
+        ensemble_specs(gen, "toy-cutoff", {}, 4)
