@@ -4,8 +4,8 @@ The generator standard of CAMPA (PyPI ``gest-api`` 0.2, GitHub campa-consortium/
 generators derive from and what optimas and libEnsemble drive. :class:`MultipointGenerator` wraps
 :class:`multipoint.optimiser.bax.MultipointBAX` for a :class:`~multipoint.contract.problem.MultipointProblem` through
 its public
-methods only (``suggest``, ``observe``, ``estimate``, ``describe``, ``checkpoint``, ``restore_argmins``) and
-keeps its state in the project's run record (:mod:`multipoint.record.store`), so that:
+methods only (``suggest``, ``initial_step``, ``observe``, ``estimate``, ``describe``, ``checkpoint``, ``restore``)
+and keeps its state in the project's run record (:mod:`multipoint.record.store`), so that:
 
 - :meth:`~MultipointGenerator.suggest` returns the next joint query's point: every control and measurement
   variable by its VOCS name (physical units), with an ``"_id"`` (the measurement's index). Multipoint-BAX
