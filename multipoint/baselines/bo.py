@@ -71,6 +71,9 @@ PACKAGE_LENGTHSCALE_BOUNDS = (1e-5, 1e5)  # scikit-learn's default bounds, physi
 PACKAGE_RESTARTS = 5  # n_restarts_optimizer: log-uniform starts after the first, from lengthscale 1.0
 PACKAGE_WARMUP = 10_000  # the package's acquisition search: uniform points scored first ...
 PACKAGE_ACQ_STARTS = 10  # ... then L-BFGS-B from this many uniform starts
+STEP_SEED_STRIDE = 100_003  # step k of a run with seed s draws its candidates with seed s * stride + k (a prime
+# above any budget, so runs of different seeds never share a step's stream)
+LENGTHSCALE_RESTART_STREAM = 1  # the package GP's lengthscale restarts draw with seed + 1: apart from the design's
 
 
 def _fit_gp(U: Tensor, y: Tensor):
@@ -217,7 +220,7 @@ def run_bo(problem: MultipointProblem, budget: int, config: BOConfig | None = No
     dc = dom.dc
     rec = CurveRecorder(problem)
     gen = torch.Generator().manual_seed(config.seed)
-    fit_gen = torch.Generator().manual_seed(config.seed + 1)  # the package GP's lengthscale restarts
+    fit_gen = torch.Generator().manual_seed(config.seed + LENGTHSCALE_RESTART_STREAM)
     ranges = (dom.control_bounds[1] - dom.control_bounds[0]).to(torch.float64)
     U_ok: list[Tensor] = []
     y_ok: list[float] = []
@@ -235,7 +238,7 @@ def run_bo(problem: MultipointProblem, budget: int, config: BOConfig | None = No
                     else _package_gp(U_fit, y_fit, ranges, fit_gen)
                 )
                 R = torch.stack(refused) if refused else torch.empty(0, dc, dtype=torch.float64)
-                u = _next_point(model, dc, config, R, seed=config.seed * 100_003 + step)
+                u = _next_point(model, dc, config, R, seed=config.seed * STEP_SEED_STRIDE + step)
             if u is None:  # initial design, too few accepted values, or every candidate refused
                 u = torch.rand(dc, generator=gen, dtype=torch.float64)
             controls = dom.controls_from_unit(u.reshape(1, dc))[0]

@@ -28,6 +28,10 @@ from multipoint.model.gp_state import ExactGPState
 from multipoint.model.model_config import ModelConfig
 from multipoint.model.structures import MeasurementStructure, structure_class
 
+FIT_SEED_STRIDE = 7919
+"""Observable ``j``'s fit at model seed ``s`` draws its restarts with seed ``s * FIT_SEED_STRIDE + j`` (a prime
+larger than any observable count, so no two (seed, observable) pairs share a stream)."""
+
 __all__ = ["ExactGPState", "FitOutcome", "FitReport", "ModelConfig", "ObservableModel"]
 
 
@@ -147,13 +151,20 @@ class ObservableModel:
             # noise (half the fit's time; the one fit below then starts from the warm start)
             one_pass = rel is not None and init is not None and not restart
             gp, outcome = fit_gp(
-                U, ys, structure, self.config, noise_var, seed=seed * 7919 + j, init=init, optimise=not one_pass
+                U,
+                ys,
+                structure,
+                self.config,
+                noise_var,
+                seed=seed * FIT_SEED_STRIDE + j,
+                init=init,
+                optimise=not one_pass,
             )
             outcomes = [] if one_pass else [outcome]
             if restart:
                 # a warm start can stay in a poor mode (e.g. "it is all noise" from the first sparse data):
                 # periodically also fit from the prior's mode and keep the better posterior
-                fresh, fresh_outcome = fit_gp(U, ys, structure, self.config, noise_var, seed=seed * 7919 + j)
+                fresh, fresh_outcome = fit_gp(U, ys, structure, self.config, noise_var, seed=seed * FIT_SEED_STRIDE + j)
                 better = map_objective(fresh) > map_objective(gp)
                 outcome.kept, fresh_outcome.kept = not better, better
                 outcomes.append(fresh_outcome)
@@ -172,7 +183,7 @@ class ObservableModel:
                     structure,
                     self.config,
                     noise_var,
-                    seed=seed * 7919 + j,
+                    seed=seed * FIT_SEED_STRIDE + j,
                     init=init2,
                     start="warm" if one_pass else "refit",
                 )
