@@ -63,8 +63,15 @@ def _optics():
 
 
 def _mlp(width: int) -> nn.Sequential:
-    return nn.Sequential(nn.Linear(4, width), nn.ELU(), nn.Linear(width, width), nn.ELU(), nn.Linear(width, width),
-                         nn.ELU(), nn.Linear(width, 2)).double()
+    return nn.Sequential(
+        nn.Linear(4, width),
+        nn.ELU(),
+        nn.Linear(width, width),
+        nn.ELU(),
+        nn.Linear(width, width),
+        nn.ELU(),
+        nn.Linear(width, 2),
+    ).double()
 
 
 def _fit(net: nn.Module, z: torch.Tensor, target: torch.Tensor, untransform, steps: int) -> float:
@@ -94,12 +101,13 @@ def block_diagonal(a: nn.Sequential, b: nn.Sequential) -> nn.Sequential:
             layers.append(type(la)())
             continue
         first = i == 0
-        lin = nn.Linear(la.in_features if first else la.in_features + lb.in_features,
-                        la.out_features + lb.out_features).double()
+        lin = nn.Linear(
+            la.in_features if first else la.in_features + lb.in_features, la.out_features + lb.out_features
+        ).double()
         with torch.no_grad():
             lin.weight.zero_()
-            lin.weight[:la.out_features, :la.in_features] = la.weight
-            lin.weight[la.out_features:, (0 if first else la.in_features):] = lb.weight
+            lin.weight[: la.out_features, : la.in_features] = la.weight
+            lin.weight[la.out_features :, (0 if first else la.in_features) :] = lb.weight
             lin.bias.copy_(torch.cat([la.bias, lb.bias]))
         layers.append(lin)
     return nn.Sequential(*layers).double()
@@ -142,33 +150,50 @@ def build(out: Path, seed: int = 0, steps: int = 2500, n: int = 8000, width: int
     emit_loss = _fit(head, z, emit, emit_sim_to_nn.untransform, steps)
     head.eval()
     both = block_diagonal(net, head).eval()
-    out_sim_to_nn = AffineInputTransform(d=4, coefficient=torch.cat([out_hi - out_lo, e_hi - e_lo]),
-                                         offset=torch.cat([out_lo, e_lo]))
-    out_pv_to_sim = AffineInputTransform(d=4, coefficient=torch.tensor([1e-6, 1e-6, 1.0, 1.0], dtype=torch.float64),
-                                         offset=torch.zeros(4), reverse=True)
+    out_sim_to_nn = AffineInputTransform(
+        d=4, coefficient=torch.cat([out_hi - out_lo, e_hi - e_lo]), offset=torch.cat([out_lo, e_lo])
+    )
+    out_pv_to_sim = AffineInputTransform(
+        d=4, coefficient=torch.tensor([1e-6, 1e-6, 1.0, 1.0], dtype=torch.float64), offset=torch.zeros(4), reverse=True
+    )
     with torch.no_grad():
         pv = out_sim_to_nn.untransform(both(sim_to_nn.transform(pv_to_sim.transform(xv))))
     rel = ((pv[:, :2] - sv) / sv).abs()
     ev = _optics().true_emittance(xv[:, :3])
     rel_e = ((pv[:, 2:] - ev) / ev).abs()
     inputs = [TorchScalarVariable(name=nm, unit=u, default_value=d, value_range=r) for nm, u, d, r, _ in INPUTS]
-    outputs = ([TorchScalarVariable(name=nm, unit="um") for nm in OUTPUTS]
-               + [TorchScalarVariable(name=nm, unit="m.rad") for nm in EMITTANCE_OUTPUTS])
-    model = TorchModel(model=both, input_variables=inputs, output_variables=outputs,
-                       input_transformers=[pv_to_sim, sim_to_nn], output_transformers=[out_sim_to_nn, out_pv_to_sim])
+    outputs = [TorchScalarVariable(name=nm, unit="um") for nm in OUTPUTS] + [
+        TorchScalarVariable(name=nm, unit="m.rad") for nm in EMITTANCE_OUTPUTS
+    ]
+    model = TorchModel(
+        model=both,
+        input_variables=inputs,
+        output_variables=outputs,
+        input_transformers=[pv_to_sim, sim_to_nn],
+        output_transformers=[out_sim_to_nn, out_pv_to_sim],
+    )
     out.mkdir(parents=True, exist_ok=True)
     model.dump(str(out / "model_config.yaml"))
-    return dict(train_s=round(time.perf_counter() - t0, 1), loss=loss, emittance_loss=emit_loss,
-                median_rel_error=rel.median(0).values.tolist(), p95_rel_error=rel.quantile(0.95, dim=0).tolist(),
-                emittance_median_rel_error=rel_e.median(0).values.tolist(),
-                emittance_p95_rel_error=rel_e.quantile(0.95, dim=0).tolist())
+    return dict(
+        train_s=round(time.perf_counter() - t0, 1),
+        loss=loss,
+        emittance_loss=emit_loss,
+        median_rel_error=rel.median(0).values.tolist(),
+        p95_rel_error=rel.quantile(0.95, dim=0).tolist(),
+        emittance_median_rel_error=rel_e.median(0).values.tolist(),
+        emittance_p95_rel_error=rel_e.quantile(0.95, dim=0).tolist(),
+    )
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("out", type=Path)
-    p.add_argument("--kind", choices=("simulator", "traits"), default="simulator",
-                   help="trained on the linear-optics simulator, or constructed with the published network's traits")
+    p.add_argument(
+        "--kind",
+        choices=("simulator", "traits"),
+        default="simulator",
+        help="trained on the linear-optics simulator, or constructed with the published network's traits",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=2500, help="training steps (--kind simulator)")
     args = p.parse_args()

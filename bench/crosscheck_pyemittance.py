@@ -46,8 +46,10 @@ def main(argv=None) -> None:
     ap.add_argument("--scans", type=int, default=400)
     ap.add_argument("--noise", type=float, nargs="+", default=[0.05, 0.1])
     args = ap.parse_args(argv)
-    print("| geometry | noise | plane | bias here | bias EmitCalc | coverage here | coverage EmitCalc "
-          "| diff/combined err q95 | max | EmitCalc in um: median shift |")
+    print(
+        "| geometry | noise | plane | bias here | bias EmitCalc | coverage here | coverage EmitCalc "
+        "| diff/combined err q95 | max | EmitCalc in um: median shift |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|")
     notes = []
     for name in ("lcls-otr2", "lcls-ws02", "lcls-otr3"):
@@ -56,8 +58,10 @@ def main(argv=None) -> None:
         truth = {p: BEAMS[p][0] * optics.beta_gamma for p in BEAMS}
         thin = fit_emittance(Q, mu, 0.02 * mu, load_beamline(name).optics(thin=True), errors="linear")
         rel = {p: thin.plane(p).norm_emittance / truth[p] - 1 for p in BEAMS}
-        notes.append(f"{name}: thin-lens fit of exact thick-quad sizes: eps_n x {rel['x']:+.2%}, y {rel['y']:+.2%}; "
-                     f"beta x {thin.x.beta / BEAMS['x'][1] - 1:+.2%}")
+        notes.append(
+            f"{name}: thin-lens fit of exact thick-quad sizes: eps_n x {rel['x']:+.2%}, y {rel['y']:+.2%}; "
+            f"beta x {thin.x.beta / BEAMS['x'][1] - 1:+.2%}"
+        )
         for r in args.noise:
             rows = {p: {"a": [], "b": [], "za": [], "zb": [], "d": [], "um": []} for p in BEAMS}
             for seed in range(args.scans):
@@ -75,14 +79,18 @@ def main(argv=None) -> None:
                     row["b"].append(fb.norm_emittance / t - 1)
                     row["za"].append(abs(fa.norm_emittance - t) < fa.norm_emittance_err)
                     row["zb"].append(abs(fb.norm_emittance - t) < fb.norm_emittance_err)
-                    row["d"].append(abs(fa.norm_emittance - fb.norm_emittance)
-                                    / np.hypot(fa.norm_emittance_err, fb.norm_emittance_err))
+                    row["d"].append(
+                        abs(fa.norm_emittance - fb.norm_emittance)
+                        / np.hypot(fa.norm_emittance_err, fb.norm_emittance_err)
+                    )
                     if um.plane(p).ok:
                         row["um"].append(abs(um.plane(p).norm_emittance * 1e-12 / fb.norm_emittance - 1))
             for p, row in rows.items():
-                print(f"| {name} | {r:.0%} | {p} | {np.mean(row['a']):+.2%} | {np.mean(row['b']):+.2%} | "
-                      f"{np.mean(row['za']):.3f} | {np.mean(row['zb']):.3f} | {np.quantile(row['d'], 0.95):.2f} | "
-                      f"{np.max(row['d']):.2f} | {np.median(row['um']):.1%} |")
+                print(
+                    f"| {name} | {r:.0%} | {p} | {np.mean(row['a']):+.2%} | {np.mean(row['b']):+.2%} | "
+                    f"{np.mean(row['za']):.3f} | {np.mean(row['zb']):.3f} | {np.quantile(row['d'], 0.95):.2f} | "
+                    f"{np.max(row['d']):.2f} | {np.median(row['um']):.1%} |"
+                )
     print()
     for n in notes:
         print(f"- {n}")

@@ -41,8 +41,13 @@ from paper import RunSpec, bax_config, make_benchmark_problem, recorded_measurem
 
 # problem -> (noise as bench/paper.py takes it, measurements per run): the toys at their default noise, the
 # emittance simulators at the paper's 10% beam-size noise; budgets sized to keep the benchmark near 20 min
-PROBLEMS = {"toy-parabola": (0.02, 50), "toy-resonance": (0.02, 50), "toy-peak": (0.05, 50),
-            "emittance-lcls-sim": (0.1, 45), "emittance-lcls-nn": (0.1, 45)}
+PROBLEMS = {
+    "toy-parabola": (0.02, 50),
+    "toy-resonance": (0.02, 50),
+    "toy-peak": (0.05, 50),
+    "emittance-lcls-sim": (0.1, 45),
+    "emittance-lcls-nn": (0.1, 45),
+}
 
 
 @dataclass
@@ -100,25 +105,37 @@ def score(bax, problem, est, n: int, fresh_samples: int, inflate: tuple[float, .
 
     vo, controls = problem.virtual_objective, est.controls.reshape(1, -1)
     true = float(problem.true_objective(controls)[0])
-    draw = PathwiseSamples(bax.model, fresh_samples, bax.config.n_features, seed=987_000 + n,
-                           grid_precision=bax.config.grid_precision)
+    draw = PathwiseSamples(
+        bax.model, fresh_samples, bax.config.n_features, seed=987_000 + n, grid_precision=bax.config.grid_precision
+    )
     with torch.no_grad():
         fresh = {1.0: vo.evaluate(draw, controls)[:, 0]}
         for c in inflate:
             fresh[c] = vo.evaluate(Inflated(draw, PosteriorMean(bax.model), c), controls)[:, 0]
-    row = dict(measurements=n, true=true, mean=est.objective_mean, std=est.objective_std, n_valid=est.n_valid,
-               at_mean=est.objective_at_mean, samples=_clean(est.samples.tolist()),
-               controls=est.controls.tolist())
+    row = dict(
+        measurements=n,
+        true=true,
+        mean=est.objective_mean,
+        std=est.objective_std,
+        n_valid=est.n_valid,
+        at_mean=est.objective_at_mean,
+        samples=_clean(est.samples.tolist()),
+        controls=est.controls.tolist(),
+    )
     interval = getattr(est, "interval", None)
     if interval is not None:
         row["interval"] = list(interval)
     for c, v in fresh.items():
         ok = v[torch.isfinite(v)]
         key = "fresh" if c == 1.0 else f"fresh_x{c:g}"
-        row[key] = dict(mean=float(ok.mean()) if ok.numel() else None,
-                        std=float(ok.std()) if ok.numel() > 1 else None, valid=int(ok.numel()),
-                        q=[float(t) for t in torch.quantile(ok, torch.tensor([0.025, 0.975], dtype=ok.dtype))]
-                        if ok.numel() > 1 else None)
+        row[key] = dict(
+            mean=float(ok.mean()) if ok.numel() else None,
+            std=float(ok.std()) if ok.numel() > 1 else None,
+            valid=int(ok.numel()),
+            q=[float(t) for t in torch.quantile(ok, torch.tensor([0.025, 0.975], dtype=ok.dtype))]
+            if ok.numel() > 1
+            else None,
+        )
     exact = noise_free(problem)
     if exact is not None:  # the virtual objective on the noise-free system: what a perfect model would report
         with torch.no_grad():
@@ -127,7 +144,7 @@ def score(bax, problem, est, n: int, fresh_samples: int, inflate: tuple[float, .
     row["noise"] = [h["noise"] for h in bax.model.hyperparameters()]
     row["outputscale"] = [h["outputscale"] for h in bax.model.hyperparameters()]
     recent = torch.tensor(z_pred[-20:], dtype=torch.float64) if z_pred else torch.empty(0)
-    row["z_pred_rms"] = (recent.pow(2).mean(0).sqrt().tolist() if recent.numel() else None)
+    row["z_pred_rms"] = recent.pow(2).mean(0).sqrt().tolist() if recent.numel() else None
     return row
 
 
@@ -166,8 +183,16 @@ def with_model(spec: RunSpec, model: dict | None) -> RunSpec:
     return spec
 
 
-def run_one(problem_name: str, seed: int, budget: int, every: int, after: int, fresh_samples: int,
-            inflate: tuple[float, ...], model: dict | None = None) -> dict:
+def run_one(
+    problem_name: str,
+    seed: int,
+    budget: int,
+    every: int,
+    after: int,
+    fresh_samples: int,
+    inflate: tuple[float, ...],
+    model: dict | None = None,
+) -> dict:
     """One BAX run of ``problem_name`` with ``seed`` (``model``: other ``ModelConfig`` fields), its scored
     estimates."""
     from multipoint.optimiser.bax import MultipointBAX
@@ -183,12 +208,21 @@ def run_one(problem_name: str, seed: int, budget: int, every: int, after: int, f
         optimum = float(problem.optimum.value)
     finally:
         problem.close()
-    return dict(problem=problem_name, seed=seed, noise=noise, budget=budget, optimum=optimum, source="run",
-                wall_time=time.perf_counter() - t0, estimates=sink.rows)
+    return dict(
+        problem=problem_name,
+        seed=seed,
+        noise=noise,
+        budget=budget,
+        optimum=optimum,
+        source="run",
+        wall_time=time.perf_counter() - t0,
+        estimates=sink.rows,
+    )
 
 
-def replay_one(run: dict, at: list[int], fresh_samples: int, inflate: tuple[float, ...],
-               model: dict | None = None) -> dict:
+def replay_one(
+    run: dict, at: list[int], fresh_samples: int, inflate: tuple[float, ...], model: dict | None = None
+) -> dict:
     """A recorded ``bench/paper.py`` BAX run, its estimate remade at each measurement count in ``at``.
 
     The model is fitted to the run's first ``n`` measurements (one cold fit, not the run's chain of warm starts)
@@ -215,8 +249,16 @@ def replay_one(run: dict, at: list[int], fresh_samples: int, inflate: tuple[floa
         optimum = float(problem.optimum.value)
     finally:
         problem.close()
-    return dict(problem=spec.problem, seed=spec.seed, noise=spec.noise, budget=max(at), optimum=optimum,
-                source=f"replay of {run['key']}", wall_time=time.perf_counter() - t0, estimates=rows)
+    return dict(
+        problem=spec.problem,
+        seed=spec.seed,
+        noise=spec.noise,
+        budget=max(at),
+        optimum=optimum,
+        source=f"replay of {run['key']}",
+        wall_time=time.perf_counter() - t0,
+        estimates=rows,
+    )
 
 
 def interval_of(row: dict, which: str) -> tuple[float, float] | None:
@@ -243,13 +285,15 @@ def interval_of(row: dict, which: str) -> tuple[float, float] | None:
 def summarise(runs: list[dict]) -> dict:
     """Per problem and interval: coverage, the z statistics of the reported interval, widths, counts."""
     out = {}
-    kinds = ["reported", "calibrated", "fresh"] + sorted({k for r in runs for e in r["estimates"] for k in e
-                                                          if k.startswith("fresh_x")})
+    kinds = ["reported", "calibrated", "fresh"] + sorted(
+        {k for r in runs for e in r["estimates"] for k in e if k.startswith("fresh_x")}
+    )
     for name in dict.fromkeys(r["problem"] for r in runs):
         rows = [e for r in runs if r["problem"] == name for e in r["estimates"]]
         seeds = sorted({r["seed"] for r in runs if r["problem"] == name})
-        cell = dict(seeds=len(seeds), estimates=len(rows),
-                    budget=max(r["budget"] for r in runs if r["problem"] == name))
+        cell = dict(
+            seeds=len(seeds), estimates=len(rows), budget=max(r["budget"] for r in runs if r["problem"] == name)
+        )
         for kind in kinds:
             hits, widths = [], []
             for e in rows:
@@ -259,8 +303,9 @@ def summarise(runs: list[dict]) -> dict:
                 hits.append(iv[0] <= e["true"] <= iv[1])
                 widths.append((iv[1] - iv[0]) / abs(e["true"]))
             if hits:
-                cell[kind] = dict(coverage=sum(hits) / len(hits), n=len(hits),
-                                  median_rel_width=float(torch.tensor(widths).median()))
+                cell[kind] = dict(
+                    coverage=sum(hits) / len(hits), n=len(hits), median_rel_width=float(torch.tensor(widths).median())
+                )
         by_n = {}
         for e in rows:
             iv = interval_of(e, "reported")
@@ -268,15 +313,24 @@ def summarise(runs: list[dict]) -> dict:
                 by_n.setdefault(e["measurements"], []).append(iv[0] <= e["true"] <= iv[1])
         cell["reported_by_measurements"] = {n: sum(h) / len(h) for n, h in sorted(by_n.items())}
         # the model's posterior mean function against the truth: its bias, in units of the reported std
-        bias = [(e["at_mean"] - e["true"]) / e["std"] for e in rows if e["std"] and e["at_mean"] is not None
-                and math.isfinite(e["at_mean"]) and math.isfinite(e["std"])]
+        bias = [
+            (e["at_mean"] - e["true"]) / e["std"]
+            for e in rows
+            if e["std"] and e["at_mean"] is not None and math.isfinite(e["at_mean"]) and math.isfinite(e["std"])
+        ]
         if bias:
             cell["posterior_mean_bias_over_std_median"] = float(torch.tensor(bias).median())
         gap = [e["procedure_on_exact"] / e["true"] - 1 for e in rows if e.get("procedure_on_exact") is not None]
         if gap:  # the virtual objective on the exact system against the truth: no model can do better
             cell["procedure_gap_median"] = float(torch.tensor(gap).median())
-        z = torch.tensor([(e["true"] - e["mean"]) / e["std"] for e in rows
-                          if e["std"] is not None and math.isfinite(e["std"]) and e["std"] > 0], dtype=torch.float64)
+        z = torch.tensor(
+            [
+                (e["true"] - e["mean"]) / e["std"]
+                for e in rows
+                if e["std"] is not None and math.isfinite(e["std"]) and e["std"] > 0
+            ],
+            dtype=torch.float64,
+        )
         if z.numel():
             cell["z_mean"], cell["z_rms"] = float(z.mean()), float(z.pow(2).mean().sqrt())
         zp = [v for e in rows if e["z_pred_rms"] for v in e["z_pred_rms"]]
@@ -293,30 +347,46 @@ def table(summary: dict) -> str:
 
 def by_measurements_table(summary: dict) -> str:
     counts = sorted({int(n) for c in summary.values() for n in c.get("reported_by_measurements", {})})
-    lines = ["| problem | " + " | ".join(f"{n} meas." for n in counts)
-             + " | posterior-mean bias / std (median) | procedure on the exact system / truth - 1 (median) |",
-             "|" + "---|" * (len(counts) + 3)]
+    lines = [
+        "| problem | "
+        + " | ".join(f"{n} meas." for n in counts)
+        + " | posterior-mean bias / std (median) | procedure on the exact system / truth - 1 (median) |",
+        "|" + "---|" * (len(counts) + 3),
+    ]
     for name, c in summary.items():
         by = {int(n): v for n, v in c.get("reported_by_measurements", {}).items()}
-        lines.append(f"| {name} | " + " | ".join(f"{by[n]:.2f}" if n in by else "-" for n in counts)
-                     + f" | {c.get('posterior_mean_bias_over_std_median', float('nan')):+.2f} | "
-                     + (f"{c['procedure_gap_median']:+.4f} |" if "procedure_gap_median" in c else "- |"))
+        lines.append(
+            f"| {name} | "
+            + " | ".join(f"{by[n]:.2f}" if n in by else "-" for n in counts)
+            + f" | {c.get('posterior_mean_bias_over_std_median', float('nan')):+.2f} | "
+            + (f"{c['procedure_gap_median']:+.4f} |" if "procedure_gap_median" in c else "- |")
+        )
     return "\n".join(lines)
 
 
 def coverage_table(summary: dict) -> str:
-    kinds = [k for k in ("reported", "calibrated", "fresh", "fresh_x1.5", "fresh_x2", "fresh_x3")
-             if any(k in c for c in summary.values())]
-    label = dict(reported="reported mean ± 2 std", calibrated="LOO-widened (20dbfc7, reverted)",
-                 fresh="independent draw")
-    head = ("| problem | seeds | estimates | " + " | ".join(f"{label.get(k, k)}: coverage (width)" for k in kinds)
-            + " | z mean | z rms | prediction z rms |")
+    kinds = [
+        k
+        for k in ("reported", "calibrated", "fresh", "fresh_x1.5", "fresh_x2", "fresh_x3")
+        if any(k in c for c in summary.values())
+    ]
+    label = dict(
+        reported="reported mean ± 2 std", calibrated="LOO-widened (20dbfc7, reverted)", fresh="independent draw"
+    )
+    head = (
+        "| problem | seeds | estimates | "
+        + " | ".join(f"{label.get(k, k)}: coverage (width)" for k in kinds)
+        + " | z mean | z rms | prediction z rms |"
+    )
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for name, c in summary.items():
         cells = [f"{c[k]['coverage']:.2f} ({c[k]['median_rel_width']:.3f})" if k in c else "-" for k in kinds]
-        lines.append(f"| {name} | {c['seeds']} | {c['estimates']} | " + " | ".join(cells)
-                     + f" | {c.get('z_mean', float('nan')):+.2f} | {c.get('z_rms', float('nan')):.2f} | "
-                     f"{c.get('z_pred_rms_median', float('nan')):.2f} |")
+        lines.append(
+            f"| {name} | {c['seeds']} | {c['estimates']} | "
+            + " | ".join(cells)
+            + f" | {c.get('z_mean', float('nan')):+.2f} | {c.get('z_rms', float('nan')):.2f} | "
+            f"{c.get('z_pred_rms_median', float('nan')):.2f} |"
+        )
     return "\n".join(lines)
 
 
@@ -328,22 +398,46 @@ def main(argv=None) -> int:
     p.add_argument("--budget", type=int, default=None, help="measurements per run (default: per problem, PROBLEMS)")
     p.add_argument("--estimate-every", type=int, default=5)
     p.add_argument("--after", type=int, default=20, help="model-based measurements before estimates are scored")
-    p.add_argument("--record", default=None, metavar="JSON",
-                   help="replay the emittance problems' BAX runs of this bench/paper.py output (their 10%% noise, "
-                   "default variant) at --at measurement counts instead of running them (default: "
-                   "bench/results/paper.json if it holds them; 'none': run them)")
-    p.add_argument("--at", type=int, nargs="+", default=[30, 60, 100, 150, 200],
-                   help="measurement counts the recorded runs are replayed at")
-    p.add_argument("--model", type=json.loads, default=None, metavar="JSON",
-                   help="ModelConfig fields for every run and replay, e.g. '{\"max_lengthscale\": 1}' (an ablation)")
+    p.add_argument(
+        "--record",
+        default=None,
+        metavar="JSON",
+        help="replay the emittance problems' BAX runs of this bench/paper.py output (their 10%% noise, "
+        "default variant) at --at measurement counts instead of running them (default: "
+        "bench/results/paper.json if it holds them; 'none': run them)",
+    )
+    p.add_argument(
+        "--at",
+        type=int,
+        nargs="+",
+        default=[30, 60, 100, 150, 200],
+        help="measurement counts the recorded runs are replayed at",
+    )
+    p.add_argument(
+        "--model",
+        type=json.loads,
+        default=None,
+        metavar="JSON",
+        help="ModelConfig fields for every run and replay, e.g. '{\"max_lengthscale\": 1}' (an ablation)",
+    )
     p.add_argument("--fresh-samples", type=int, default=128)
-    p.add_argument("--inflate", type=float, nargs="*", default=[],
-                   help="also score the fresh draw with its deviations from the mean scaled by these factors")
+    p.add_argument(
+        "--inflate",
+        type=float,
+        nargs="*",
+        default=[],
+        help="also score the fresh draw with its deviations from the mean scaled by these factors",
+    )
     p.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
     p.add_argument("--name", default="estimate_calibration")
-    p.add_argument("--summarise", nargs="+", default=None, metavar="JSON",
-                   help="run nothing: the summary and table of earlier outputs (an interrupted benchmark's too), "
-                   "their runs merged into <out>/<name>.json (a run in several files: the later one)")
+    p.add_argument(
+        "--summarise",
+        nargs="+",
+        default=None,
+        metavar="JSON",
+        help="run nothing: the summary and table of earlier outputs (an interrupted benchmark's too), "
+        "their runs merged into <out>/<name>.json (a run in several files: the later one)",
+    )
     args = p.parse_args(argv)
     if args.summarise:
         runs, parts = {}, []
@@ -352,8 +446,12 @@ def main(argv=None) -> int:
                 data = json.load(fh)
             parts.append(dict(file=os.path.basename(f), settings=data["settings"], seconds=data["total_seconds"]))
             runs.update({(r["problem"], r["seed"]): r for r in data["runs"]})
-        merged = dict(settings=dict(merged=parts), summary=summarise(list(runs.values())),
-                      total_seconds=sum(p["seconds"] for p in parts), runs=list(runs.values()))
+        merged = dict(
+            settings=dict(merged=parts),
+            summary=summarise(list(runs.values())),
+            total_seconds=sum(p["seconds"] for p in parts),
+            runs=list(runs.values()),
+        )
         with open(os.path.join(args.out, f"{args.name}.json"), "w") as fh:
             json.dump(merged, fh)
         md = table(merged["summary"])
@@ -371,13 +469,20 @@ def main(argv=None) -> int:
         with open(record) as fh:
             for r in json.load(fh)["runs"]:
                 s = r["spec"]
-                if (s["algorithm"] == "bax" and s.get("variant") is None and "points" in r
-                        and s["noise"] == PROBLEMS.get(s["problem"], (None,))[0]):
+                if (
+                    s["algorithm"] == "bax"
+                    and s.get("variant") is None
+                    and "points" in r
+                    and s["noise"] == PROBLEMS.get(s["problem"], (None,))[0]
+                ):
                     recorded[(s["problem"], s["seed"])] = r
     seeds = range(args.seed_offset, args.seed_offset + args.seeds)
     jobs = [(name, seed) for seed in seeds for name in args.problems]  # every problem early: partial results cover all
-    missing = [f"{n} seed {s}" for n, s in jobs if n.startswith("emittance") and args.record not in (None, "none")
-               and (n, s) not in recorded]
+    missing = [
+        f"{n} seed {s}"
+        for n, s in jobs
+        if n.startswith("emittance") and args.record not in (None, "none") and (n, s) not in recorded
+    ]
     if missing:
         p.error(f"--record {record}: no recorded run of {', '.join(missing)}")
     runs, t0 = [], time.perf_counter()
@@ -391,12 +496,16 @@ def main(argv=None) -> int:
             budget = args.budget or PROBLEMS[name][1]
             run = run_one(name, seed, budget, args.estimate_every, args.after, args.fresh_samples, inflate, args.model)
         runs.append(run)
-        print(f"[{time.perf_counter() - t0:7.1f}s] {name} seed {seed} ({run['source']}): {len(run['estimates'])} "
-              f"estimates, {run['wall_time']:.1f}s", flush=True)
+        print(
+            f"[{time.perf_counter() - t0:7.1f}s] {name} seed {seed} ({run['source']}): {len(run['estimates'])} "
+            f"estimates, {run['wall_time']:.1f}s",
+            flush=True,
+        )
         settings = {k: v for k, v in vars(args).items() if k != "out"}
         with open(path, "w") as fh:
-            json.dump(dict(settings=settings, summary=summarise(runs), total_seconds=time.perf_counter() - t0,
-                           runs=runs), fh)
+            json.dump(
+                dict(settings=settings, summary=summarise(runs), total_seconds=time.perf_counter() - t0, runs=runs), fh
+            )
     md = table(summarise(runs))
     with open(os.path.join(args.out, f"{args.name}.md"), "w") as fh:
         fh.write(md + "\n")

@@ -49,8 +49,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from paper import RunSpec, bax_config, make_benchmark_problem, recorded_measurements  # noqa: E402
 
 
-def diagnose(run: dict, at: int | None = None, n_samples: int = 256, seed: int = 11,
-             model: dict | None = None) -> dict:
+def diagnose(run: dict, at: int | None = None, n_samples: int = 256, seed: int = 11, model: dict | None = None) -> dict:
     """The figures above for one recorded BAX run, using its first ``at`` measurements (``None``: all).
 
     ``model``: ``ModelConfig`` fields replacing the run's (``None``: the run's own model).
@@ -63,8 +62,9 @@ def diagnose(run: dict, at: int | None = None, n_samples: int = 256, seed: int =
         raise ValueError(f"at={at}: expected 1 to {X.shape[0]} (the run's measurements)")
     made = [i for i, m in enumerate(run["measurements"]) if m <= n]
     if not made:
-        raise ValueError(f"at={at}: run {run['key']} made its first estimate after {run['measurements'][0]} "
-                         "measurements")
+        raise ValueError(
+            f"at={at}: run {run['key']} made its first estimate after {run['measurements'][0]} measurements"
+        )
     i = made[-1]
     spec = RunSpec(**run["spec"])
     problem = make_benchmark_problem(spec)
@@ -73,11 +73,16 @@ def diagnose(run: dict, at: int | None = None, n_samples: int = 256, seed: int =
             raise ValueError(f"problem {spec.problem!r} has no known optimum to diagnose against")
         bax = _fitted(problem, spec, X[:n], Y[:n], model)
         optimum = float(problem.optimum.value)
-        controls = torch.stack([torch.as_tensor(problem.optimum.controls, dtype=torch.float64).reshape(-1),
-                                torch.tensor(run["estimate_controls"][i], dtype=torch.float64)])  # (2, dc)
+        controls = torch.stack(
+            [
+                torch.as_tensor(problem.optimum.controls, dtype=torch.float64).reshape(-1),
+                torch.tensor(run["estimate_controls"][i], dtype=torch.float64),
+            ]
+        )  # (2, dc)
         with torch.no_grad():
-            draw = PathwiseSamples(bax.model, n_samples, bax.config.n_features, seed=seed,
-                                   grid_precision=bax.config.grid_precision)
+            draw = PathwiseSamples(
+                bax.model, n_samples, bax.config.n_features, seed=seed, grid_precision=bax.config.grid_precision
+            )
             values = problem.virtual_objective.evaluate(draw, controls[None]) / optimum  # (S, 2)
         argmins = sample_argmins(problem, bax, optimum)
     finally:
@@ -161,21 +166,44 @@ def main(argv=None) -> int:
     p.add_argument("files", nargs="+", metavar="JSON", help="bench/paper.py output files")
     p.add_argument("--at", type=int, default=None, help="use the first AT measurements (default: all)")
     p.add_argument("--samples", type=int, default=256, help="posterior samples of the draw")
-    p.add_argument("--seeds", type=lambda v: {int(x) for x in v.split(",")}, default=None, metavar="S,S,...",
-                   help="only the runs of these seeds (default: every BAX run in the files)")
-    p.add_argument("--model", type=json.loads, default=None, metavar="JSON",
-                   help="ModelConfig fields to refit with, e.g. '{\"max_lengthscale\": 2}' (default: the run's)")
-    p.add_argument("--renoise", type=int, default=0, metavar="N",
-                   help="also re-measure the run's points without noise and with N fresh noise draws, and refit")
+    p.add_argument(
+        "--seeds",
+        type=lambda v: {int(x) for x in v.split(",")},
+        default=None,
+        metavar="S,S,...",
+        help="only the runs of these seeds (default: every BAX run in the files)",
+    )
+    p.add_argument(
+        "--model",
+        type=json.loads,
+        default=None,
+        metavar="JSON",
+        help="ModelConfig fields to refit with, e.g. '{\"max_lengthscale\": 2}' (default: the run's)",
+    )
+    p.add_argument(
+        "--renoise",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also re-measure the run's points without noise and with N fresh noise draws, and refit",
+    )
     args = p.parse_args(argv)
     if args.renoise < 0:
         p.error(f"--renoise {args.renoise}: expected a number of noise draws, 0 or more")
     torch.set_num_threads(1)
-    runs = [r for f in args.files for r in json.load(open(f))["runs"] if r["spec"]["algorithm"] == "bax"
-            and (args.seeds is None or r["spec"]["seed"] in args.seeds)]
+    runs = [
+        r
+        for f in args.files
+        for r in json.load(open(f))["runs"]
+        if r["spec"]["algorithm"] == "bax" and (args.seeds is None or r["spec"]["seed"] in args.seeds)
+    ]
     if not runs:
-        p.error("no Multipoint-BAX runs" + (f" of seeds {sorted(args.seeds)}" if args.seeds else "") + " in "
-                + ", ".join(args.files))
+        p.error(
+            "no Multipoint-BAX runs"
+            + (f" of seeds {sorted(args.seeds)}" if args.seeds else "")
+            + " in "
+            + ", ".join(args.files)
+        )
     for run in runs:
         out = diagnose(run, args.at, args.samples, model=args.model)
         if args.renoise:

@@ -50,13 +50,12 @@ def stays_within(steps: list[int], ratios: list[float], tol: float) -> float:
 
 
 def run_one(problem_name: str, seed: int, arm: str, n: int, options: dict, bax: dict) -> dict:
-    from multipoint.optimiser.bax import BAXConfig, MultipointBAX
     from multipoint.contract.registry import make_problem
+    from multipoint.optimiser.bax import BAXConfig, MultipointBAX
 
     problem = make_problem(problem_name, **{**options, "seed": seed})
     arm_settings = {"enabled": arm != "off", **({"mask_virtual": False} if arm == "unmasked" else {})}
-    cfg = BAXConfig.model_validate({**bax, "seed": seed, "feasibility": {**bax.get("feasibility", {}),
-                                                                      **arm_settings}})
+    cfg = BAXConfig.model_validate({**bax, "seed": seed, "feasibility": {**bax.get("feasibility", {}), **arm_settings}})
     solver = MultipointBAX.for_problem(problem, cfg)
     kinds, p_success = [], []
 
@@ -73,11 +72,25 @@ def run_one(problem_name: str, seed: int, arm: str, n: int, options: dict, bax: 
     opt = float(problem.optimum.value)
     steps = [s for s, _ in res.estimates]
     ratios = (problem.true_objective(torch.stack([e.controls for _, e in res.estimates])) / opt).tolist()
-    return dict(problem=problem_name, seed=seed, arm=arm, n=n, feasibility=cfg.feasibility.model_dump(), seconds=seconds, kinds=kinds, failed=failed,
-                p_success=p_success, n_model_based=len(model_based), n_model_based_failed=int(sum(model_based)),
-                share_model_based_failed=sum(model_based) / max(len(model_based), 1), steps=steps, ratios=ratios,
-                to_5pct=stays_within(steps, ratios, 0.05), final_ratio=ratios[-1],
-                points=res.X.tolist())
+    return dict(
+        problem=problem_name,
+        seed=seed,
+        arm=arm,
+        n=n,
+        feasibility=cfg.feasibility.model_dump(),
+        seconds=seconds,
+        kinds=kinds,
+        failed=failed,
+        p_success=p_success,
+        n_model_based=len(model_based),
+        n_model_based_failed=int(sum(model_based)),
+        share_model_based_failed=sum(model_based) / max(len(model_based), 1),
+        steps=steps,
+        ratios=ratios,
+        to_5pct=stays_within(steps, ratios, 0.05),
+        final_ratio=ratios[-1],
+        points=res.X.tolist(),
+    )
 
 
 def summarise(runs: list[dict]) -> list[dict]:
@@ -87,13 +100,19 @@ def summarise(runs: list[dict]) -> list[dict]:
             rs = [r for r in runs if r["problem"] == problem and r["arm"] == arm]
             if not rs:
                 continue
-            rows.append(dict(problem=problem, arm=arm, seeds=sorted(r["seed"] for r in rs),
-                             median_share_failed=statistics.median(r["share_model_based_failed"] for r in rs),
-                             mean_share_failed=statistics.fmean(r["share_model_based_failed"] for r in rs),
-                             median_to_5pct=statistics.median(r["to_5pct"] for r in rs),
-                             seeds_within_5pct=sum(math.isfinite(r["to_5pct"]) for r in rs),
-                             median_final_ratio=statistics.median(r["final_ratio"] for r in rs),
-                             median_seconds=statistics.median(r["seconds"] for r in rs)))
+            rows.append(
+                dict(
+                    problem=problem,
+                    arm=arm,
+                    seeds=sorted(r["seed"] for r in rs),
+                    median_share_failed=statistics.median(r["share_model_based_failed"] for r in rs),
+                    mean_share_failed=statistics.fmean(r["share_model_based_failed"] for r in rs),
+                    median_to_5pct=statistics.median(r["to_5pct"] for r in rs),
+                    seeds_within_5pct=sum(math.isfinite(r["to_5pct"]) for r in rs),
+                    median_final_ratio=statistics.median(r["final_ratio"] for r in rs),
+                    median_seconds=statistics.median(r["seconds"] for r in rs),
+                )
+            )
         on = {r["seed"]: r for r in runs if r["problem"] == problem and r["arm"] == "on"}
         off = {r["seed"]: r for r in runs if r["problem"] == problem and r["arm"] == "off"}
         both = sorted(set(on) & set(off))
@@ -103,19 +122,26 @@ def summarise(runs: list[dict]) -> list[dict]:
 
 
 def table(rows: list[dict], settings: dict) -> str:
-    lines = ["# Failure-aware Multipoint-BAX: feasibility model on vs off", "",
-             f"`bench/feasibility.py`, {settings['measurements']} measurements per run, BAX settings "
-             f"`{json.dumps(settings['bax'])}` (the rest default). 'failed': the share of model-based measurements "
-             "(after the initial random design) that failed, median [mean] over seeds; 'to 5%': measurements "
-             "until the true objective at the recommended controls stays within 5% of the optimum (median over "
-             "seeds, a seed that never got there counts as never).", "",
-             "| problem | arm | seeds | failed: median [mean] | to 5%: median | seeds within 5% | final ratio (median) "
-             "| s per run |", "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "# Failure-aware Multipoint-BAX: feasibility model on vs off",
+        "",
+        f"`bench/feasibility.py`, {settings['measurements']} measurements per run, BAX settings "
+        f"`{json.dumps(settings['bax'])}` (the rest default). 'failed': the share of model-based measurements "
+        "(after the initial random design) that failed, median [mean] over seeds; 'to 5%': measurements "
+        "until the true objective at the recommended controls stays within 5% of the optimum (median over "
+        "seeds, a seed that never got there counts as never).",
+        "",
+        "| problem | arm | seeds | failed: median [mean] | to 5%: median | seeds within 5% | final ratio (median) "
+        "| s per run |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         to5 = "never" if math.isinf(r["median_to_5pct"]) else f"{r['median_to_5pct']:g}"
-        lines.append(f"| {r['problem']} | {r['arm']} | {len(r['seeds'])} | {100 * r['median_share_failed']:.1f}% "
-                     f"[{100 * r['mean_share_failed']:.1f}%] | {to5} | {r['seeds_within_5pct']} | "
-                     f"{r['median_final_ratio']:.4f} | {r['median_seconds']:.0f} |")
+        lines.append(
+            f"| {r['problem']} | {r['arm']} | {len(r['seeds'])} | {100 * r['median_share_failed']:.1f}% "
+            f"[{100 * r['mean_share_failed']:.1f}%] | {to5} | {r['seeds_within_5pct']} | "
+            f"{r['median_final_ratio']:.4f} | {r['median_seconds']:.0f} |"
+        )
         if "identical_to_off" in r:
             lines.append(f"| | | | on == off, measurement for measurement, on seeds {r['identical_to_off']} | | | | |")
     return "\n".join(lines) + "\n"
@@ -126,9 +152,14 @@ def main(argv=None) -> int:
     ap.add_argument("--problems", nargs="+", default=["toy-cutoff", "toy-parabola"])
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--first-seed", type=int, default=0)
-    ap.add_argument("--arms", nargs="+", default=["off", "on"], choices=["off", "unmasked", "on"],
-                    help="off: no feasibility model; on: the default (the virtual objective sees unmeasurable "
-                    "settings as failed); unmasked: the feasibility model on, the samples' scans unmasked")
+    ap.add_argument(
+        "--arms",
+        nargs="+",
+        default=["off", "on"],
+        choices=["off", "unmasked", "on"],
+        help="off: no feasibility model; on: the default (the virtual objective sees unmeasurable "
+        "settings as failed); unmasked: the feasibility model on, the samples' scans unmasked",
+    )
     ap.add_argument("--measurements", type=int, default=60)
     ap.add_argument("--options", default="{}", help="JSON problem options (every problem)")
     ap.add_argument("--bax", default='{"n_samples": 16, "n_features": 512}', help="JSON BAXConfig fields, both arms")
@@ -146,8 +177,11 @@ def main(argv=None) -> int:
                     continue
                 r = run_one(problem, seed, arm, args.measurements, settings["options"], settings["bax"])
                 runs.append(r)
-                print(f"{problem} seed {seed} {arm}: failed {r['n_model_based_failed']}/{r['n_model_based']}, "
-                      f"to 5% {r['to_5pct']}, final {r['final_ratio']:.4f}, {r['seconds']:.0f} s", flush=True)
+                print(
+                    f"{problem} seed {seed} {arm}: failed {r['n_model_based_failed']}/{r['n_model_based']}, "
+                    f"to 5% {r['to_5pct']}, final {r['final_ratio']:.4f}, {r['seconds']:.0f} s",
+                    flush=True,
+                )
                 rows = summarise(runs)
                 OUT.mkdir(exist_ok=True)
                 out.write_text(json.dumps(dict(settings=settings, runs=runs, summary=rows), indent=1))

@@ -57,9 +57,11 @@ def variational(U, y, Ut, steps: int = 200):
             super().__init__(strategy)
             self.mean_module = gpytorch.means.ConstantMean()
             self.covar_module = gpytorch.kernels.ScaleKernel(
-                gpytorch.kernels.RBFKernel(ard_num_dims=U.shape[1],
-                                           lengthscale_prior=gpytorch.priors.LogNormalPrior(math.log(0.3), 0.8)),
-                outputscale_prior=gpytorch.priors.LogNormalPrior(math.log(4.0), 0.8))
+                gpytorch.kernels.RBFKernel(
+                    ard_num_dims=U.shape[1], lengthscale_prior=gpytorch.priors.LogNormalPrior(math.log(0.3), 0.8)
+                ),
+                outputscale_prior=gpytorch.priors.LogNormalPrior(math.log(4.0), 0.8),
+            )
 
         def forward(self, x):
             return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))
@@ -94,21 +96,36 @@ def main() -> int:
             for name, fn in (("laplace", laplace), ("variational", variational)):
                 t0 = time.perf_counter()
                 p = fn(U, y, Ut)
-                rows.append(dict(n=n, seed=seed, method=name, seconds=time.perf_counter() - t0,
-                                 log_loss=log_loss(p, yt), failures=int((y == 0).sum())))
+                rows.append(
+                    dict(
+                        n=n,
+                        seed=seed,
+                        method=name,
+                        seconds=time.perf_counter() - t0,
+                        log_loss=log_loss(p, yt),
+                        failures=int((y == 0).sum()),
+                    )
+                )
                 print(rows[-1], flush=True)
     OUT.mkdir(exist_ok=True)
     (OUT / "feasibility_classifier.json").write_text(json.dumps(dict(rows=rows), indent=1))
-    lines = ["# Feasibility classifier: Laplace (torch) vs gpytorch variational (BernoulliLikelihood)", "",
-             "toy-cutoff joint domain (3-d, 20% failing), n uniform training points, 4000 held-out points; "
-             "median over seeds 0-4 (`bench/feasibility_classifier.py`).", "",
-             "| n | method | fit time [s] | held-out log loss |", "|---|---|---|---|"]
+    lines = [
+        "# Feasibility classifier: Laplace (torch) vs gpytorch variational (BernoulliLikelihood)",
+        "",
+        "toy-cutoff joint domain (3-d, 20% failing), n uniform training points, 4000 held-out points; "
+        "median over seeds 0-4 (`bench/feasibility_classifier.py`).",
+        "",
+        "| n | method | fit time [s] | held-out log loss |",
+        "|---|---|---|---|",
+    ]
     for n in (20, 40, 80, 160):
         for name in ("laplace", "variational"):
             r = [x for x in rows if x["n"] == n and x["method"] == name]
             if r:
-                lines.append(f"| {n} | {name} | {statistics.median(x['seconds'] for x in r):.3f} | "
-                             f"{statistics.median(x['log_loss'] for x in r):.3f} |")
+                lines.append(
+                    f"| {n} | {name} | {statistics.median(x['seconds'] for x in r):.3f} | "
+                    f"{statistics.median(x['log_loss'] for x in r):.3f} |"
+                )
     (OUT / "feasibility_classifier.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0

@@ -20,7 +20,8 @@ quotes it) and ``true`` (r x the true size, as the analytic test beam quotes it)
 Per cell: ``failed`` (fraction of fits that returned NaN with a reason), and for eps_n, beta, alpha, bmag and
 the geometric mean sqrt(eps_nx eps_ny) over the successful fits: ``bias`` (mean / truth - 1), ``bias_se`` (its
 Monte Carlo standard error), ``median_bias``, ``coverage`` (fraction with |estimate - truth| < reported error;
-0.683 is calibrated) and ``spread`` (std of the estimates / median reported error). bmag's truth is the best match over the quad range, computed from the
+0.683 is calibrated) and ``spread`` (std of the estimates / median reported error). bmag's truth is the best match over
+the quad range, computed from the
 true beam on a 2001-point grid through explicit 2x2 transport.
 ``bmag_interval``: the same for bmag's 68.3% interval ``[bmag_lo, bmag_hi]`` (coverage = fraction with
 bmag_lo <= truth <= bmag_hi; ``above`` / ``below``: the interval lies above / below the truth). bmag >= 1 is
@@ -42,7 +43,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
 from multipoint_emittance.beamline import load_beamline
 from multipoint_emittance.fit import combine_arrays, fit_plane_arrays
 from multipoint_emittance.optics import ScanOptics
@@ -93,22 +93,37 @@ def true_bmag(optics: ScanOptics, s: np.ndarray, plane: str) -> float:
 def _summary(est: np.ndarray, err: np.ndarray, truth: float) -> dict:
     ok = np.isfinite(est) & np.isfinite(err)
     e, s = est[ok], err[ok]
-    return dict(bias=round(float(e.mean() / truth - 1), 5), bias_se=round(float(e.std() / np.sqrt(e.size) / truth), 5),
-                median_bias=round(float(np.median(e) / truth - 1), 5),
-                coverage=round(float((np.abs(e - truth) < s).mean()), 4),
-                spread=round(float(e.std() / np.median(s)), 3))
+    return dict(
+        bias=round(float(e.mean() / truth - 1), 5),
+        bias_se=round(float(e.std() / np.sqrt(e.size) / truth), 5),
+        median_bias=round(float(np.median(e) / truth - 1), 5),
+        coverage=round(float((np.abs(e - truth) < s).mean()), 4),
+        spread=round(float(e.std() / np.median(s)), 3),
+    )
 
 
 def _interval_summary(lo: np.ndarray, hi: np.ndarray, truth: float) -> dict:
     """Coverage of an interval ``[lo, hi]`` over the successful fits, and how often it lies above / below the truth."""
     ok = np.isfinite(lo) & np.isfinite(hi)
     lo, hi = lo[ok], hi[ok]
-    return dict(coverage=round(float(((lo <= truth) & (truth <= hi)).mean()), 4),
-                above=round(float((lo > truth).mean()), 4), below=round(float((hi < truth).mean()), 4))
+    return dict(
+        coverage=round(float(((lo <= truth) & (truth <= hi)).mean()), 4),
+        above=round(float((lo > truth).mean()), 4),
+        below=round(float((hi < truth).mean()), 4),
+    )
 
 
-def run_cell(optics: ScanOptics, beam: str, noise: float, n_points: int, errors_from: str, n_scans: int,
-             seed: int, n_bootstrap: int, methods=tuple(METHODS)) -> list[dict]:
+def run_cell(
+    optics: ScanOptics,
+    beam: str,
+    noise: float,
+    n_points: int,
+    errors_from: str,
+    n_scans: int,
+    seed: int,
+    n_bootstrap: int,
+    methods=tuple(METHODS),
+) -> list[dict]:
     """Every method on the same simulated scans of one beam; one row per method and plane (and 'gm')."""
     q = np.linspace(*SCAN_KG, n_points)
     rng = np.random.default_rng(seed)
@@ -118,14 +133,22 @@ def run_cell(optics: ScanOptics, beam: str, noise: float, n_points: int, errors_
         mu = exact_sizes(optics, s, q, p)
         sig = mu * (1 + noise * rng.standard_normal((n_scans, n_points)))
         err = noise * (sig if errors_from == "measured" else mu * np.ones_like(sig))
-        truth = dict(norm_emittance=BEAMS[beam][p][0], beta=BEAMS[beam][p][1], alpha=BEAMS[beam][p][2],
-                     bmag=true_bmag(optics, s, p))
+        truth = dict(
+            norm_emittance=BEAMS[beam][p][0],
+            beta=BEAMS[beam][p][1],
+            alpha=BEAMS[beam][p][2],
+            bmag=true_bmag(optics, s, p),
+        )
         data[p] = (np.where(sig > 0, sig, np.nan), err, truth)
     rows = []
     for m in methods:
         t0 = time.perf_counter()
-        out = {p: fit_plane_arrays(q, data[p][0], data[p][1], optics, p, n_bootstrap=n_bootstrap, seed=seed + j,
-                                   **METHODS[m]) for j, p in enumerate(("x", "y"))}
+        out = {
+            p: fit_plane_arrays(
+                q, data[p][0], data[p][1], optics, p, n_bootstrap=n_bootstrap, seed=seed + j, **METHODS[m]
+            )
+            for j, p in enumerate(("x", "y"))
+        }
         seconds = time.perf_counter() - t0
         base = dict(beam=beam, noise=noise, n_points=n_points, errors_from=errors_from, method=m, n_scans=n_scans)
         for p in ("x", "y"):
@@ -138,16 +161,22 @@ def run_cell(optics: ScanOptics, beam: str, noise: float, n_points: int, errors_
             rows.append(row)
         g, g_err = combine_arrays(out["x"], out["y"])
         gm_true = float(np.sqrt(data["x"][2]["norm_emittance"] * data["y"][2]["norm_emittance"]))
-        rows.append(base | dict(plane="gm", failed=round(float((~np.isfinite(g)).mean()), 4),
-                                geometric_mean=_summary(g, g_err, gm_true)))
+        rows.append(
+            base
+            | dict(
+                plane="gm", failed=round(float((~np.isfinite(g)).mean()), 4), geometric_mean=_summary(g, g_err, gm_true)
+            )
+        )
     return rows
 
 
 def table(rows: list[dict]) -> str:
     """A markdown table: per cell and method, eps_n bias and the coverage of each figure."""
-    lines = ["| method | noise | points | errors | beam-plane | failed | eps_n bias | cov eps_n | cov beta | "
-             "cov alpha | cov bmag | cov bmag interval | spread eps_n |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| method | noise | points | errors | beam-plane | failed | eps_n bias | cov eps_n | cov beta | "
+        "cov alpha | cov bmag | cov bmag interval | spread eps_n |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         cell = f"| {r['method']} | {r['noise']:.0%} | {r['n_points']} | {r['errors_from']} | {r['beam']}{r['plane']} "
         if r["plane"] == "gm":
@@ -155,9 +184,11 @@ def table(rows: list[dict]) -> str:
             lines.append(cell + f"| {r['failed']:.3f} | {g['bias']:+.2%} | {g['coverage']:.3f} | | | | {g['spread']} |")
         else:
             e = r["norm_emittance"]
-            lines.append(cell + f"| {r['failed']:.3f} | {e['bias']:+.2%} | {e['coverage']:.3f} | "
-                         f"{r['beta']['coverage']:.3f} | {r['alpha']['coverage']:.3f} | {r['bmag']['coverage']:.3f} "
-                         f"| {r['bmag_interval']['coverage']:.3f} | {e['spread']} |")
+            lines.append(
+                cell + f"| {r['failed']:.3f} | {e['bias']:+.2%} | {e['coverage']:.3f} | "
+                f"{r['beta']['coverage']:.3f} | {r['alpha']['coverage']:.3f} | {r['bmag']['coverage']:.3f} "
+                f"| {r['bmag_interval']['coverage']:.3f} | {e['spread']} |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -172,16 +203,22 @@ def summary(rows: list[dict]) -> str:
     def span(values, fmt):
         return f"{fmt.format(min(values))} to {fmt.format(max(values))}"
 
-    lines = ["| method | noise | points | eps_n bias | gm bias | cov eps_n | cov beta | cov alpha | cov bmag "
-             "| cov bmag interval | cov gm | failed | bias s.e. |", "|" + "---|" * 13]
+    lines = [
+        "| method | noise | points | eps_n bias | gm bias | cov eps_n | cov beta | cov alpha | cov bmag "
+        "| cov bmag interval | cov gm | failed | bias s.e. |",
+        "|" + "---|" * 13,
+    ]
     for (m, noise, n), rs in cells.items():
         planes = [r for r in rs if r["plane"] != "gm"]
         gm = [r["geometric_mean"] for r in rs if r["plane"] == "gm"]
         cov = [span([r[k]["coverage"] for r in planes], "{:.2f}") for k in (*QUANTITIES, "bmag_interval")]
-        lines.append(f"| {m} | {noise:.0%} | {n} | {span([r['norm_emittance']['bias'] for r in planes], '{:+.1%}')} "
-                     f"| {span([g['bias'] for g in gm], '{:+.1%}')} | " + " | ".join(cov)
-                     + f" | {span([g['coverage'] for g in gm], '{:.2f}')} | {max(r['failed'] for r in planes):.3f} "
-                     f"| {max(r['norm_emittance']['bias_se'] for r in planes):.1%} |")
+        lines.append(
+            f"| {m} | {noise:.0%} | {n} | {span([r['norm_emittance']['bias'] for r in planes], '{:+.1%}')} "
+            f"| {span([g['bias'] for g in gm], '{:+.1%}')} | "
+            + " | ".join(cov)
+            + f" | {span([g['coverage'] for g in gm], '{:.2f}')} | {max(r['failed'] for r in planes):.3f} "
+            f"| {max(r['norm_emittance']['bias_se'] for r in planes):.1%} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -210,15 +247,30 @@ def main(argv=None) -> None:
             for errors_from in args.errors_from.split(","):
                 for k, beam in enumerate(args.beams):
                     seed = args.seed + 1000 * k + n_points + int(round(noise * 100)) * 10
-                    new = run_cell(optics, beam, noise, n_points, errors_from, args.scans, seed, args.n_bootstrap,
-                                   tuple(args.methods.split(",")))
+                    new = run_cell(
+                        optics,
+                        beam,
+                        noise,
+                        n_points,
+                        errors_from,
+                        args.scans,
+                        seed,
+                        args.n_bootstrap,
+                        tuple(args.methods.split(",")),
+                    )
                     rows += new
                     print("\n".join(table(new).splitlines()[2:]), flush=True)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    meta = dict(command=" ".join(["python bench/fit_calibration.py", *(sys.argv[1:] if argv is None else argv)]),
-                scans=args.scans, n_bootstrap=args.n_bootstrap, seed=args.seed, scan_kg=SCAN_KG, beams=BEAMS,
-                beamline="lcls-ws02")
+    meta = dict(
+        command=" ".join(["python bench/fit_calibration.py", *(sys.argv[1:] if argv is None else argv)]),
+        scans=args.scans,
+        n_bootstrap=args.n_bootstrap,
+        seed=args.seed,
+        scan_kg=SCAN_KG,
+        beams=BEAMS,
+        beamline="lcls-ws02",
+    )
     out.write_text(json.dumps(dict(meta=meta, rows=rows), indent=1) + "\n")
     out.with_name(out.stem + "_table.md").write_text(table(rows))
     out.with_name(out.stem + "_summary.md").write_text(summary(rows))

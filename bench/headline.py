@@ -30,15 +30,23 @@ CELLS = {
 }
 BASELINES = (("bo", "BO, fitted GP"), ("bo-package", "BO, the paper's GP"), ("nm", "Nelder-Mead"))
 # (file of the default arm, problem, file of its run without the feasibility model)
-FEASIBILITY = (("feasibility_masked_wire.json", "emittance-lcls-sim-wire", "feasibility_merged.json"),
-               ("feasibility_peak_cutoff.json", "toy-peak-cutoff", "feasibility_peak_cutoff.json"),
-               ("feasibility_masked_cutoff.json", "toy-cutoff", "feasibility.json"))
+FEASIBILITY = (
+    ("feasibility_masked_wire.json", "emittance-lcls-sim-wire", "feasibility_merged.json"),
+    ("feasibility_peak_cutoff.json", "toy-peak-cutoff", "feasibility_peak_cutoff.json"),
+    ("feasibility_masked_cutoff.json", "toy-cutoff", "feasibility.json"),
+)
 
 
 def _row(file: str, problem: str, noise: float, algorithm: str) -> dict:
-    rows = [r for r in json.loads((RESULTS / file).read_text())["summary"]
-            if r["problem"] == problem and r["noise"] == noise and r["algorithm"] == algorithm
-            and r.get("observable") is None and r.get("variant") is None]
+    rows = [
+        r
+        for r in json.loads((RESULTS / file).read_text())["summary"]
+        if r["problem"] == problem
+        and r["noise"] == noise
+        and r["algorithm"] == algorithm
+        and r.get("observable") is None
+        and r.get("variant") is None
+    ]
     if len(rows) != 1:
         raise SystemExit(f"{file}: {len(rows)} default rows for {problem}, noise {noise}, {algorithm}; expected 1")
     return rows[0]
@@ -49,8 +57,12 @@ def _count(x: float) -> str:
 
 
 def _emittance_table() -> list[str]:
-    lines = ["| problem, noise | Multipoint-BAX | " + " | ".join(name for _, name in BASELINES)
-             + " | Multipoint-BAX mean at 200 |", "|---" * (len(BASELINES) + 3) + "|"]
+    lines = [
+        "| problem, noise | Multipoint-BAX | "
+        + " | ".join(name for _, name in BASELINES)
+        + " | Multipoint-BAX mean at 200 |",
+        "|---" * (len(BASELINES) + 3) + "|",
+    ]
     for (problem, noise), file in CELLS.items():
         bax = _row(file, problem, noise, "bax")
         median = bax["stay_5"][1]
@@ -65,19 +77,26 @@ def _emittance_table() -> list[str]:
 
 
 def _feasibility_lines() -> list[str]:
-    lines = ["| problem (part of its domain fails) | seeds | failed (median) | to 5%: median | seeds within 5% "
-             "| final ratio (median) | without the feasibility model: failed |", "|---|---|---|---|---|---|---|"]
+    lines = [
+        "| problem (part of its domain fails) | seeds | failed (median) | to 5%: median | seeds within 5% "
+        "| final ratio (median) | without the feasibility model: failed |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for file, problem, off_file in FEASIBILITY:
         on = _arm(file, problem, "on")
         off_text = f"{100 * _arm(off_file, problem, 'off')['median_share_failed']:.0f}%"
-        lines.append(f"| {problem} | {len(on['seeds'])} | {100 * on['median_share_failed']:.1f}% | "
-                     f"{_count(on['median_to_5pct'])} | {on['seeds_within_5pct']} | "
-                     f"{on['median_final_ratio']:.3f} | {off_text} |")
+        lines.append(
+            f"| {problem} | {len(on['seeds'])} | {100 * on['median_share_failed']:.1f}% | "
+            f"{_count(on['median_to_5pct'])} | {on['seeds_within_5pct']} | "
+            f"{on['median_final_ratio']:.3f} | {off_text} |"
+        )
     return lines
 
 
 def _arm(file: str, problem: str, arm: str) -> dict:
-    rows = [r for r in json.loads((RESULTS / file).read_text())["summary"] if r["problem"] == problem and r["arm"] == arm]
+    rows = [
+        r for r in json.loads((RESULTS / file).read_text())["summary"] if r["problem"] == problem and r["arm"] == arm
+    ]
     if len(rows) != 1:
         raise SystemExit(f"{file}: {len(rows)} rows for {problem}, arm {arm}; expected 1")
     return rows[0]
@@ -87,17 +106,29 @@ def render() -> str:
     """The block the README holds between its markers, markers included."""
     n = min(_row(file, problem, noise, "bax")["n_seeds"] for (problem, noise), file in CELLS.items())
     d = json.loads((RESULTS / FEASIBILITY[0][0]).read_text())["settings"]["measurements"]
-    lines = [BEGIN, "",
-             f"Beam-size measurements until the true emittance at the recommended controls stays within 5% of the "
-             f"optimum (median over {n} seeds, 200 measurements for Multipoint-BAX, 3000 for the baselines):", ""]
+    lines = [
+        BEGIN,
+        "",
+        f"Beam-size measurements until the true emittance at the recommended controls stays within 5% of the "
+        f"optimum (median over {n} seeds, 200 measurements for Multipoint-BAX, 3000 for the baselines):",
+        "",
+    ]
     lines += _emittance_table()
-    lines += ["", f"Where part of the domain cannot be measured ({d} measurements per run, "
-              "`bench/feasibility.py`):", ""]
+    lines += [
+        "",
+        f"Where part of the domain cannot be measured ({d} measurements per run, `bench/feasibility.py`):",
+        "",
+    ]
     lines += _feasibility_lines()
     files = set(CELLS.values()) | {f for f, _, _ in FEASIBILITY} | {f for _, _, f in FEASIBILITY}
-    lines += ["", "The 10% rows are the newest code's; the 30% rows and the baselines are older runs, and the "
-              "feasibility model's 'without' column too (which code made each: `bench/results/INDEX.md`). "
-              "Sources: " + ", ".join(f"`bench/results/{f}`" for f in sorted(files)) + ".", "", END]
+    lines += [
+        "",
+        "The 10% rows are the newest code's; the 30% rows and the baselines are older runs, and the "
+        "feasibility model's 'without' column too (which code made each: `bench/results/INDEX.md`). "
+        "Sources: " + ", ".join(f"`bench/results/{f}`" for f in sorted(files)) + ".",
+        "",
+        END,
+    ]
     return "\n".join(lines)
 
 

@@ -46,9 +46,9 @@ def _model_numbers(structure: str, noise: str, kernel: str) -> dict:
     import torch
 
     from multipoint import JointDomain, control, measurement
-    from multipoint.optimiser.acquisition import PathEIG, PredictiveEntropy
     from multipoint.model.observable import ModelConfig, ObservableModel
     from multipoint.model.samples import PathwiseSamples, PosteriorMean
+    from multipoint.optimiser.acquisition import PathEIG, PredictiveEntropy
 
     dom = JointDomain([control("a", -1.0, 1.0), control("c", 0.0, 1.0), measurement("z", -2.0, 2.0)])
 
@@ -66,15 +66,22 @@ def _model_numbers(structure: str, noise: str, kernel: str) -> dict:
     Y = truth(X) * (1 + 0.05 * torch.randn(33, 2, generator=gen, dtype=torch.float64))
     Y[5, 0] = float("nan")  # a failed measurement of one observable
     config = ModelConfig(kernel=kernel, measurement_kernel=structure, noise=noise)
-    model = ObservableModel(dom, 2, config, noise_std=[0.05, 0.1], relative_noise=[0.05, 0.05],
-                            measurement_features=features)
+    model = ObservableModel(
+        dom, 2, config, noise_std=[0.05, 0.1], relative_noise=[0.05, 0.05], measurement_features=features
+    )
     Xt = dom.sobol(25, seed=7)
     out: dict = {}
     for n in (20, 30, 33):  # cold; warm with a restart from the prior mode (30 % 10 == 0); warm
         model.fit(X[:n], Y[:n], seed=n)
         mu, var = model.posterior(Xt)
-        out[f"fit{n}"] = dict(hyperparameters=model.hyperparameters(), warm_start=model.warm_start,
-                              mean=mu, var=var, noise=model.noise_variance(), noise_at=model.noise_variance(Xt))
+        out[f"fit{n}"] = dict(
+            hyperparameters=model.hyperparameters(),
+            warm_start=model.warm_start,
+            mean=mu,
+            var=var,
+            noise=model.noise_variance(),
+            noise_at=model.noise_variance(Xt),
+        )
     f = PathwiseSamples(model, n_samples=6, n_features=128, seed=5)
     single = PathwiseSamples(model, n_samples=6, n_features=128, seed=5, grid_precision="single")
     controls = dom.sobol_controls(7, seed=2)
@@ -83,13 +90,17 @@ def _model_numbers(structure: str, noise: str, kernel: str) -> dict:
     paths = dom.sobol(12, seed=3).reshape(3, 4, 3)
     Xq = dom.sobol(9, seed=4)
     out["samples"] = dict(
-        shared=f(Xt.unsqueeze(0)), per_sample=f(Xt.expand(6, -1, -1) * 0.9),
-        grid_shared=f.scan_grid(controls.unsqueeze(0), settings), grid_per_sample=f.scan_grid(per_sample, settings),
+        shared=f(Xt.unsqueeze(0)),
+        per_sample=f(Xt.expand(6, -1, -1) * 0.9),
+        grid_shared=f.scan_grid(controls.unsqueeze(0), settings),
+        grid_per_sample=f.scan_grid(per_sample, settings),
         grid_wide=f.scan_grid(controls.unsqueeze(0), settings[:3]),
         grid_single=single.scan_grid(controls.unsqueeze(0), settings),
         grid_single_per_sample=single.scan_grid(per_sample, settings),
         posterior_mean=PosteriorMean(model, 3)(Xt.unsqueeze(0)),
-        eig=PathEIG(model, paths, jitter=1e-6)(Xq), entropy=PredictiveEntropy(model)(Xq))
+        eig=PathEIG(model, paths, jitter=1e-6)(Xq),
+        entropy=PredictiveEntropy(model)(Xq),
+    )
     return out
 
 
@@ -102,8 +113,12 @@ def _run_numbers(name: str, work: Path) -> dict:
     extra = [a.format(config=cfg) for a in RUNS[name]]
     code = "import sys; from multipoint.cli.main import main; sys.exit(main(sys.argv[1:]))"
     # cwd: not this checkout, whose multipoint ``-c`` would import ahead of PYTHONPATH's
-    subprocess.run([sys.executable, "-c", code, "run", problem, "-n", "15", "--seed", "3", "--out", str(out_dir),
-                    "-q", *extra], check=True, env=os.environ.copy(), cwd=work)
+    subprocess.run(
+        [sys.executable, "-c", code, "run", problem, "-n", "15", "--seed", "3", "--out", str(out_dir), "-q", *extra],
+        check=True,
+        env=os.environ.copy(),
+        cwd=work,
+    )
     rows = {}
     for part in ("measurements", "estimates", "steps"):
         lines = [json.loads(s) for s in (out_dir / f"{part}.jsonl").read_text().splitlines()]
@@ -134,13 +149,18 @@ def record(path: Path) -> None:
     data = {"code": str(Path(multipoint.__file__).parent), "models": {}}
     for structure in STRUCTURES:
         for noise in NOISES:
-            for kernel in (("rbf", "matern52") if structure in ("stationary", "features") else ("rbf",)):
+            for kernel in ("rbf", "matern52") if structure in ("stationary", "features") else ("rbf",):
                 key = f"{structure}/{noise}/{kernel}"
                 print("model", key, file=sys.stderr, flush=True)
                 data["models"][key] = plain(_model_numbers(structure, noise, kernel))
     with tempfile.TemporaryDirectory() as work:
-        where = subprocess.run([sys.executable, "-c", "import multipoint; print(multipoint.__file__)"], cwd=work,
-                               check=True, capture_output=True, text=True).stdout.strip()
+        where = subprocess.run(
+            [sys.executable, "-c", "import multipoint; print(multipoint.__file__)"],
+            cwd=work,
+            check=True,
+            capture_output=True,
+            text=True,
+        ).stdout.strip()
         data["run_code"] = str(Path(where).parent)
         data["runs"] = {}
         for name in RUNS:
@@ -187,8 +207,10 @@ def compare(a_path: Path, b_path: Path, tol: float) -> bool:
     walk(a["models"], b["models"], "models")
     walk(a["runs"], b["runs"], "runs")
     print(f"{a['code']} against {b['code']} (runs: {a.get('run_code', '?')} against {b.get('run_code', '?')})")
-    print(f"{stats['numbers']} numbers, {stats['identical']} bit for bit equal; largest difference "
-          f"{stats['max_abs']:.3g} absolute ({stats['worst'] or '-'}), {stats['max_rel']:.3g} relative")
+    print(
+        f"{stats['numbers']} numbers, {stats['identical']} bit for bit equal; largest difference "
+        f"{stats['max_abs']:.3g} absolute ({stats['worst'] or '-'}), {stats['max_rel']:.3g} relative"
+    )
     for p in problems[:20]:
         print("DIFFERS", p)
     if len(problems) > 20:
@@ -224,8 +246,11 @@ def main(argv=None) -> int:
         subprocess.run(["tar", "-x", "-C", str(tree)], input=archive.stdout, check=True)
         results = {}
         for label, top in (("base", tree), ("tree", ROOT)):
-            env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=os.pathsep.join(
-                str(top / p_) for p_ in (".", "plugins/emittance", "plugins/toy_problems")))
+            env = dict(
+                os.environ,
+                OMP_NUM_THREADS="1",
+                PYTHONPATH=os.pathsep.join(str(top / p_) for p_ in (".", "plugins/emittance", "plugins/toy_problems")),
+            )
             results[label] = keep / f"{label}.json"
             subprocess.run([sys.executable, __file__, "record", str(results[label])], check=True, env=env)
         return 0 if compare(results["base"], results["tree"], 1e-12) else 1

@@ -23,8 +23,8 @@ import json
 
 import torch
 
-from multipoint.model.observable import ModelConfig, ObservableModel
 from multipoint.contract.registry import make_problem
+from multipoint.model.observable import ModelConfig, ObservableModel
 from multipoint.model.samples import PosteriorMean
 
 
@@ -33,9 +33,12 @@ def landscape_quality(problem, n: int, seed: int, model: ModelConfig, n_controls
     gen = torch.Generator().manual_seed(seed)
     X = problem.domain.random(n, generator=gen)
     Y = problem.measure(X).values
-    fitted = ObservableModel(problem.domain, problem.m, model, problem.noise_std, problem.relative_noise_std,
-                             problem.measurement_features).fit(X, Y, seed=seed)
-    controls = problem.domain.random(n_controls, generator=torch.Generator().manual_seed(5))[:, problem.domain.control_index]
+    fitted = ObservableModel(
+        problem.domain, problem.m, model, problem.noise_std, problem.relative_noise_std, problem.measurement_features
+    ).fit(X, Y, seed=seed)
+    controls = problem.domain.random(n_controls, generator=torch.Generator().manual_seed(5))[
+        :, problem.domain.control_index
+    ]
     with torch.no_grad():
         predicted = problem.virtual_objective.evaluate(PosteriorMean(fitted), controls)[0]
     true = problem.true_objective(controls)
@@ -43,15 +46,22 @@ def landscape_quality(problem, n: int, seed: int, model: ModelConfig, n_controls
     log_ratio = (predicted[ok] / true[ok]).log()
     ranks = torch.stack([predicted[ok].argsort().argsort(), true[ok].argsort().argsort()]).double()
     best = int(torch.where(ok, predicted, torch.full_like(predicted, float("inf"))).argmin())
-    return dict(seed=seed, error=round(float(log_ratio.abs().median()), 4), bias=round(float(log_ratio.median()), 4),
-                rank=round(float(torch.corrcoef(ranks)[0, 1]), 3),
-                argmin=round(float(true[best] / problem.optimum.value), 4), failed=int((~ok).sum()))
+    return dict(
+        seed=seed,
+        error=round(float(log_ratio.abs().median()), 4),
+        bias=round(float(log_ratio.median()), 4),
+        rank=round(float(torch.corrcoef(ranks)[0, 1]), 3),
+        argmin=round(float(true[best] / problem.optimum.value), 4),
+        failed=int((~ok).sum()),
+    )
 
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--problem", default="emittance-lcls-sim")
-    p.add_argument("--observable", default=None, help="problem option 'observable' (emittance: sigma, sigma2, log_sigma)")
+    p.add_argument(
+        "--observable", default=None, help="problem option 'observable' (emittance: sigma, sigma2, log_sigma)"
+    )
     p.add_argument("--n", type=int, default=100, help="random measurements")
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--model", default="{}", help="ModelConfig fields as JSON")
@@ -62,8 +72,12 @@ def main(argv=None) -> None:
         options = {"seed": 10_000 + seed, **({"observable": args.observable} if args.observable else {})}
         problem = make_problem(args.problem, **options)
         row = landscape_quality(problem, args.n, seed, config)
-        print(json.dumps(dict(problem=args.problem, observable=args.observable, n=args.n, model=json.loads(args.model),
-                              **row)), flush=True)
+        print(
+            json.dumps(
+                dict(problem=args.problem, observable=args.observable, n=args.n, model=json.loads(args.model), **row)
+            ),
+            flush=True,
+        )
         problem.close()
 
 

@@ -61,12 +61,25 @@ def compare(recorded: dict, new: dict, tol: float) -> list[dict]:
         diff = [y - x for x, y in zip(finite(a), finite(b))]
         p = _wilcoxon_p(diff)
         qa, qb = quartiles(a), quartiles(b)  # as the paper tables: inverted CDF, 'never' ordered last
-        rows.append(dict(problem=problem, seeds=seeds, recorded=a, new=b,
-                         recorded_median=qa[1], recorded_quartiles=[qa[0], qa[2]],
-                         new_median=qb[1], new_quartiles=[qb[0], qb[2]],
-                         sooner=sum(d < 0 for d in diff), later=sum(d > 0 for d in diff),
-                         equal=sum(d == 0 for d in diff), median_difference=statistics.median(diff),
-                         wilcoxon_p=p, never_recorded=sum(map(math.isinf, a)), never_new=sum(map(math.isinf, b))))
+        rows.append(
+            dict(
+                problem=problem,
+                seeds=seeds,
+                recorded=a,
+                new=b,
+                recorded_median=qa[1],
+                recorded_quartiles=[qa[0], qa[2]],
+                new_median=qb[1],
+                new_quartiles=[qb[0], qb[2]],
+                sooner=sum(d < 0 for d in diff),
+                later=sum(d > 0 for d in diff),
+                equal=sum(d == 0 for d in diff),
+                median_difference=statistics.median(diff),
+                wilcoxon_p=p,
+                never_recorded=sum(map(math.isinf, a)),
+                never_new=sum(map(math.isinf, b)),
+            )
+        )
     return rows
 
 
@@ -91,20 +104,35 @@ def compare_ratios(recorded: dict, new: dict, at: list[int]) -> list[dict]:
                 continue
             a, b = [a[i] for i in keep], [b[i] for i in keep]
             diff = [y - x for x, y in zip(a, b)]
-            rows.append(dict(problem=problem, at=n, seeds=[seeds[i] for i in keep], recorded=a, new=b,
-                             recorded_median=statistics.median(a), new_median=statistics.median(b),
-                             median_difference=statistics.median(diff), new_worse=sum(d > 0 for d in diff),
-                             wilcoxon_p=_wilcoxon_p(diff)))
+            rows.append(
+                dict(
+                    problem=problem,
+                    at=n,
+                    seeds=[seeds[i] for i in keep],
+                    recorded=a,
+                    new=b,
+                    recorded_median=statistics.median(a),
+                    new_median=statistics.median(b),
+                    median_difference=statistics.median(diff),
+                    new_worse=sum(d > 0 for d in diff),
+                    wilcoxon_p=_wilcoxon_p(diff),
+                )
+            )
     return rows
 
 
 def ratio_table(rows: list[dict]) -> str:
-    lines = ["| problem | at N | seeds | ratio, recorded: median | new: median | median paired difference "
-             "| new worse on | Wilcoxon p |", "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| problem | at N | seeds | ratio, recorded: median | new: median | median paired difference "
+        "| new worse on | Wilcoxon p |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
-        lines.append(f"| {r['problem']} | {r['at']} | {len(r['seeds'])} | {r['recorded_median']:.4f} | "
-                     f"{r['new_median']:.4f} | {r['median_difference']:+.4f} | {r['new_worse']} | "
-                     f"{r['wilcoxon_p']:.2f} |")
+        lines.append(
+            f"| {r['problem']} | {r['at']} | {len(r['seeds'])} | {r['recorded_median']:.4f} | "
+            f"{r['new_median']:.4f} | {r['median_difference']:+.4f} | {r['new_worse']} | "
+            f"{r['wilcoxon_p']:.2f} |"
+        )
     return "\n".join(lines)
 
 
@@ -114,15 +142,19 @@ def _count(v: float) -> str:
 
 def table(rows: list[dict], tol: float) -> str:
     pct = f"{100 * tol:g}%"
-    lines = [f"| problem | seeds | recorded: to {pct} median [q25, q75] | new: median [q25, q75] | sooner / later / equal "
-             "| median difference | Wilcoxon p | never (recorded, new) |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"| problem | seeds | recorded: to {pct} median [q25, q75] | new: median [q25, q75] | sooner / later / equal "
+        "| median difference | Wilcoxon p | never (recorded, new) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         rq, nq = r["recorded_quartiles"], r["new_quartiles"]
-        lines.append(f"| {r['problem']} | {len(r['seeds'])} | {_count(r['recorded_median'])} [{_count(rq[0])}, "
-                     f"{_count(rq[1])}] | {_count(r['new_median'])} [{_count(nq[0])}, {_count(nq[1])}] | "
-                     f"{r['sooner']} / {r['later']} / {r['equal']} | "
-                     f"{r['median_difference']:+g} | {r['wilcoxon_p']:.2f} | {r['never_recorded']}, {r['never_new']} |")
+        lines.append(
+            f"| {r['problem']} | {len(r['seeds'])} | {_count(r['recorded_median'])} [{_count(rq[0])}, "
+            f"{_count(rq[1])}] | {_count(r['new_median'])} [{_count(nq[0])}, {_count(nq[1])}] | "
+            f"{r['sooner']} / {r['later']} / {r['equal']} | "
+            f"{r['median_difference']:+g} | {r['wilcoxon_p']:.2f} | {r['never_recorded']}, {r['never_new']} |"
+        )
     return "\n".join(lines)
 
 
@@ -132,8 +164,9 @@ def main(argv=None) -> int:
     p.add_argument("--new", nargs="+", required=True, help="bench/paper.py outputs of the changed code")
     p.add_argument("--noise", type=float, default=0.1)
     p.add_argument("--tol", type=float, default=0.05)
-    p.add_argument("--at", nargs="+", type=int, default=[50, 100, 200],
-                   help="measurement counts at which the ratios are paired")
+    p.add_argument(
+        "--at", nargs="+", type=int, default=[50, 100, 200], help="measurement counts at which the ratios are paired"
+    )
     p.add_argument("--out", default=None, help="also write the table (and FILE.json with the per-seed counts)")
     args = p.parse_args(argv)
     if any(n < 1 for n in args.at):
@@ -146,10 +179,22 @@ def main(argv=None) -> int:
         with open(args.out, "w") as fh:
             fh.write(md + "\n")
         with open(os.path.splitext(args.out)[0] + ".json", "w") as fh:
-            clean = [{k: [None if math.isinf(x) else x for x in v] if k in ("recorded", "new") else v
-                      for k, v in r.items()} for r in rows]  # never: null (JSON has no infinity)
-            json.dump(dict(recorded=args.recorded, new=args.new, noise=args.noise, tol=args.tol, rows=clean,
-                           ratio_rows=ratio_rows), fh, indent=1)
+            clean = [
+                {k: [None if math.isinf(x) else x for x in v] if k in ("recorded", "new") else v for k, v in r.items()}
+                for r in rows
+            ]  # never: null (JSON has no infinity)
+            json.dump(
+                dict(
+                    recorded=args.recorded,
+                    new=args.new,
+                    noise=args.noise,
+                    tol=args.tol,
+                    rows=clean,
+                    ratio_rows=ratio_rows,
+                ),
+                fh,
+                indent=1,
+            )
     return 0
 
 

@@ -71,7 +71,7 @@ import json
 import os
 import sys
 import time
-from dataclasses import dataclass, field, asdict
+from dataclasses import asdict, dataclass, field
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # its outputs module, also when loaded by path
 from paper_outputs import problem_label, variant_label, write_outputs  # noqa: E402
@@ -102,16 +102,21 @@ class RunSpec:
     def key(self) -> str:
         spec = asdict(self)
         label = variant_label(spec)
-        return (f"{self.algorithm}{'/' + label if label else ''}/{problem_label(spec)}/noise={self.noise:g}/"
-                f"seed={self.seed}")
+        return (
+            f"{self.algorithm}{'/' + label if label else ''}/{problem_label(spec)}/noise={self.noise:g}/"
+            f"seed={self.seed}"
+        )
 
 
 def make_benchmark_problem(spec: RunSpec):
     """The problem of ``spec``; its noise stream is seeded by the run seed (each seed sees other noise)."""
     from multipoint.contract.registry import make_problem
 
-    options = {**(spec.problem_options or {}),
-               ABSOLUTE_NOISE_OPTION.get(spec.problem, "relative_noise"): spec.noise, "seed": 10_000 + spec.seed}
+    options = {
+        **(spec.problem_options or {}),
+        ABSOLUTE_NOISE_OPTION.get(spec.problem, "relative_noise"): spec.noise,
+        "seed": 10_000 + spec.seed,
+    }
     if spec.problem in GROUND_TRUTH_OPTION:  # files from MULTIPOINT_LCLS_NN_DIR; truth cached by their hash
         options[GROUND_TRUTH_OPTION[spec.problem]] = True
     if spec.observable is not None:
@@ -130,9 +135,14 @@ def check_problems(specs: list[RunSpec]) -> dict:
     ``extra_truths`` (name, definition, optimum) and ``outside_value_range`` (one line per model input used
     outside its training range), both from the problem's ``describe()``; each is also printed here.
     """
+
     def options_of(s: RunSpec) -> tuple:  # what make_benchmark_problem's options depend on, but the seed
-        return (s.problem, s.observable, json.dumps(s.bax.get("minimiser") if s.algorithm == "bax" else None),
-                json.dumps(s.problem_options, sort_keys=True))
+        return (
+            s.problem,
+            s.observable,
+            json.dumps(s.bax.get("minimiser") if s.algorithm == "bax" else None),
+            json.dumps(s.problem_options, sort_keys=True),
+        )
 
     notes: dict = {}
     for spec in {options_of(s): s for s in specs}.values():
@@ -142,8 +152,10 @@ def check_problems(specs: list[RunSpec]) -> dict:
             raise ValueError(f"--problems {spec.problem}: could not be built ({type(e).__name__}: {e})") from None
         try:
             if problem.optimum is None:
-                raise ValueError(f"--problems {spec.problem}: no known optimum; the benchmark's metric (true "
-                                 "objective over the optimum) needs one, as the simulated and toy problems have")
+                raise ValueError(
+                    f"--problems {spec.problem}: no known optimum; the benchmark's metric (true "
+                    "objective over the optimum) needs one, as the simulated and toy problems have"
+                )
             lume = problem.describe().get("lume", {})
             note = {k: lume[k] for k in ("extra_truths", "outside_value_range") if lume.get(k)}
             if note:
@@ -159,9 +171,14 @@ def bax_config(spec: RunSpec):
     """The :class:`BAXConfig` of a BAX run spec."""
     from multipoint.optimiser.bax import BAXConfig
 
-    return BAXConfig.model_validate({**spec.bax.get("config", {}), "seed": spec.seed,
-                                     "n_initial": spec.bax.get("n_initial", 10),
-                                     "n_samples": spec.bax.get("n_samples", 32)})
+    return BAXConfig.model_validate(
+        {
+            **spec.bax.get("config", {}),
+            "seed": spec.seed,
+            "n_initial": spec.bax.get("n_initial", 10),
+            "n_samples": spec.bax.get("n_samples", 32),
+        }
+    )
 
 
 def truth_curves(problem, controls) -> dict:
@@ -192,12 +209,16 @@ def bax_curve(problem, estimates: list, X, Y) -> tuple[list, list, dict]:
     true = problem.true_objective(controls).tolist() if steps else []
     argmins = [e.argmin.tolist() for _, e in estimates]
     truths = truth_curves(problem, controls)
-    extra = dict(**({"truths": truths} if truths else {}),
-                 n_failed_measurements=int((~torch.isfinite(Y).all(-1)).sum()), estimate_controls=controls.tolist(),
-                 estimate_argmin=argmins,  # each estimate's own minimiser: what the recommendations average
-                 estimate_objective_mean=[e.objective_mean / opt for _, e in estimates],
-                 # every measurement, so estimates can be studied again offline on the same data (NaN: failed)
-                 points=X.tolist(), values=Y.tolist())
+    extra = dict(
+        **({"truths": truths} if truths else {}),
+        n_failed_measurements=int((~torch.isfinite(Y).all(-1)).sum()),
+        estimate_controls=controls.tolist(),
+        estimate_argmin=argmins,  # each estimate's own minimiser: what the recommendations average
+        estimate_objective_mean=[e.objective_mean / opt for _, e in estimates],
+        # every measurement, so estimates can be studied again offline on the same data (NaN: failed)
+        points=X.tolist(),
+        values=Y.tolist(),
+    )
     return steps, true, extra
 
 
@@ -213,8 +234,11 @@ def recorded_measurements(run: dict):
     import torch
 
     if "points" not in run:
-        where = (f"derived from run {run['reaverage_of']}: use the file that holds that one" if "reaverage_of" in run
-                 else "recorded before they were kept")
+        where = (
+            f"derived from run {run['reaverage_of']}: use the file that holds that one"
+            if "reaverage_of" in run
+            else "recorded before they were kept"
+        )
         raise ValueError(f"run {run['key']}: no recorded measurements ({where})")
     return torch.tensor(run["points"], dtype=torch.float64), torch.tensor(run["values"], dtype=torch.float64)
 
@@ -223,8 +247,10 @@ def check_replay_update(update: dict) -> None:
     """Refuse replay settings beyond the estimate's (:data:`ESTIMATE_ONLY`): they would change the measurements."""
     bad = sorted(set(update) - set(ESTIMATE_ONLY))
     if bad:
-        raise ValueError(f"--bax-config {bad}: a replay can only change {list(ESTIMATE_ONLY)} (the rest changes "
-                         "the measurements: run the benchmark instead)")
+        raise ValueError(
+            f"--bax-config {bad}: a replay can only change {list(ESTIMATE_ONLY)} (the rest changes "
+            "the measurements: run the benchmark instead)"
+        )
 
 
 def replay_spec(run: dict, update: dict, variant: str | None) -> RunSpec:
@@ -245,8 +271,8 @@ def replay_one(run: dict, update: dict, variant: str | None) -> dict:
     """
     import torch
 
-    from multipoint.optimiser.bax import MultipointBAX
     from multipoint.common.runtime import keep_freed_memory
+    from multipoint.optimiser.bax import MultipointBAX
 
     torch.set_num_threads(1)
     keep_freed_memory()
@@ -263,7 +289,7 @@ def replay_one(run: dict, update: dict, variant: str | None) -> dict:
                 estimates.append((step, bax.estimate()))
             else:
                 bax.fit()
-        bax.observe(X[step:step + 1], Y[step:step + 1])
+        bax.observe(X[step : step + 1], Y[step : step + 1])
     estimates.append((X.shape[0], bax.estimate()))
     measurements, values, extra = bax_curve(problem, estimates, X, Y)
     opt = float(problem.optimum.value)
@@ -292,16 +318,28 @@ def reaverage_one(run: dict, halflife: float, variant: str | None) -> dict:
     problem = make_benchmark_problem(spec)
     argmins = torch.tensor(run.get("estimate_argmin") or run["estimate_controls"], dtype=torch.float64)
     history = list(zip(run["measurements"], argmins))
-    controls = (torch.stack([recency_weighted_mean(history, n, halflife)[0] for n in run["measurements"]])
-                if history else argmins)
+    controls = (
+        torch.stack([recency_weighted_mean(history, n, halflife)[0] for n in run["measurements"]])
+        if history
+        else argmins
+    )
     values = problem.true_objective(controls).tolist() if history else []
     truths = truth_curves(problem, controls)
     opt = float(problem.optimum.value)
     problem.close()
     kept = {k: run[k] for k in ("n_failed_measurements",) if k in run}
     kept.update({"truths": truths} if truths else {})
-    return run_record(spec, opt, run["measurements"], values, t0, reaverage_of=run["key"],
-                      estimate_controls=controls.tolist(), estimate_argmin=argmins.tolist(), **kept)
+    return run_record(
+        spec,
+        opt,
+        run["measurements"],
+        values,
+        t0,
+        reaverage_of=run["key"],
+        estimate_controls=controls.tolist(),
+        estimate_argmin=argmins.tolist(),
+        **kept,
+    )
 
 
 def run_record(spec: RunSpec, optimum: float, measurements, values, t0: float, /, **extra) -> dict:
@@ -309,8 +347,16 @@ def run_record(spec: RunSpec, optimum: float, measurements, values, t0: float, /
 
     Positional-only: a BAX run's ``extra`` has ``values`` of its own (the measured observables).
     """
-    return dict(key=spec.key, spec=asdict(spec), optimum=optimum, measurements=list(measurements),
-                ratio=[v / optimum for v in values], wall_time=time.perf_counter() - t0, ran_on=ran_on(), **extra)
+    return dict(
+        key=spec.key,
+        spec=asdict(spec),
+        optimum=optimum,
+        measurements=list(measurements),
+        ratio=[v / optimum for v in values],
+        wall_time=time.perf_counter() - t0,
+        ran_on=ran_on(),
+        **extra,
+    )
 
 
 def ran_on() -> dict:
@@ -358,9 +404,13 @@ def run_one(spec: RunSpec) -> dict:
         measurements, values = curve.measurements.int().tolist(), curve.best_true.tolist()
         truths = truth_curves(problem, curve.best_controls)
         # the controls each ratio is at (NaN before the first accepted query), as a BAX run keeps its estimates'
-        extra.update(**({"truths": truths} if truths else {}), best_controls=curve.best_controls.tolist(),
-                     best_measured=[v / opt for v in curve.best_measured.tolist()],
-                     n_queries=len(curve.queries), n_failed_queries=sum(not q.accepted for q in curve.queries))
+        extra.update(
+            **({"truths": truths} if truths else {}),
+            best_controls=curve.best_controls.tolist(),
+            best_measured=[v / opt for v in curve.best_measured.tolist()],
+            n_queries=len(curve.queries),
+            n_failed_queries=sum(not q.accepted for q in curve.queries),
+        )
     else:
         raise ValueError(f"algorithm={spec.algorithm!r}: expected one of {ALGORITHMS}")
     problem.close()
@@ -384,8 +434,9 @@ def parse_bax_config(text: str) -> dict:
         raise SystemExit(f"--bax-config={text!r}: expected a JSON object of BAXConfig fields")
     for key, flag in FLAG_OF_BAX_FIELD.items():
         if key in config:
-            raise SystemExit(f"--bax-config sets {key}={config[key]!r}, which the benchmark takes from {flag}; "
-                             f"use {flag} instead")
+            raise SystemExit(
+                f"--bax-config sets {key}={config[key]!r}, which the benchmark takes from {flag}; use {flag} instead"
+            )
     try:
         BAXConfig.model_validate(config)
     except ValueError as e:
@@ -408,8 +459,10 @@ def parse_problem_options(text: str) -> dict:
         raise SystemExit(f"--problem-options={text!r}: expected a non-empty JSON object of problem options")
     taken = sorted(set(options) & set(BENCHMARK_OPTIONS))
     if taken:
-        raise SystemExit(f"--problem-options sets {taken}, which the benchmark sets itself (--noise, --seeds, "
-                         "--observable, --bax-minimiser, the ground truth); expected other problem options")
+        raise SystemExit(
+            f"--problem-options sets {taken}, which the benchmark sets itself (--noise, --seeds, "
+            "--observable, --bax-minimiser, the ground truth); expected other problem options"
+        )
     return options
 
 
@@ -428,23 +481,42 @@ def build_specs(args) -> list[RunSpec]:
             for noise in args.noise:
                 if args.compare_observable:
                     for obs in ("sigma", "sigma2"):
-                        specs.append(RunSpec("bax", prob, noise, seed, args.bax_budget, obs, bax, args.variant,
-                                             problem_options))
+                        specs.append(
+                            RunSpec("bax", prob, noise, seed, args.bax_budget, obs, bax, args.variant, problem_options)
+                        )
                     continue
                 for algo in args.algorithms:
                     budget = args.bax_budget if algo == "bax" else args.baseline_budget
                     obs = args.observable if algo == "bax" else None
-                    specs.append(RunSpec(algo, prob, noise, seed, budget, obs, bax if algo == "bax" else {},
-                                         args.variant if algo == "bax" else None, problem_options))
+                    specs.append(
+                        RunSpec(
+                            algo,
+                            prob,
+                            noise,
+                            seed,
+                            budget,
+                            obs,
+                            bax if algo == "bax" else {},
+                            args.variant if algo == "bax" else None,
+                            problem_options,
+                        )
+                    )
     return specs
 
 
 def parse(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--quick", action="store_true", help="smoke test: toy-parabola, 2 seeds, tiny budgets")
     p.add_argument("--problems", nargs="+", default=["emittance-lcls-sim", "emittance-lcls-nn"])
-    p.add_argument("--noise", nargs="+", type=float, default=[0.05, 0.1, 0.3],
-                   help="relative beam-size noise (absolute noise_std for the toy problems)")
+    p.add_argument(
+        "--noise",
+        nargs="+",
+        type=float,
+        default=[0.05, 0.1, 0.3],
+        help="relative beam-size noise (absolute noise_std for the toy problems)",
+    )
     p.add_argument("--seeds", type=int, default=40)
     p.add_argument("--seed-offset", type=int, default=0)
     p.add_argument("--algorithms", nargs="+", choices=ALGORITHMS, default=list(ALGORITHMS))
@@ -453,45 +525,90 @@ def parse(argv=None):
     p.add_argument("--bax-initial", type=int, default=10)
     p.add_argument("--bax-samples", type=int, default=32)
     p.add_argument("--bax-estimate-every", type=int, default=1)
-    p.add_argument("--bax-minimiser", default=None, metavar="CANDIDATES,STARTS,STEPS",
-                   help="cheaper virtual-objective minimiser, e.g. 128,2,10 (default: the problem's)")
-    p.add_argument("--bax-config", default=None, metavar="JSON",
-                   help='further BAXConfig fields, e.g. \'{"estimate_risk": 2, "model": {"noise": "relative"}}\' '
-                   '(not n_samples, n_initial or seed: --bax-samples, --bax-initial and --seeds set those)')
+    p.add_argument(
+        "--bax-minimiser",
+        default=None,
+        metavar="CANDIDATES,STARTS,STEPS",
+        help="cheaper virtual-objective minimiser, e.g. 128,2,10 (default: the problem's)",
+    )
+    p.add_argument(
+        "--bax-config",
+        default=None,
+        metavar="JSON",
+        help='further BAXConfig fields, e.g. \'{"estimate_risk": 2, "model": {"noise": "relative"}}\' '
+        "(not n_samples, n_initial or seed: --bax-samples, --bax-initial and --seeds set those)",
+    )
     p.add_argument("--variant", default=None, help="name of the --bax-config settings in keys, tables, figures")
-    p.add_argument("--problem-options", default=None, metavar="JSON",
-                   help='more options of every problem in --problems, e.g. \'{"scan_range_kg": [-6, 0], '
-                   '"allow_outside_value_range": true}\' for emittance-lcls-nn-files (not the noise, seed, '
-                   'observable, minimiser or ground truth: the benchmark sets those); shown in keys and tables')
+    p.add_argument(
+        "--problem-options",
+        default=None,
+        metavar="JSON",
+        help='more options of every problem in --problems, e.g. \'{"scan_range_kg": [-6, 0], '
+        '"allow_outside_value_range": true}\' for emittance-lcls-nn-files (not the noise, seed, '
+        "observable, minimiser or ground truth: the benchmark sets those); shown in keys and tables",
+    )
     p.add_argument("--compare-observable", action="store_true", help="BAX with sigma vs sigma^2 observables")
-    p.add_argument("--observable", choices=("sigma", "sigma2", "log_sigma"), default=None,
-                   help="observable of the emittance problems for every BAX run (default: the problem's, sigma2)")
+    p.add_argument(
+        "--observable",
+        choices=("sigma", "sigma2", "log_sigma"),
+        default=None,
+        help="observable of the emittance problems for every BAX run (default: the problem's, sigma2)",
+    )
     p.add_argument("--scheduler", default=None, help="address of an existing Dask scheduler")
     p.add_argument("--scheduler-timeout", type=float, default=30.0, help="seconds to wait for it to answer")
     p.add_argument("--workers", type=int, default=2, help="local cluster worker processes")
     p.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
     p.add_argument("--name", default=None, help="file name stem (default: 'quick' or 'paper')")
     p.add_argument("--no-figures", action="store_true")
-    p.add_argument("--resume", action="store_true",
-                   help="keep the runs already in <out>/<name>.json and run only the missing ones (an interrupted "
-                        "benchmark, the same command)")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the runs already in <out>/<name>.json and run only the missing ones (an interrupted "
+        "benchmark, the same command)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing <out>/<name>.json")
-    p.add_argument("--reestimate", nargs="+", default=None, metavar="JSON",
-                   help="replay the BAX runs of earlier output files with other estimate settings (--bax-config "
-                        f"with only {', '.join(ESTIMATE_ONLY)}; name them with --variant): same measurements")
-    p.add_argument("--reaverage", nargs="+", default=None, metavar="JSON",
-                   help="run nothing: the BAX runs of earlier output files as they would have recommended with "
-                        "--halflife (their recorded minimisers averaged; name them with --variant)")
-    p.add_argument("--halflife", type=float, default=None,
-                   help="estimate_halflife for --reaverage (measurements; 0: the latest minimiser)")
-    p.add_argument("--merge", nargs="+", default=None, metavar="JSON",
-                   help="run nothing: combine the runs of earlier output files into one set of outputs")
-    p.add_argument("--relabel", nargs="+", default=[], metavar="OLD=NEW",
-                   help="with --merge: rename variants ('default' for none), e.g. a re-run's name to default so its "
-                        "runs replace the ones of earlier files with the same keys")
+    p.add_argument(
+        "--reestimate",
+        nargs="+",
+        default=None,
+        metavar="JSON",
+        help="replay the BAX runs of earlier output files with other estimate settings (--bax-config "
+        f"with only {', '.join(ESTIMATE_ONLY)}; name them with --variant): same measurements",
+    )
+    p.add_argument(
+        "--reaverage",
+        nargs="+",
+        default=None,
+        metavar="JSON",
+        help="run nothing: the BAX runs of earlier output files as they would have recommended with "
+        "--halflife (their recorded minimisers averaged; name them with --variant)",
+    )
+    p.add_argument(
+        "--halflife",
+        type=float,
+        default=None,
+        help="estimate_halflife for --reaverage (measurements; 0: the latest minimiser)",
+    )
+    p.add_argument(
+        "--merge",
+        nargs="+",
+        default=None,
+        metavar="JSON",
+        help="run nothing: combine the runs of earlier output files into one set of outputs",
+    )
+    p.add_argument(
+        "--relabel",
+        nargs="+",
+        default=[],
+        metavar="OLD=NEW",
+        help="with --merge: rename variants ('default' for none), e.g. a re-run's name to default so its "
+        "runs replace the ones of earlier files with the same keys",
+    )
     args = p.parse_args(argv)
     if (args.reaverage is None) != (args.halflife is None):
-        p.error(f"--reaverage and --halflife go together (got --reaverage {args.reaverage}, --halflife {args.halflife})")
+        p.error(
+            f"--reaverage and --halflife go together (got --reaverage {args.reaverage}, --halflife {args.halflife})"
+        )
     if args.halflife is not None and not args.halflife >= 0:
         p.error(f"--halflife {args.halflife}: expected a number of measurements >= 0")
     if args.quick:
@@ -532,8 +649,7 @@ def _variant_name(name: str) -> str | None:
     return None if name in ("", "default") else name
 
 
-def merge(files: list[str], out: str, name: str, figures: bool,
-          relabel: dict[str, str | None] | None = None) -> dict:
+def merge(files: list[str], out: str, name: str, figures: bool, relabel: dict[str, str | None] | None = None) -> dict:
     """Combine the runs of several output JSONs (e.g. runs made on different machines) into one output.
 
     A run in several files counts once, the one in the latest file; ``relabel`` renames variants first
@@ -567,16 +683,20 @@ def runs_to_keep(path: str, specs: list[RunSpec], resume: bool, overwrite: bool)
     if not earlier:
         return []
     if not resume:
-        raise ValueError(f"{path} already holds {len(earlier)} runs: pass --resume to run only the missing ones, "
-                         "--overwrite to replace the file, or another --name")
+        raise ValueError(
+            f"{path} already holds {len(earlier)} runs: pass --resume to run only the missing ones, "
+            "--overwrite to replace the file, or another --name"
+        )
     recorded = {r["key"]: r["spec"] for r in earlier}
     for spec in specs:
         wanted = json.loads(json.dumps(asdict(spec)))
         if spec.key in recorded and recorded[spec.key] != wanted:
             differ = sorted(k for k in wanted if recorded[spec.key].get(k) != wanted[k])
-            raise ValueError(f"--resume: run {spec.key} in {path} was made with other settings ({', '.join(differ)}: "
-                             f"{[recorded[spec.key].get(k) for k in differ]} there, {[wanted[k] for k in differ]} "
-                             "now); expected the same command as the interrupted benchmark")
+            raise ValueError(
+                f"--resume: run {spec.key} in {path} was made with other settings ({', '.join(differ)}: "
+                f"{[recorded[spec.key].get(k) for k in differ]} there, {[wanted[k] for k in differ]} "
+                "now); expected the same command as the interrupted benchmark"
+            )
     return earlier
 
 
@@ -605,10 +725,18 @@ def main(argv=None) -> int:
         print(open(paths["table"]).read())
         return 0
     if args.reaverage:
-        runs = [reaverage_one(r, args.halflife, args.variant) for f in args.reaverage for r in json.load(open(f))["runs"]
-                if r["spec"]["algorithm"] == "bax"]
-        settings = dict(reaverage=[os.path.basename(f) for f in args.reaverage], halflife=args.halflife,
-                        variant=args.variant, name=args.name)
+        runs = [
+            reaverage_one(r, args.halflife, args.variant)
+            for f in args.reaverage
+            for r in json.load(open(f))["runs"]
+            if r["spec"]["algorithm"] == "bax"
+        ]
+        settings = dict(
+            reaverage=[os.path.basename(f) for f in args.reaverage],
+            halflife=args.halflife,
+            variant=args.variant,
+            name=args.name,
+        )
         paths = write_outputs(runs, settings, args.out, args.name, figures=not args.no_figures)
         print(open(paths["table"]).read())
         return 0
@@ -621,8 +749,10 @@ def main(argv=None) -> int:
         except ValueError as e:
             raise SystemExit(str(e)) from None
         recorded = [r for f in args.reestimate for r in json.load(open(f))["runs"] if r["spec"]["algorithm"] == "bax"]
-        tasks = [(replay_one, (r, update, args.variant), f"replay-{r['key']}", replay_spec(r, update, args.variant))
-                 for r in recorded]
+        tasks = [
+            (replay_one, (r, update, args.variant), f"replay-{r['key']}", replay_spec(r, update, args.variant))
+            for r in recorded
+        ]
     else:
         tasks = [(run_one, (s,), f"run-{s.key}", s) for s in build_specs(args)]
     specs = [spec for *_, spec in tasks]  # the run spec each task's record will have
@@ -633,23 +763,28 @@ def main(argv=None) -> int:
         raise SystemExit(str(e)) from None
     kept_keys = {r["key"] for r in kept}
     tasks = [t for t in tasks if t[-1].key not in kept_keys]
-    settings = {k: v for k, v in vars(args).items()
-                if k not in ("out", "scheduler", "scheduler_timeout", "resume", "overwrite")}
+    settings = {
+        k: v for k, v in vars(args).items() if k not in ("out", "scheduler", "scheduler_timeout", "resume", "overwrite")
+    }
     cluster = None
     ship_bench_modules_by_value()
     if args.scheduler:
         try:
             client = Client(args.scheduler, timeout=args.scheduler_timeout)
         except (OSError, ValueError, TypeError) as e:  # no answer, or not an address
-            raise SystemExit(f"--scheduler {args.scheduler!r}: no Dask scheduler answered within "
-                             f"{args.scheduler_timeout:g} s ({e}); expected the address a running 'dask scheduler' "
-                             "prints, e.g. tcp://10.0.0.5:8786") from None
+            raise SystemExit(
+                f"--scheduler {args.scheduler!r}: no Dask scheduler answered within "
+                f"{args.scheduler_timeout:g} s ({e}); expected the address a running 'dask scheduler' "
+                "prints, e.g. tcp://10.0.0.5:8786"
+            ) from None
     else:
-        cluster = LocalCluster(host="127.0.0.1", n_workers=args.workers, threads_per_worker=1,
-                               dashboard_address=None, processes=True)
+        cluster = LocalCluster(
+            host="127.0.0.1", n_workers=args.workers, threads_per_worker=1, dashboard_address=None, processes=True
+        )
         client = Client(cluster)
-    print(f"{len(tasks)} runs on {client}" + (f" ({len(kept)} kept from the earlier output)" if kept else ""),
-          flush=True)
+    print(
+        f"{len(tasks)} runs on {client}" + (f" ({len(kept)} kept from the earlier output)" if kept else ""), flush=True
+    )
     runs: list[dict] = list(kept)
     failed: list[dict] = []  # runs that raised: the others go on; --resume runs them again
     t0 = time.perf_counter()
@@ -667,19 +802,24 @@ def main(argv=None) -> int:
             r = run["ratio"][-1] if run["ratio"] else float("nan")
             by = "".join(f", by {t}: {c['ratio'][-1]:.4f}" for t, c in run.get("truths", {}).items() if c["ratio"])
             print(f"{progress} {run['key']}: final ratio {r:.4f}{by}, {run['wall_time']:.1f}s", flush=True)
-            write_outputs(runs, settings, args.out, args.name, figures=False, failed=failed,
-                          notes=notes)  # keep partial results
+            write_outputs(
+                runs, settings, args.out, args.name, figures=False, failed=failed, notes=notes
+            )  # keep partial results
     finally:
-        paths = write_outputs(runs, settings, args.out, args.name, figures=not args.no_figures, failed=failed,
-                              notes=notes)
+        paths = write_outputs(
+            runs, settings, args.out, args.name, figures=not args.no_figures, failed=failed, notes=notes
+        )
         client.close()
         if cluster is not None:
             cluster.close()
     print(open(paths["table"]).read())
     print("wrote", paths["json"], paths["table"], *paths["figures"])
     if failed:
-        print(f"{len(failed)} of {len(tasks)} runs failed (listed under 'failed' in {paths['json']}); the same command "
-              "with --resume runs them again", file=sys.stderr)
+        print(
+            f"{len(failed)} of {len(tasks)} runs failed (listed under 'failed' in {paths['json']}); the same command "
+            "with --resume runs them again",
+            file=sys.stderr,
+        )
         return 1
     return 0
 

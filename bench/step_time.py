@@ -14,7 +14,8 @@ steps whose fit starts from the priors' modes (what a resumed run without a warm
 Prints (and with ``--out`` writes) JSON: for every configuration the median and max seconds of each phase
 (``fit``, ``sampling``, ``virtual_objective``, ``acquisition``, ``total`` = the ``suggest()``, and
 ``estimate``) over the warm and over the cold steps, with the process CPU seconds of the ``suggest()`` and of
-the estimate (``cpu_total``, ``cpu_estimate``: less inflated than wall time on a shared machine), the peak resident memory of the child (MB; includes
+the estimate (``cpu_total``, ``cpu_estimate``: less inflated than wall time on a shared machine), the peak resident
+memory of the child (MB; includes
 torch and the imports, ``rss_after_setup_mb`` is the part before the first step), and the load average
 of the machine before and after (the machine may be shared: a load above the core count inflates times).
 
@@ -55,19 +56,30 @@ def make_problem(name: str, controls: int, seed: int):
     return make(name, relative_noise=0.1, seed=10_000 + seed)
 
 
-def time_configuration(problem_name: str, controls: int, n: int, samples: int, repeats: int, cold: int,
-                       threads: int, device: str, seed: int = 0, overrides: dict | None = None) -> dict:
+def time_configuration(
+    problem_name: str,
+    controls: int,
+    n: int,
+    samples: int,
+    repeats: int,
+    cold: int,
+    threads: int,
+    device: str,
+    seed: int = 0,
+    overrides: dict | None = None,
+) -> dict:
     """Seconds per phase of ``repeats`` warm and ``cold`` cold steps from ``n`` random measurements (one child)."""
     import torch
 
-    from multipoint.optimiser.bax import BAXConfig, MultipointBAX
     from multipoint.common.runtime import keep_freed_memory
+    from multipoint.optimiser.bax import BAXConfig, MultipointBAX
 
     torch.set_num_threads(threads)
     keep_freed_memory()  # as `multipoint run` does
     problem = make_problem(problem_name, controls, seed)
-    config = BAXConfig.model_validate({**(overrides or {}), "n_samples": samples, "seed": seed,
-                                       **({} if device == "cpu" else {"device": device})})
+    config = BAXConfig.model_validate(
+        {**(overrides or {}), "n_samples": samples, "seed": seed, **({} if device == "cpu" else {"device": device})}
+    )
     bax = MultipointBAX.for_problem(problem, config)
     gen = torch.Generator().manual_seed(seed)
 
@@ -93,18 +105,34 @@ def time_configuration(problem_name: str, controls: int, n: int, samples: int, r
             bax.estimate()
             # CPU seconds too: on a shared machine the wall time of a 1-thread step is inflated by the load, its
             # CPU time much less so
-            parts = {**bax.last_step.timings, "estimate": time.perf_counter() - t0,
-                     "cpu_total": c1 - c0, "cpu_estimate": time.process_time() - c1}
+            parts = {
+                **bax.last_step.timings,
+                "estimate": time.perf_counter() - t0,
+                "cpu_total": c1 - c0,
+                "cpu_estimate": time.process_time() - c1,
+            }
             for k, v in parts.items():
                 runs[kind].setdefault(k, []).append(v)
-    out = {"problem": problem_name, "controls": problem.domain.dc, "n": n, "samples": samples, "threads": threads,
-           "device": device, "overrides": overrides or {}, "feasibility_active": bax.feasibility.active,
-           "first_step_seconds": first, "rss_after_setup_mb": rss_setup, "peak_rss_mb": _rss_mb()}
+    out = {
+        "problem": problem_name,
+        "controls": problem.domain.dc,
+        "n": n,
+        "samples": samples,
+        "threads": threads,
+        "device": device,
+        "overrides": overrides or {},
+        "feasibility_active": bax.feasibility.active,
+        "first_step_seconds": first,
+        "rss_after_setup_mb": rss_setup,
+        "peak_rss_mb": _rss_mb(),
+    }
     for kind, parts in runs.items():
         if parts:
-            out[kind] = {"steps": len(parts["total"]),
-                         "median_seconds": {k: statistics.median(v) for k, v in parts.items()},
-                         "max_seconds": {k: max(v) for k, v in parts.items()}}
+            out[kind] = {
+                "steps": len(parts["total"]),
+                "median_seconds": {k: statistics.median(v) for k, v in parts.items()},
+                "max_seconds": {k: max(v) for k, v in parts.items()},
+            }
     if device.startswith("cuda"):
         out["cuda_peak_allocated_mb"] = torch.cuda.max_memory_allocated() / 2**20
     problem.close()
@@ -114,8 +142,12 @@ def time_configuration(problem_name: str, controls: int, n: int, samples: int, r
 def run_child(spec: dict) -> dict:
     """Run one configuration in a fresh interpreter (its own peak memory, its own thread count)."""
     env = {**os.environ, "OMP_NUM_THREADS": str(spec["threads"]), "MKL_NUM_THREADS": str(spec["threads"])}
-    proc = subprocess.run([sys.executable, os.path.abspath(__file__), "--child", json.dumps(spec)],
-                          capture_output=True, text=True, env=env)
+    proc = subprocess.run(
+        [sys.executable, os.path.abspath(__file__), "--child", json.dumps(spec)],
+        capture_output=True,
+        text=True,
+        env=env,
+    )
     if proc.returncode != 0:
         return {**spec, "error": proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else "no output"}
     return json.loads(proc.stdout.strip().splitlines()[-1])
@@ -126,12 +158,22 @@ def growth(results: list[dict]) -> list[dict]:
     out = []
     keys = sorted({(r["problem"], r["controls"], r["threads"]) for r in results if "warm" in r})
     for p, c, t in keys:
-        rows = sorted((r for r in results if (r["problem"], r["controls"], r["threads"]) == (p, c, t) and "warm" in r),
-                      key=lambda r: r["n"])
+        rows = sorted(
+            (r for r in results if (r["problem"], r["controls"], r["threads"]) == (p, c, t) and "warm" in r),
+            key=lambda r: r["n"],
+        )
         if len(rows) > 1:
             lo, hi = rows[0], rows[-1]
-            out.append({"problem": p, "controls": c, "threads": t, "from_n": lo["n"], "to_n": hi["n"],
-                        "warm_total_ratio": hi["warm"]["median_seconds"]["total"] / lo["warm"]["median_seconds"]["total"]})
+            out.append(
+                {
+                    "problem": p,
+                    "controls": c,
+                    "threads": t,
+                    "from_n": lo["n"],
+                    "to_n": hi["n"],
+                    "warm_total_ratio": hi["warm"]["median_seconds"]["total"] / lo["warm"]["median_seconds"]["total"],
+                }
+            )
     return out
 
 
@@ -167,9 +209,13 @@ def main(argv=None) -> int:
     ap.add_argument("--controls", type=int, nargs="+", default=[3], help="controls of toy-parabola (1 to 10)")
     ap.add_argument("--device", default="cpu", help="torch device of the step (BAXConfig.device), e.g. cuda")
     ap.add_argument("--out", help="also write the JSON here")
-    ap.add_argument("--bax", default="{}", help="JSON BAXConfig fields of every configuration, e.g. "
-                    "'{\"feasibility\": {\"mask_virtual\": false}}' (emittance-lcls-sim-wire and toy-peak-cutoff fail "
-                    "in part of their domain, so their feasibility model is active)")
+    ap.add_argument(
+        "--bax",
+        default="{}",
+        help="JSON BAXConfig fields of every configuration, e.g. "
+        '\'{"feasibility": {"mask_virtual": false}}\' (emittance-lcls-sim-wire and toy-peak-cutoff fail '
+        "in part of their domain, so their feasibility model is active)",
+    )
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
@@ -185,23 +231,49 @@ def main(argv=None) -> int:
     load_before, t0 = os.getloadavg(), time.perf_counter()
     results = []
     for problem in args.problems:
-        for controls in (args.controls if problem == "toy-parabola" else [None]):
+        for controls in args.controls if problem == "toy-parabola" else [None]:
             for n in args.n:
                 for threads in args.threads:
-                    spec = dict(problem_name=problem, controls=controls or 3, n=n, samples=args.samples,
-                                repeats=args.repeats, cold=args.cold, threads=threads, device=args.device,
-                                overrides=json.loads(args.bax))
+                    spec = dict(
+                        problem_name=problem,
+                        controls=controls or 3,
+                        n=n,
+                        samples=args.samples,
+                        repeats=args.repeats,
+                        cold=args.cold,
+                        threads=threads,
+                        device=args.device,
+                        overrides=json.loads(args.bax),
+                    )
                     results.append(run_child(spec))
-                    print(json.dumps({k: results[-1].get(k) for k in ("problem", "controls", "n", "threads")}
-                                     | {"warm_total": results[-1].get("warm", {}).get("median_seconds", {}).get("total"),
-                                        "error": results[-1].get("error")}), file=sys.stderr)
-    result = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "cpu_count": os.cpu_count(),
-              "cpu_model": cpu_model(),
-              "loadavg_before": list(load_before), "loadavg_after": list(os.getloadavg()),
-              "wall_seconds": time.perf_counter() - t0, "device": args.device,
-              "settings": {"samples": args.samples, "repeats": args.repeats, "cold": args.cold,
-                           "emittance_noise": 0.1, "bax": json.loads(args.bax)},
-              "results": results, "growth": growth(results)}
+                    print(
+                        json.dumps(
+                            {k: results[-1].get(k) for k in ("problem", "controls", "n", "threads")}
+                            | {
+                                "warm_total": results[-1].get("warm", {}).get("median_seconds", {}).get("total"),
+                                "error": results[-1].get("error"),
+                            }
+                        ),
+                        file=sys.stderr,
+                    )
+    result = {
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "cpu_count": os.cpu_count(),
+        "cpu_model": cpu_model(),
+        "loadavg_before": list(load_before),
+        "loadavg_after": list(os.getloadavg()),
+        "wall_seconds": time.perf_counter() - t0,
+        "device": args.device,
+        "settings": {
+            "samples": args.samples,
+            "repeats": args.repeats,
+            "cold": args.cold,
+            "emittance_noise": 0.1,
+            "bax": json.loads(args.bax),
+        },
+        "results": results,
+        "growth": growth(results),
+    }
     text = json.dumps(result, indent=2)
     print(text)
     if args.out:

@@ -51,20 +51,32 @@ def score_problem(runs: list[dict], draws: int) -> dict:
                     continue
                 hits.append(q.interval[0] <= truth <= q.interval[1])
                 widths.append((q.interval[1] - q.interval[0]) / abs(truth))
-    return dict(problem=name, noise=noise, seeds=len(runs), estimates=len(model_hits), queries=len(hits),
-                coverage=sum(hits) / len(hits), without_interval=failed,
-                median_rel_width=statistics.median(widths) if widths else float("nan"),
-                model_coverage=sum(model_hits) / len(model_hits), median_measurements=statistics.median(costs))
+    return dict(
+        problem=name,
+        noise=noise,
+        seeds=len(runs),
+        estimates=len(model_hits),
+        queries=len(hits),
+        coverage=sum(hits) / len(hits),
+        without_interval=failed,
+        median_rel_width=statistics.median(widths) if widths else float("nan"),
+        model_coverage=sum(model_hits) / len(model_hits),
+        median_measurements=statistics.median(costs),
+    )
 
 
 def table(rows: list[dict]) -> str:
-    lines = ["| problem | seeds | estimates | queries | verification interval: coverage (median width) | "
-             "without an interval | model's mean ± 2 std: coverage | measurements per query (median) |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| problem | seeds | estimates | queries | verification interval: coverage (median width) | "
+        "without an interval | model's mean ± 2 std: coverage | measurements per query (median) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
-        lines.append(f"| {r['problem']} | {r['seeds']} | {r['estimates']} | {r['queries']} | {r['coverage']:.3f} "
-                     f"({r['median_rel_width']:.3f}) | {r['without_interval']} | {r['model_coverage']:.2f} | "
-                     f"{r['median_measurements']:g} |")
+        lines.append(
+            f"| {r['problem']} | {r['seeds']} | {r['estimates']} | {r['queries']} | {r['coverage']:.3f} "
+            f"({r['median_rel_width']:.3f}) | {r['without_interval']} | {r['model_coverage']:.2f} | "
+            f"{r['median_measurements']:g} |"
+        )
     return "\n".join(lines)
 
 
@@ -83,8 +95,11 @@ def main(argv=None) -> int:
     names = args.problems or list(dict.fromkeys(r["problem"] for r in runs))
     t0 = time.perf_counter()
     rows = [score_problem([r for r in runs if r["problem"] == n and r["estimates"]], args.draws) for n in names]
-    out = dict(settings=dict(record=os.path.basename(args.record), draws=args.draws,
-                             noise_seed_offset=NOISE_SEED_OFFSET), seconds=time.perf_counter() - t0, rows=rows)
+    out = dict(
+        settings=dict(record=os.path.basename(args.record), draws=args.draws, noise_seed_offset=NOISE_SEED_OFFSET),
+        seconds=time.perf_counter() - t0,
+        rows=rows,
+    )
     with open(os.path.join(args.out, f"{args.name}.json"), "w") as fh:
         json.dump(out, fh, indent=1)
     md = table(rows)

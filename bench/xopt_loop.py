@@ -27,8 +27,8 @@ from pathlib import Path
 
 import torch
 
-from multipoint.optimiser.bax import BAXConfig, MultipointBAX
 from multipoint.contract.registry import make_problem
+from multipoint.optimiser.bax import BAXConfig, MultipointBAX
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -91,15 +91,25 @@ def main() -> None:
         p = loop_run(args.problem, options, seed, args.measurements)
         same = x.pop("X") == p.pop("X")
         runs.append(dict(seed=seed, xopt=x, loop=p, same_points=same))
-        print(f"seed {seed}: xopt gap {x['gap']:.4f} ({x['seconds']:.0f} s), loop gap {p['gap']:.4f} "
-              f"({p['seconds']:.0f} s), same points: {same}", flush=True)
+        print(
+            f"seed {seed}: xopt gap {x['gap']:.4f} ({x['seconds']:.0f} s), loop gap {p['gap']:.4f} "
+            f"({p['seconds']:.0f} s), same points: {same}",
+            flush=True,
+        )
     med_x = statistics.median(r["xopt"]["gap"] for r in runs)
     med_p = statistics.median(r["loop"]["gap"] for r in runs)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     out = dict(
-        settings=dict(problem=args.problem, options=options, seeds=args.seeds, measurements=args.measurements,
-                      config="BAXConfig defaults", commit=commit, python=platform.python_version(),
-                      date=time.strftime("%Y-%m-%d")),
+        settings=dict(
+            problem=args.problem,
+            options=options,
+            seeds=args.seeds,
+            measurements=args.measurements,
+            config="BAXConfig defaults",
+            commit=commit,
+            python=platform.python_version(),
+            date=time.strftime("%Y-%m-%d"),
+        ),
         runs=runs,
         median_gap=dict(xopt=med_x, loop=med_p),
         within_5pct=dict(xopt=med_x <= 0.05, loop=med_p <= 0.05),
