@@ -22,8 +22,8 @@ import numpy as np
 TOLERANCES = (0.10, 0.05)
 CHECKPOINTS = (50, 100, 200)  # measurements at which the mean curve (the paper's figures) is tabulated
 LABELS = {"bax": "Multipoint-BAX", "bo": "BO (GP-UCB)", "bo-package": "BO (the paper's package GP)",
-          "nm": "Nelder-Mead"}
-COLOURS = {"bax": "tab:blue", "bo": "tab:orange", "bo-package": "tab:red", "nm": "tab:green"}
+          "nm": "Nelder-Mead", "xopt-bax": "Xopt BaxGenerator + bax-algorithms (peer)"}
+COLOURS = {"bax": "tab:blue", "bo": "tab:orange", "bo-package": "tab:red", "nm": "tab:green", "xopt-bax": "tab:purple"}
 # the BO baselines BAX is compared with, and the prefix of their keys in a summary row
 BO_BASELINES = {"bo": "bo", "bo-package": "bo_package"}
 
@@ -429,3 +429,80 @@ def write_outputs(runs: list[dict], settings: dict, out: str, name: str, figures
                        runs=sorted(runs, key=lambda r: r["key"]), **({"failed": failed} if failed else {}),
                        files=paths), fh, allow_nan=True)
     return paths
+
+
+# -- the peer side by side (bench/peers.py) ----------------------------------------------------------------
+#: what each recommendation rule of a peer run is called in the side-by-side table
+PEER_RULES = {None: "mean prediction", "center": "solution centre"}
+
+
+def truncated(run: dict, n: int) -> dict:
+    """``run`` as if its budget had been ``n`` measurements: its curve up to ``n`` (its budget ``n``)."""
+    keep = [i for i, m in enumerate(run["measurements"]) if m <= n]
+    return {**run, "measurements": [run["measurements"][i] for i in keep], "ratio": [run["ratio"][i] for i in keep],
+            "spec": {**run["spec"], "budget": min(int(run["spec"]["budget"]), n)}}
+
+
+def seconds_per_step(run: dict) -> float:
+    """A run's wall time over its model-based measurements (the budget less the random initial ones): the
+    same definition for Multipoint-BAX and the peer, estimates included in both."""
+    n_initial = run.get("n_initial", run["spec"].get("bax", {}).get("n_initial", 10))
+    return float(run["wall_time"]) / max(int(run["spec"]["budget"]) - int(n_initial), 1)
+
+
+def side_by_side_row(label: str, runs: list[dict]) -> dict:
+    """One row of the side-by-side table: seeds, budget, measurements to stay within 5% (quartiles), seeds
+    within 5% at the end, median final ratio, median seconds per step."""
+    per = [measurements_to(r, 0.05)["stay"] for r in runs]
+    return dict(label=label, n_seeds=len(runs), budget=max(int(r["spec"]["budget"]) for r in runs),
+                stay_5=quartiles(per), reached_5=sum(p < math.inf for p in per),
+                final_ratio_median=float(np.median([r["ratio"][-1] for r in runs])),
+                seconds_per_step=float(np.median([seconds_per_step(r) for r in runs])))
+
+
+def side_by_side_rows(peer_runs: list[dict], bax_runs: list[dict]) -> list[dict]:
+    """Per (problem, noise) of ``peer_runs``: the peer's rows (each recommendation rule), then Multipoint-BAX's
+    on the same seeds, at its own budget and cut at the peer's, then on all its seeds."""
+    rows = []
+    cells = sorted({(r["spec"]["problem"], r["spec"]["noise"]) for r in peer_runs})
+    for prob, noise in cells:
+        peer = [r for r in peer_runs if (r["spec"]["problem"], r["spec"]["noise"]) == (prob, noise)]
+        seeds = sorted({r["spec"]["seed"] for r in peer})
+        budget = min(int(r["spec"]["budget"]) for r in peer)
+        for variant, rule in PEER_RULES.items():
+            rs = [r for r in peer if r["spec"].get("variant") == variant]
+            if rs:
+                rows.append(dict(problem=prob, noise=noise, **side_by_side_row(f"{LABELS['xopt-bax']}, {rule}", rs)))
+        cell = [r for r in bax_runs if (r["spec"]["problem"], r["spec"]["noise"]) == (prob, noise)]
+        same = [r for r in cell if r["spec"]["seed"] in seeds]
+        if same:
+            rows.append(dict(problem=prob, noise=noise, **side_by_side_row(f"{LABELS['bax']}, the same seeds", same)))
+            if budget < max(int(r["spec"]["budget"]) for r in same):
+                rows.append(dict(problem=prob, noise=noise, **side_by_side_row(
+                    f"{LABELS['bax']}, the same seeds, cut at {budget}", [truncated(r, budget) for r in same])))
+        if len(cell) > len(same):
+            rows.append(dict(problem=prob, noise=noise, **side_by_side_row(f"{LABELS['bax']}, all seeds", cell)))
+    return rows
+
+
+def side_by_side_table(peer_runs: list[dict], bax_runs: list[dict], source: str = "paper.json") -> str:
+    """The markdown table of the peer (``bench/peers.py``) next to Multipoint-BAX (``bax_runs``, from
+    ``source``): the columns of the paper table's 5% part, with the seconds per step."""
+    seeds = sorted({r["spec"]["seed"] for r in peer_runs})
+    lines = ["# The peer side by side: Xopt's BaxGenerator with bax-algorithms' emittance algorithm", "",
+             "The same problems, noise model and noise seeds as the paper benchmark (`bench/peers.py`). 'within 5%':",
+             "the measurement count from which the true objective at the recommended controls stays within 5% of the",
+             "optimum to the end of the run (median [25%, 75%] over seeds, inverted CDF; 'never' if it did not);",
+             "'seeds in': seeds that stayed within 5% to the end; a shorter budget makes 'stays within' easier, so",
+             "Multipoint-BAX is also shown cut at the peer's budget. 'seconds per step': the run's wall time over its",
+             "model-based measurements (budget less the 10 random ones), estimates included, median over seeds; the",
+             "machines and their load differ between the two (see NOTES.md).", "",
+             f"Peer seeds: {seeds if seeds else 'none yet'}; Multipoint-BAX's runs from `{source}`.", "",
+             "| problem | noise | algorithm | seeds | budget | within 5%: median [q25, q75] | seeds in | "
+             "final ratio (median) | seconds per step |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in side_by_side_rows(peer_runs, bax_runs):
+        q1, med, q3 = r["stay_5"]
+        lines.append(f"| {r['problem']} | {r['noise']:g} | {r['label']} | {r['n_seeds']} | {r['budget']} | "
+                     f"{_fmt(med)} [{_fmt(q1)}, {_fmt(q3)}] | {r['reached_5']}/{r['n_seeds']} | "
+                     f"{r['final_ratio_median']:.4f} | {r['seconds_per_step']:.2f} |")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,463 @@
+"""The peer, side by side: Xopt's ``BaxGenerator`` with bax-algorithms' emittance algorithm on the benchmark's
+problems, with the same noise and seeds as ``bench/paper.py``, and its rows next to Multipoint-BAX's.
+
+The peer runs in a virtual environment of its own (bax-algorithms pulls JupyterLab and Xopt pulls pandas and
+more), made by this script on first use (default ``bench/.venv-peers``; ``--venv``): torch 2.13.0 first (the
+pinned CPU build, as ``scripts/setup.sh`` installs it), then ``xopt==3.2.2 bax-algorithms==0.1.4`` and this
+project, editable and without extras. A stamp file in the environment names what was installed, so a second
+call installs nothing; the script then runs itself again with that environment's Python.
+
+**The same machine.** Each (problem, noise, seed) is built by ``paper.make_benchmark_problem``, as the paper
+benchmark builds it (relative beam-size noise ``--noise``, noise seed ``10000 + seed``), and measurement ``k``
+of a run (0-based, the random initial ones included) draws its noise from
+``MeasurementContext.for_measurement(noise_seed, k)``, the context the project's own loop gives measurement
+``k``. The peer sees the same noise streams as Multipoint-BAX, at its own points.
+
+**The peer, as its sources say.** Followed from the installed packages (bax-algorithms 0.1.4: files
+``bax_algorithms/emittance.py``, ``bax_algorithms/pathwise/{base,optimize,sampling}.py``,
+``bax_algorithms/utils.py``, ``examples/emittance.ipynb``, ``tests/test_emittance.py``; Xopt 3.2.2:
+``xopt/generators/bayesian/bax_generator.py``, ``xopt/generators/bayesian/bax/algorithms.py``,
+``xopt/generators/bayesian/models/standard.py``):
+
+- VOCS: the problem's controls and its scan quad as variables, bounds as the problem's domain; the observables
+  ``xrms_sq``, ``yrms_sq``: the measured squared rms sizes in mm^2 (the problem measures m^2: times 1e6), the
+  unit ``compute_emit_bmag`` documents;
+- ``PathwiseMinimizeEmittance``: ``energy`` and ``q_len`` (m) from the beamline, ``rmat_x``/``rmat_y`` its
+  quad-exit-to-screen matrices, ``meas_dim`` the quad's VOCS column, ``use_bmag=False`` (the problems' objective
+  is the emittance alone), ``twiss0`` the beamline's design Twiss (used for bmag only). Its ``bdes_to_kmod``
+  takes the quad setting in kG and the rigidity as ``energy / c``, so ``energy`` is given the momentum ``p c =
+  beta E`` in eV (at 135 MeV 7e-6 below E); every run checks that its transport equals the problem's
+  (``optics_mismatch`` in the record: the largest relative difference of the matrices over the quad's range,
+  refused above 1e-5; ``build_quad_rmat`` adds 1e-6 to sqrt(|k|));
+- the GP as the package's emittance example builds it: per observable ``ScaleKernel(Matern(tuning dims) x
+  Polynomial(power 2, the quad))`` (the algorithm's sampler requires that product, ``sampling.py``), but with
+  Xopt's default noise prior instead of the example's ``use_low_noise_prior=True`` (its test function is
+  noiseless, these measurements are not); the acquisition optimiser the example's ``LBFGSOptimizer(n_restarts=10,
+  max_time=2)``;
+- the loop is Xopt's: ``random_evaluate(n_initial, seed)`` then ``step()`` until the budget; torch, numpy and
+  Python's ``random`` are seeded with the run's seed first, as the example does.
+
+**The recommendation.** ``BaxGenerator`` keeps no estimate of its own; each step's ``algorithm_results`` hold
+the sample-wise minimisers (``best_inputs``) and their mean (``solution_center``), and bax-algorithms offers
+``utils.get_bax_mean_prediction``: the algorithm's virtual objective minimised on the posterior mean (used so in
+the example and in its tests). The peer's main curve (algorithm ``xopt-bax``) is that mean prediction, made
+every ``--estimate-every`` measurements (Multipoint-BAX's runs estimated every 5) with a ``DifferentialEvolution``
+of ``--estimate-popsize`` and ``--estimate-maxiter``; the curve of ``solution_center`` (``xopt-bax/center``) is
+recorded too, at every measurement, where each step's algorithm execution made it. Either is judged by the
+problem's truth (``problem.true_objective``, and each of ``Capabilities.extra_truths``) over its optimum: the
+paper benchmark's metric, so the tables of ``paper_outputs.py`` read these records as they read its own.
+
+**Outputs** (written after every finished run, so a crash loses only the runs under way; ``--resume`` skips the
+runs already there): ``<out>/peers_<problem>_noise<noise>.json`` (settings, package versions, every run's curve,
+step times, measurements) and ``<out>/peers_table.md``: per problem the peer's rows next to Multipoint-BAX's
+from ``paper.json`` (measurements to stay within 5%, seeds within 5%, final ratio, seconds per step), on the
+same seeds, whole and cut at the peer's budget (``paper_outputs.side_by_side_table``). ``--table-only`` remakes
+the table from the files without running anything (no environment needed).
+
+Examples::
+
+    OMP_NUM_THREADS=1 python bench/peers.py --seeds 10 --noise 0.1 --workers 2
+    python bench/peers.py --seeds 1 --budget 20 --problems emittance-lcls-sim --out /tmp/p   # a short look
+    python bench/peers.py --table-only
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+import warnings
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+sys.path.insert(0, HERE)  # paper.py and paper_outputs.py, also when loaded by path
+from paper_outputs import side_by_side_table  # noqa: E402
+
+PEER_REQUIREMENTS = ("xopt==3.2.2", "bax-algorithms==0.1.4")
+TORCH = "torch==2.13.0"
+STAMP = ".multipoint-peers-installed"
+WORKER_ENV = "MULTIPOINT_PEERS_WORKER"  # set when the script runs itself inside the peer's environment
+PEER = "xopt-bax"
+OBSERVABLES = ("xrms_sq", "yrms_sq")
+M2_TO_MM2 = 1e6
+MAX_OPTICS_MISMATCH = 1e-5  # build_quad_rmat adds 1e-6 to sqrt(|k|) "for numerical stability"
+
+
+# -- the environment ---------------------------------------------------------------------------------------
+def stamp_text() -> str:
+    """What the peer's environment holds: torch, the peer's packages and this project (editable)."""
+    return "\n".join((TORCH, *PEER_REQUIREMENTS, f"-e {ROOT}")) + "\n"
+
+
+def ensure_venv(venv: str, python: str = "python3") -> str:
+    """Make (or complete) the peer's environment at ``venv``; returns its Python. Idempotent: a stamp file
+    naming what was installed (newer than ``pyproject.toml``) skips every install."""
+    py = os.path.join(venv, "bin", "python")
+    stamp = os.path.join(venv, STAMP)
+    fresh = (os.path.exists(stamp) and open(stamp).read() == stamp_text()
+             and os.path.getmtime(stamp) >= os.path.getmtime(os.path.join(ROOT, "pyproject.toml")))
+    if fresh:
+        return py
+    if not (os.path.exists(py) and os.path.exists(os.path.join(venv, "bin", "pip"))):
+        subprocess.run([python, "-m", "venv", venv], check=True)
+    pip = [py, "-m", "pip", "install", "--quiet", "--disable-pip-version-check"]
+    print(f"peers: installing {TORCH}, {' '.join(PEER_REQUIREMENTS)} and this project into {venv}", flush=True)
+    # torch first and pinned: an unpinned one would pull a CUDA build
+    subprocess.run([*pip, TORCH], check=True)
+    subprocess.run([*pip, *PEER_REQUIREMENTS, "-e", ROOT], check=True)
+    with open(stamp, "w") as fh:
+        fh.write(stamp_text())
+    return py
+
+
+# -- one run (inside the peer's environment) ---------------------------------------------------------------
+def peer_versions() -> dict:
+    """The versions of the packages a peer run depends on."""
+    from importlib.metadata import version
+
+    return {p: version(p) for p in ("xopt", "bax-algorithms", "botorch", "gpytorch", "torch", "multipoint-bax")}
+
+
+def optics_arguments(problem) -> dict:
+    """``PathwiseMinimizeEmittance`` fields of ``problem``'s beamline: energy (eV), quad length (m), the
+    quad-exit-to-screen matrices, the design Twiss (beta, alpha), thin lens or not."""
+    import torch
+    from multipoint_emittance.optics import relativistic_beta_gamma
+
+    optics = problem.optics
+    if optics.polarity != 1.0:
+        raise ValueError(f"{problem.name}: scan-quad polarity {optics.polarity}; bax-algorithms' emittance "
+                         "algorithm assumes a positive setting focuses in x (expected polarity +1)")
+    twiss = optics.design_twiss or {"x": (1.0, 0.0), "y": (1.0, 0.0)}
+    beta, _ = relativistic_beta_gamma(optics.energy_ev)  # bdes_to_kmod's rigidity is energy / c: give it p c
+    return dict(energy=float(beta * optics.energy_ev), q_len=float(optics.quad_length), thin_lens=bool(optics.thin),
+                rmat_x=torch.tensor(optics.downstream["x"], dtype=torch.float64),
+                rmat_y=torch.tensor(optics.downstream["y"], dtype=torch.float64),
+                twiss0_x=torch.tensor(twiss["x"], dtype=torch.float64)[:2],
+                twiss0_y=torch.tensor(twiss["y"], dtype=torch.float64)[:2])
+
+
+def optics_mismatch(problem, args: dict) -> float:
+    """Largest relative difference between the problem's quad-entrance-to-screen matrices and the ones
+    bax-algorithms builds from ``args`` (``bdes_to_kmod``, ``build_quad_rmat``), over the quad's range."""
+    import numpy as np
+    import torch
+    from bax_algorithms.emittance import bdes_to_kmod, build_quad_rmat
+
+    lo, hi = problem.domain.measurement_bounds[:, 0].tolist()
+    q = np.linspace(lo, hi, 41)
+    worst = 0.0
+    for plane, sign in (("x", 1.0), ("y", -1.0)):
+        k = sign * bdes_to_kmod(args["energy"], args["q_len"], q)
+        theirs = args[f"rmat_{plane}"].numpy() @ build_quad_rmat(k, args["q_len"], thin_lens=args["thin_lens"])
+        ours = problem.optics.matrices(torch.as_tensor(q), plane).numpy()
+        worst = max(worst, float(np.abs(theirs - ours).max() / np.abs(ours).max()))
+    return worst
+
+
+def run_peer(spec: dict) -> list[dict]:
+    """One peer run of ``spec`` (problem, noise, seed, budget, the peer's settings); returns two records in
+    ``paper.run_record``'s form: the mean-prediction curve (``xopt-bax``) and the solution-centre curve
+    (``xopt-bax/center``), with step times, the measurements and the recommendations."""
+    import random
+    import socket
+
+    import numpy as np
+    import torch
+    from bax_algorithms.emittance import PathwiseMinimizeEmittance
+    from bax_algorithms.pathwise.optimize import DifferentialEvolution
+    from bax_algorithms.utils import get_bax_mean_prediction, get_bax_model_and_bounds
+    from gpytorch.kernels import MaternKernel, PolynomialKernel, ScaleKernel
+    from paper import RunSpec, make_benchmark_problem, truth_curves
+    from xopt import Xopt
+    from xopt.evaluator import Evaluator
+    from xopt.generators.bayesian.bax_generator import BaxGenerator
+    from xopt.generators.bayesian.models.standard import StandardModelConstructor
+    from xopt.numerical_optimizer import LBFGSOptimizer
+    from xopt.vocs import VOCS
+
+    from multipoint.seeding import MeasurementContext, measure_with_context
+
+    torch.set_num_threads(1)
+    # the packages' own deprecation notes, once per call otherwise (scipy's DE on vectorized=True, and
+    # torch.cholesky in bax_algorithms/pathwise/sampling.py)
+    warnings.filterwarnings("ignore", message=".*vectorized.*keyword.*")
+    warnings.filterwarnings("ignore", message=".*torch.cholesky is deprecated.*")
+    t_start = time.perf_counter()
+    s = spec
+    problem = make_benchmark_problem(RunSpec(PEER, s["problem"], s["noise"], s["seed"], s["budget"]))
+    if problem.observable != "sigma2":
+        raise ValueError(f"{problem.name}: observable {problem.observable!r}; the peer needs the squared sizes")
+    dom = problem.domain
+    quad = dom.measurement_names[0]
+    vocs = VOCS(variables={v.name: [v.lower, v.upper] for v in dom.variables}, observables=list(OBSERVABLES))
+    names = list(vocs.variable_names)
+    meas_dim = names.index(quad)
+    tuning = [n for n in names if n != quad]  # the algorithm's best_inputs columns, in VOCS order
+    optics = optics_arguments(problem)
+    mismatch = optics_mismatch(problem, optics)
+    if mismatch > MAX_OPTICS_MISMATCH:
+        raise ValueError(f"{problem.name}: bax-algorithms' transport differs from the problem's by {mismatch:.2e} "
+                         f"(relative); expected at most {MAX_OPTICS_MISMATCH:g}")
+
+    algorithm = PathwiseMinimizeEmittance(
+        x_key=OBSERVABLES[0], y_key=OBSERVABLES[1], **optics, n_samples=s["n_samples"], meas_dim=meas_dim,
+        n_steps_measurement_param=s["scan_steps"], use_bmag=False, observable_names_ordered=list(OBSERVABLES),
+        optimizer=DifferentialEvolution(minimize=True, popsize=s["de_popsize"], maxiter=s["de_maxiter"]))
+
+    def kernel():
+        dims = [i for i in range(len(names)) if i != meas_dim]
+        return ScaleKernel(MaternKernel(ard_num_dims=len(dims), active_dims=dims, lengthscale_prior=None)
+                           * PolynomialKernel(power=2, active_dims=[meas_dim]))
+
+    generator = BaxGenerator(
+        vocs=vocs, algorithm=algorithm, use_cuda=False,
+        gp_constructor=StandardModelConstructor(covar_modules={o: kernel() for o in OBSERVABLES}),
+        numerical_optimizer=LBFGSOptimizer(n_restarts=10, max_time=2))
+
+    noise_seed = problem.capabilities.noise_seed
+    points: list[list[float]] = []
+    values: list[list[float]] = []
+
+    def evaluate(inputs: dict) -> dict:
+        """One beam-size measurement at a VOCS point, with measurement ``len(points)``'s noise context."""
+        x = torch.tensor([[float(inputs[n]) for n in dom.names]], dtype=torch.float64)
+        context = MeasurementContext.for_measurement(noise_seed, len(points))
+        res = measure_with_context(problem, x, context)
+        y = res.values[0].tolist()
+        points.append(x[0].tolist())
+        values.append(y)
+        return {o: v * M2_TO_MM2 for o, v in zip(OBSERVABLES, y)}
+
+    torch.manual_seed(s["seed"])
+    np.random.seed(s["seed"])
+    random.seed(s["seed"])
+    X = Xopt(evaluator=Evaluator(function=evaluate), generator=generator, vocs=vocs)
+    X.random_evaluate(s["n_initial"], seed=s["seed"])
+    generator = X.generator  # Xopt validates (copies) the generator it is given: its own holds the data
+    mean_optimizer = DifferentialEvolution(minimize=True, popsize=s["estimate_popsize"],
+                                           maxiter=s["estimate_maxiter"])
+
+    def to_controls(x_tuning) -> list[float]:
+        row = dict(zip(tuning, torch.as_tensor(x_tuning, dtype=torch.float64).reshape(-1).tolist()))
+        return [row[n] for n in dom.control_names]
+
+    def mean_prediction() -> tuple[list[float], float]:
+        t = time.perf_counter()
+        best = get_bax_mean_prediction(generator, mean_optimizer)
+        return to_controls(best), time.perf_counter() - t
+
+    estimates, centers, step_seconds, estimate_seconds = [], [], [], []
+    while len(points) < s["budget"]:
+        n = len(points)
+        if n % s["estimate_every"] == 0:
+            c, dt = mean_prediction()
+            estimates.append((n, c))
+            estimate_seconds.append(dt)
+        t = time.perf_counter()
+        X.step()
+        step_seconds.append(time.perf_counter() - t)
+        centers.append((n, to_controls(generator.algorithm_results["solution_center"])))
+    n = len(points)
+    c, dt = mean_prediction()
+    estimates.append((n, c))
+    estimate_seconds.append(dt)
+    model, bounds = get_bax_model_and_bounds(generator)  # the solution centre at the full budget
+    centers.append((n, to_controls(generator.algorithm.execute(model, bounds).solution_center)))
+
+    opt = float(problem.optimum.value)
+    wall = time.perf_counter() - t_start
+    Y = torch.tensor(values, dtype=torch.float64)
+    common = dict(optimum=opt, wall_time=wall, ran_on=dict(host=socket.gethostname(), worker=None),
+                  step_seconds=step_seconds, estimate_seconds=estimate_seconds, n_initial=s["n_initial"],
+                  n_failed_measurements=int((~torch.isfinite(Y).all(-1)).sum()), optics_mismatch=mismatch,
+                  versions=peer_versions(), vocs_variables=names, points=points, values=values)
+    records = []
+    for variant, curve in ((None, estimates), ("center", centers)):
+        controls = torch.tensor([c for _, c in curve], dtype=torch.float64)
+        true = problem.true_objective(controls)
+        truths = truth_curves(problem, controls)
+        rspec = dict(algorithm=PEER, problem=s["problem"], noise=s["noise"], seed=s["seed"], budget=s["budget"],
+                     observable=None, bax=peer_settings(s), variant=variant, problem_options=None)
+        records.append(dict(key=run_key(rspec), spec=rspec, measurements=[m for m, _ in curve],
+                            ratio=(true / opt).tolist(), estimate_controls=controls.tolist(),
+                            **({"truths": truths} if truths else {}), **common))
+    problem.close()
+    return records
+
+
+# -- the driver ---------------------------------------------------------------------------------------------
+SETTINGS = ("n_initial", "n_samples", "scan_steps", "de_popsize", "de_maxiter", "estimate_every",
+            "estimate_popsize", "estimate_maxiter")
+
+
+def peer_settings(spec: dict) -> dict:
+    """The peer's own settings of a run spec (kept in each record's ``spec.bax``)."""
+    return {k: spec[k] for k in SETTINGS}
+
+
+def run_key(spec: dict) -> str:
+    """A run's key, as ``paper.RunSpec.key`` forms it: ``algorithm[/variant]/problem/noise=../seed=..``."""
+    variant = spec.get("variant")
+    return f"{spec['algorithm']}{'/' + variant if variant else ''}/{spec['problem']}/noise={spec['noise']:g}/" \
+           f"seed={spec['seed']}"
+
+
+def output_path(out: str, problem: str, noise: float) -> str:
+    return os.path.join(out, f"peers_{problem}_noise{noise:g}.json")
+
+
+def load_runs(path: str) -> list[dict]:
+    if not os.path.exists(path):
+        return []
+    with open(path) as fh:
+        return json.load(fh)["runs"]
+
+
+def write_runs(path: str, runs: list[dict], settings: dict) -> None:
+    """Write a peers output atomically (a crash mid-write keeps the previous file)."""
+    tmp = path + ".tmp"
+    with open(tmp, "w") as fh:
+        json.dump(dict(settings=settings, n_seeds=len({r["spec"]["seed"] for r in runs}),
+                       runs=sorted(runs, key=lambda r: (r["key"]))), fh, allow_nan=True)
+    os.replace(tmp, path)
+
+
+def write_table(out: str, paper_json: str) -> str:
+    """``<out>/peers_table.md`` from every ``peers_*.json`` in ``out`` and the Multipoint-BAX runs of
+    ``paper_json`` (if it exists); returns its path."""
+    peer_runs = [r for f in sorted(os.listdir(out)) if f.startswith("peers_") and f.endswith(".json")
+                 for r in load_runs(os.path.join(out, f))]
+    bax_runs = []
+    if os.path.exists(paper_json):
+        with open(paper_json) as fh:
+            bax_runs = [r for r in json.load(fh)["runs"] if r["spec"]["algorithm"] == "bax"
+                        and not r["spec"].get("variant") and not r["spec"].get("observable")]
+    path = os.path.join(out, "peers_table.md")
+    with open(path, "w") as fh:
+        fh.write(side_by_side_table(peer_runs, bax_runs, source=os.path.basename(paper_json)))
+    return path
+
+
+def build_specs(args) -> list[dict]:
+    return [dict(problem=p, noise=nz, seed=seed, budget=args.budget, n_initial=args.n_initial,
+                 n_samples=args.samples, scan_steps=args.scan_steps, de_popsize=args.de_popsize,
+                 de_maxiter=args.de_maxiter, estimate_every=args.estimate_every,
+                 estimate_popsize=args.estimate_popsize, estimate_maxiter=args.estimate_maxiter)
+            for seed in range(args.seed_offset, args.seed_offset + args.seeds)
+            for p in args.problems for nz in args.noise]
+
+
+def parse(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--problems", nargs="+", default=["emittance-lcls-sim", "emittance-lcls-nn"])
+    p.add_argument("--noise", nargs="+", type=float, default=[0.1], help="relative beam-size noise")
+    p.add_argument("--seeds", type=int, default=10)
+    p.add_argument("--seed-offset", type=int, default=0)
+    p.add_argument("--budget", type=int, default=200, help="beam-size measurements per run (paper.py: 200)")
+    p.add_argument("--n-initial", type=int, default=10, help="random initial measurements (paper.py: 10)")
+    # the defaults are what a step on two shared cores affords (bench/results/NOTES.md, 2026-12-24): the
+    # package's example and tests use 3 samples and 10 generations; at Xopt's 20 samples and the optimiser's
+    # 100 generations one step takes most of an hour
+    p.add_argument("--samples", type=int, default=3,
+                   help="posterior samples (Algorithm.n_samples; the package's example and tests: 3, Xopt: 20)")
+    p.add_argument("--scan-steps", type=int, default=5,
+                   help="quad settings of each virtual scan (n_steps_measurement_param: its default 5; the example 11)")
+    p.add_argument("--de-popsize", type=int, default=15, help="the algorithm's DifferentialEvolution popsize (its 15)")
+    p.add_argument("--de-maxiter", type=int, default=5,
+                   help="... and its generations (its default 100, the example's 10)")
+    p.add_argument("--estimate-every", type=int, default=5, help="measurements between mean predictions")
+    p.add_argument("--estimate-popsize", type=int, default=20,
+                   help="the mean prediction's DE popsize (the example's 100)")
+    p.add_argument("--estimate-maxiter", type=int, default=20, help="... and its generations (the example's 100)")
+    p.add_argument("--workers", type=int, default=1, help="runs at once (processes, one torch thread each)")
+    p.add_argument("--out", default=os.path.join(HERE, "results"))
+    p.add_argument("--paper-json", default=None, help="Multipoint-BAX's runs (default: <out>/paper.json)")
+    p.add_argument("--venv", default=os.path.join(HERE, ".venv-peers"))
+    p.add_argument("--resume", action="store_true", help="keep the runs already written, run the others")
+    p.add_argument("--overwrite", action="store_true", help="replace outputs that hold runs")
+    p.add_argument("--table-only", action="store_true", help="run nothing: remake peers_table.md")
+    args = p.parse_args(argv)
+    for name in ("seeds", "budget", "n_initial", "samples", "scan_steps", "de_popsize", "de_maxiter",
+                 "estimate_every", "estimate_popsize", "estimate_maxiter", "workers"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name.replace('_', '-')} {getattr(args, name)}: expected a positive integer")
+    if args.budget <= args.n_initial:
+        p.error(f"--budget {args.budget}: expected more than --n-initial {args.n_initial}")
+    args.paper_json = args.paper_json or os.path.join(args.out, "paper.json")
+    return args
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    args = parse(argv)
+    if args.table_only:
+        print(open(write_table(args.out, args.paper_json)).read())
+        return 0
+    if os.environ.get(WORKER_ENV) != "1":  # make the peer's environment, then run there
+        py = ensure_venv(args.venv)
+        env = dict(os.environ, **{WORKER_ENV: "1"})
+        return subprocess.run([py, os.path.abspath(__file__), *argv], env=env).returncode
+    specs = build_specs(args)
+    os.makedirs(args.out, exist_ok=True)
+    kept: dict[str, list[dict]] = {}
+    for path in {output_path(args.out, s["problem"], s["noise"]) for s in specs}:
+        runs = load_runs(path)
+        if runs and not (args.resume or args.overwrite):
+            raise SystemExit(f"{path} already holds {len(runs)} runs: pass --resume to run only the missing ones, "
+                             "--overwrite to replace it, or another --out")
+        kept[path] = [] if args.overwrite else runs
+    done = {r["key"]: r for runs in kept.values() for r in runs}
+    todo = []
+    for s in specs:
+        key = run_key(dict(algorithm=PEER, **s))
+        if key in done:
+            if done[key]["spec"]["budget"] != s["budget"] or done[key]["spec"]["bax"] != peer_settings(s):
+                raise SystemExit(f"--resume: run {key} was made with other settings ({done[key]['spec']['bax']}, "
+                                 f"budget {done[key]['spec']['budget']}); expected the same command")
+            continue
+        todo.append(s)
+    settings = {k: v for k, v in vars(args).items() if k not in ("resume", "overwrite", "table_only", "out")}
+    print(f"peers: {len(todo)} runs ({len(specs) - len(todo)} kept), {args.workers} at once", flush=True)
+    failed = 0
+
+    def finished(spec: dict, records: list[dict]) -> None:
+        path = output_path(args.out, spec["problem"], spec["noise"])
+        kept[path] = [r for r in kept[path] if r["key"] not in {x["key"] for x in records}] + records
+        write_runs(path, kept[path], settings)
+        write_table(args.out, args.paper_json)
+        r = records[0]
+        print(f"{r['key']}: final ratio {r['ratio'][-1]:.4f} (center {records[1]['ratio'][-1]:.4f}), "
+              f"{r['wall_time']:.0f} s, median step {sorted(r['step_seconds'])[len(r['step_seconds']) // 2]:.2f} s",
+              flush=True)
+
+    if args.workers == 1:
+        for s in todo:
+            try:
+                finished(s, run_peer(s))
+            except Exception as e:  # noqa: BLE001 - one failing run must not lose the others
+                failed += 1
+                print(f"{s['problem']} seed {s['seed']}: FAILED: {type(e).__name__}: {e}", flush=True)
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        with ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = {pool.submit(run_peer, s): s for s in todo}
+            for fut in as_completed(futures):
+                s = futures[fut]
+                try:
+                    finished(s, fut.result())
+                except Exception as e:  # noqa: BLE001
+                    failed += 1
+                    print(f"{s['problem']} seed {s['seed']}: FAILED: {type(e).__name__}: {e}", flush=True)
+    print(open(write_table(args.out, args.paper_json)).read())
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
