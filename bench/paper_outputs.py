@@ -440,12 +440,16 @@ def truncated(run: dict, n: int) -> dict:
     """``run`` as if its budget had been ``n`` measurements: its curve up to ``n`` (its budget ``n``)."""
     keep = [i for i, m in enumerate(run["measurements"]) if m <= n]
     return {**run, "measurements": [run["measurements"][i] for i in keep], "ratio": [run["ratio"][i] for i in keep],
-            "spec": {**run["spec"], "budget": min(int(run["spec"]["budget"]), n)}}
+            "spec": {**run["spec"], "budget": min(int(run["spec"]["budget"]), n)},
+            "seconds_per_step": seconds_per_step(run)}  # the whole run's: its wall time is the whole run's
 
 
 def seconds_per_step(run: dict) -> float:
     """A run's wall time over its model-based measurements (the budget less the random initial ones): the
-    same definition for Multipoint-BAX and the peer, estimates included in both."""
+    same definition for Multipoint-BAX and the peer, estimates included in both (a :func:`truncated` run
+    keeps the whole run's)."""
+    if "seconds_per_step" in run:
+        return float(run["seconds_per_step"])
     n_initial = run.get("n_initial", run["spec"].get("bax", {}).get("n_initial", 10))
     return float(run["wall_time"]) / max(int(run["spec"]["budget"]) - int(n_initial), 1)
 

@@ -66,6 +66,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -289,6 +290,47 @@ def run_peer(spec: dict) -> list[dict]:
     return records
 
 
+def noise_free_check(problem_name: str, scan_steps: int, crop: bool = False) -> dict:
+    """bax-algorithms' virtual objective on the problem's noise-free beam sizes (a perfect model), minimised by
+    its ``DifferentialEvolution`` (popsize 30, 60 generations): where it points and the problem's truth there.
+
+    Tells the peer's own definition of the objective (a scan of ``scan_steps`` quad settings over the quad's whole
+    range, one fit per plane, ``crop_scans`` if ``crop``) from what it learns: with a perfect model a peer that
+    measures the same objective as the problem's truth recommends the optimum (ratio 1).
+    """
+    import torch
+    from bax_algorithms.emittance import PathwiseMinimizeEmittance
+    from bax_algorithms.pathwise.optimize import DifferentialEvolution
+
+    from multipoint.registry import make_problem
+
+    torch.set_num_threads(1)
+    warnings.filterwarnings("ignore", message=".*vectorized.*keyword.*")
+    clean = make_problem(problem_name, relative_noise=0.0)
+    dom = clean.domain
+    meas_dim = list(dom.names).index(dom.measurement_names[0])
+    algorithm = PathwiseMinimizeEmittance(
+        x_key=OBSERVABLES[0], y_key=OBSERVABLES[1], **optics_arguments(clean), n_samples=1, meas_dim=meas_dim,
+        n_steps_measurement_param=scan_steps, use_bmag=False, crop_scans=crop,
+        observable_names_ordered=list(OBSERVABLES))
+
+    def sizes(i: int):
+        def f(x):  # (n, d) or (1, n, d) joint points -> (1, n) squared sizes in mm^2, as a sample path returns
+            flat = x.reshape(-1, x.shape[-1]).clamp(dom.bounds[0], dom.bounds[1])
+            return (clean.measure(flat).values[:, i] * M2_TO_MM2).reshape(1, -1)
+        return f
+
+    tuning = torch.tensor([i for i in range(dom.d) if i != meas_dim])
+    best = DifferentialEvolution(minimize=True, popsize=30, maxiter=60).optimize(
+        algorithm.evaluate_virtual_objective, [sizes(0), sizes(1)], dom.bounds, 1, tuning).reshape(1, -1)
+    names = [n for n in dom.names if n != dom.measurement_names[0]]
+    controls = torch.tensor([[dict(zip(names, best[0].tolist()))[n] for n in dom.control_names]], dtype=torch.float64)
+    ratio = float(clean.true_objective(controls)[0] / clean.optimum.value)
+    clean.close()
+    return dict(problem=problem_name, scan_steps=scan_steps, crop_scans=crop, argmin=controls[0].tolist(),
+                optimum=clean.optimum.controls.tolist(), true_ratio_at_argmin=ratio)
+
+
 # -- the driver ---------------------------------------------------------------------------------------------
 SETTINGS = ("n_initial", "n_samples", "scan_steps", "de_popsize", "de_maxiter", "estimate_every",
             "estimate_popsize", "estimate_maxiter")
@@ -329,7 +371,7 @@ def write_runs(path: str, runs: list[dict], settings: dict) -> None:
 def write_table(out: str, paper_json: str) -> str:
     """``<out>/peers_table.md`` from every ``peers_*.json`` in ``out`` and the Multipoint-BAX runs of
     ``paper_json`` (if it exists); returns its path."""
-    peer_runs = [r for f in sorted(os.listdir(out)) if f.startswith("peers_") and f.endswith(".json")
+    peer_runs = [r for f in sorted(os.listdir(out)) if re.fullmatch(r"peers_.+_noise[0-9.e-]+\.json", f)
                  for r in load_runs(os.path.join(out, f))]
     bax_runs = []
     if os.path.exists(paper_json):
@@ -381,6 +423,10 @@ def parse(argv=None):
     p.add_argument("--resume", action="store_true", help="keep the runs already written, run the others")
     p.add_argument("--overwrite", action="store_true", help="replace outputs that hold runs")
     p.add_argument("--table-only", action="store_true", help="run nothing: remake peers_table.md")
+    p.add_argument("--noise-free-check", action="store_true",
+                   help="no runs: the peer's virtual objective on the noise-free sizes of each problem (5, 11 and 21 "
+                        "scan steps, and 11 cropped), minimised, judged by the problem's truth "
+                        "(<out>/peer_noise_free_check.json)")
     args = p.parse_args(argv)
     for name in ("seeds", "budget", "n_initial", "samples", "scan_steps", "de_popsize", "de_maxiter",
                  "estimate_every", "estimate_popsize", "estimate_maxiter", "workers"):
@@ -402,8 +448,18 @@ def main(argv=None) -> int:
         py = ensure_venv(args.venv)
         env = dict(os.environ, **{WORKER_ENV: "1"})
         return subprocess.run([py, os.path.abspath(__file__), *argv], env=env).returncode
-    specs = build_specs(args)
     os.makedirs(args.out, exist_ok=True)
+    if args.noise_free_check:
+        checks = [noise_free_check(p, n, crop) for p in args.problems for n, crop in
+                  ((5, False), (11, False), (21, False), (11, True))]
+        for c in checks:
+            print(f"{c['problem']}, {c['scan_steps']} scan steps{', cropped' if c['crop_scans'] else ''}: argmin "
+                  f"{[round(v, 5) for v in c['argmin']]}, optimum {[round(v, 5) for v in c['optimum']]}, "
+                  f"true ratio {c['true_ratio_at_argmin']:.4f}", flush=True)
+        with open(os.path.join(args.out, "peer_noise_free_check.json"), "w") as fh:
+            json.dump(dict(checks=checks, versions=peer_versions()), fh, indent=1)
+        return 0
+    specs = build_specs(args)
     kept: dict[str, list[dict]] = {}
     for path in {output_path(args.out, s["problem"], s["noise"]) for s in specs}:
         runs = load_runs(path)

@@ -78,6 +78,7 @@ def test_multipoint_bax_on_the_same_seeds_whole_and_cut_at_the_peer_budget():
     # to 30 only: seed 0 from 20, seed 1 from 15, seed 2 never
     assert cut["budget"] == 30 and cut["stay_5"] == [15.0, 20.0, math.inf] and cut["reached_5"] == 2
     assert cut["final_ratio_median"] == 1.02  # of 1.02, 1.02, 1.1
+    assert cut["seconds_per_step"] == 3.0  # the whole runs' wall time over their whole budget, not over 30
     assert rows["Multipoint-BAX, all seeds"]["n_seeds"] == 4
 
 
