@@ -159,37 +159,17 @@ def optics_mismatch(problem, args: dict) -> float:
     return worst
 
 
-def run_peer(spec: dict) -> list[dict]:
-    """One peer run of ``spec`` (problem, noise, seed, budget, the peer's settings); returns two records in
-    ``paper.run_record``'s form: the mean-prediction curve (``xopt-bax``) and the solution-centre curve
-    (``xopt-bax/center``), with step times, the measurements and the recommendations."""
-    import random
-    import socket
-
-    import numpy as np
-    import torch
+def peer_generator(problem, s: dict):
+    """The peer for ``problem`` with the settings of run spec ``s``: its VOCS, its ``BaxGenerator`` (with
+    ``PathwiseMinimizeEmittance`` and the example's GP) and the optics mismatch (refused above the limit)."""
     from bax_algorithms.emittance import PathwiseMinimizeEmittance
     from bax_algorithms.pathwise.optimize import DifferentialEvolution
-    from bax_algorithms.utils import get_bax_mean_prediction, get_bax_model_and_bounds
     from gpytorch.kernels import MaternKernel, PolynomialKernel, ScaleKernel
-    from paper import RunSpec, make_benchmark_problem, truth_curves
-    from xopt import Xopt
-    from xopt.evaluator import Evaluator
     from xopt.generators.bayesian.bax_generator import BaxGenerator
     from xopt.generators.bayesian.models.standard import StandardModelConstructor
     from xopt.numerical_optimizer import LBFGSOptimizer
     from xopt.vocs import VOCS
 
-    from multipoint.seeding import MeasurementContext, measure_with_context
-
-    torch.set_num_threads(1)
-    # the packages' own deprecation notes, once per call otherwise (scipy's DE on vectorized=True, and
-    # torch.cholesky in bax_algorithms/pathwise/sampling.py)
-    warnings.filterwarnings("ignore", message=".*vectorized.*keyword.*")
-    warnings.filterwarnings("ignore", message=".*torch.cholesky is deprecated.*")
-    t_start = time.perf_counter()
-    s = spec
-    problem = make_benchmark_problem(RunSpec(PEER, s["problem"], s["noise"], s["seed"], s["budget"]))
     if problem.observable != "sigma2":
         raise ValueError(f"{problem.name}: observable {problem.observable!r}; the peer needs the squared sizes")
     dom = problem.domain
@@ -197,13 +177,11 @@ def run_peer(spec: dict) -> list[dict]:
     vocs = VOCS(variables={v.name: [v.lower, v.upper] for v in dom.variables}, observables=list(OBSERVABLES))
     names = list(vocs.variable_names)
     meas_dim = names.index(quad)
-    tuning = [n for n in names if n != quad]  # the algorithm's best_inputs columns, in VOCS order
     optics = optics_arguments(problem)
     mismatch = optics_mismatch(problem, optics)
     if mismatch > MAX_OPTICS_MISMATCH:
         raise ValueError(f"{problem.name}: bax-algorithms' transport differs from the problem's by {mismatch:.2e} "
                          f"(relative); expected at most {MAX_OPTICS_MISMATCH:g}")
-
     algorithm = PathwiseMinimizeEmittance(
         x_key=OBSERVABLES[0], y_key=OBSERVABLES[1], **optics, n_samples=s["n_samples"], meas_dim=meas_dim,
         n_steps_measurement_param=s["scan_steps"], use_bmag=False, observable_names_ordered=list(OBSERVABLES),
@@ -218,6 +196,73 @@ def run_peer(spec: dict) -> list[dict]:
         vocs=vocs, algorithm=algorithm, use_cuda=False,
         gp_constructor=StandardModelConstructor(covar_modules={o: kernel() for o in OBSERVABLES}),
         numerical_optimizer=LBFGSOptimizer(n_restarts=10, max_time=2))
+    return vocs, generator, mismatch
+
+
+def mean_prediction_check(path: str, seed: int, sizes: list[tuple[int, int]]) -> list[dict]:
+    """The mean prediction on a recorded peer run's measurements (``path``, ``seed``; the whole budget) with
+    DifferentialEvolution ``(popsize, maxiter)`` each of ``sizes``: whether the estimate's optimiser limits it.
+    Returns per size the controls and the problem's truth there over its optimum."""
+    import pandas as pd
+    import torch
+    from bax_algorithms.pathwise.optimize import DifferentialEvolution
+    from bax_algorithms.utils import get_bax_mean_prediction
+    from paper import RunSpec, make_benchmark_problem
+
+    torch.set_num_threads(1)
+    warnings.filterwarnings("ignore", message=".*vectorized.*keyword.*")
+    run = next(r for r in load_runs(path) if r["spec"]["seed"] == seed and r["spec"]["variant"] is None)
+    sp = {**run["spec"]["bax"], **{k: run["spec"][k] for k in ("problem", "noise", "seed", "budget")}}
+    problem = make_benchmark_problem(RunSpec(PEER, sp["problem"], sp["noise"], seed, sp["budget"]))
+    dom = problem.domain
+    vocs, generator, _ = peer_generator(problem, sp)
+    points, values = torch.tensor(run["points"]), torch.tensor(run["values"]) * M2_TO_MM2
+    generator.add_data(pd.DataFrame({**{n: points[:, dom.names.index(n)].numpy() for n in vocs.variable_names},
+                                     **{o: values[:, i].numpy() for i, o in enumerate(OBSERVABLES)}}))
+    tuning = [n for n in vocs.variable_names if n != dom.measurement_names[0]]
+    out = []
+    for popsize, maxiter in sizes:
+        best = get_bax_mean_prediction(generator, DifferentialEvolution(minimize=True, popsize=popsize,
+                                                                        maxiter=maxiter)).reshape(-1).tolist()
+        row = dict(zip(tuning, best))
+        controls = torch.tensor([[row[n] for n in dom.control_names]], dtype=torch.float64)
+        out.append(dict(problem=sp["problem"], seed=seed, measurements=len(run["points"]), popsize=popsize,
+                        maxiter=maxiter, controls=controls[0].tolist(),
+                        true_ratio=float(problem.true_objective(controls)[0] / problem.optimum.value),
+                        recorded_ratio=run["ratio"][-1]))
+    problem.close()
+    return out
+
+
+def run_peer(spec: dict) -> list[dict]:
+    """One peer run of ``spec`` (problem, noise, seed, budget, the peer's settings); returns two records in
+    ``paper.run_record``'s form: the mean-prediction curve (``xopt-bax``) and the solution-centre curve
+    (``xopt-bax/center``), with step times, the measurements and the recommendations."""
+    import random
+    import socket
+
+    import numpy as np
+    import torch
+    from bax_algorithms.pathwise.optimize import DifferentialEvolution
+    from bax_algorithms.utils import get_bax_mean_prediction, get_bax_model_and_bounds
+    from paper import RunSpec, make_benchmark_problem, truth_curves
+    from xopt import Xopt
+    from xopt.evaluator import Evaluator
+
+    from multipoint.seeding import MeasurementContext, measure_with_context
+
+    torch.set_num_threads(1)
+    # the packages' own deprecation notes, once per call otherwise (scipy's DE on vectorized=True, and
+    # torch.cholesky in bax_algorithms/pathwise/sampling.py)
+    warnings.filterwarnings("ignore", message=".*vectorized.*keyword.*")
+    warnings.filterwarnings("ignore", message=".*torch.cholesky is deprecated.*")
+    t_start = time.perf_counter()
+    s = spec
+    problem = make_benchmark_problem(RunSpec(PEER, s["problem"], s["noise"], s["seed"], s["budget"]))
+    dom = problem.domain
+    vocs, generator, mismatch = peer_generator(problem, s)
+    names = list(vocs.variable_names)
+    tuning = [n for n in names if n != dom.measurement_names[0]]  # best_inputs' columns, in VOCS order
 
     noise_seed = problem.capabilities.noise_seed
     points: list[list[float]] = []
@@ -423,6 +468,9 @@ def parse(argv=None):
     p.add_argument("--resume", action="store_true", help="keep the runs already written, run the others")
     p.add_argument("--overwrite", action="store_true", help="replace outputs that hold runs")
     p.add_argument("--table-only", action="store_true", help="run nothing: remake peers_table.md")
+    p.add_argument("--mean-check", type=int, default=None, metavar="SEED",
+                   help="no runs: the mean prediction on recorded run SEED's measurements (each --problems' file) "
+                        "with DE 20x20 and the example's 100x100 (<out>/peer_mean_check.json)")
     p.add_argument("--noise-free-check", action="store_true",
                    help="no runs: the peer's virtual objective on the noise-free sizes of each problem (5, 11 and 21 "
                         "scan steps, and 11 cropped), minimised, judged by the problem's truth "
@@ -449,6 +497,20 @@ def main(argv=None) -> int:
         env = dict(os.environ, **{WORKER_ENV: "1"})
         return subprocess.run([py, os.path.abspath(__file__), *argv], env=env).returncode
     os.makedirs(args.out, exist_ok=True)
+    if args.mean_check is not None:
+        checks = [c for p in args.problems for nz in args.noise for c in
+                  mean_prediction_check(output_path(args.out, p, nz), args.mean_check, [(20, 20), (100, 100)])]
+        for c in checks:
+            print(f"{c['problem']} seed {c['seed']}, {c['measurements']} measurements, DE "
+                  f"{c['popsize']}x{c['maxiter']}: true ratio {c['true_ratio']:.4f} "
+                  f"(recorded {c['recorded_ratio']:.4f})", flush=True)
+        path = os.path.join(args.out, "peer_mean_check.json")
+        earlier = json.load(open(path))["checks"] if os.path.exists(path) else []
+        keys = {(c["problem"], c["seed"], c["popsize"], c["maxiter"]) for c in checks}
+        earlier = [c for c in earlier if (c["problem"], c["seed"], c["popsize"], c["maxiter"]) not in keys]
+        with open(path, "w") as fh:
+            json.dump(dict(checks=earlier + checks, versions=peer_versions()), fh, indent=1)
+        return 0
     if args.noise_free_check:
         checks = [noise_free_check(p, n, crop) for p in args.problems for n, crop in
                   ((5, False), (11, False), (21, False), (11, True))]
