@@ -13,7 +13,8 @@ of a run (0-based, the random initial ones included) draws its noise from
 ``MeasurementContext.for_measurement(noise_seed, k)``, the context the project's own loop gives measurement
 ``k``. The peer sees the same noise streams as Multipoint-BAX, at its own points.
 
-**The peer, as its sources say.** Followed from the installed packages (bax-algorithms 0.1.4: files
+**The peer, as its sources say.** Followed from the packages' sources on the package index (the installed modules,
+and the source distribution's examples and tests; bax-algorithms 0.1.4: files
 ``bax_algorithms/emittance.py``, ``bax_algorithms/pathwise/{base,optimize,sampling}.py``,
 ``bax_algorithms/utils.py``, ``examples/emittance.ipynb``, ``tests/test_emittance.py``; Xopt 3.2.2:
 ``xopt/generators/bayesian/bax_generator.py``, ``xopt/generators/bayesian/bax/algorithms.py``,
@@ -54,11 +55,24 @@ from ``paper.json`` (measurements to stay within 5%, seeds within 5%, final rati
 same seeds, whole and cut at the peer's budget (``paper_outputs.side_by_side_table``). ``--table-only`` remakes
 the table from the files without running anything (no environment needed).
 
+**Checks** (no runs): ``--noise-free-check`` minimises the peer's virtual objective on each problem's
+noise-free sizes (a perfect model) and judges the minimiser by the problem's truth: where the peer's own
+definition of the objective points (``<out>/peer_noise_free_check.json``); ``--mean-check SEED`` rebuilds the
+mean prediction on recorded run SEED's measurements with the run's optimiser and with the example's 100 x 100
+(``<out>/peer_mean_check.json``).
+
+**Defaults.** 3 posterior samples, 5 generations of the algorithm's DifferentialEvolution, 5-point virtual
+scans and a 20 x 20 mean-prediction optimiser: what a step affords on two shared cores (the package's example:
+3 samples, 10 generations, 11 points, 100 x 100); the budget's default is the paper benchmark's 200. Not
+reproducible bit for bit: the acquisition optimiser (the example's ``LBFGSOptimizer(n_restarts=10,
+max_time=2)``) stops on a time limit.
+
 Examples::
 
     OMP_NUM_THREADS=1 python bench/peers.py --seeds 10 --noise 0.1 --workers 2
     python bench/peers.py --seeds 1 --budget 20 --problems emittance-lcls-sim --out /tmp/p   # a short look
     python bench/peers.py --table-only
+    python bench/peers.py --noise-free-check && python bench/peers.py --mean-check 0
 """
 
 from __future__ import annotations

@@ -13,6 +13,8 @@ import sys
 from dataclasses import asdict
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "bench"))
 import paper  # noqa: E402
@@ -111,3 +113,19 @@ def test_table_only_merges_the_written_files_with_paper_json(tmp_path):
 def test_the_environment_is_pinned():
     text = peers.stamp_text()
     assert "torch==2.13.0" in text and "xopt==3.2.2" in text and "bax-algorithms==0.1.4" in text
+
+
+def test_resume_keeps_finished_runs_and_refuses_other_settings(tmp_path, monkeypatch, capsys):
+    """``--resume`` runs only what is missing (here nothing: no peer environment is needed), a file that holds
+    runs is refused without it, and a recorded run made with other settings is refused by name."""
+    argv = ["--seeds", "3", "--budget", "30", "--problems", PROBLEM, "--out", str(tmp_path)]
+    settings = peers.peer_settings(peers.build_specs(peers.parse(argv))[0])
+    runs = [{**r, "spec": {**r["spec"], "bax": settings}} for r in PEER + CENTER]
+    peers.write_runs(peers.output_path(str(tmp_path), PROBLEM, 0.1), runs, {"budget": 30})
+    monkeypatch.setenv(peers.WORKER_ENV, "1")  # as if inside the peer's environment: nothing is installed
+    assert peers.main([*argv, "--resume"]) == 0
+    assert "0 runs (3 kept)" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="already holds 6 runs: pass --resume"):
+        peers.main(argv)
+    with pytest.raises(SystemExit, match="run xopt-bax/emittance-lcls-sim/noise=0.1/seed=0 was made with other"):
+        peers.main([*argv, "--resume", "--samples", "8"])
