@@ -299,10 +299,11 @@ def run_peer(spec: dict) -> list[dict]:
     import torch
     from bax_algorithms.pathwise.optimize import DifferentialEvolution
     from bax_algorithms.utils import get_bax_mean_prediction, get_bax_model_and_bounds
-    from multipoint.common.seeding import MeasurementContext, measure_with_context
     from paper import RunSpec, make_benchmark_problem, truth_curves
     from xopt import Xopt
     from xopt.evaluator import Evaluator
+
+    from multipoint.common.seeding import MeasurementContext, measure_with_context
 
     torch.set_num_threads(1)
     # the packages' own deprecation notes, once per call otherwise (scipy's DE on vectorized=True, and
@@ -425,6 +426,7 @@ def noise_free_check(problem_name: str, scan_steps: int, crop: bool = False) -> 
     import torch
     from bax_algorithms.emittance import PathwiseMinimizeEmittance
     from bax_algorithms.pathwise.optimize import DifferentialEvolution
+
     from multipoint.contract.registry import make_problem
 
     torch.set_num_threads(1)
