@@ -229,7 +229,8 @@ class InjectorOptics:
         """2x2 maps ``(n, 2, 2)`` for x and y from the quad entrance to the screen at settings ``(n,)`` kG."""
         cfg = self.config
         d = drift(torch.tensor(cfg.screen_drift_m, dtype=torch.float64))
-        return tuple(scan_matrices(quad_kg, p, cfg.quad_energy_ev, cfg.quad_length_m, d) for p in ("x", "y"))  # type: ignore[return-value]
+        mx, my = (scan_matrices(quad_kg, p, cfg.quad_energy_ev, cfg.quad_length_m, d) for p in ("x", "y"))
+        return mx, my
 
     def sizes(self, controls: Tensor, quad_kg: Tensor) -> Tensor:
         """Noise-free rms beam sizes ``(n, 2)`` (m) at the screen for controls ``(n, 3)`` and quads ``(n,)``."""
