@@ -7,12 +7,12 @@ import textwrap
 
 import pytest
 import torch
+from small_bax import small_config
 
 from multipoint import JointDomain, Measurements, MultipointProblem, ScanObjective, control, measurement
 from multipoint.baselines import NelderMeadConfig, run_nelder_mead
 from multipoint.contract.registry import UnknownProblemError, available_problems, make_problem
 from multipoint.contract.virtual import VirtualObjective
-from multipoint.optimiser.acquisition import AcquisitionConfig
 from multipoint.optimiser.bax import BAXConfig, MultipointBAX
 
 BUDGET = 80
@@ -42,16 +42,6 @@ def test_bax_within_5_percent_of_the_known_optimum_and_beats_a_full_scan_optimis
     bax_median, nm_median = sorted(bax_ratios)[2], sorted(nm_ratios)[2]
     assert bax_median <= 1.05 and max(bax_ratios) <= 1.15, bax_ratios
     assert bax_median < 1 + 0.5 * (nm_median - 1), (bax_ratios, nm_ratios)  # at least twice as close
-
-
-def small_config(seed):
-    return BAXConfig(
-        seed=seed,
-        n_initial=6,
-        n_samples=8,
-        n_features=256,
-        acquisition=AcquisitionConfig(n_candidates=128, n_starts=2, steps=5),
-    )
 
 
 def test_same_seed_same_run(one_thread):

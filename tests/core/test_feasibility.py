@@ -6,28 +6,17 @@ import pytest
 import torch
 from multipoint_toys.cutoff import REASON, ToyCutoff
 from multipoint_toys.parabola import ToyParabola, parabola_invariant
+from small_bax import small_config
 
 from multipoint import Capabilities
 from multipoint.contract.registry import make_problem
 from multipoint.model.feasibility import FeasibilityConfig, FeasibilityModel, LaplaceGPClassifier
-from multipoint.optimiser.acquisition import AcquisitionConfig
 from multipoint.optimiser.bax import BAXConfig, MultipointBAX, _weighted_by_success
 
 
 def half_space_labels(U):
     """1 below the plane z = 0.8 - 0.4 x1 of the unit cube (the toy-cutoff boundary's shape)."""
     return (U[:, 2] <= 0.8 - 0.4 * U[:, 0]).double()
-
-
-def small_config(seed, **extra):
-    return BAXConfig(
-        seed=seed,
-        n_initial=6,
-        n_samples=8,
-        n_features=256,
-        acquisition=AcquisitionConfig(n_candidates=128, n_starts=2, steps=5),
-        **extra,
-    )
 
 
 def test_laplace_mode_is_the_fixed_point_and_the_classifier_separates_a_half_space(one_thread):

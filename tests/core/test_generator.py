@@ -11,11 +11,11 @@ import math
 import pytest
 import torch
 from extras_helpers import require_extra
+from small_bax import small_config
 
 from multipoint.common.seeding import MeasurementContext, measure_with_context
 from multipoint.contract.registry import make_problem
-from multipoint.optimiser.acquisition import AcquisitionConfig
-from multipoint.optimiser.bax import BAXConfig, MultipointBAX
+from multipoint.optimiser.bax import MultipointBAX
 from multipoint.optimiser.loop import measurement_seed
 from multipoint.record.store import read_jsonl, read_record
 
@@ -26,16 +26,6 @@ from gest_api.vocs import VOCS  # noqa: E402
 from multipoint.interop.generator import MultipointGenerator, vocs_for  # noqa: E402
 
 N = 12  # 6 initial points, then 6 model-based steps
-
-
-def small_config(seed: int) -> BAXConfig:
-    return BAXConfig(
-        seed=seed,
-        n_initial=6,
-        n_samples=8,
-        n_features=256,
-        acquisition=AcquisitionConfig(n_candidates=128, n_starts=2, steps=5),
-    )
 
 
 def _loop_run(seed: int, n: int = N):

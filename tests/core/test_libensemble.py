@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 import torch
 from extras_helpers import require_extra
+from small_bax import small_config
 
 from multipoint.common.seeding import MeasurementContext, measure_with_context
 from multipoint.contract.registry import make_problem
-from multipoint.optimiser.acquisition import AcquisitionConfig
-from multipoint.optimiser.bax import BAXConfig, MultipointBAX
+from multipoint.optimiser.bax import MultipointBAX
 from multipoint.optimiser.loop import measurement_seed
 
 require_extra("gest_api", "gest")
@@ -29,16 +29,6 @@ from multipoint.interop.libensemble import PID_KEY, ensemble_specs  # noqa: E402
 
 N = 12  # 6 initial points (measured in parallel), then 6 model-based steps
 PARABOLA = dict(seed=4, noise_std=0.02, scan_points=7)
-
-
-def small_config(seed: int) -> BAXConfig:
-    return BAXConfig(
-        seed=seed,
-        n_initial=6,
-        n_samples=8,
-        n_features=256,
-        acquisition=AcquisitionConfig(n_candidates=128, n_starts=2, steps=5),
-    )
 
 
 def _run(name: str, options: dict, seed: int, n: int) -> tuple[MultipointGenerator, np.ndarray]:

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 import torch
 from multipoint_toys.cutoff import ToyCutoff
+from small_bax import small_config as shared_small_config
 
 from multipoint import JointDomain, MinimiserConfig, ScanObjective, control, measurement
 from multipoint.contract.virtual import MeasurableFunctions
 from multipoint.model.feasibility import FeasibilityModel
-from multipoint.optimiser.acquisition import AcquisitionConfig
-from multipoint.optimiser.bax import BAXConfig, MultipointBAX
+from multipoint.optimiser.bax import MultipointBAX
 from multipoint.optimiser.steps import Estimate, StepInfo, StepReport
 from multipoint.views.progress import ProgressPrinter
 
@@ -147,14 +147,7 @@ def test_the_fast_mask_agrees_with_the_probability(one_thread):
 
 
 def small_config(seed, **extra):
-    return BAXConfig(
-        seed=seed,
-        n_initial=8,
-        n_samples=8,
-        n_features=256,
-        acquisition=AcquisitionConfig(n_candidates=128, n_starts=2, steps=5),
-        **extra,
-    )
+    return shared_small_config(seed, **({"n_initial": 8} | extra))
 
 
 def test_the_optimiser_masks_its_samples_where_the_feasibility_model_predicts_failure(one_thread):
