@@ -98,7 +98,7 @@ def test_ground_truth_gives_the_network_truth_next_to_the_procedures(files, cach
     best_controls, best = beam.own_minimum()
     assert truth.optimum.value == pytest.approx(best, rel=2e-3)
     torch.testing.assert_close(truth.optimum.controls, best_controls, rtol=0, atol=3e-4)
-    # the two truths are two: the procedure's optimum is elsewhere, and the network's own emittance is about half
+    # the two truths are two: the network's own emittance is about half the procedure's, and lower at its own optimum
     assert truth.optimum.value < 0.6 * problem.optimum.value
     assert float(truth.objective(problem.optimum.controls[None])[0]) > truth.optimum.value
     described = problem.describe()["lume"]["extra_truths"]

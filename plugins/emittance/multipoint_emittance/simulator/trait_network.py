@@ -41,9 +41,10 @@ seconds for a test network and for the benchmark's (2 s, 0.7 GB); deterministic 
 The benchmark's network (``bench/build_lume_model.py --kind traits``), by the same measures on 60 random
 controls of the box: (a) the x size still falls at QE04's upper end at 98% of them and an x fit over the
 value_range fails at all, while over -6 ... 0 kG the x waist is inside at 98%; (b) medians 3.1% in x and
-5.0% in y (90th percentiles 4.0%, 5.1%); (c) median ratio 0.49 (10-90%: 0.39-0.55), with the fit valid at
-59 of 60 (unlike the published network's, so that the procedure's truth is defined); sizes at the defaults
-264 um and 94 um (the published network's: about 305 um and 124 um); its own minimum 0.548 um. Its
+5.0% in y (90th percentiles 4.0%, 5.1%); (c) median ratio 0.47 (10-90%: 0.46-0.52; 0.48 and 0.42-0.57 as
+first built, its own emittance smallest elsewhere in the box), with the fit valid at 59 of 60 (unlike the
+published network's, so that the procedure's truth is defined); sizes at the defaults 264 um and 94 um (the
+published network's: about 305 um and 124 um); its own minimum 0.548 um. Its
 distortion is kept that small on purpose: at twice the amplitude the noise-free fit of the problem's
 adaptive scan is more than 10% uncertain at most controls, and the procedure's truth
 (``nn_truth.adaptive_truth_minimum``) is undefined there (on the published files it is defined at 5 of
@@ -131,8 +132,13 @@ class TraitBeam:
     before the screen, gives an undistorted beam the normalised emittance ``eps_fit_p`` (m rad):
     ``amp_p = eps_fit_p / (beta gamma) D^2 kappa / w_p`` with ``kappa`` the integrated strength per kG; a
     thick-quad fit of the undistorted sizes gives it to about 3%. The network's own emittance outputs are
-    ``own_ratio eps_fit_p(t)`` with ``fit_centre`` moved to ``own_centre``: half the fitted emittance near the
-    optimum, with their minimum elsewhere in the box (two truths, two optima).
+    ``own_ratio eps_fit_p(t)`` with ``fit_centre`` moved to ``own_centre``. By default the two centres are one:
+    the own emittance is about half the fitted one at every control (trait (c)), so the two truths share their
+    optimum up to the distortion's pull on the fit. Whether the published network's two optima coincide cannot
+    be measured: over -6 ... 0 kG its noise-free adaptive scan is valid at 15 of 343 grid points of the paper's
+    box (7 per axis), where its own emittance ranks as the fitted one does (Spearman 0.77) at 0.16-0.58 of it
+    (the project's measurement; unverified beyond those files). A different ``own_centre`` builds a network
+    whose truths disagree, where no optimiser of the measured objective reaches the own minimum.
 
     Attributes:
         fit_emittance_um: (x, y) normalised emittance at the fitted-emittance minimum (um, i.e. mm mrad).
@@ -146,7 +152,7 @@ class TraitBeam:
 
     fit_emittance_um: tuple[float, float] = (1.2, 1.0)
     fit_centre: tuple[float, float, float] = (0.1, 0.3, -0.4)
-    own_centre: tuple[float, float, float] = (0.3, 0.1, -0.2)
+    own_centre: tuple[float, float, float] = (0.1, 0.3, -0.4)
     growth: tuple[float, float, float] = (0.5, 0.4, 0.4)
     growth_cq: float = 0.1
     own_ratio: float = 0.5
