@@ -59,3 +59,32 @@ def test_the_virtual_scan_drops_unmeasurable_settings_and_keeps_the_true_emittan
     assert bool((res.failures[~ok] > 0).all()) and bool((res.failures[ok] == 0).all())
     names = {ve.failure_reasons[int(i)] for i in res.failures[~ok]}
     assert names <= set(ve.failure_reasons[1:])
+
+
+def test_a_fit_error_limit_fails_a_plane_as_the_noise_free_reference_fit_rates_it(optics):
+    """``max_relative_error``: the batched fit's residual-scaled error on noise-free sizes is that of
+    ``fit_plane_arrays`` without errors (uniform weights, covariance times chi^2 / (n - 3)): a limit just above
+    the reference's relative error keeps the plane, one just below fails it with its reason; an exact
+    parabola has no residual and passes any limit."""
+    from multipoint_emittance.fit import fit_plane_arrays
+
+    q = torch.linspace(-7, 1.5, 12, dtype=torch.float64)
+    exact = _sig2(optics, q)
+    wavy = exact * (1 + 0.06 * torch.sin(q * 1.7)).unsqueeze(-1)  # sigma^2 6% off a parabola
+    rel = []
+    for j, plane in enumerate("xy"):
+        ref = fit_plane_arrays(q.numpy(), wavy[:, j].sqrt().numpy(), None, optics, plane, require_waist=False)
+        rel.append(float(ref["norm_emittance_err"] / ref["norm_emittance"]))
+    assert min(rel) > 0.005  # the distortion shows
+    for j in range(2):
+        above = fit_batched(q, wavy[None], optics, require_waist=False, max_relative_error=rel[j] * 1.01)
+        below = fit_batched(q, wavy[None], optics, require_waist=False, max_relative_error=rel[j] * 0.99)
+        assert bool(above.ok[0, j]) and not bool(below.ok[0, j])
+        assert FIT_FAILURES[int(below.failure[0, j])] == "fit error above the limit"
+    plain = fit_batched(q, wavy[None], optics, require_waist=False)
+    torch.testing.assert_close(above.beam_matrix, plain.beam_matrix)  # the check changes no fitted value
+    clean = fit_batched(q, exact[None], optics, require_waist=False, max_relative_error=1e-6)
+    assert bool(clean.ok.all())
+    # three points leave no residual to estimate the error from: the plane fails the check
+    three = fit_batched(q[[0, 5, 11]], wavy[[0, 5, 11]][None], optics, require_waist=False, max_relative_error=10.0)
+    assert [FIT_FAILURES[int(c)] for c in three.failure[0]] == ["fit error above the limit"] * 2

@@ -27,10 +27,13 @@ FIT_FAILURES = (
     "degenerate settings",
     "non-physical beam matrix",
     "waist beyond the scan range",
+    "fit error above the limit",
 )
 """Why a plane's fit failed, by the code in :attr:`BatchedFit.failure` (0: it did not): fewer than three valid
 points; settings that do not determine the three beam-matrix elements; a fitted beam matrix that is not
-positive definite; (``require_waist``) a fitted sigma^2(q) that does not turn inside the data's range."""
+positive definite; (``require_waist``) a fitted sigma^2(q) that does not turn inside the data's range;
+(``max_relative_error``) a relative error of the emittance, estimated from the fit's own residuals, above the
+limit (or no residual left to estimate it: three points)."""
 
 
 @dataclass
@@ -96,6 +99,7 @@ def fit_batched(
     require_waist: bool = True,
     with_bmag: bool = False,
     with_errors: bool = False,
+    max_relative_error: float | None = None,
 ) -> BatchedFit:
     """Fit scans of both planes at once.
 
@@ -107,6 +111,11 @@ def fit_batched(
         require_waist: fail where the fitted sigma^2(q) does not turn inside the data range.
         with_bmag: compute bmag (minimum over the quad range, or at the design setting).
         with_errors: propagate the parameter covariance (weights must then be 1/std).
+        max_relative_error: fail a plane whose emittance's relative error exceeds this, the error being the
+            covariance scaled by the residual variance ``chi^2 / (n - 3)`` (the weights' scale cancels): on
+            noise-free sizes, as on a posterior sample, it measures how far sigma^2(q) is from the fit's model
+            in the window, which is how :mod:`multipoint_emittance.fit` rates a noise-free scan. ``None``: no
+            such check.
 
     Returns:
         :class:`BatchedFit`.
@@ -141,7 +150,15 @@ def fit_batched(
     ok = rank_ok & physical
     turns = _turns_inside(q, valid, s, optics) if require_waist else torch.ones_like(ok)
     ok = ok & turns
-    code = torch.where(n_valid < 3, 1, torch.where(~rank_ok, 2, torch.where(~physical, 3, torch.where(~turns, 4, 0))))
+    precise = torch.ones_like(ok)
+    if max_relative_error is not None:
+        precise = _residual_relative_error(A, y, w, s, Gs_safe, d, n_valid, ok).detach() <= max_relative_error
+        ok = ok & precise
+    code = torch.where(
+        n_valid < 3,
+        1,
+        torch.where(~rank_ok, 2, torch.where(~physical, 3, torch.where(~turns, 4, torch.where(~precise, 5, 0)))),
+    )
     s_safe = torch.where(ok.unsqueeze(-1), s, torch.tensor([1.0, 0.0, 1.0], dtype=s.dtype, device=s.device))
     eps_safe = torch.sqrt(s_safe[..., 0] * s_safe[..., 2] - s_safe[..., 1] ** 2)
     nan = torch.full_like(eps_safe, float("nan"))
@@ -172,6 +189,28 @@ def fit_batched(
         gm_err_safe = gm_safe * 0.5 * torch.sqrt((rel_safe**2).sum(-1))
         out.geometric_mean_err = torch.where(both, gm_err_safe, torch.full_like(gm_err_safe, float("nan")))
     return out
+
+
+def _residual_relative_error(
+    A: Tensor, y: Tensor, w: Tensor, s: Tensor, Gs: Tensor, d: Tensor, n_valid: Tensor, ok: Tensor
+) -> Tensor:
+    """Relative error of the geometric emittance per plane ``(*B, 2)`` from the fit's residuals: the weighted
+    normal equations' inverse scaled by ``chi^2 / (n - 3)`` and propagated through the emittance's Jacobian;
+    ``inf`` where the fit failed or no residual is left (``n <= 3``). Shapes as in :func:`fit_batched`:
+    ``A (*B, 2, N, 3)``, ``y, w (*B, 2, N)`` (zeros off the valid points), ``s (*B, 2, 3)``,
+    ``Gs (*B, 2, 3, 3)`` (Jacobi-scaled, safe), ``d (*B, 2, 3)`` its scale, ``n_valid, ok (*B, 2)``."""
+    with torch.no_grad():
+        resid = ((A * s.unsqueeze(-2)).sum(-1) - y) * w  # (*B, 2, N), zero off the valid points
+        dof = (n_valid - 3).to(s.dtype)
+        scale = (resid**2).sum(-1) / dof.clamp_min(1.0)
+        Ginv = torch.linalg.inv(Gs) / (d.unsqueeze(-1) * d.unsqueeze(-2))
+        good = ok & (dof > 0)
+        s_safe = torch.where(good.unsqueeze(-1), s, torch.tensor([1.0, 0.0, 1.0], dtype=s.dtype, device=s.device))
+        g = tw.twiss_jacobian(s_safe)["emittance"]
+        var = torch.einsum("...i,...ij,...j->...", g, Ginv, g) * scale
+        eps = torch.sqrt(s_safe[..., 0] * s_safe[..., 2] - s_safe[..., 1] ** 2)
+        rel = torch.sqrt(var.clamp_min(0.0)) / eps
+        return torch.where(good, rel, torch.full_like(rel, float("inf")))
 
 
 def _turns_inside(q: Tensor, valid: Tensor, s: Tensor, optics: ScanOptics) -> Tensor:

@@ -62,6 +62,14 @@ class VirtualScanConfig(WindowConfig):
         "scan's settings (fast; 64 moves the samples' minimisers by ~1e-7 of the control range from 256); None "
         "evaluates every setting exactly",
     )
+    max_relative_error: float | None = Field(
+        default=None,
+        gt=0,
+        description="a sample's scan fails where its fitted emittance's relative error, estimated from the "
+        "fit's residuals, exceeds this (a sample is noise-free, so the error is the sample's departure from the "
+        "fit's model in the window: where the procedure could not tell the emittance even without noise); "
+        "None: no such check",
+    )
 
 
 class VirtualEmittance(ScanObjective):
@@ -218,6 +226,7 @@ class VirtualEmittance(ScanObjective):
             require_waist=cfg.require_waist,
             with_bmag=self.objective == "emittance_bmag",
             with_errors=with_errors,
+            max_relative_error=cfg.max_relative_error,
         )
         values = self.values_from_fit(fit)
         return values, fit, ScanResult(values, pts, obs, self._failures(values, fit))
