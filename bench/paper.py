@@ -474,6 +474,8 @@ def build_specs(args) -> list[RunSpec]:
     if args.bax_minimiser:
         c, s, st = (int(v) for v in args.bax_minimiser.split(","))
         bax["minimiser"] = dict(n_candidates=c, n_starts=s, steps=st)
+    if args.bax_minimiser_method:
+        bax["minimiser"] = {**bax.get("minimiser", {}), "method": args.bax_minimiser_method}
     problem_options = parse_problem_options(args.problem_options) if args.problem_options else None
     specs = []
     for seed in range(args.seed_offset, args.seed_offset + args.seeds):
@@ -530,6 +532,12 @@ def parse(argv=None):
         default=None,
         metavar="CANDIDATES,STARTS,STEPS",
         help="cheaper virtual-objective minimiser, e.g. 128,2,10 (default: the problem's)",
+    )
+    p.add_argument(
+        "--bax-minimiser-method",
+        choices=("auto", "adam", "quadratic"),
+        default=None,
+        help="the virtual-objective minimiser's refinement (MinimiserConfig.method; default: the problem's)",
     )
     p.add_argument(
         "--bax-config",

@@ -76,12 +76,15 @@ def _one_sided_adaptive() -> AdaptiveScanConfig:
 
 
 ONE_SIDED_EVIDENCE = (
-    "a network with the published LCLS one's traits (the x waist beyond QE04's value_range at most controls), "
-    "10% noise, 80 measurements, 10 seeds: with the waist required in the scan the network's own emittance at the "
+    "a network with the published LCLS one's traits (the x waist beyond QE04's value_range at most controls; as "
+    "first built, its own emittance smallest elsewhere), 10% noise, 80 measurements, 10 seeds: with the waist "
+    "required in the scan the network's own emittance at the "
     "recommendation ended at 1.35 x its minimum (median; 1.18-1.76) and the procedure's truth was undefined at "
     "30-71 of the 71 estimates; with one-sided fits at 1.08 x (1.01-1.20), 4 seeds within 5% by the procedure's "
     "truth against 1; the paper's scan range, -6 ... 0 kG past the value_range (scan_range_kg, an opt-in), "
-    "1.06 x and all 10 seeds within 5% by the procedure's truth (bench/results/lume-traits-*_table.md)"
+    "1.06 x and all 10 seeds within 5% by the procedure's truth (bench/results/lume-traits-*_table.md). Rebuilt "
+    "with one optimum (the same sizes): one-sided fits within 5% of the network's own minimum from 47 measurements "
+    "(median seed, 8 of 10; bench/results/lume-traits1-*_table.md)"
 )
 
 
