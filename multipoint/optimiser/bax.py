@@ -67,12 +67,6 @@ class BAXConfig(StrictConfig):
         "(None: the step's own n_samples draws); more samples steady the "
         "estimate of a vague model at a proportional cost",
     )
-    estimate_refinement: Literal["objective", "auto", "adam", "quadratic"] = Field(
-        "objective",
-        description="the refinement of the estimate's minimiser (MinimiserConfig.method): 'objective' takes the "
-        "virtual objective's own, the others override it for the estimate only (the acquisition's per-sample "
-        "minimisers keep the objective's)",
-    )
     estimate_halflife: float = Field(
         20.0,
         ge=0.0,
@@ -475,7 +469,7 @@ class MultipointBAX:
         # then has their values already (ScanObjective.evaluate), and the estimate skips the costliest part
         risk, minimiser, seed = (
             self.config.estimate_risk,
-            _estimate_minimiser(vo, self.config.estimate_refinement),
+            _estimate_minimiser(vo),
             self._step_seed(SeedStream.VIRTUAL_CANDIDATES if own else SeedStream.ESTIMATE_CANDIDATES),
         )
         candidates = self.domain.sobol_controls(minimiser.n_candidates, seed).to(self.device)  # the minimiser's own
@@ -601,8 +595,6 @@ def _weighted_by_success(acq, feasibility: FeasibilityModel, threshold: float):
     return weighted
 
 
-def _estimate_minimiser(vo: VirtualObjective, refinement: str = "objective") -> MinimiserConfig:
-    """The objective's own minimiser settings if it declares them (a scan objective does), else the defaults;
-    with ``refinement`` other than ``"objective"``, that refinement method instead of theirs."""
-    own = vo.minimiser or MinimiserConfig()
-    return own if refinement == "objective" else own.model_copy(update={"method": refinement})
+def _estimate_minimiser(vo: VirtualObjective) -> MinimiserConfig:
+    """The objective's own minimiser settings if it declares them (a scan objective does), else the defaults."""
+    return vo.minimiser or MinimiserConfig()

@@ -5,7 +5,7 @@ import torch
 
 from multipoint.contract.registry import make_problem
 from multipoint.optimiser.acquisition import AcquisitionConfig
-from multipoint.optimiser.bax import BAXConfig, MultipointBAX, _estimate_minimiser, recency_weighted_mean
+from multipoint.optimiser.bax import BAXConfig, MultipointBAX, recency_weighted_mean
 
 CHEAP = dict(
     n_initial=6, n_samples=8, n_features=256, acquisition=AcquisitionConfig(n_candidates=128, n_starts=2, steps=5)
@@ -127,25 +127,3 @@ def test_exploring_steps_redraw_one_control_of_the_latest_recommendation(after, 
         assert bool(((controls >= lo) & (controls <= hi)).all())
         explored.append(int(changed.nonzero()))
     assert len(explored) == n_explored  # step 6 comes before the first estimate
-
-
-def test_the_estimates_refinement_changes_the_estimate_only():
-    """``estimate_refinement`` overrides the minimiser of the estimate, not of the acquisition's paths: the same
-    seed measures the same points (the estimate feeds no measurement), the estimates' minimisers differ, and the
-    override keeps the objective's other minimiser settings."""
-    torch.set_num_threads(1)
-    runs = {}
-    for refinement in ("objective", "adam"):
-        problem = make_problem("toy-parabola", seed=4)
-        bax = MultipointBAX.for_problem(problem, BAXConfig(seed=4, estimate_refinement=refinement, **CHEAP))
-        runs[refinement] = bax.run(problem, 14, estimate_every=1)
-    a, b = runs["objective"], runs["adam"]
-    assert torch.equal(a.X, b.X) and torch.equal(a.Y, b.Y)
-    argmins_a = torch.stack([e.argmin for _, e in a.estimates])
-    argmins_b = torch.stack([e.argmin for _, e in b.estimates])
-    assert not torch.equal(argmins_a, argmins_b)  # the override reached the estimate
-    vo = make_problem("toy-parabola", seed=4).virtual_objective
-    own = _estimate_minimiser(vo)
-    assert _estimate_minimiser(vo, "adam") == own.model_copy(update={"method": "adam"}) and own.method == "auto"
-    with pytest.raises(ValueError, match="estimate_refinement"):
-        BAXConfig(estimate_refinement="newton")
