@@ -474,8 +474,8 @@ def build_specs(args) -> list[RunSpec]:
     if args.bax_minimiser:
         c, s, st = (int(v) for v in args.bax_minimiser.split(","))
         bax["minimiser"] = dict(n_candidates=c, n_starts=s, steps=st)
-    if args.bax_minimiser_method:
-        bax["minimiser"] = {**bax.get("minimiser", {}), "method": args.bax_minimiser_method}
+    if args.bax_minimiser_config:
+        bax["minimiser"] = {**bax.get("minimiser", {}), **json.loads(args.bax_minimiser_config)}
     problem_options = parse_problem_options(args.problem_options) if args.problem_options else None
     specs = []
     for seed in range(args.seed_offset, args.seed_offset + args.seeds):
@@ -534,10 +534,11 @@ def parse(argv=None):
         help="cheaper virtual-objective minimiser, e.g. 128,2,10 (default: the problem's)",
     )
     p.add_argument(
-        "--bax-minimiser-method",
-        choices=("auto", "adam", "quadratic"),
+        "--bax-minimiser-config",
         default=None,
-        help="the virtual-objective minimiser's refinement (MinimiserConfig.method; default: the problem's)",
+        metavar="JSON",
+        help="MinimiserConfig fields of the virtual objective's minimiser, over --bax-minimiser's, e.g. "
+        '\'{"method": "adam"}\' or \'{"max_step": 0.05}\' (default: the problem\'s)',
     )
     p.add_argument(
         "--bax-config",

@@ -45,15 +45,17 @@ def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def make_problem(name: str, controls: int, seed: int):
-    """The benchmark's instance of ``name``: the emittance problems at 10% noise, the toy with ``controls``."""
+def make_problem(name: str, controls: int, seed: int, minimiser_method: str | None = None):
+    """The benchmark's instance of ``name``: the emittance problems at 10% noise, the toy with ``controls``;
+    ``minimiser_method``: the virtual objective's refinement (``MinimiserConfig.method``; None: the problem's)."""
     from multipoint.contract.registry import make_problem as make
 
+    extra = {} if minimiser_method is None else {"minimiser": {"method": minimiser_method}}
     if name == "toy-parabola":
-        return make(name, n_controls=controls, seed=seed)
+        return make(name, n_controls=controls, seed=seed, **extra)
     if name.startswith("toy-"):
-        return make(name, seed=seed)
-    return make(name, relative_noise=0.1, seed=10_000 + seed)
+        return make(name, seed=seed, **extra)
+    return make(name, relative_noise=0.1, seed=10_000 + seed, **extra)
 
 
 def time_configuration(
@@ -67,6 +69,7 @@ def time_configuration(
     device: str,
     seed: int = 0,
     overrides: dict | None = None,
+    minimiser_method: str | None = None,
 ) -> dict:
     """Seconds per phase of ``repeats`` warm and ``cold`` cold steps from ``n`` random measurements (one child)."""
     import torch
@@ -76,7 +79,7 @@ def time_configuration(
 
     torch.set_num_threads(threads)
     keep_freed_memory()  # as `multipoint run` does
-    problem = make_problem(problem_name, controls, seed)
+    problem = make_problem(problem_name, controls, seed, minimiser_method)
     config = BAXConfig.model_validate(
         {**(overrides or {}), "n_samples": samples, "seed": seed, **({} if device == "cpu" else {"device": device})}
     )
@@ -216,6 +219,12 @@ def main(argv=None) -> int:
         '\'{"feasibility": {"mask_virtual": false}}\' (emittance-lcls-sim-wire and toy-peak-cutoff fail '
         "in part of their domain, so their feasibility model is active)",
     )
+    ap.add_argument(
+        "--minimiser-method",
+        choices=("auto", "adam", "quadratic"),
+        default=None,
+        help="the virtual objective's minimiser refinement (MinimiserConfig.method; default: the problem's)",
+    )
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
@@ -244,6 +253,7 @@ def main(argv=None) -> int:
                         threads=threads,
                         device=args.device,
                         overrides=json.loads(args.bax),
+                        minimiser_method=args.minimiser_method,
                     )
                     results.append(run_child(spec))
                     print(
@@ -270,6 +280,7 @@ def main(argv=None) -> int:
             "cold": args.cold,
             "emittance_noise": 0.1,
             "bax": json.loads(args.bax),
+            "minimiser_method": args.minimiser_method,
         },
         "results": results,
         "growth": growth(results),

@@ -87,6 +87,9 @@ class RefinementSettings(Protocol):
     @property
     def radius(self) -> float: ...
 
+    @property
+    def max_step(self) -> float: ...
+
 
 def refine(
     loss: Callable[[Tensor], Tensor],
@@ -101,7 +104,7 @@ def refine(
     :func:`refine_in_unit_cube`. ``None`` where nothing is refined (0 iterations or steps)."""
     method = resolved_method(settings.method, dim)
     if method == "quadratic" and settings.iterations > 0:
-        return quadratic_search(loss, u0, v0, settings.iterations, settings.radius)
+        return quadratic_search(loss, u0, v0, settings.iterations, settings.radius, settings.max_step)
     if method == "adam" and differentiable and settings.steps > 0:
         return refine_in_unit_cube(loss, u0, v0, settings.steps, settings.lr)
     return None

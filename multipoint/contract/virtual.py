@@ -241,6 +241,13 @@ class MinimiserConfig(StrictConfig):
     radius: float = Field(
         0.05, gt=0, le=0.5, description="initial stencil radius of the quadratic refinement (unit cube)"
     )
+    max_step: float = Field(
+        0.25,
+        gt=0,
+        le=1.0,
+        description="the quadratic refinement's largest step and stencil radius (unit cube): how far from its "
+        "start it may go in one round",
+    )
 
 
 def minimise_batched(

@@ -53,6 +53,7 @@ class AcquisitionConfig(StrictConfig):
     lr: float = Field(0.02, gt=0)
     iterations: int = Field(4, ge=0)
     radius: float = Field(0.05, gt=0, le=0.5)
+    max_step: float = Field(0.25, gt=0, le=1.0, description="the quadratic refinement's largest step (unit cube)")
     include_path_points: bool = True
     jitter: float = Field(1e-6, gt=0)
 

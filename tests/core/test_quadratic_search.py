@@ -79,3 +79,25 @@ def test_auto_is_quadratic_in_few_variables_and_adam_beyond():
     assert resolved_method("auto", QUADRATIC_MAX_DIM) == "quadratic"
     assert resolved_method("auto", QUADRATIC_MAX_DIM + 1) == "adam"
     assert resolved_method("adam", 1) == "adam" and resolved_method("quadratic", 10) == "quadratic"
+
+
+def test_max_step_bounds_how_far_a_start_travels():
+    """On a plane falling towards a corner, each round moves a start by at most ``sqrt(2) max_step`` (its step,
+    at most ``max_step``, or a stencil point: the radius never exceeds ``max_step`` and the stencil's cross
+    points lie at sqrt(2) radii), so ``iterations sqrt(2) max_step`` bounds the distance travelled; with the
+    default 0.25 the same rounds reach the face u_1 = 1. ``refine`` passes the config's field on."""
+    from multipoint.common.optim import refine
+    from multipoint.contract.virtual import MinimiserConfig
+
+    def f(u):
+        return -(u * torch.tensor([1.0, 0.5, 0.25], dtype=u.dtype)).sum(-1)
+
+    u0 = torch.full((1, 2, 3), 0.5, dtype=torch.float64)
+    for max_step in (0.02, 0.05):
+        u, v = quadratic_search(f, u0, f(u0), iterations=4, radius=0.01, max_step=max_step)
+        assert float((u - u0).norm(dim=-1).max()) <= 4 * math.sqrt(2) * max_step + 1e-12
+        assert (v < f(u0)).all()  # it still goes downhill
+    far, _ = quadratic_search(f, u0, f(u0), iterations=4)
+    torch.testing.assert_close(far[0, :, 0], torch.ones(2, dtype=torch.float64))  # the default reaches u_1 = 1
+    near = refine(f, u0, f(u0), 3, MinimiserConfig(method="quadratic", max_step=0.05, radius=0.01))
+    assert near is not None and float((near[0] - u0).norm(dim=-1).max()) <= 4 * math.sqrt(2) * 0.05 + 1e-12
