@@ -45,12 +45,13 @@ def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def make_problem(name: str, controls: int, seed: int, minimiser_method: str | None = None):
+def make_problem(name: str, controls: int, seed: int, minimiser: dict | None = None):
     """The benchmark's instance of ``name``: the emittance problems at 10% noise, the toy with ``controls``;
-    ``minimiser_method``: the virtual objective's refinement (``MinimiserConfig.method``; None: the problem's)."""
+    ``minimiser``: fields of the virtual objective's ``MinimiserConfig`` (None: the problem's; the emittance
+    problems take it, the toys refuse it)."""
     from multipoint.contract.registry import make_problem as make
 
-    extra = {} if minimiser_method is None else {"minimiser": {"method": minimiser_method}}
+    extra = {} if minimiser is None else {"minimiser": minimiser}
     if name == "toy-parabola":
         return make(name, n_controls=controls, seed=seed, **extra)
     if name.startswith("toy-"):
@@ -69,7 +70,7 @@ def time_configuration(
     device: str,
     seed: int = 0,
     overrides: dict | None = None,
-    minimiser_method: str | None = None,
+    minimiser: dict | None = None,
 ) -> dict:
     """Seconds per phase of ``repeats`` warm and ``cold`` cold steps from ``n`` random measurements (one child)."""
     import torch
@@ -79,7 +80,7 @@ def time_configuration(
 
     torch.set_num_threads(threads)
     keep_freed_memory()  # as `multipoint run` does
-    problem = make_problem(problem_name, controls, seed, minimiser_method)
+    problem = make_problem(problem_name, controls, seed, minimiser)
     config = BAXConfig.model_validate(
         {**(overrides or {}), "n_samples": samples, "seed": seed, **({} if device == "cpu" else {"device": device})}
     )
@@ -220,10 +221,11 @@ def main(argv=None) -> int:
         "in part of their domain, so their feasibility model is active)",
     )
     ap.add_argument(
-        "--minimiser-method",
-        choices=("auto", "adam", "quadratic"),
+        "--minimiser",
         default=None,
-        help="the virtual objective's minimiser refinement (MinimiserConfig.method; default: the problem's)",
+        metavar="JSON",
+        help='MinimiserConfig fields of the emittance problems\' virtual objective, e.g. \'{"method": "adam"}\' '
+        "(default: the problem's)",
     )
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -253,7 +255,7 @@ def main(argv=None) -> int:
                         threads=threads,
                         device=args.device,
                         overrides=json.loads(args.bax),
-                        minimiser_method=args.minimiser_method,
+                        minimiser=json.loads(args.minimiser) if args.minimiser else None,
                     )
                     results.append(run_child(spec))
                     print(
@@ -280,7 +282,7 @@ def main(argv=None) -> int:
             "cold": args.cold,
             "emittance_noise": 0.1,
             "bax": json.loads(args.bax),
-            "minimiser_method": args.minimiser_method,
+            "minimiser": json.loads(args.minimiser) if args.minimiser else None,
         },
         "results": results,
         "growth": growth(results),
