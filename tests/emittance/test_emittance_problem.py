@@ -92,3 +92,26 @@ def test_the_problem_declares_what_its_source_is(ws02):
     with pytest.raises(NotImplementedError, match="no true_beam_matrices"):
         live.true_objective(torch.zeros(1, 2))
     assert live.measure(torch.zeros(1, 3, dtype=torch.float64)).values.shape == (1, 2)  # no context needed
+
+
+def test_the_emittance_minimisers_refinement_moves_at_most_a_twentieth_of_the_box_per_round():
+    """The emittance objective's minimiser is the core's but for max_step 0.05 (the core's 0.25 sent posterior
+    samples' minimisers to the box's edge): by default, through a partial override by name, and on the
+    registered problems; a core MinimiserConfig given explicitly is kept as given."""
+    from multipoint_emittance.virtual_emittance import EmittanceMinimiserConfig, VirtualEmittance
+
+    from multipoint.contract.registry import make_problem
+    from multipoint.contract.virtual import MinimiserConfig
+
+    assert EmittanceMinimiserConfig().max_step == 0.05 and MinimiserConfig().max_step == 0.25
+    core = MinimiserConfig().model_dump()
+    assert {k: v for k, v in EmittanceMinimiserConfig().model_dump().items() if k != "max_step"} == {
+        k: v for k, v in core.items() if k != "max_step"
+    }
+    problem = make_problem("emittance-lcls-sim", minimiser={"n_candidates": 64})
+    assert problem.virtual_objective.minimiser.max_step == 0.05
+    assert problem.virtual_objective.minimiser.n_candidates == 64
+    assert make_problem("emittance-lcls-nn").virtual_objective.minimiser.max_step == 0.05
+    vo = problem.virtual_objective
+    kept = VirtualEmittance(vo.domain, vo.optics, minimiser=MinimiserConfig(max_step=0.3))
+    assert kept.minimiser.max_step == 0.3

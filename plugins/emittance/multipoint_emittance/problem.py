@@ -45,7 +45,7 @@ from .adaptive_scan import AdaptiveScanConfig, adaptive_scan
 from .batched_fit import _bmag
 from .beamline import Beamline, load_beamline
 from .source import BeamSizeSource, GroundTruthSource, SimulatedSource
-from .virtual_emittance import Objective, Observable, VirtualEmittance, VirtualScanConfig
+from .virtual_emittance import EmittanceMinimiserConfig, Objective, Observable, VirtualEmittance, VirtualScanConfig
 
 DEFAULT_RELATIVE_NOISE = 0.1
 """Relative rms error of one beam-size measurement assumed when neither the caller nor the source gives one."""
@@ -76,8 +76,9 @@ class EmittanceOptions(StrictConfig):
     adaptive: AdaptiveScanConfig = Field(
         default_factory=AdaptiveScanConfig, description="the machine-side adaptive scan of a full query (baselines)"
     )
-    minimiser: MinimiserConfig = Field(
-        default_factory=MinimiserConfig, description="how the virtual emittance is minimised over the controls"
+    minimiser: EmittanceMinimiserConfig = Field(
+        default_factory=EmittanceMinimiserConfig,
+        description="how the virtual emittance is minimised over the controls",
     )
     failure_penalty: float | None = Field(
         None, description="objective of a failed virtual fit (None: left out of the argmin)"

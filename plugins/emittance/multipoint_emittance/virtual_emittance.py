@@ -38,6 +38,24 @@ from .batched_fit import FIT_FAILURES, BatchedFit, fit_batched
 from .optics import ScanOptics
 
 Observable = Literal["sigma", "sigma2", "log_sigma"]
+
+
+class EmittanceMinimiserConfig(MinimiserConfig):
+    """The emittance objective's minimiser: the core's :class:`~multipoint.contract.virtual.MinimiserConfig`
+    with a quadratic refinement that moves at most 0.05 of the control box per round (the core's 0.25 let
+    the posterior samples' minimisers jump to spurious minima at the box's edge, and the execution paths with
+    them: on emittance-lcls-nn at 10% noise seeds that ended 5-9% above the optimum with SQ1 at the box's edge
+    end within 2.5% with this; bench/results/NOTES.md, 2026-12-24). Same cost per step."""
+
+    max_step: float = Field(
+        0.05,
+        gt=0,
+        le=1.0,
+        description="the quadratic refinement's largest step and stencil radius (unit cube): here 0.05, "
+        "the core's 0.25 sent samples' minimisers to the box's edge",
+    )
+
+
 Objective = Literal["emittance", "emittance_bmag"]
 
 
@@ -91,7 +109,7 @@ class VirtualEmittance(ScanObjective):
         observable: Observable = "sigma",
         objective: Objective = "emittance",
         scan: VirtualScanConfig | None = None,
-        minimiser: MinimiserConfig | None = None,
+        minimiser: MinimiserConfig | dict | None = None,
         failure_penalty: float | None = None,
     ):
         if domain.dm != 1:
@@ -105,7 +123,13 @@ class VirtualEmittance(ScanObjective):
         self.failure_penalty = failure_penalty
         lo, hi = optics.quad_bounds_kg
         grid = torch.linspace(lo, hi, self.config.n_dense, dtype=torch.float64).unsqueeze(-1)
-        super().__init__(domain, reduce=self._unused_reduce, grid=grid, minimiser=minimiser)
+        # a base MinimiserConfig given explicitly is kept as it is; None or a dict gets the emittance defaults
+        own = (
+            minimiser
+            if isinstance(minimiser, MinimiserConfig)
+            else EmittanceMinimiserConfig.model_validate(minimiser or {})
+        )
+        super().__init__(domain, reduce=self._unused_reduce, grid=grid, minimiser=own)
 
     @staticmethod
     def _unused_reduce(settings: Tensor, observations: Tensor) -> Tensor:  # pragma: no cover
