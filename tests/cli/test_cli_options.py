@@ -64,6 +64,7 @@ def test_a_nested_option_from_the_command_line_is_a_config_not_a_dict(tmp_path, 
         "method": "auto",
         "iterations": 4,
         "radius": 0.05,
+        "max_step": 0.05,  # the emittance objective's own default (EmittanceMinimiserConfig)
     }
     assert options["virtual"]["mode"] == "adaptive" and options["seed"] == 0 and options["relative_noise"] == 0.1
 
