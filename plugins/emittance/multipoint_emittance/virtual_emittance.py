@@ -38,6 +38,7 @@ from .batched_fit import FIT_FAILURES, BatchedFit, fit_batched
 from .optics import ScanOptics
 
 Observable = Literal["sigma", "sigma2", "log_sigma"]
+Objective = Literal["emittance", "emittance_bmag"]
 
 
 class EmittanceMinimiserConfig(MinimiserConfig):
@@ -45,7 +46,7 @@ class EmittanceMinimiserConfig(MinimiserConfig):
     with a quadratic refinement that moves at most 0.05 of the control box per round (the core's 0.25 let
     the posterior samples' minimisers jump to spurious minima at the box's edge, and the execution paths with
     them: on emittance-lcls-nn at 10% noise seeds that ended 5-9% above the optimum with SQ1 at the box's edge
-    end within 2.5% with this; bench/results/NOTES.md, 2026-12-24). Same cost per step."""
+    end at 1.003-1.038 with this; bench/results/NOTES.md, 2026-12-24). Same cost per step."""
 
     max_step: float = Field(
         0.05,
@@ -54,9 +55,6 @@ class EmittanceMinimiserConfig(MinimiserConfig):
         description="the quadratic refinement's largest step and stencil radius (unit cube): here 0.05, "
         "the core's 0.25 sent samples' minimisers to the box's edge",
     )
-
-
-Objective = Literal["emittance", "emittance_bmag"]
 
 
 class VirtualScanConfig(WindowConfig):
@@ -98,7 +96,8 @@ class VirtualEmittance(ScanObjective):
         optics: the scan beamline; the scan always covers ``optics.quad_bounds_kg`` (never a shrunk domain).
         observable: whether the functions return sigma (m), sigma^2 (m^2) or log(sigma / m), columns (x, y).
         objective: ``"emittance"`` or ``"emittance_bmag"``.
-        scan: :class:`VirtualScanConfig`; minimiser: settings of the core's batched minimiser.
+        scan: :class:`VirtualScanConfig`; minimiser: settings of the core's batched minimiser (None or a dict:
+            :class:`EmittanceMinimiserConfig`'s defaults under it).
         failure_penalty: value for failed fits (``None``: NaN, i.e. excluded from the argmin).
     """
 
