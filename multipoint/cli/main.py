@@ -513,6 +513,10 @@ def _print_estimate(problem, est) -> None:
         f"{show.name}: {show.format(est.objective_mean, est.objective_std, 6, 3)} over {est.n_valid} posterior "
         f"samples (posterior mean: {show.format(est.objective_at_mean, digits=6)})"
     )
+    if est.interval is not None:
+        print(
+            f"interval: {show.format_interval(est.interval)} (the model pooled with its rougher alternatives)"
+        )
     if caps.true_objective and caps.optimum is not None:
         true = float(problem.true_objective(est.controls.unsqueeze(0))[0])
         print(

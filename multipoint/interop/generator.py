@@ -251,8 +251,8 @@ class MultipointGenerator(_GestGenerator):
     def estimate(self) -> dict | None:
         """The current recommendation: ``{"controls": {name: value}, "objective": mean, "objective_std": std,
         "interval": (lo, hi), "n_valid": samples, "n_measurements": n}`` (the objective in the problem's units;
-        ``interval``: 2.5 and 97.5 % of the objective over the posterior samples at the controls), or ``None``
-        during the initial design.
+        ``interval``: the estimate's reported interval, :attr:`multipoint.optimiser.steps.Estimate.bounds`), or
+        ``None`` during the initial design.
 
         The estimate made for the latest suggestion when no point was ingested since; else a new one on all the
         data (kept: asked again, or followed by a suggestion, it is not made twice).
@@ -276,8 +276,7 @@ class MultipointGenerator(_GestGenerator):
         return est
 
     def _estimate_dict(self, est: Estimate, n: int) -> dict:
-        s = est.samples[torch.isfinite(est.samples)]
-        lo, hi = (float(torch.quantile(s, q)) for q in (0.025, 0.975)) if s.numel() else (math.nan, math.nan)
+        lo, hi = est.bounds
         return dict(
             controls=dict(zip(self.control_names, est.controls.tolist())),
             objective=est.objective_mean,

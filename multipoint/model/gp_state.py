@@ -165,3 +165,15 @@ class ExactGPState:
         V = self.whiten(A)
         var = (self.prior_variance(A) - (V * V).sum(-2)).clamp_min(1e-12 * self.outputscale)
         return mean, var
+
+    def loo_log_density(self) -> Tensor:
+        """The leave-one-out predictive log density ``(n,)`` of each training target, in standardised units.
+
+        The closed form of the exact GP (Rasmussen & Williams 2006, eq. 5.10-5.12): with ``Q = (K + Sigma)^-1``,
+        the prediction of ``y_i`` from the other points has mean ``y_i - alpha_i / Q_ii`` and variance
+        ``1 / Q_ii`` (of the noisy target): one inverse from the stored Cholesky factor, no refits.
+        """
+        q = torch.cholesky_inverse(self.chol).diagonal()
+        var = 1.0 / q
+        resid = self.alpha / q
+        return -0.5 * (torch.log(2 * torch.pi * var) + resid * resid / var)

@@ -196,6 +196,47 @@ class ObservableModel:
             self.warm_start = [{n: p.detach().tolist() for n, p in gp.named_parameters()} for gp in models]
         return self
 
+    def with_scaled_lengthscales(self, control_factor: float, measurement_factor: float = 1.0) -> "ObservableModel":
+        """A copy of this fitted model whose GPs have their control lengthscales scaled by ``control_factor``
+        and their measurement lengthscales by ``measurement_factor`` (where the structure has them), conditioned
+        on the same data (noise, output scales and measurement structure unchanged; no refit).
+
+        With factors below 1 it is the same data seen through a rougher prior: where a fitted stationary kernel
+        blurs a feature that moves with the controls (a resonance line, a quad scan's waist), its posterior is
+        less biased and wider. The estimate's reported interval pools such alternatives with the model
+        (:attr:`multipoint.optimiser.bax.BAXConfig.interval_roughness`).
+        """
+        self._require_fit()
+        for name, factor in (("control_factor", control_factor), ("measurement_factor", measurement_factor)):
+            if not factor > 0:
+                raise ValueError(f"{name}={factor}: expected a positive lengthscale factor")
+        dims = list(self.domain.control_index)
+        copy = object.__new__(ObservableModel)
+        copy.__dict__.update(self.__dict__)
+        copy.states = [
+            ExactGPState.from_structure(
+                s.structure.with_scaled_lengthscales(control_factor, measurement_factor, dims),
+                s.train_noise,
+                s.mean,
+                s.U,
+                s.y,
+                s.y_mean,
+                s.y_std,
+                s.relative_noise,
+                s.noise_floor,
+            )
+            for s in self.states
+        ]
+        copy.gpytorch_models, copy.warm_start = [], None  # the copy is frozen algebra only: never refitted
+        return copy
+
+    def loo_log_density(self) -> float:
+        """The leave-one-out log predictive density of the data, summed over the observables' training points
+        (standardised units: models of the same data compare by it; see
+        :meth:`~multipoint.model.gp_state.ExactGPState.loo_log_density`)."""
+        self._require_fit()
+        return float(sum(s.loo_log_density().sum() for s in self.states))
+
     def _relative_variance(self, values: Tensor, rel: float, y_std: float) -> Tensor:
         """Standardised noise variances ``(n,)`` of relative noise ``rel`` at physical ``values (n,)``."""
         return ((rel * values.abs() / y_std) ** 2).clamp_min(self.config.min_noise_std**2)

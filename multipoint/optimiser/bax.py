@@ -17,6 +17,7 @@ same run, also after a restart from the record.
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Callable, Literal, Sequence
 
@@ -76,6 +77,14 @@ class BAXConfig(StrictConfig):
         "minimiser alone); each noisy measurement moves the minimiser, and the "
         "average keeps the part of the movement that persists",
     )
+    interval_roughness: list[float] = Field(
+        [0.25],
+        description="control-lengthscale factors (each in (0, 1)) of the rougher alternatives of the fitted "
+        "model that the estimate's interval pools with it: the mean +- 2 std of the objective at the "
+        "recommended controls over the equal-weight mixture of the model and these ([]: the model's own "
+        "mean +- 2 std). A stationary kernel blurs a feature that moves with the controls, and the model's "
+        "own spread does not see that bias",
+    )
     explore_every: int = Field(
         0,
         ge=0,
@@ -118,6 +127,14 @@ class BAXConfig(StrictConfig):
             raise ValueError(f"device={v!r}: not a torch device ({e}); expected e.g. 'cpu' or 'cuda'") from None
         if device.type == "cuda" and not torch.cuda.is_available():
             raise ValueError(f"device={v!r}: torch sees no CUDA device on this machine; expected 'cpu'")
+        return v
+
+    @field_validator("interval_roughness")
+    @classmethod
+    def _interval_roughness(cls, v: list[float]) -> list[float]:
+        bad = [f for f in v if not 0.0 < f < 1.0]
+        if bad:
+            raise ValueError(f"interval_roughness={v}: {bad} outside (0, 1); expected lengthscale factors below 1")
         return v
 
     acquisition: AcquisitionConfig = Field(default_factory=AcquisitionConfig)
@@ -442,7 +459,8 @@ class MultipointBAX:
         recommended controls. Where the noise moves the minimiser from one estimate to the next, the average
         keeps its drift and loses its jitter (the emittance benchmark, 40 seeds: at 30% beam-size noise the
         mean true emittance after 200 measurements 1.10 -> 1.04-1.05 x the optimum; at 10% the median seed
-        within 5% from 40 / 120 measurements instead of 65 / 155).
+        within 5% from 40 / 120 measurements instead of 65 / 155). The interval (``Estimate.interval``) pools
+        the model with its rougher alternatives (``config.interval_roughness``).
         """
         if not self.model_ready:
             return None
@@ -535,7 +553,47 @@ class MultipointBAX:
         n_ok = int(ok.sum())
         mean = float(vals[ok].mean()) if n_ok else float("nan")
         std = float(vals[ok].std()) if n_ok > 1 else float("nan")
-        return Estimate(controls, mean, std, at_mean, vals, n_ok, argmin, n_effective, fallback)
+        sample_seed = self._step_seed(SeedStream.POSTERIOR_SAMPLES if own else SeedStream.ESTIMATE_SAMPLES)
+        interval, members = self._robust_interval(vo, at, mean, std, samples.n_samples, sample_seed)
+        return Estimate(controls, mean, std, at_mean, vals, n_ok, argmin, n_effective, fallback, interval, members)
+
+    def _robust_interval(
+        self, vo: VirtualObjective, at: Tensor, mean: float, std: float, n_samples: int, seed: int
+    ) -> tuple[tuple[float, float], list[dict]]:
+        """The estimate's interval at controls ``at (1, dc)``, and the rougher alternatives' statistics.
+
+        The members are the model (the objective's ``mean`` and ``std`` over its samples) and each rougher
+        alternative (``config.interval_roughness``): the fitted model with its control lengthscales scaled by
+        the factor, conditioned on the same data
+        (:meth:`~multipoint.model.observable.ObservableModel.with_scaled_lengthscales`), its ``n_samples``
+        posterior samples drawn with the seed of the estimate's own (``seed``: the same random numbers, so the
+        members differ by their smoothness, not by Monte Carlo noise). The interval is the mean +- 2 std of their
+        equal-weight mixture: mean ``M = avg m_i``, variance ``avg s_i^2 + avg (m_i - M)^2``. A member whose
+        procedure succeeds on fewer than two samples is left out; NaN bounds: no member is left.
+        """
+        stats = [(mean, std)] if math.isfinite(mean) and math.isfinite(std) else []
+        members = []
+        for factor in self.config.interval_roughness:
+            rough = PathwiseSamples(
+                self.model.with_scaled_lengthscales(factor),
+                n_samples,
+                self.config.n_features,
+                seed=seed,
+                grid_precision=self.config.grid_precision,
+            )
+            with torch.no_grad():
+                vals = vo.evaluate(self._as_measured(rough), at)[:, 0].cpu()
+            ok = vals[torch.isfinite(vals)]
+            m = float(ok.mean()) if ok.numel() else math.nan
+            s = float(ok.std()) if ok.numel() > 1 else math.nan
+            members.append(dict(factor=factor, mean=m, std=s, n_valid=int(ok.numel())))
+            if math.isfinite(m) and math.isfinite(s):
+                stats.append((m, s))
+        if not stats:
+            return (math.nan, math.nan), members
+        centre = sum(m for m, _ in stats) / len(stats)
+        spread = math.sqrt(sum(s * s + (m - centre) ** 2 for m, s in stats) / len(stats))
+        return (centre - 2 * spread, centre + 2 * spread), members
 
     def _defined_fallback(
         self, vo: VirtualObjective, samples: FunctionBatch, argmin: Tensor, candidates: Tensor, at_candidates: Tensor

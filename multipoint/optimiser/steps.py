@@ -34,6 +34,12 @@ class Estimate:
             sample at that average, what is recommended instead: ``"minimiser"`` (``argmin``), ``"most defined
             candidate"`` (the minimiser's candidate defined on the most samples) or ``"none defined"`` (no
             candidate is defined on any sample: ``argmin``, with NaN statistics).
+        interval: ``(lo, hi)`` the reported interval of the objective at ``controls``: the mean +- 2 std of the
+            equal-weight mixture of the model (``objective_mean``, ``objective_std``) and its rougher alternatives
+            (``BAXConfig.interval_roughness``); ``None`` where it was not computed (the model's own mean +- 2 std
+            stands for it).
+        interval_members: per alternative, ``{"factor", "mean", "std", "n_valid"}`` (its control-lengthscale
+            factor and the objective's statistics over its samples).
     """
 
     controls: Tensor
@@ -45,10 +51,19 @@ class Estimate:
     argmin: Tensor | None = None
     n_effective: float = 1.0
     fallback: str | None = None
+    interval: tuple[float, float] | None = None
+    interval_members: list[dict] | None = None
 
     def __post_init__(self) -> None:
         if self.argmin is None:  # an estimate that averages nothing recommends its own minimiser
             self.argmin = self.controls
+
+    @property
+    def bounds(self) -> tuple[float, float]:
+        """The reported interval ``(lo, hi)``: :attr:`interval`, or ``objective_mean +- 2 objective_std``."""
+        if self.interval is not None:
+            return self.interval
+        return (self.objective_mean - 2 * self.objective_std, self.objective_mean + 2 * self.objective_std)
 
     def as_dict(self, control_names: Sequence[str]) -> dict:
         return dict(
@@ -60,6 +75,7 @@ class Estimate:
             argmin=dict(zip(control_names, (self.controls if self.argmin is None else self.argmin).tolist())),
             n_effective=self.n_effective,
             fallback=self.fallback,
+            interval=None if self.interval is None else list(self.interval),
         )
 
 

@@ -317,6 +317,9 @@ class EstimateLine(RecordLine):
         n_effective: how many minimisers ``controls`` averages, effectively; fallback: what was recommended
             instead of the average, if anything (see :class:`multipoint.optimiser.steps.Estimate`); both ``None`` in
             records older than them.
+        interval: ``[lo, hi]`` the reported interval of the objective at ``controls`` (mean +- 2 std of the
+            model pooled with its rougher alternatives, ``BAXConfig.interval_roughness``); ``None`` in records
+            older than it, or a bound ``None`` where no member was defined.
     """
 
     step: int
@@ -329,6 +332,7 @@ class EstimateLine(RecordLine):
     argmin: dict[str, float] | None = None
     n_effective: float | None = None
     fallback: str | None = None
+    interval: list[float | None] | None = None
 
 
 class StopLine(RecordLine):

@@ -221,6 +221,9 @@ class RerunMonitor:
                 rec.log("estimate/objective/plus_std", rr.Scalars(est.objective_mean + est.objective_std))
                 rec.log("estimate/objective/minus_std", rr.Scalars(est.objective_mean - est.objective_std))
             rec.log("estimate/objective/at_posterior_mean", rr.Scalars(est.objective_at_mean))
+            if est.interval is not None and all(math.isfinite(v) for v in est.interval):
+                rec.log("estimate/objective/interval_low", rr.Scalars(est.interval[0]))
+                rec.log("estimate/objective/interval_high", rr.Scalars(est.interval[1]))
             # how many posterior samples the estimate rests on: a falling count says the model is vague
             rec.log("estimate/valid_samples", rr.Scalars(est.n_valid))
             finite = est.samples[torch.isfinite(est.samples)]

@@ -151,6 +151,18 @@ def plot_convergence(data: RunData, path: Path) -> None:
             alpha=0.25,
             label="± 1 std over samples",
         )
+        spans = [(r["step"], r.get("interval")) for r in data.trajectory]
+        spans = [(k, iv) for k, iv in spans if iv and None not in iv]
+        if spans:  # the reported interval: the model pooled with its rougher alternatives
+            ax.plot([k for k, _ in spans], [show.value(iv[0]) for _, iv in spans], color="C0", lw=0.8, ls=":")
+            ax.plot(
+                [k for k, _ in spans],
+                [show.value(iv[1]) for _, iv in spans],
+                color="C0",
+                lw=0.8,
+                ls=":",
+                label="reported interval",
+            )
         ax.plot(
             st,
             [show.value(_num(r.get("objective_at_mean"))) for r in data.trajectory],
@@ -399,6 +411,14 @@ def summary_markdown(data: RunData, feasibility_figure: bool = False) -> str:
             f"{name} at the estimate: {spread} over {fin['n_valid']} posterior samples (on the posterior "
             f"mean: {at_mean}) after {fin['step']} measurements.",
         ]
+        interval = fin.get("interval")
+        if interval:
+            lines += [
+                "",
+                f"Reported interval: {show.format_interval((_num(interval[0]), _num(interval[1])), 6)}, mean ± 2 "
+                "std of the model pooled with its rougher alternatives (docs/concepts.md, \"What the reported "
+                'interval means").',
+            ]
         true = data.true_objectives()
         if true:
             t = true[-1][1]

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import TYPE_CHECKING, Callable, ClassVar, TypeVar
+from typing import TYPE_CHECKING, Callable, ClassVar, Sequence, TypeVar
 
 import torch
 from torch import Tensor
@@ -128,6 +128,19 @@ class MeasurementStructure:
         """A copy with the given fields replaced (what :meth:`freeze` returns)."""
         # the subclasses are dataclasses (see the class docstring); the base is not one, so mypy cannot tell
         return dataclasses.replace(self, **hyperparameters)  # type: ignore[type-var]
+
+    def with_scaled_lengthscales(
+        self: _S, control_factor: float, measurement_factor: float, control_dims: Sequence[int]
+    ) -> _S:
+        """A fitted copy whose lengthscales over the controls (joint columns ``control_dims``) are
+        ``control_factor`` times this one's and those over the measurement variables ``measurement_factor``
+        times (a structure without lengthscales there ignores it): a rougher prior for factors below 1."""
+        lengthscale = require_fitted(self.lengthscale, "lengthscale")
+        if self.lengthscale_dims is None:  # one lengthscale per joint column
+            scale = torch.full_like(lengthscale, measurement_factor)
+            scale[list(control_dims)] = control_factor
+            return self.fitted(lengthscale=lengthscale * scale)
+        return self.fitted(lengthscale=lengthscale * control_factor)  # every lengthscale is over the controls
 
     # -- the frozen GP's kernel algebra ------------------------------------------------------------------
     def k(self, A: Tensor, B: Tensor) -> Tensor:

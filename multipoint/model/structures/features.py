@@ -10,7 +10,7 @@ The kernel is ``sum_i s_i k_c(c, c'; l_i) phi_i(z) phi_i(z')``.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Sequence
 
 import torch
 from torch import Tensor
@@ -89,6 +89,13 @@ class FeatureStructure(MeasurementStructure):
     @property
     def lengthscale_dims(self) -> list[int]:
         return self.control_dims
+
+    def with_scaled_lengthscales(
+        self, control_factor: float, measurement_factor: float, control_dims: Sequence[int]
+    ) -> "FeatureStructure":
+        """A fitted copy with every feature's control lengthscales ``control_factor`` times this one's (the
+        features themselves have no lengthscale: ``measurement_factor`` is ignored)."""
+        return self.fitted(lengthscales=require_fitted(self.lengthscales, "lengthscales") * control_factor)
 
     @property
     def lengthscale(self) -> Tensor | None:
