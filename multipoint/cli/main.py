@@ -514,9 +514,7 @@ def _print_estimate(problem, est) -> None:
         f"samples (posterior mean: {show.format(est.objective_at_mean, digits=6)})"
     )
     if est.interval is not None:
-        print(
-            f"interval: {show.format_interval(est.interval)} (the model pooled with its rougher alternatives)"
-        )
+        print(f"interval: {show.format_interval(est.interval)} (the model pooled with its rougher alternatives)")
     if caps.true_objective and caps.optimum is not None:
         true = float(problem.true_objective(est.controls.unsqueeze(0))[0])
         print(

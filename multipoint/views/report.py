@@ -416,7 +416,7 @@ def summary_markdown(data: RunData, feasibility_figure: bool = False) -> str:
             lines += [
                 "",
                 f"Reported interval: {show.format_interval((_num(interval[0]), _num(interval[1])), 6)}, mean ± 2 "
-                "std of the model pooled with its rougher alternatives (docs/concepts.md, \"What the reported "
+                'std of the model pooled with its rougher alternatives (docs/concepts.md, "What the reported '
                 'interval means").',
             ]
         true = data.true_objectives()
