@@ -69,13 +69,14 @@ class BAXConfig(StrictConfig):
         "estimate of a vague model at a proportional cost",
     )
     estimate_halflife: float = Field(
-        20.0,
+        40.0,
         ge=0.0,
         description="the recommended controls are a weighted mean of the "
         "minimisers found by every estimate so far, an estimate's weight halving "
         "every estimate_halflife measurements since it was made (0: the latest "
         "minimiser alone); each noisy measurement moves the minimiser, and the "
-        "average keeps the part of the movement that persists",
+        "average keeps the part of the movement that persists (40: the best of "
+        "0-80 on the emittance benchmark at 5, 10 and 30% noise)",
     )
     interval_roughness: list[float] = Field(
         [0.25],
@@ -457,10 +458,14 @@ class MultipointBAX:
         average it with the minimisers of the earlier estimates, an estimate's weight halving every
         ``config.estimate_halflife`` measurements since it was made; the objective's statistics are those at the
         recommended controls. Where the noise moves the minimiser from one estimate to the next, the average
-        keeps its drift and loses its jitter (the emittance benchmark, 40 seeds: at 30% beam-size noise the
-        mean true emittance after 200 measurements 1.10 -> 1.04-1.05 x the optimum; at 10% the median seed
-        within 5% from 40 / 120 measurements instead of 65 / 155). The interval (``Estimate.interval``) pools
-        the model with its rougher alternatives (``config.interval_roughness``).
+        keeps its drift and loses its jitter. The default half-life, 40 measurements, was chosen from 0, 10, 20,
+        30, 40, 60 and 80 on the emittance benchmark's recorded runs (40 seeds per cell, re-averaged exactly):
+        at 30% beam-size noise the median seed stays within 5% of the optimum from 160 / 110 measurements
+        (lcls-nn / lcls-sim) against 195 / 130 with 20, and 26 against 22 lcls-nn seeds end within 5%; at 10%
+        it lags (later than 20 on 15 of 40 lcls-nn seeds, mostly by 5 measurements, sooner on 3; the ratio
+        after 200 unchanged); 60 and 80 hide a drift at 10% (lcls-nn: 4 seeds never within 5%, against 1), 0
+        (the latest minimiser) is the worst everywhere. The interval (``Estimate.interval``) pools the model
+        with its rougher alternatives (``config.interval_roughness``).
         """
         if not self.model_ready:
             return None
