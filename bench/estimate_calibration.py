@@ -5,11 +5,12 @@ For each problem and seed one Multipoint-BAX run is made (the paper benchmark's 
 measurements. Every estimate made after the first ``--after`` model-based measurements (``n_initial +
 after`` measurements or more) is scored against the problem's true objective at its recommended controls:
 
-- ``reported``: the interval the optimiser has always reported, the mean +- 2 std of the virtual objective over
-  the step's posterior samples (``Estimate.objective_mean``, ``objective_std``);
-- ``calibrated``: where the estimate carries one (an ``interval`` attribute), the interval it reports instead;
-  the first results (bench/results/NOTES.md, 2026-12-21) hold the one tried at commit 20dbfc7: the samples
-  widened by the leave-one-out residuals near the controls (reverted: it did not raise the coverage);
+- ``reported``: the model's own interval, the mean +- 2 std of the virtual objective over the step's posterior
+  samples (``Estimate.objective_mean``, ``objective_std``);
+- ``calibrated``: the interval the optimiser reports (``Estimate.interval``): the span of that and of the same
+  for each rougher alternative of the model (``BAXConfig.interval_roughness``; earlier results,
+  bench/results/NOTES.md 2026-12-21, hold in this column the leave-one-out widening tried at commit 20dbfc7 and
+  reverted);
 
 and, to find out why an interval misses, on an independent draw of ``--fresh-samples`` posterior samples at
 the same controls (``fresh``: the spread of the model itself, free of the selection of the recommended controls
@@ -18,7 +19,9 @@ function, the fitted lengthscales and noise, and the standardised error of each 
 model's prediction (``z_pred``: its rms is about 1 for a model whose observable uncertainty is right).
 
 Per problem the summary gives the coverage of each interval, the mean and rms of ``z = (true - mean) / std``
-(a negative mean: the model is optimistic; an rms above 1: too sure), and the median relative width. Outputs:
+(a negative mean: the model is optimistic; an rms above 1: too sure), and the median relative width, over all
+the estimates and in the budget windows (:data:`WINDOWS`: 30-40 and 180-200 measurements). ``--shorten``
+adds draws of the model with scaled lengthscales (the candidates for the rougher alternatives). Outputs:
 ``<out>/<name>.json`` (every scored estimate and the summary) and ``<out>/<name>.md`` (the table).
 
     nice -n 10 python bench/estimate_calibration.py --seeds 10
@@ -50,6 +53,13 @@ PROBLEMS = {
 }
 
 
+TABLE_COUNTS = (30, 35, 40, 60, 100, 150, 200)
+"""The measurement counts the by-count table shows (of those scored; every count is in the JSON)."""
+
+WINDOWS = ((30, 40), (180, 200))
+"""The budget windows of the summary, ``(first, last)`` measurement counts: estimates near 40 and near 200."""
+
+
 @dataclass
 class Inflated:
     """The posterior samples ``f`` moved away from the posterior mean ``m`` by ``factor``: ``m + c (f - m)``.
@@ -74,9 +84,17 @@ class Inflated:
 class Collector:
     """A run-loop sink that scores every estimate made with at least ``first`` measurements, once each."""
 
-    def __init__(self, bax, problem, first: int, fresh_samples: int, inflate: tuple[float, ...]):
+    def __init__(
+        self,
+        bax,
+        problem,
+        first: int,
+        fresh_samples: int,
+        inflate: tuple[float, ...],
+        shorten: tuple[tuple[float, float], ...] = (),
+    ):
         self.bax, self.problem, self.first = bax, problem, first
-        self.fresh_samples, self.inflate = fresh_samples, inflate
+        self.fresh_samples, self.inflate, self.shorten = fresh_samples, inflate, shorten
         self.rows: list[dict] = []
         self.z_pred: list[list[float]] = []  # per model-based measurement: (y - predicted) / predicted std
         self._scored = None
@@ -96,11 +114,24 @@ class Collector:
 
     def _add(self, est, n: int) -> None:
         self._scored = est
-        self.rows.append(score(self.bax, self.problem, est, n, self.fresh_samples, self.inflate, self.z_pred))
+        self.rows.append(
+            score(self.bax, self.problem, est, n, self.fresh_samples, self.inflate, self.z_pred, self.shorten)
+        )
 
 
-def score(bax, problem, est, n: int, fresh_samples: int, inflate: tuple[float, ...], z_pred) -> dict:
-    """One estimate made with ``n`` measurements: its intervals, the truth, and the diagnostics above."""
+def score(
+    bax,
+    problem,
+    est,
+    n: int,
+    fresh_samples: int,
+    inflate: tuple[float, ...],
+    z_pred,
+    shorten: tuple[tuple[float, float], ...] = (),
+) -> dict:
+    """One estimate made with ``n`` measurements: its intervals, the truth, and the diagnostics above
+    (``shorten``: also draws from the model with its control and measurement lengthscales scaled by each pair of
+    factors, as fresh_ls<c>, fresh_lz<c> or fresh_ls<c>z<c'>, with their leave-one-out log densities)."""
     from multipoint.model.samples import PathwiseSamples, PosteriorMean
 
     vo, controls = problem.virtual_objective, est.controls.reshape(1, -1)
@@ -112,6 +143,20 @@ def score(bax, problem, est, n: int, fresh_samples: int, inflate: tuple[float, .
         fresh = {1.0: vo.evaluate(draw, controls)[:, 0]}
         for c in inflate:
             fresh[c] = vo.evaluate(Inflated(draw, PosteriorMean(bax.model), c), controls)[:, 0]
+        rough = {}  # the same data through control lengthscales scaled by c, and those samples pooled with the draw
+        loo = {"fresh": bax.model.loo_log_density()}
+        for c, cz in shorten:
+            key = f"fresh_ls{c:g}" if cz == 1.0 else (f"fresh_lz{cz:g}" if c == 1.0 else f"fresh_ls{c:g}z{cz:g}")
+            rough_model = bax.model.with_scaled_lengthscales(c, cz)
+            loo[key] = rough_model.loo_log_density()
+            draw_c = PathwiseSamples(
+                rough_model,
+                fresh_samples,
+                bax.config.n_features,
+                seed=987_000 + n,
+                grid_precision=bax.config.grid_precision,
+            )
+            rough[key] = vo.evaluate(draw_c, controls)[:, 0]
     row = dict(
         measurements=n,
         true=true,
@@ -125,9 +170,11 @@ def score(bax, problem, est, n: int, fresh_samples: int, inflate: tuple[float, .
     interval = getattr(est, "interval", None)
     if interval is not None:
         row["interval"] = list(interval)
-    for c, v in fresh.items():
+    named = {("fresh" if c == 1.0 else f"fresh_x{c:g}"): v for c, v in fresh.items()} | rough
+    for key, v in named.items():
         ok = v[torch.isfinite(v)]
-        key = "fresh" if c == 1.0 else f"fresh_x{c:g}"
+        if key in loo:
+            row[f"loo_{key}"] = loo[key]
         row[key] = dict(
             mean=float(ok.mean()) if ok.numel() else None,
             std=float(ok.std()) if ok.numel() > 1 else None,
@@ -192,6 +239,7 @@ def run_one(
     fresh_samples: int,
     inflate: tuple[float, ...],
     model: dict | None = None,
+    shorten: tuple[tuple[float, float], ...] = (),
 ) -> dict:
     """One BAX run of ``problem_name`` with ``seed`` (``model``: other ``ModelConfig`` fields), its scored
     estimates."""
@@ -203,7 +251,7 @@ def run_one(
     t0 = time.perf_counter()
     try:
         bax = MultipointBAX.for_problem(problem, bax_config(spec))
-        sink = Collector(bax, problem, bax.config.n_initial + after, fresh_samples, inflate)
+        sink = Collector(bax, problem, bax.config.n_initial + after, fresh_samples, inflate, shorten)
         bax.run(problem, budget, sinks=[sink], estimate_every=every)
         optimum = float(problem.optimum.value)
     finally:
@@ -221,7 +269,12 @@ def run_one(
 
 
 def replay_one(
-    run: dict, at: list[int], fresh_samples: int, inflate: tuple[float, ...], model: dict | None = None
+    run: dict,
+    at: list[int],
+    fresh_samples: int,
+    inflate: tuple[float, ...],
+    model: dict | None = None,
+    shorten: tuple[tuple[float, float], ...] = (),
 ) -> dict:
     """A recorded ``bench/paper.py`` BAX run, its estimate remade at each measurement count in ``at``.
 
@@ -245,7 +298,7 @@ def replay_one(
             bax.observe(X[:n], Y[:n])
             argmins = run.get("estimate_argmin") or run["estimate_controls"]
             bax.restore_argmins([(m, torch.tensor(a)) for m, a in zip(run["measurements"], argmins) if m < n])
-            rows.append(score(bax, problem, bax.estimate(), n, fresh_samples, inflate, []))
+            rows.append(score(bax, problem, bax.estimate(), n, fresh_samples, inflate, [], shorten))
         optimum = float(problem.optimum.value)
     finally:
         problem.close()
@@ -306,6 +359,25 @@ def summarise(runs: list[dict]) -> dict:
                 cell[kind] = dict(
                     coverage=sum(hits) / len(hits), n=len(hits), median_rel_width=float(torch.tensor(widths).median())
                 )
+        windows = {}
+        for lo, hi in WINDOWS:  # the issue's budgets: the estimates made with lo..hi measurements
+            inside = [e for e in rows if lo <= e["measurements"] <= hi]
+            cellw = {"estimates": len(inside)}
+            for kind in ("reported", "calibrated"):
+                hits, widths = [], []
+                for e in inside:
+                    iv = interval_of(e, kind)
+                    if iv is not None:
+                        hits.append(iv[0] <= e["true"] <= iv[1])
+                        widths.append((iv[1] - iv[0]) / abs(e["true"]))
+                if hits:
+                    cellw[kind] = dict(
+                        coverage=sum(hits) / len(hits),
+                        n=len(hits),
+                        median_rel_width=float(torch.tensor(widths).median()),
+                    )
+            windows[f"{lo}-{hi}"] = cellw
+        cell["windows"] = windows
         by_n = {}
         for e in rows:
             iv = interval_of(e, "reported")
@@ -341,12 +413,34 @@ def summarise(runs: list[dict]) -> dict:
 
 
 def table(summary: dict) -> str:
-    """The summary as markdown: coverage per interval, then the reported interval's by measurement count."""
-    return "\n\n".join([coverage_table(summary), by_measurements_table(summary)])
+    """The summary as markdown: coverage per interval, in the budget windows, then the model's own interval's by
+    measurement count."""
+    return "\n\n".join([coverage_table(summary), windows_table(summary), by_measurements_table(summary)])
+
+
+def windows_table(summary: dict) -> str:
+    """Per problem and budget window (:data:`WINDOWS`): the estimates in it, the coverage and median relative
+    width of the model's mean ± 2 std and of the reported interval."""
+    lines = [
+        "| problem | measurements | estimates | model's mean ± 2 std: coverage (width) | reported interval: coverage "
+        "(width) |",
+        "|---|---|---|---|---|",
+    ]
+    for name, c in summary.items():
+        for label, w in c.get("windows", {}).items():
+            if not w["estimates"]:
+                continue
+            cells = [
+                f"{w[k]['coverage']:.2f} ({w[k]['median_rel_width']:.3f})" if k in w else "-"
+                for k in ("reported", "calibrated")
+            ]
+            lines.append(f"| {name} | {label} | {w['estimates']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def by_measurements_table(summary: dict) -> str:
-    counts = sorted({int(n) for c in summary.values() for n in c.get("reported_by_measurements", {})})
+    present = {int(n) for c in summary.values() for n in c.get("reported_by_measurements", {})}
+    counts = sorted(present & set(TABLE_COUNTS)) or sorted(present)
     lines = [
         "| problem | "
         + " | ".join(f"{n} meas." for n in counts)
@@ -371,7 +465,9 @@ def coverage_table(summary: dict) -> str:
         if any(k in c for c in summary.values())
     ]
     label = dict(
-        reported="reported mean ± 2 std", calibrated="LOO-widened (20dbfc7, reverted)", fresh="independent draw"
+        reported="model's mean ± 2 std",
+        calibrated="reported interval (with the rougher alternatives)",
+        fresh="independent draw",
     )
     head = (
         "| problem | seeds | estimates | "
@@ -427,6 +523,20 @@ def main(argv=None) -> int:
         nargs="*",
         default=[],
         help="also score the fresh draw with its deviations from the mean scaled by these factors",
+    )
+    p.add_argument(
+        "--shorten",
+        type=float,
+        nargs="*",
+        default=[],
+        help="also score draws of the model with its control lengthscales scaled by these factors (fresh_ls<c>)",
+    )
+    p.add_argument(
+        "--shorten-measurement",
+        type=float,
+        nargs="*",
+        default=[],
+        help="the same with the measurement variables' lengthscales scaled (fresh_lz<c>)",
     )
     p.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
     p.add_argument("--name", default="estimate_calibration")
@@ -489,12 +599,23 @@ def main(argv=None) -> int:
     os.makedirs(args.out, exist_ok=True)
     path = os.path.join(args.out, f"{args.name}.json")
     inflate = tuple(args.inflate)
+    shorten = tuple((c, 1.0) for c in args.shorten) + tuple((1.0, c) for c in args.shorten_measurement)
     for name, seed in jobs:
         if (name, seed) in recorded:
-            run = replay_one(recorded[(name, seed)], args.at, args.fresh_samples, inflate, args.model)
+            run = replay_one(recorded[(name, seed)], args.at, args.fresh_samples, inflate, args.model, shorten)
         else:
             budget = args.budget or PROBLEMS[name][1]
-            run = run_one(name, seed, budget, args.estimate_every, args.after, args.fresh_samples, inflate, args.model)
+            run = run_one(
+                name,
+                seed,
+                budget,
+                args.estimate_every,
+                args.after,
+                args.fresh_samples,
+                inflate,
+                args.model,
+                shorten,
+            )
         runs.append(run)
         print(
             f"[{time.perf_counter() - t0:7.1f}s] {name} seed {seed} ({run['source']}): {len(run['estimates'])} "

@@ -31,14 +31,15 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from paper_outputs import measurements_to, on_grid, quartiles  # noqa: E402
 
 
-def bax_runs(paths: list[str], noise: float) -> dict[tuple[str, int], dict]:
-    """The default-variant BAX runs at ``noise`` of the files, by (problem, seed); a later file wins."""
+def bax_runs(paths: list[str], noise: float, variant: str | None = None) -> dict[tuple[str, int], dict]:
+    """The BAX runs of ``variant`` (``None``: the default) at ``noise`` of the files, by (problem, seed); a later
+    file wins."""
     out = {}
     for p in paths:
         with open(p) as fh:
             for r in json.load(fh)["runs"]:
                 s = r["spec"]
-                if s["algorithm"] == "bax" and s.get("variant") is None and math.isclose(s["noise"], noise):
+                if s["algorithm"] == "bax" and s.get("variant") == variant and math.isclose(s["noise"], noise):
                     out[(s["problem"], int(s["seed"]))] = r
     return out
 
@@ -167,11 +168,16 @@ def main(argv=None) -> int:
     p.add_argument(
         "--at", nargs="+", type=int, default=[50, 100, 200], help="measurement counts at which the ratios are paired"
     )
+    p.add_argument("--recorded-variant", default=None, help="the variant of --recorded's runs (default: none)")
+    p.add_argument(
+        "--new-variant", default=None, help="the variant of --new's runs (default: none), e.g. a --reaverage's"
+    )
     p.add_argument("--out", default=None, help="also write the table (and FILE.json with the per-seed counts)")
     args = p.parse_args(argv)
     if any(n < 1 for n in args.at):
         p.error(f"--at: {args.at} has a count below 1; expected measurement counts >= 1")
-    recorded, new = bax_runs(args.recorded, args.noise), bax_runs(args.new, args.noise)
+    recorded = bax_runs(args.recorded, args.noise, args.recorded_variant)
+    new = bax_runs(args.new, args.noise, args.new_variant)
     rows, ratio_rows = compare(recorded, new, args.tol), compare_ratios(recorded, new, args.at)
     md = table(rows, args.tol) + "\n\n" + ratio_table(ratio_rows)
     print(md)

@@ -64,3 +64,17 @@ def test_the_paired_ratios_are_the_held_curve_at_each_count():
     assert at50["wilcoxon_p"] == pytest.approx(wilcoxon([-0.002 * s for s in range(1, 6)]).pvalue)
     line = paired_seeds.ratio_table([at25]).splitlines()[-1]
     assert line.startswith("| p | 25 | 6 | 1.1000 | 1.1350 | +0.0350 | 6 |")
+
+
+def test_a_variant_is_read_only_when_asked_for(tmp_path):
+    # one file holding the default runs and a re-average of them (variant "hl40"): each side picks its own
+    runs = [_run("p", s, [1.2, 1.04, 1.01]) for s in range(3)] + [
+        _run("p", s, [1.2, 1.1, 1.04], variant="hl40") for s in range(3)
+    ]
+    (tmp_path / "both.json").write_text(json.dumps(dict(runs=runs)))
+    path = [str(tmp_path / "both.json")]
+    default, hl40 = paired_seeds.bax_runs(path, 0.1), paired_seeds.bax_runs(path, 0.1, "hl40")
+    assert {r["spec"]["variant"] for r in default.values()} == {None}
+    assert {r["spec"]["variant"] for r in hl40.values()} == {"hl40"} and sorted(hl40) == [("p", 0), ("p", 1), ("p", 2)]
+    (row,) = paired_seeds.compare(default, hl40, 0.05)
+    assert row["recorded"] == [20.0] * 3 and row["new"] == [30.0] * 3 and row["later"] == 3
