@@ -75,8 +75,8 @@ class BAXConfig(StrictConfig):
         "minimisers found by every estimate so far, an estimate's weight halving "
         "every estimate_halflife measurements since it was made (0: the latest "
         "minimiser alone); each noisy measurement moves the minimiser, and the "
-        "average keeps the part of the movement that persists (40: the best of "
-        "0-80 on the emittance benchmark at 5, 10 and 30% noise)",
+        "average keeps the part of the movement that persists (40: chosen from "
+        "0-80 on the emittance benchmark at 5, 10 and 30% noise, docs/concepts.md)",
     )
     interval_roughness: list[float] = Field(
         [0.25],
