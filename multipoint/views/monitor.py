@@ -187,6 +187,12 @@ class RerunMonitor:
             self.rec.log(f"controls/{c}/estimate", self.rr.Scalars(v))
             self.rec.log(f"controls/{c}/argmin", self.rr.Scalars(a))
 
+    def _log_interval(self, est) -> None:
+        """The estimate's reported interval (the model pooled with its rougher copies), where it is defined."""
+        if est.interval is not None and all(math.isfinite(v) for v in est.interval):
+            self.rec.log("estimate/objective/interval_low", self.rr.Scalars(est.interval[0]))
+            self.rec.log("estimate/objective/interval_high", self.rr.Scalars(est.interval[1]))
+
     def on_step(self, report: "StepReport") -> None:
         rr, rec, bax = self.rr, self.rec, self.bax
         dom, obs = bax.domain, bax.observable_names
@@ -221,9 +227,7 @@ class RerunMonitor:
                 rec.log("estimate/objective/plus_std", rr.Scalars(est.objective_mean + est.objective_std))
                 rec.log("estimate/objective/minus_std", rr.Scalars(est.objective_mean - est.objective_std))
             rec.log("estimate/objective/at_posterior_mean", rr.Scalars(est.objective_at_mean))
-            if est.interval is not None and all(math.isfinite(v) for v in est.interval):
-                rec.log("estimate/objective/interval_low", rr.Scalars(est.interval[0]))
-                rec.log("estimate/objective/interval_high", rr.Scalars(est.interval[1]))
+            self._log_interval(est)
             # how many posterior samples the estimate rests on: a falling count says the model is vague
             rec.log("estimate/valid_samples", rr.Scalars(est.n_valid))
             finite = est.samples[torch.isfinite(est.samples)]
@@ -259,6 +263,7 @@ class RerunMonitor:
             rec.set_time("wall_time", timestamp=time.time())
             self._log_estimate_controls(est)
             rec.log("estimate/objective/mean", rr.Scalars(est.objective_mean))
+            self._log_interval(est)
             if final.true_objective is not None:
                 rec.log("estimate/objective/true", rr.Scalars(final.true_objective))
             if final.scan is not None:

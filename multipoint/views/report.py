@@ -151,13 +151,14 @@ def plot_convergence(data: RunData, path: Path) -> None:
             alpha=0.25,
             label="± 1 std over samples",
         )
-        spans = [(r["step"], r.get("interval")) for r in data.trajectory]
-        spans = [(k, iv) for k, iv in spans if iv and None not in iv]
-        if spans:  # the reported interval: the model pooled with its rougher alternatives
-            ax.plot([k for k, _ in spans], [show.value(iv[0]) for _, iv in spans], color="C0", lw=0.8, ls=":")
+        intervals = [(r["step"], r.get("interval")) for r in data.trajectory]
+        intervals = [(k, iv) for k, iv in intervals if iv and None not in iv]
+        if intervals:  # the reported interval: the model pooled with its rougher alternatives
+            steps = [k for k, _ in intervals]
+            ax.plot(steps, [show.value(iv[0]) for _, iv in intervals], color="C0", lw=0.8, ls=":")
             ax.plot(
-                [k for k, _ in spans],
-                [show.value(iv[1]) for _, iv in spans],
+                steps,
+                [show.value(iv[1]) for _, iv in intervals],
                 color="C0",
                 lw=0.8,
                 ls=":",

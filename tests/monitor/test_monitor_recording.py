@@ -44,7 +44,16 @@ def test_entity_paths(run):
         *(f"/controls/{c}/{k}" for c in ("x1", "x2") for k in ("measured", "estimate", "argmin")),
         *(
             f"/estimate/objective/{k}"
-            for k in ("mean", "plus_std", "minus_std", "at_posterior_mean", "samples", "true")
+            for k in (
+                "mean",
+                "plus_std",
+                "minus_std",
+                "at_posterior_mean",
+                "samples",
+                "true",
+                "interval_low",
+                "interval_high",
+            )
         ),
         "/estimate/valid_samples",
         "/posterior_scan/size/data",
@@ -113,6 +122,17 @@ def test_estimates_equal_the_record(run):
     plus = dict(_series(rec, "/estimate/objective/plus_std"))
     for e in per_step:
         assert plus[e["step"]] == pytest.approx(e["objective_mean"] + e["objective_std"], rel=1e-12)
+    # the reported interval (the model pooled with its rougher copy), as the record has it
+    low, high = (
+        dict(_series(rec, "/estimate/objective/interval_low")),
+        dict(_series(rec, "/estimate/objective/interval_high")),
+    )
+    for e in per_step + final:
+        if None in e["interval"]:  # no member defined: nothing to plot
+            assert e["step"] not in low
+        else:
+            assert [low[e["step"]], high[e["step"]]] == e["interval"]
+    assert any(None not in e["interval"] for e in per_step)
     for c in ("x1", "x2"):
         est = dict(_series(rec, f"/controls/{c}/estimate"))
         assert all(est[e["step"]] == e["controls"][c] for e in per_step + final)
