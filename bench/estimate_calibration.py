@@ -7,8 +7,8 @@ after`` measurements or more) is scored against the problem's true objective at 
 
 - ``reported``: the model's own interval, the mean +- 2 std of the virtual objective over the step's posterior
   samples (``Estimate.objective_mean``, ``objective_std``);
-- ``calibrated``: the interval the optimiser reports (``Estimate.interval``): the span of that and of the same
-  for each rougher alternative of the model (``BAXConfig.interval_roughness``; earlier results,
+- ``calibrated``: the interval the optimiser reports (``Estimate.interval``): the mean +- 2 std of the model
+  pooled with its rougher alternatives (``BAXConfig.interval_roughness``; earlier results,
   bench/results/NOTES.md 2026-12-21, hold in this column the leave-one-out widening tried at commit 20dbfc7 and
   reverted);
 
@@ -143,7 +143,7 @@ def score(
         fresh = {1.0: vo.evaluate(draw, controls)[:, 0]}
         for c in inflate:
             fresh[c] = vo.evaluate(Inflated(draw, PosteriorMean(bax.model), c), controls)[:, 0]
-        rough = {}  # the same data through control lengthscales scaled by c, and those samples pooled with the draw
+        rough = {}  # the objective on draws of the same data through lengthscales scaled by (c, cz)
         loo = {"fresh": bax.model.loo_log_density()}
         for c, cz in shorten:
             key = f"fresh_ls{c:g}" if cz == 1.0 else (f"fresh_lz{cz:g}" if c == 1.0 else f"fresh_ls{c:g}z{cz:g}")
@@ -335,6 +335,20 @@ def interval_of(row: dict, which: str) -> tuple[float, float] | None:
     return m - 2 * s, m + 2 * s
 
 
+def coverage(rows: list[dict], kind: str) -> dict | None:
+    """How often interval ``kind`` of the scored estimates ``rows`` holds the truth: ``{"coverage", "n",
+    "median_rel_width"}`` over the estimates that have one (``None``: none has)."""
+    hits, widths = [], []
+    for e in rows:
+        iv = interval_of(e, kind)
+        if iv is not None:
+            hits.append(iv[0] <= e["true"] <= iv[1])
+            widths.append((iv[1] - iv[0]) / abs(e["true"]))
+    if not hits:
+        return None
+    return dict(coverage=sum(hits) / len(hits), n=len(hits), median_rel_width=float(torch.tensor(widths).median()))
+
+
 def summarise(runs: list[dict]) -> dict:
     """Per problem and interval: coverage, the z statistics of the reported interval, widths, counts."""
     out = {}
@@ -348,34 +362,17 @@ def summarise(runs: list[dict]) -> dict:
             seeds=len(seeds), estimates=len(rows), budget=max(r["budget"] for r in runs if r["problem"] == name)
         )
         for kind in kinds:
-            hits, widths = [], []
-            for e in rows:
-                iv = interval_of(e, kind)
-                if iv is None:
-                    continue
-                hits.append(iv[0] <= e["true"] <= iv[1])
-                widths.append((iv[1] - iv[0]) / abs(e["true"]))
-            if hits:
-                cell[kind] = dict(
-                    coverage=sum(hits) / len(hits), n=len(hits), median_rel_width=float(torch.tensor(widths).median())
-                )
+            cov = coverage(rows, kind)
+            if cov:
+                cell[kind] = cov
         windows = {}
         for lo, hi in WINDOWS:  # the issue's budgets: the estimates made with lo..hi measurements
             inside = [e for e in rows if lo <= e["measurements"] <= hi]
-            cellw = {"estimates": len(inside)}
+            cellw: dict = {"estimates": len(inside)}
             for kind in ("reported", "calibrated"):
-                hits, widths = [], []
-                for e in inside:
-                    iv = interval_of(e, kind)
-                    if iv is not None:
-                        hits.append(iv[0] <= e["true"] <= iv[1])
-                        widths.append((iv[1] - iv[0]) / abs(e["true"]))
-                if hits:
-                    cellw[kind] = dict(
-                        coverage=sum(hits) / len(hits),
-                        n=len(hits),
-                        median_rel_width=float(torch.tensor(widths).median()),
-                    )
+                cov = coverage(inside, kind)
+                if cov:
+                    cellw[kind] = cov
             windows[f"{lo}-{hi}"] = cellw
         cell["windows"] = windows
         by_n = {}
