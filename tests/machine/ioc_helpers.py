@@ -18,6 +18,8 @@ import json
 import os
 import subprocess
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -194,3 +196,40 @@ def caget(pv: str):
     value = _with_pv(pv, lambda p: p.get(timeout=2.0, use_monitor=False))
     assert value is not None, pv
     return value
+
+
+def settled(read, expected, polls: int = 400):
+    """``read()`` once it returns ``expected``, or its last value after ``polls`` fresh reads.
+
+    A fault switch's put returns when the record has processed; the IOC applies the fault's effects on its own
+    event loop afterwards, so a test reads until they are there (a bounded count of reads, not a time).
+    """
+    value = read()
+    for _ in range(polls):
+        if value == expected:
+            break
+        value = read()
+    return value
+
+
+def _state(pv: str) -> str:
+    return _with_pv(pv, lambda p: p.get(use_monitor=False, as_string=True))
+
+
+@contextmanager
+def no_beam(cfg: MachineConfig, fault_prefix: str = "SIM:LCLS:FAULT:") -> Iterator[None]:
+    """The NO_BEAM fault on inside the block: its effect on the beam-state records (rate, permit) is served before
+    the block starts and gone again after it ends (the IOC applies it on its event loop after the switch's put
+    returns, so a client could otherwise read the old state)."""
+    checks = [c for c in (cfg.beam_state.rate, cfg.beam_state.permit) if c is not None]
+
+    def beam() -> list[bool]:
+        return [_state(c.pv) in c.accepted for c in checks]
+
+    caput(fault_prefix + "NO_BEAM", 1)
+    try:
+        assert settled(beam, [False] * len(checks)) == [False] * len(checks), "a beam state survived NO_BEAM=1"
+        yield
+    finally:
+        caput(fault_prefix + "NO_BEAM", 0)
+        assert settled(beam, [True] * len(checks)) == [True] * len(checks), "no beam after NO_BEAM=0"

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from ioc_helpers import WIRE_SCAN_S, caget, caput, client_config, fast_config
+from ioc_helpers import WIRE_SCAN_S, caget, caput, client_config, fast_config, no_beam
 from multipoint_emittance.machine.adapter import MachineAdapter
 from multipoint_emittance.machine.backend import analytic_backend, true_sizes
 from multipoint_emittance.machine.config import load_machine_config
@@ -113,11 +113,8 @@ def test_dry_run_reads_everything_and_makes_no_put(lcls_server, cfg):
 
 def test_no_beam_fails_each_measurement_with_its_reason_and_the_run_goes_on(lcls_server, cfg):
     with MachineAdapter(cfg) as machine:
-        caput(FAULT + "NO_BEAM", 1)
-        try:
+        with no_beam(cfg):
             out = machine.beam_sizes(*_rows(-3.0, -4.0))
-        finally:
-            caput(FAULT + "NO_BEAM", 0)
         after = machine.beam_sizes(*_rows(-3.0))
     # read as its state string: "0 Hz" is the enum's index 1, which a number check (>= 1 Hz) took for beam
     assert all(
@@ -129,13 +126,10 @@ def test_no_beam_fails_each_measurement_with_its_reason_and_the_run_goes_on(lcls
 
 def test_too_many_failures_in_a_row_stop_cleanly_with_magnets_restored(lcls_ioc):
     cfg = fast_config("lcls", safety={"max_consecutive_failures": 2})
-    caput(FAULT + "NO_BEAM", 1)
-    try:
+    with no_beam(cfg):
         with pytest.raises(MachineUnsafe, match="2 measurements failed in a row; last: no beam") as err:
             with MachineAdapter(cfg) as machine:
                 machine.beam_sizes(*_rows(-3.0, -4.0, -5.0))
-    finally:
-        caput(FAULT + "NO_BEAM", 0)
     assert err.value.restored is True
     _assert_restored(lcls_ioc, cfg)
 

@@ -13,13 +13,12 @@ import logging
 
 import pytest
 import torch
-from ioc_helpers import _with_pv, caput, client_config, fast_config
+from ioc_helpers import _with_pv, client_config, fast_config, no_beam
 from multipoint_emittance.machine.adapter import MachineAdapter
 from multipoint_emittance.machine.config import ConfigError, load_machine_config
 from multipoint_emittance.machine.errors import MachineUnsafe
 from multipoint_emittance.machine.events import MemoryEventLog
 
-FAULT = "SIM:LCLS:FAULT:"
 ROW = torch.tensor([[0.47, 0.004, -0.003]], dtype=torch.float64), torch.tensor([-3.0], dtype=torch.float64)
 
 
@@ -45,15 +44,12 @@ def test_served_records_have_the_real_types(lcls_server):
 def test_enum_states_are_read_as_strings_not_indices(lcls_server):
     """With no beam PC_RATE is '0 Hz', the enum's index 1: a numeric read (1 >= 1 Hz) took that for beam."""
     cfg = client_config(lcls_server)
-    caput(FAULT + "NO_BEAM", 1)
-    try:
+    with no_beam(cfg):
         index = _with_pv(cfg.beam_state.rate.pv, lambda p: p.get(use_monitor=False))
         state = _with_pv(cfg.beam_state.rate.pv, lambda p: p.get(use_monitor=False, as_string=True))
         assert (index, state) == (1, "0 Hz")
         with MachineAdapter(cfg) as machine:
             out = machine.beam_sizes(*ROW)
-    finally:
-        caput(FAULT + "NO_BEAM", 0)
     assert out.reasons[0].startswith("no beam: IOC:BSY0:MP01:PC_RATE='0 Hz' (rate)")
 
 

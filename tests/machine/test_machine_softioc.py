@@ -14,7 +14,7 @@ import sys
 
 import pytest
 from extras_helpers import require_extra
-from ioc_helpers import _with_pv, caget, caput, client_config
+from ioc_helpers import _with_pv, caget, caput, client_config, no_beam, settled
 
 require_extra("softioc", "softioc")
 
@@ -40,11 +40,13 @@ def test_beam_state_records_raise_a_major_alarm_without_beam(softioc):
     assert [_severity(pv) for pv in pvs] == [NO_ALARM, NO_ALARM]
     caput(FAULT + "NO_BEAM", 1)
     try:
-        states = [_with_pv(pv, lambda p: p.get(use_monitor=False, as_string=True)) for pv in pvs]
+        states = settled(
+            lambda: [_with_pv(pv, lambda p: p.get(use_monitor=False, as_string=True)) for pv in pvs], ["0 Hz", "NOT OK"]
+        )
         assert states == ["0 Hz", "NOT OK"] and [_severity(pv) for pv in pvs] == [MAJOR, MAJOR]
     finally:
         caput(FAULT + "NO_BEAM", 0)
-    assert [_severity(pv) for pv in pvs] == [NO_ALARM, NO_ALARM]
+    assert settled(lambda: [_severity(pv) for pv in pvs], [NO_ALARM, NO_ALARM]) == [NO_ALARM, NO_ALARM]
 
 
 def _scan(wire) -> None:
@@ -56,12 +58,9 @@ def _scan(wire) -> None:
 
 def test_a_wire_scan_without_beam_serves_invalid_sizes(softioc):
     wire = client_config(softioc).diagnostics["WS02"]
-    caput(FAULT + "NO_BEAM", 1)
-    try:
+    with no_beam(client_config(softioc)):
         _scan(wire)
         assert _severity(wire.x_rms_pv) == INVALID and _severity(wire.y_rms_pv) == INVALID
-    finally:
-        caput(FAULT + "NO_BEAM", 0)
     _scan(wire)
     assert _severity(wire.x_rms_pv) == NO_ALARM and caget(wire.x_rms_pv) > 0
 
