@@ -8,6 +8,7 @@ gain) reuses that one factorisation.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -165,6 +166,13 @@ class ExactGPState:
         V = self.whiten(A)
         var = (self.prior_variance(A) - (V * V).sum(-2)).clamp_min(1e-12 * self.outputscale)
         return mean, var
+
+    def log_marginal_likelihood(self) -> float:
+        """The log density of the training targets under the GP (standardised units): ``-1/2 (y - m)^T alpha
+        - sum log diag(chol) - n/2 log(2 pi)`` from the stored factor (the evidence of these hyperparameters;
+        gpytorch's ``ExactMarginalLogLikelihood`` is this divided by ``n``, without the priors)."""
+        fit = 0.5 * float((self.y - self.mean) @ self.alpha)
+        return -fit - float(torch.log(self.chol.diagonal()).sum()) - 0.5 * self.n * math.log(2 * math.pi)
 
     def loo_log_density(self) -> Tensor:
         """The leave-one-out predictive log density ``(n,)`` of each training target, in standardised units.

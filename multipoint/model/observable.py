@@ -28,6 +28,9 @@ from multipoint.model.gp_state import ExactGPState
 from multipoint.model.model_config import ModelConfig
 from multipoint.model.structures import MeasurementStructure, structure_class
 
+RUNNER_UP_PREFIX = "runner_up."
+"""Prefix of the runner-up's raw hyperparameters in :attr:`ObservableModel.warm_start` (a fit ignores them)."""
+
 FIT_SEED_STRIDE = 7919
 """Observable ``j``'s fit at model seed ``s`` draws its restarts with seed ``s * FIT_SEED_STRIDE + j`` (a prime
 larger than any observable count, so no two (seed, observable) pairs share a stream)."""
@@ -53,6 +56,9 @@ class ObservableModel:
         states: after :meth:`fit`, the frozen GP of each observable (:class:`ExactGPState`).
         fit_report: after :meth:`fit`, how each observable's hyperparameter fit went (:class:`FitReport`).
         warm_start: raw hyperparameters per observable that the next fit starts from (the last fit's).
+        runner_up: per observable, the raw hyperparameters of the fit its latest restart discarded (``None``
+            where none has been made): a second mode of the marginal likelihood, see :meth:`runner_up_model`. They
+            travel in :attr:`warm_start` too (names prefixed ``RUNNER_UP_PREFIX``), so a resumed run has them.
     """
 
     def __init__(
@@ -98,6 +104,7 @@ class ObservableModel:
             self.relative_noise = rel
         self.gpytorch_models: list = []
         self.warm_start: list[dict[str, list]] | None = None
+        self.runner_up: list[dict[str, list] | None] = [None] * m
 
     @property
     def device(self) -> torch.device:
@@ -138,6 +145,9 @@ class ObservableModel:
             elif rel is not None:  # first pass: the noise of each point from its measured value
                 noise_var = self._relative_variance(y, rel, y_std)
             init = self.warm_start[j] if self.warm_start and len(self.warm_start) == self.m else None
+            if init is not None and self.runner_up[j] is None:  # a resumed run: the recorded runner-up
+                kept = {k[len(RUNNER_UP_PREFIX) :]: v for k, v in init.items() if k.startswith(RUNNER_UP_PREFIX)}
+                self.runner_up[j] = kept or None
             structure = self.structures[j]
             n = X.shape[0]
             restart = (
@@ -168,6 +178,8 @@ class ObservableModel:
                 better = map_objective(fresh) > map_objective(gp)
                 outcome.kept, fresh_outcome.kept = not better, better
                 outcomes.append(fresh_outcome)
+                loser = gp if better else fresh
+                self.runner_up[j] = {n_: p.detach().tolist() for n_, p in loser.named_parameters()}
                 if better:
                     gp = fresh
             if rel is not None:
@@ -193,7 +205,11 @@ class ObservableModel:
             states.append(freeze(gp, structure, U, ys, y_mean, y_std, noise_var, rel, self.config.min_noise_std**2))
         self.states, self.gpytorch_models, self.fit_report = states, models, reports
         if self.config.warm_start:
-            self.warm_start = [{n: p.detach().tolist() for n, p in gp.named_parameters()} for gp in models]
+            self.warm_start = [
+                {n: p.detach().tolist() for n, p in gp.named_parameters()}
+                | {RUNNER_UP_PREFIX + n: v for n, v in (r or {}).items()}
+                for gp, r in zip(models, self.runner_up)
+            ]
         return self
 
     def with_scaled_lengthscales(self, control_factor: float, measurement_factor: float = 1.0) -> "ObservableModel":
@@ -229,6 +245,39 @@ class ObservableModel:
         ]
         copy.gpytorch_models, copy.warm_start = [], None  # the copy is frozen algebra only: never refitted
         return copy
+
+    def runner_up_model(self) -> tuple["ObservableModel", float] | None:
+        """The model with the hyperparameters of its latest restarts' discarded fits, conditioned on the current
+        data, and how much less likely the data are under it: ``(model, gap)``, ``gap`` the sum over the
+        observables of the log marginal likelihood of this model minus that of the runner-up (nats; negative if
+        the runner-up now explains the data better). ``None`` before a restart has been discarded.
+
+        A restart from the priors (``ModelConfig.restart_every``) can find a second mode of the marginal
+        likelihood: with few data, a line that moves with the controls is explained as well by a short control
+        lengthscale as by a short measurement one. The fitted model is the better mode at the restart; the
+        other is a model the data did not rule out. An observable without a runner-up keeps its own state;
+        one with a learned noise takes the runner-up's noise, a known noise stays the current data's.
+        """
+        self._require_fit()
+        if all(r is None for r in self.runner_up):
+            return None
+        states, gap = [], 0.0
+        for j, (s, r) in enumerate(zip(self.states, self.runner_up)):
+            if r is None:
+                states.append(s)
+                continue
+            noise_var = None if self.noise_mode == "learned" else s.train_noise
+            gp, _ = fit_gp(s.U, s.y, self.structures[j], self.config, noise_var, seed=0, init=r, optimise=False)
+            alt = freeze(
+                gp, self.structures[j], s.U, s.y, s.y_mean, s.y_std, noise_var, s.relative_noise, s.noise_floor
+            )
+            gap += s.log_marginal_likelihood() - alt.log_marginal_likelihood()
+            states.append(alt)
+        copy = object.__new__(ObservableModel)
+        copy.__dict__.update(self.__dict__)
+        copy.states = states
+        copy.gpytorch_models, copy.warm_start, copy.runner_up = [], None, [None] * self.m  # frozen algebra only
+        return copy, gap
 
     def loo_log_density(self) -> float:
         """The leave-one-out log predictive density of the data, summed over the observables' training points

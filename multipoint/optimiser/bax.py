@@ -86,6 +86,14 @@ class BAXConfig(StrictConfig):
         "mean +- 2 std). A stationary kernel blurs a feature that moves with the controls, and the model's "
         "own spread does not see that bias",
     )
+    interval_runner_up_gap: float | None = Field(
+        3.0,
+        ge=0.0,
+        description="the runner-up mode of the model's fit (the fit its latest restart from the priors "
+        "discarded, ObservableModel.runner_up_model) joins the interval's mixture while the data are at most "
+        "this many nats less likely under it than under the model (None: never). With few data the marginal "
+        "likelihood can have two modes of nearly equal height that predict different objectives",
+    )
     explore_every: int = Field(
         0,
         ge=0,
@@ -565,33 +573,52 @@ class MultipointBAX:
     def _robust_interval(
         self, vo: VirtualObjective, at: Tensor, mean: float, std: float, n_samples: int, seed: int
     ) -> tuple[tuple[float, float], list[dict]]:
-        """The estimate's interval at controls ``at (1, dc)``, and the rougher alternatives' statistics.
+        """The estimate's interval at controls ``at (1, dc)``, and the alternatives' statistics.
 
-        The members are the model (the objective's ``mean`` and ``std`` over its samples) and each rougher
+        The members are the model (the objective's ``mean`` and ``std`` over its samples), each rougher
         alternative (``config.interval_roughness``): the fitted model with its control lengthscales scaled by
         the factor, conditioned on the same data
-        (:meth:`~multipoint.model.observable.ObservableModel.with_scaled_lengthscales`), its ``n_samples``
-        posterior samples drawn with the seed of the estimate's own (``seed``: the same random numbers, so the
-        members differ by their smoothness, not by Monte Carlo noise). The interval is the mean +- 2 std of their
-        equal-weight mixture: mean ``M = avg m_i``, variance ``avg s_i^2 + avg (m_i - M)^2``. A member whose
-        procedure succeeds on fewer than two samples is left out; NaN bounds: no member is left.
+        (:meth:`~multipoint.model.observable.ObservableModel.with_scaled_lengthscales`), and the runner-up mode
+        of the fit (:meth:`~multipoint.model.observable.ObservableModel.runner_up_model`) with its own rougher
+        copies while the data are at most ``config.interval_runner_up_gap`` nats less likely under it. Each
+        draws ``n_samples`` posterior samples with the seed of the estimate's own (``seed``: the same random
+        numbers, so the members differ by their hyperparameters, not by Monte Carlo noise). The interval is the
+        mean +- 2 std of their equal-weight mixture: mean ``M = avg m_i``, variance ``avg s_i^2 + avg (m_i -
+        M)^2``. A member whose procedure succeeds on fewer than two samples is left out; NaN bounds: no member
+        is left. A runner-up beyond the gap is listed with its gap alone (``pooled`` False, no samples drawn,
+        ``mean`` and ``std`` None), so a record shows how far it was.
         """
         stats = [(mean, std)] if math.isfinite(mean) and math.isfinite(std) else []
+        alternatives: list[tuple[ObservableModel, dict]] = [
+            (self.model.with_scaled_lengthscales(f), dict(kind="rougher", factor=f, gap=None, pooled=True))
+            for f in self.config.interval_roughness
+        ]
+        max_gap = self.config.interval_runner_up_gap
+        runner_up = self.model.runner_up_model() if max_gap is not None else None
+        if runner_up is not None and max_gap is not None:
+            alt, gap = runner_up
+            pooled = gap <= max_gap
+            alternatives.append((alt, dict(kind="runner-up", factor=None, gap=gap, pooled=pooled)))
+            # the other mode gets the same rougher copies as the model: a runner-up that agrees with the model
+            # then leaves the mixture as it was, rather than diluting the rougher copies' share
+            alternatives += [
+                (alt.with_scaled_lengthscales(f), dict(kind="runner-up rougher", factor=f, gap=gap, pooled=True))
+                for f in (self.config.interval_roughness if pooled else [])
+            ]
         members = []
-        for factor in self.config.interval_roughness:
-            rough = PathwiseSamples(
-                self.model.with_scaled_lengthscales(factor),
-                n_samples,
-                self.config.n_features,
-                seed=seed,
-                grid_precision=self.config.grid_precision,
+        for model, member in alternatives:
+            if not member["pooled"]:  # listed with its gap, not drawn: a record shows how far it was, for free
+                members.append(dict(member, mean=None, std=None, n_valid=0))
+                continue
+            samples = PathwiseSamples(
+                model, n_samples, self.config.n_features, seed=seed, grid_precision=self.config.grid_precision
             )
             with torch.no_grad():
-                vals = vo.evaluate(self._as_measured(rough), at)[:, 0].cpu()
+                vals = vo.evaluate(self._as_measured(samples), at)[:, 0].cpu()
             ok = vals[torch.isfinite(vals)]
             m = float(ok.mean()) if ok.numel() else math.nan
             s = float(ok.std()) if ok.numel() > 1 else math.nan
-            members.append(dict(factor=factor, mean=m, std=s, n_valid=int(ok.numel())))
+            members.append(dict(member, mean=m, std=s, n_valid=int(ok.numel())))
             if math.isfinite(m) and math.isfinite(s):
                 stats.append((m, s))
         if not stats:

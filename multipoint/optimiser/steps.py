@@ -35,11 +35,15 @@ class Estimate:
             candidate"`` (the minimiser's candidate defined on the most samples) or ``"none defined"`` (no
             candidate is defined on any sample: ``argmin``, with NaN statistics).
         interval: ``(lo, hi)`` the reported interval of the objective at ``controls``: the mean +- 2 std of the
-            equal-weight mixture of the model (``objective_mean``, ``objective_std``) and its rougher alternatives
-            (``BAXConfig.interval_roughness``); ``None`` where it was not computed (the model's own mean +- 2 std
-            stands for it).
-        interval_members: per alternative, ``{"factor", "mean", "std", "n_valid"}`` (its control-lengthscale
-            factor and the objective's statistics over its samples).
+            equal-weight mixture of the model (``objective_mean``, ``objective_std``), its rougher alternatives
+            (``BAXConfig.interval_roughness``) and the runner-up mode of its fit while the data allow it
+            (``BAXConfig.interval_runner_up_gap``); ``None`` where it was not computed (the model's own mean +- 2
+            std stands for it).
+        interval_members: per alternative, ``{"kind", "factor", "gap", "pooled", "mean", "std", "n_valid"}``:
+            ``kind`` ``"rougher"`` (``factor``: its control-lengthscale factor), ``"runner-up"`` (``gap``: the
+            nats by which the data prefer the model to it) or ``"runner-up rougher"`` (the runner-up's copy by
+            ``factor``), whether it is in the interval's mixture, and the objective's statistics over its
+            samples (``None`` for a runner-up beyond the gap: not drawn).
     """
 
     controls: Tensor
