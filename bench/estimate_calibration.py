@@ -170,6 +170,10 @@ def score(
     interval = getattr(est, "interval", None)
     if interval is not None:
         row["interval"] = list(interval)
+        row["interval_members"] = [
+            {k: (v if not isinstance(v, float) or math.isfinite(v) else None) for k, v in m.items()}
+            for m in (getattr(est, "interval_members", None) or [])
+        ]
     named = {("fresh" if c == 1.0 else f"fresh_x{c:g}"): v for c, v in fresh.items()} | rough
     for key, v in named.items():
         ok = v[torch.isfinite(v)]
@@ -268,6 +272,25 @@ def run_one(
     )
 
 
+def replay_fits(bax, X, Y) -> None:
+    """Give ``bax`` the measurements ``X (n, d)``, ``Y (n, m)`` through the fits a run's chain of warm starts
+    ends with: a cold fit ``restart_every`` measurements before the last restart (the largest multiple of
+    ``ModelConfig.restart_every`` up to ``min(n, restart_until)``), the warm fit with that restart (which keeps
+    the runner-up mode, ``ObservableModel.runner_up_model``), and observes the rest (the estimate fits them
+    warm). One cold fit where no restart applies."""
+    cfg, n = bax.config.model, X.shape[0]
+    every = cfg.restart_every
+    last = (min(n, cfg.restart_until) // every) * every if every and cfg.warm_start else 0
+    if last - every >= 2:
+        bax.observe(X[: last - every], Y[: last - every])
+        bax.fit()
+        bax.observe(X[last - every : last], Y[last - every : last])
+        bax.fit()
+        X, Y = X[last:], Y[last:]
+    if X.shape[0]:
+        bax.observe(X, Y)
+
+
 def replay_one(
     run: dict,
     at: list[int],
@@ -278,10 +301,11 @@ def replay_one(
 ) -> dict:
     """A recorded ``bench/paper.py`` BAX run, its estimate remade at each measurement count in ``at``.
 
-    The model is fitted to the run's first ``n`` measurements (one cold fit, not the run's chain of warm starts)
-    and takes over the minimisers the run's estimates found before ``n``, so the recommended controls average
-    them as the run's did; the estimate is then made as the run would have made it there (the estimate never
-    feeds a suggestion, so the measurements are the ones the run made). No prediction errors (``z_pred``).
+    The model is fitted to the run's first ``n`` measurements as :func:`replay_fits` says (the last restart of
+    the run's chain of warm starts, then a warm fit) and takes over the minimisers the run's estimates found
+    before ``n``, so the recommended controls average them as the run's did; the estimate is then made as the
+    run would have made it there (the estimate never feeds a suggestion, so the measurements are the ones the
+    run made). No prediction errors (``z_pred``).
     ``model``: other ``ModelConfig`` fields for the refits (an ablation on the same measurements).
     """
     from multipoint.optimiser.bax import MultipointBAX
@@ -295,7 +319,7 @@ def replay_one(
             if n > X.shape[0]:
                 continue
             bax = MultipointBAX.for_problem(problem, bax_config(spec))
-            bax.observe(X[:n], Y[:n])
+            replay_fits(bax, X[:n], Y[:n])
             argmins = run.get("estimate_argmin") or run["estimate_controls"]
             bax.restore_argmins([(m, torch.tensor(a)) for m, a in zip(run["measurements"], argmins) if m < n])
             rows.append(score(bax, problem, bax.estimate(), n, fresh_samples, inflate, [], shorten))

@@ -5,8 +5,9 @@
 
 Each configuration (problem, control count, ``n``, threads) runs in a fresh child process, so that its
 peak memory is its own and its thread count is set before torch does any work. A child measures ``n``
-uniform random joint points of the problem (the emittance problems at 10% beam-size noise), makes one
-model-based step (the first fit is cold; not counted), then ``--repeats`` *warm* steps that each add one
+uniform random joint points of the problem (the emittance problems at 10% beam-size noise), fitted as a run's
+chain of warm starts ends (``estimate_calibration.replay_fits``: a cold fit, the last restart from the priors,
+then the rest), makes one model-based step (not counted), then ``--repeats`` *warm* steps that each add one
 measurement, refit from the previous fit (as in a run), draw the samples, run the virtual objective and
 optimise the EIG, followed by the estimate a run loop computes after each step; then ``--cold`` *cold*
 steps whose fit starts from the priors' modes (what a resumed run without a warm start, or a restart, pays).
@@ -91,7 +92,12 @@ def time_configuration(
         X = problem.domain.random(k, generator=gen)
         bax.observe(X, problem.measure(X).values)
 
-    add(n)
+    # the fits a run makes on its way to n measurements end with the last restart from the priors, whose
+    # discarded fit the estimate's interval may pool (its runner-up mode): the warm steps below carry it as a run's do
+    from estimate_calibration import replay_fits
+
+    X = problem.domain.random(n, generator=gen)
+    replay_fits(bax, X, problem.measure(X).values)
     rss_setup = _rss_mb()
     t0 = time.perf_counter()
     bax.suggest()  # first-call allocations, imports, and the first (cold) fit
