@@ -606,7 +606,7 @@ class MultipointBAX:
         mean +- 2 std of their equal-weight mixture: mean ``M = avg m_i``, variance ``avg s_i^2 + avg (m_i -
         M)^2``. A member whose procedure succeeds on fewer than two samples is left out; NaN bounds: no member
         is left. A runner-up beyond the gap is listed with its gap alone (``pooled`` False, no samples drawn,
-        ``mean`` and ``std`` None), so a record shows how far it was.
+        ``mean`` and ``std`` None), so the estimate says how far it was.
         """
         stats = [(mean, std)] if math.isfinite(mean) and math.isfinite(std) else []
         alternatives: list[tuple[ObservableModel, dict]] = [
@@ -627,7 +627,7 @@ class MultipointBAX:
             ]
         members = []
         for model, member in alternatives:
-            if not member["pooled"]:  # listed with its gap, not drawn: a record shows how far it was, for free
+            if not member["pooled"]:  # listed with its gap, not drawn (free)
                 members.append(dict(member, mean=None, std=None, n_valid=0))
                 continue
             samples = PathwiseSamples(
