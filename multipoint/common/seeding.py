@@ -42,7 +42,6 @@ class SeedStream(IntEnum):
     ESTIMATE_CANDIDATES = 6  # the estimate's candidates when it draws samples of its own
     ESTIMATE_SAMPLES = 7  # the estimate's own posterior samples (BAXConfig.estimate_samples)
     EXPLORATION = 8  # which control an exploration step redraws, and where (BAXConfig.explore_every)
-    ROUGH_PATH_SAMPLES = 9  # the extra samples of the rougher model for execution paths (BAXConfig.rough_paths)
 
 
 MEASUREMENT_NOISE_SALT = 17  # keeps simulated measurement noise apart from the optimiser's own draws

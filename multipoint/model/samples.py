@@ -18,7 +18,7 @@ Both are function batches in the sense of :mod:`multipoint.contract.virtual`: ``
 
 from __future__ import annotations
 
-from typing import Literal, Sequence
+from typing import Literal
 
 import torch
 from torch import Tensor
@@ -125,36 +125,3 @@ class PosteriorMean:
         if out.shape[0] == 1 and self.n_samples > 1:
             out = out.expand(self.n_samples, -1, -1)
         return out
-
-
-class SampleMixture:
-    """The samples of several function batches stacked along the sample axis: ``S = sum`` of their ``S_i``.
-
-    A point batch ``(S, n, d)`` or control batch ``(S, C, dc)`` is split along the sample axis in the parts'
-    order; a shared ``(1, ...)`` batch goes to every part. The parts need ``__call__`` and ``scan_grid`` of
-    :class:`PathwiseSamples` and the same domain.
-    """
-
-    def __init__(self, parts: Sequence[PathwiseSamples]):
-        if not parts:
-            raise ValueError("SampleMixture: no parts")
-        self.parts = list(parts)
-        self.domain = parts[0].domain
-        self.device = parts[0].device
-        self.sizes = [p.n_samples for p in parts]
-        self.n_samples = sum(self.sizes)
-
-    def _split(self, batch: Tensor) -> list[Tensor]:
-        if batch.shape[0] == 1:
-            return [batch] * len(self.parts)
-        if batch.shape[0] != self.n_samples:
-            raise ValueError(f"batch: {batch.shape[0]} along the sample axis, expected 1 or {self.n_samples}")
-        return list(torch.split(batch, self.sizes, 0))
-
-    def __call__(self, X: Tensor) -> Tensor:
-        """Values ``(S, n, m)`` at joint points ``X (S, n, d)`` or ``(1, n, d)``."""
-        return torch.cat([p(x) for p, x in zip(self.parts, self._split(X))], 0)
-
-    def scan_grid(self, controls: Tensor, settings: Tensor) -> Tensor:
-        """Values ``(S, C, M, m)`` on controls ``(S or 1, C, dc)`` times settings ``(M, dm)``."""
-        return torch.cat([p.scan_grid(c, settings) for p, c in zip(self.parts, self._split(controls))], 0)

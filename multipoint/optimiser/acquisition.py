@@ -55,14 +55,6 @@ class AcquisitionConfig(StrictConfig):
     radius: float = Field(0.05, gt=0, le=0.5)
     max_step: float = Field(0.25, gt=0, le=1.0, description="the quadratic refinement's largest step (unit cube)")
     include_path_points: bool = True
-    candidates: Literal["joint", "paths"] = Field(
-        "joint",
-        description="'joint': Sobol candidates over the joint domain (and the path points), refined; 'paths': "
-        "the execution paths' own points alone, unrefined: every measurement is a point of some sample's scan "
-        "at its minimiser (the joint domain where no path is given). With a long lengthscale the EIG over the "
-        "joint domain favours a control's bounds (where a near-linear trend is learned best), and the curvature "
-        "near the minimisers is never measured",
-    )
     jitter: float = Field(1e-6, gt=0)
 
 
@@ -173,18 +165,6 @@ def optimize_acquisition(
     """
     cfg = config or AcquisitionConfig()
     device = acq.model.device if isinstance(acq, ModelAcquisition) else None  # the model's, if it has one
-    if (
-        cfg.candidates == "paths"
-        and fixed_controls is None
-        and extra_candidates is not None
-        and extra_candidates.numel()
-    ):
-        cand = extra_candidates.reshape(-1, domain.d).clamp(domain.bounds[0], domain.bounds[1])
-        with torch.no_grad():
-            vals = acq(cand)
-        vals = torch.where(torch.isfinite(vals), vals, torch.full_like(vals, -float("inf")))
-        i = int(vals.argmax())
-        return AcquisitionResult(cand[i : i + 1].detach(), float(vals[i]))
     cand = domain.sobol(cfg.n_candidates, seed=seed).to(device)
     if extra_candidates is not None and extra_candidates.numel():
         cand = torch.cat([cand, extra_candidates.reshape(-1, domain.d).clamp(domain.bounds[0], domain.bounds[1])])

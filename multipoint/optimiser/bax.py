@@ -38,7 +38,7 @@ from multipoint.contract.virtual import (
 )
 from multipoint.model.feasibility import FeasibilityConfig, FeasibilityModel
 from multipoint.model.observable import ModelConfig, ObservableModel
-from multipoint.model.samples import PathwiseSamples, PosteriorMean, SampleMixture
+from multipoint.model.samples import PathwiseSamples, PosteriorMean
 from multipoint.optimiser.acquisition import AcquisitionConfig, PathEIG, PredictiveEntropy, optimize_acquisition
 from multipoint.optimiser.loop import run_loop
 from multipoint.optimiser.steps import Estimate, RunResult, StepInfo
@@ -94,15 +94,6 @@ class BAXConfig(StrictConfig):
         "this many nats less likely under it than under the model (None: never). With few data the marginal "
         "likelihood can have two modes of nearly equal height that predict different objectives",
     )
-    rough_paths: int = Field(
-        0,
-        ge=0,
-        description="extra posterior samples, drawn from the fitted model with its control lengthscales scaled "
-        "by rough_paths_factor, whose minimisers' execution paths join the acquisition's (0: none; the "
-        "estimate does not use them). A long fitted lengthscale makes every sample near-linear in a weak "
-        "control, so every sample's minimiser sits at one bound and the acquisition measures only there",
-    )
-    rough_paths_factor: float = Field(0.25, gt=0.0, lt=1.0, description="control-lengthscale factor of rough_paths")
     explore_every: int = Field(
         0,
         ge=0,
@@ -203,7 +194,6 @@ class MultipointBAX:
         self._fitted_n = -1
         self._samples: PathwiseSamples | None = None
         self._functions: FunctionBatch | None = None  # the samples as the virtual objective sees them
-        self._path_functions: FunctionBatch | None = None  # with the rough_paths samples: the acquisition's
         # (measurements, (dc,) minimiser) of every estimate so far: what the recommended controls average
         self.argmin_history: list[tuple[int, Tensor]] = []
 
@@ -305,16 +295,6 @@ class MultipointBAX:
                 grid_precision=self.config.grid_precision,
             )
             self._functions = self._as_measured(self._samples)
-            self._path_functions = self._functions
-            if self.config.rough_paths:
-                rough = PathwiseSamples(
-                    self.model.with_scaled_lengthscales(self.config.rough_paths_factor),
-                    self.config.rough_paths,
-                    self.config.n_features,
-                    seed=self._step_seed(SeedStream.ROUGH_PATH_SAMPLES),
-                    grid_precision=self.config.grid_precision,
-                )
-                self._path_functions = self._as_measured(SampleMixture([self._samples, rough]))
             self._fitted_n = self.n_observations
         return self.model
 
@@ -392,11 +372,11 @@ class MultipointBAX:
         samples = self.samples
         t["sampling"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        assert self._path_functions is not None
+        assert self._functions is not None
         ex = self.virtual_objective.execute(
-            self._path_functions, self.domain, seed=self._step_seed(SeedStream.VIRTUAL_CANDIDATES)
+            self._functions, self.domain, seed=self._step_seed(SeedStream.VIRTUAL_CANDIDATES)
         )
-        ex.validate(samples.n_samples + self.config.rough_paths, self.domain, len(self.observable_names))
+        ex.validate(samples.n_samples, self.domain, len(self.observable_names))
         t["virtual_objective"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         ok = torch.isfinite(ex.best_values) & torch.isfinite(ex.path_x).all(-1).all(-1)
@@ -449,7 +429,7 @@ class MultipointBAX:
             p_success,
             feas.describe_fit(),
             ex.failure_counts(),
-            samples.n_samples + self.config.rough_paths,
+            samples.n_samples,
         )
         return point
 

@@ -118,22 +118,6 @@ def test_fixed_controls_optimise_the_measurement_setting_alone():
         optimize_acquisition(acq, dom, fixed_controls=torch.tensor([1.5]))
 
 
-def test_path_candidates_measure_the_best_point_of_the_paths_themselves():
-    dom, model, paths, X = hand_model()
-    acq = PathEIG(model, paths)
-    res = optimize_acquisition(acq, dom, AcquisitionConfig(candidates="paths"), extra_candidates=paths, seed=0)
-    flat = paths.reshape(-1, 2)
-    values = acq(flat)
-    # exactly one of the path points (no refinement), the one of most EIG among them
-    assert torch.equal(res.point[0], flat[int(values.argmax())]) and res.value == float(values.max())
-    joint = optimize_acquisition(acq, dom, AcquisitionConfig(n_candidates=128), extra_candidates=paths, seed=0)
-    assert joint.value >= res.value  # the joint domain holds the paths
-    # without paths (the entropy fallback) the joint domain is searched as before
-    alone = optimize_acquisition(acq, dom, AcquisitionConfig(candidates="paths", n_candidates=128), seed=0)
-    free = optimize_acquisition(acq, dom, AcquisitionConfig(n_candidates=128), seed=0)
-    assert torch.equal(alone.point, free.point)
-
-
 def test_bad_paths():
     dom, model, paths, X = hand_model()
     with pytest.raises(ValueError, match=r"path_x: shape \(4, 2\), expected \(K >= 1, N, 2\)"):

@@ -148,23 +148,3 @@ def test_scan_evaluator_interpolation_matches_exact_evaluation():
         - ScanEvaluator(f, dom, controls, None).values(q - eps)[..., 0]
     ) / (2 * eps)
     assert ((qq.grad - fd).abs() / fd.abs().mean()).max() < 0.05
-
-
-def test_a_sample_mixture_is_its_parts_stacked_along_the_sample_axis():
-    from multipoint.model.samples import SampleMixture
-
-    dom, model = fitted()
-    a = PathwiseSamples(model, n_samples=3, n_features=128, seed=1)
-    b = PathwiseSamples(model.with_scaled_lengthscales(0.5), n_samples=2, n_features=128, seed=2)
-    mix = SampleMixture([a, b])
-    assert mix.n_samples == 5
-    X = dom.sobol(6, seed=3)
-    per_sample = X.expand(5, -1, -1) + 0.01 * torch.arange(5, dtype=torch.float64).reshape(5, 1, 1)
-    torch.testing.assert_close(mix(per_sample), torch.cat([a(per_sample[:3]), b(per_sample[3:])]), rtol=0, atol=0)
-    torch.testing.assert_close(mix(X[None]), torch.cat([a(X[None]), b(X[None])]), rtol=0, atol=0)
-    controls = dom.sobol_controls(4, seed=4).expand(5, -1, -1)
-    settings = torch.linspace(-2, 2, 5, dtype=torch.float64).unsqueeze(-1)
-    expected = torch.cat([a.scan_grid(controls[:3], settings), b.scan_grid(controls[3:], settings)])
-    torch.testing.assert_close(mix.scan_grid(controls, settings), expected, rtol=0, atol=0)
-    with pytest.raises(ValueError, match="4 along the sample axis, expected 1 or 5"):
-        mix(X.expand(4, -1, -1))
