@@ -514,7 +514,9 @@ def _print_estimate(problem, est) -> None:
         f"samples (posterior mean: {show.format(est.objective_at_mean, digits=6)})"
     )
     if est.interval is not None:
-        print(f"interval: {show.format_interval(est.interval)} (the model pooled with its rougher alternatives)")
+        pooled = [m["kind"] for m in est.interval_members or [] if m["pooled"]]
+        also = " and its fit's runner-up mode" if "runner-up" in pooled else ""
+        print(f"interval: {show.format_interval(est.interval)} (the model pooled with its rougher alternatives{also})")
     if caps.true_objective and caps.optimum is not None:
         true = float(problem.true_objective(est.controls.unsqueeze(0))[0])
         print(

@@ -318,7 +318,8 @@ class EstimateLine(RecordLine):
             instead of the average, if anything (see :class:`multipoint.optimiser.steps.Estimate`); both ``None`` in
             records older than them.
         interval: ``[lo, hi]`` the reported interval of the objective at ``controls`` (mean +- 2 std of the
-            model pooled with its rougher alternatives, ``BAXConfig.interval_roughness``); ``None`` in records
+            model pooled with its rougher alternatives, ``BAXConfig.interval_roughness``, and its fit's runner-up
+            mode, ``interval_runner_up_gap``); ``None`` in records
             older than it, or a bound ``None`` where no member was defined.
     """
 

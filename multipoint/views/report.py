@@ -417,7 +417,8 @@ def summary_markdown(data: RunData, feasibility_figure: bool = False) -> str:
             lines += [
                 "",
                 f"Reported interval: {show.format_interval((_num(interval[0]), _num(interval[1])), 6)}, mean ± 2 "
-                'std of the model pooled with its rougher alternatives (docs/concepts.md, "What the reported '
+                "std of the model pooled with its rougher alternatives and, while the data allow it, its fit's "
+                'runner-up mode (docs/concepts.md, "What the reported '
                 'interval means").',
             ]
         true = data.true_objectives()

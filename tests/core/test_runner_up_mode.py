@@ -148,3 +148,13 @@ def test_the_runner_up_travels_with_the_warm_start_so_a_resumed_run_has_it():
     (a, gap_a), (b, gap_b) = model.runner_up_model(), resumed.runner_up_model()
     torch.testing.assert_close(a.states[0].lengthscale, b.states[0].lengthscale, rtol=0, atol=0)
     assert gap_a == gap_b
+
+
+def test_the_console_says_when_the_runner_up_is_in_the_interval(capsys):
+    from multipoint.cli.main import _print_estimate
+
+    for gap, said in ((math.inf, True), (None, False)):
+        bax, est = _estimate(gap)
+        _print_estimate(Smooth(1.0, 0.3), est)
+        line = [x for x in capsys.readouterr().out.splitlines() if x.startswith("interval:")][0]
+        assert ("and its fit's runner-up mode" in line) == said, line
