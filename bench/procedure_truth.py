@@ -2,7 +2,8 @@
 
 The virtual objective of an emittance problem (the adaptive quad scan and its fit) run on the problem's
 noise-free beam sizes is the value the optimiser can learn at best: its **procedure truth**. On
-``emittance-lcls-sim`` it is the benchmark's truth (the simulator's emittance is that fit's exactly); on
+``emittance-lcls-sim`` it is the benchmark's truth (the simulator's emittance and that fit agree to 0.1%: the
+test's oracle); on
 ``emittance-lcls-nn`` the benchmark's truth is another procedure on the surrogate (a fixed dense scan and its
 fit), and the two differ by 1-3% near the optimum. For each recorded BAX run (``bench/paper.py`` outputs), this
 script evaluates the procedure truth at every recommended controls, divides by the procedure's own optimum, and
