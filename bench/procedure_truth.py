@@ -11,7 +11,9 @@ counts what the paper tables count by both truths: the measurements from which t
 ``--tol``, the seeds that never do, and the seeds within it at ``--at``.
 
 The procedure's optimum: the virtual objective's own minimiser on the noise-free sizes (``execute``, as on a
-posterior sample), then the best of a 7^3 grid spanning +-8% of the box around it.
+posterior sample), then the best of a 7^3 grid spanning +-8% of the box around it. (A LUME network's problem
+defines its truth by the machine-side adaptive scan on noise-free sizes, ``nn_truth.adaptive_truth_minimum``;
+this is the optimiser's own imitation of that scan, the one its posterior samples run.)
 
     python bench/procedure_truth.py --record FILE.json [FILE2.json ...] [--tol 0.05] [--at 150 200] [--out F.md]
 """
