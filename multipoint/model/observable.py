@@ -227,23 +227,30 @@ class ObservableModel:
             if not factor > 0:
                 raise ValueError(f"{name}={factor}: expected a positive lengthscale factor")
         dims = list(self.domain.control_index)
+        return self._frozen_with(
+            [
+                ExactGPState.from_structure(
+                    s.structure.with_scaled_lengthscales(control_factor, measurement_factor, dims),
+                    s.train_noise,
+                    s.mean,
+                    s.U,
+                    s.y,
+                    s.y_mean,
+                    s.y_std,
+                    s.relative_noise,
+                    s.noise_floor,
+                )
+                for s in self.states
+            ]
+        )
+
+    def _frozen_with(self, states: list[ExactGPState]) -> "ObservableModel":
+        """A copy of this model with other frozen ``states``: algebra only, never refitted (no gpytorch models,
+        warm start or runner-up)."""
         copy = object.__new__(ObservableModel)
         copy.__dict__.update(self.__dict__)
-        copy.states = [
-            ExactGPState.from_structure(
-                s.structure.with_scaled_lengthscales(control_factor, measurement_factor, dims),
-                s.train_noise,
-                s.mean,
-                s.U,
-                s.y,
-                s.y_mean,
-                s.y_std,
-                s.relative_noise,
-                s.noise_floor,
-            )
-            for s in self.states
-        ]
-        copy.gpytorch_models, copy.warm_start = [], None  # the copy is frozen algebra only: never refitted
+        copy.states = states
+        copy.gpytorch_models, copy.warm_start, copy.runner_up = [], None, [None] * self.m
         return copy
 
     def runner_up_model(self) -> tuple["ObservableModel", float] | None:
@@ -273,11 +280,7 @@ class ObservableModel:
             )
             gap += s.log_marginal_likelihood() - alt.log_marginal_likelihood()
             states.append(alt)
-        copy = object.__new__(ObservableModel)
-        copy.__dict__.update(self.__dict__)
-        copy.states = states
-        copy.gpytorch_models, copy.warm_start, copy.runner_up = [], None, [None] * self.m  # frozen algebra only
-        return copy, gap
+        return self._frozen_with(states), gap
 
     def loo_log_density(self) -> float:
         """The leave-one-out log predictive density of the data, summed over the observables' training points
