@@ -30,6 +30,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from estimate_calibration import noise_free, replay_fits, with_model  # noqa: E402
 from paper import RunSpec, bax_config, make_benchmark_problem, recorded_measurements  # noqa: E402
+from paper_outputs import print_and_save  # noqa: E402
 
 
 def as_observable(Y: torch.Tensor, recorded: str, observable: str | None) -> torch.Tensor:
@@ -167,12 +168,7 @@ def main(argv=None) -> int:
         for s in args.seeds
     ]
     text = markdown(rows)
-    print(text, end="")
-    if args.out:
-        with open(args.out, "w") as fh:
-            fh.write(text)
-        with open(os.path.splitext(args.out)[0] + ".json", "w") as fh:
-            json.dump(dict(settings=vars(args), rows=rows), fh)
+    print_and_save(text, args.out, vars(args), rows)
     return 0
 
 

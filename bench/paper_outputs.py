@@ -532,6 +532,17 @@ def write_outputs(
 PEER_RULES = {None: "mean prediction", "center": "solution centre"}
 
 
+def print_and_save(text: str, out: str | None, settings: dict, rows: list) -> None:
+    """Print a script's markdown ``text``; with ``out``, write it there and ``{settings, rows}`` as JSON beside it
+    (the same name, ``.json``)."""
+    print(text, end="")
+    if out:
+        with open(out, "w") as fh:
+            fh.write(text)
+        with open(os.path.splitext(out)[0] + ".json", "w") as fh:
+            json.dump(dict(settings=settings, rows=rows), fh)
+
+
 def truncated(run: dict, n: int) -> dict:
     """``run`` as if its budget had been ``n`` measurements: its curve up to ``n`` (its budget ``n``)."""
     keep = [i for i, m in enumerate(run["measurements"]) if m <= n]

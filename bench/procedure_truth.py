@@ -32,7 +32,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from estimate_calibration import noise_free  # noqa: E402
 from paper import RunSpec, make_benchmark_problem  # noqa: E402
-from paper_outputs import measurements_to, on_grid, quartiles  # noqa: E402
+from paper_outputs import measurements_to, on_grid, print_and_save, quartiles  # noqa: E402
 
 
 def procedure_optimum(problem) -> tuple[torch.Tensor, float]:
@@ -136,12 +136,7 @@ def main(argv=None) -> int:
         p.error(f"--record {args.record}: no BAX runs in these files")
     rows = judge(runs, args.tol, args.at)
     text = markdown(rows, args.tol, args.at)
-    print(text, end="")
-    if args.out:
-        with open(args.out, "w") as fh:
-            fh.write(text)
-        with open(os.path.splitext(args.out)[0] + ".json", "w") as fh:
-            json.dump(dict(settings=vars(args), rows=rows), fh)
+    print_and_save(text, args.out, vars(args), rows)
     return 0
 
 

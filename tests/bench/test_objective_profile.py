@@ -84,3 +84,21 @@ def test_an_unknown_control_or_count_is_refused():
         op.profile(run, 20, "XCOR", points=3, span=0.2, n_samples=4)
     with pytest.raises(ValueError, match="--at 25: expected one of run s0's estimate counts"):
         op.profile(run, 25, "SOL1", points=3, span=0.2, n_samples=4)
+
+
+def test_the_command_writes_the_table_and_its_numbers(tmp_path, capsys):
+    import json
+
+    run, _, _ = _recorded(20)
+    record = tmp_path / "run.json"
+    record.write_text(json.dumps({"runs": [run]}))
+    out = tmp_path / "profile.md"
+    argv = ["--record", str(record), "--seeds", "0", "--at", "20", "--control", "SQ1"]
+    argv += ["--points", "3", "--samples", "4"]
+    assert op.main(argv + ["--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert out.read_text() == printed and "along SQ1 through" in printed
+    saved = json.loads((tmp_path / "profile.json").read_text())
+    assert saved["settings"]["control"] == "SQ1" and [r["seed"] for r in saved["rows"]] == [0]
+    with pytest.raises(SystemExit):
+        op.main(["--record", str(record), "--seeds", "5", "--control", "SQ1"])  # no such seed recorded
