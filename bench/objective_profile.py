@@ -80,7 +80,7 @@ def profile(
             max(lo, centre[j].item() - half), min(hi, centre[j].item() + half), points, dtype=torch.float64
         )
         C = centre.repeat(points, 1)
-        C[:, j] = axis.to(torch.float64)
+        C[:, j] = axis
         optimum = float(problem.optimum.value)
         vo = bax.virtual_objective
         with torch.no_grad():
