@@ -98,7 +98,7 @@ def diagnose(run: dict, at: int | None = None, n_samples: int = 256, seed: int =
     better = (values[both, 0] < values[both, 1]).double()
     out["p_optimum_better"] = round(float(better.mean()), 3) if better.numel() else None
     out["true_at_estimate"] = round(run["ratio"][i], 4)
-    out["lengthscales"] = [[round(v, 3) for v in h["lengthscale"]] for h in bax.model.hyperparameters()]
+    out["lengthscales"] = [rounded(h["lengthscale"]) for h in bax.model.hyperparameters()]
     out["argmins"] = argmins
     return out
 
@@ -159,6 +159,12 @@ def sample_argmins(problem, bax, optimum: float) -> dict:
         out["at_bound"] = {name: round(float(f), 3) for name, f in zip(bax.domain.control_names, at_bound.mean(0))}
         out["true_median"] = round(float((problem.true_objective(best) / optimum).median()), 4)
     return out
+
+
+def rounded(x, digits: int = 3):
+    """``x`` (a number or nested lists of them, e.g. a structure's ``(d,)`` or per-feature ``(F, dc)``
+    lengthscales) with every number rounded to ``digits``."""
+    return [rounded(v, digits) for v in x] if isinstance(x, list) else round(x, digits)
 
 
 def main(argv=None) -> int:

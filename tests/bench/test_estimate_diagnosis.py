@@ -12,7 +12,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "bench"))
 
-from estimate_diagnosis import diagnose, noise_sensitivity  # noqa: E402
+from estimate_diagnosis import diagnose, noise_sensitivity, rounded  # noqa: E402
 from paper import RunSpec, make_benchmark_problem  # noqa: E402
 
 
@@ -139,3 +139,9 @@ def test_noise_sensitivity_remeasures_the_runs_points(dense_record):
     # fresh noise draws are other data: the two refits land on other controls, the clean one on a third
     a, b, c = out["renoise"][0]["controls"], out["renoise"][1]["controls"], out["clean"]["controls"]
     assert a != b and c not in (a, b)
+
+
+def test_lengthscales_of_any_shape_are_rounded():
+    # the "features" structure fits a row of control lengthscales per feature, (F, dc): nested lists
+    assert rounded([[0.12345, 2.0], [1.23456, 0.5]]) == [[0.123, 2.0], [1.235, 0.5]]
+    assert rounded([0.98765, 3.0]) == [0.988, 3.0] and rounded(0.55555, 2) == 0.56
