@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 
@@ -31,6 +32,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from estimate_calibration import noise_free, replay_fits, with_model  # noqa: E402
 from paper import RunSpec, bax_config, make_benchmark_problem, recorded_measurements  # noqa: E402
 from paper_outputs import print_and_save  # noqa: E402
+from procedure_truth import procedure_ratios  # noqa: E402
 
 
 def as_observable(Y: torch.Tensor, recorded: str, observable: str | None) -> torch.Tensor:
@@ -85,9 +87,9 @@ def profile(
         vo = bax.virtual_objective
         with torch.no_grad():
             truth = problem.true_objective(C) / optimum
-            exact = noise_free(problem)
-            nan = torch.full_like(truth, torch.nan)
-            procedure = vo.evaluate(exact, C[None])[0] / optimum if exact is not None else nan
+            procedure = (
+                procedure_ratios(problem, C, optimum) if noise_free(problem) is not None else [math.nan] * points
+            )
             samples = PathwiseSamples(bax.model, n_samples, bax.config.n_features, seed=1)
             vals = vo.evaluate(samples, C[None]) / optimum  # (S, P)
             at_mean = vo.evaluate(PosteriorMean(bax.model), C[None])[0] / optimum
@@ -107,7 +109,7 @@ def profile(
             recommended=centre.tolist(),
             settings=axis.tolist(),
             truth=truth.tolist(),
-            procedure=procedure.tolist(),
+            procedure=procedure,
             sample_mean=mean.tolist(),
             sample_std=std.tolist(),
             at_posterior_mean=at_mean.tolist(),
