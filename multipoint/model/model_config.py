@@ -29,9 +29,16 @@ class ModelConfig(StrictConfig):
         "function is a polynomial of degree p = measurement_degree in z whose coefficients vary smoothly with the "
         "controls (sigma^2 of a quad scan: 2 for a thin quad, 4 for a thick one); 'quadratic': the same with p = 2; "
         "'features': every function is sum_i phi_i(z) g_i(controls) with phi the problem's known measurement "
-        "features (MultipointProblem.measurement_features) and each g_i its own GP over the controls",
+        "features (MultipointProblem.measurement_features) and each g_i its own GP over the controls; "
+        "'quadratic_controls': the kernel over the other variables times (a a' + offset)^2 over the controls "
+        "quadratic_controls (a: centred on the box), every function quadratic in those",
     )
     measurement_degree: int = Field(4, ge=1, le=8, description="p of measurement_kernel='polynomial'")
+    quadratic_controls: list[str] | None = Field(
+        None,
+        description="names of the controls every function is a quadratic polynomial in, for "
+        "measurement_kernel='quadratic_controls' (sigma^2 at a screen is quadratic in a thin quad's strength)",
+    )
     noise: Literal["auto", "learned", "fixed", "relative"] = Field(
         "auto",
         description="'relative': a known noise std proportional to the value, relative_noise[j] * |y| "

@@ -11,7 +11,7 @@ import torch
 from multipoint import JointDomain, control, measurement
 from multipoint.model.observable import ModelConfig, ObservableModel
 from multipoint.model.samples import PathwiseSamples
-from multipoint.model.structures import PolynomialStructure
+from multipoint.model.structures import PolynomialStructure, QuadraticControlsStructure
 from multipoint.optimiser.acquisition import PathEIG
 
 DOM = JointDomain([control("a", -1.0, 1.0), control("c", 0.0, 1.0), measurement("z", -2.0, 2.0)])
@@ -36,6 +36,18 @@ def noisy(X, rel, seed):
     return Y * (1 + rel * torch.randn(Y.shape, generator=gen, dtype=torch.float64)), Y
 
 
+def assert_posterior_is_botorchs(model):
+    """The model's posterior mean and variance equal botorch's for the same fitted GP, at 30 Sobol points."""
+    Xt = DOM.sobol(30, seed=5)
+    mu, var = model.posterior(Xt)
+    for j, (gp, st) in enumerate(zip(model.gpytorch_models, model.states)):
+        with torch.no_grad():
+            post = gp.posterior(DOM.to_unit(Xt))
+        # low-rank in z (or in a control), so the two jitters matter: agreement to 1e-4 relative
+        torch.testing.assert_close(mu[:, j], st.y_mean + st.y_std * post.mean[:, 0], rtol=1e-4, atol=1e-6)
+        torch.testing.assert_close(var[:, j], post.variance[:, 0] * st.y_std**2, rtol=1e-2, atol=1e-6)
+
+
 def test_polynomial_features_reproduce_the_factor():
     q = PolynomialStructure("rbf", [0, 1], [2], power=4, offset=0.7)
     gen = torch.Generator().manual_seed(0)
@@ -50,14 +62,7 @@ def test_structured_posterior_equals_botorch_and_lies_in_the_span(kernel, extra)
     model = ObservableModel(
         DOM, 2, ModelConfig(measurement_kernel=kernel, **extra), measurement_features=quad_features
     ).fit(X, Y)
-    Xt = DOM.sobol(30, seed=5)
-    mu, var = model.posterior(Xt)
-    for j, (gp, st) in enumerate(zip(model.gpytorch_models, model.states)):
-        with torch.no_grad():
-            post = gp.posterior(DOM.to_unit(Xt))
-        # low-rank in z, so the two jitters matter: agreement to 1e-4 relative
-        torch.testing.assert_close(mu[:, j], st.y_mean + st.y_std * post.mean[:, 0], rtol=1e-4, atol=1e-6)
-        torch.testing.assert_close(var[:, j], post.variance[:, 0] * st.y_std**2, rtol=1e-2, atol=1e-6)
+    assert_posterior_is_botorchs(model)
     # the posterior mean and every sample are polynomials in z: of degree 4 (polynomial) or 2 (features)
     degree = 4 if kernel == "polynomial" else 2
     c = DOM.sobol_controls(3, seed=2)
@@ -177,3 +182,46 @@ def test_max_lengthscale_bounds_every_lengthscale_and_keeps_the_fit():
     # a bounded lengthscale lets the model wiggle along 'c', at a small cost in accuracy (40 noise-free points)
     err = (bounded.posterior(Xt)[0] - truth).abs()
     assert err.pow(2).mean().sqrt() < 0.015 * truth.abs().max() and err.max() < 0.05 * truth.abs().max()
+
+
+def test_quadratic_controls_features_reproduce_the_factor():
+    q = QuadraticControlsStructure("rbf", [0, 1], [2], [0, 1], offset=0.6)
+    gen = torch.Generator().manual_seed(0)
+    A, B = torch.rand(6, 3, generator=gen, dtype=torch.float64), torch.rand(5, 3, generator=gen, dtype=torch.float64)
+    a, b = 2 * A[:, :2] - 1, 2 * B[:, :2] - 1  # centred on the box
+    torch.testing.assert_close(q.features(A) @ q.features(B).T, (a @ b.T + 0.6) ** 2, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(q.factor(A, B), (a @ b.T + 0.6) ** 2, rtol=1e-12, atol=1e-12)
+
+
+def test_quadratic_controls_posterior_equals_botorch_and_is_quadratic_in_the_control():
+    config = ModelConfig(measurement_kernel="quadratic_controls", quadratic_controls=["a"])
+    X = DOM.sobol(40, seed=0)
+    Y, _ = noisy(X, 0.02, 1)
+    model = ObservableModel(DOM, 2, config).fit(X, Y)
+    assert_posterior_is_botorchs(model)
+    assert all(st.lengthscale.shape == (2,) for st in model.states)  # over 'c' and 'z' only
+    # along 'a' the posterior mean and every sample are quadratics: third differences vanish
+    a = torch.linspace(-1, 1, 9, dtype=torch.float64)
+    rest = DOM.sobol(4, seed=3)[:, 1:]  # (4, 2): 'c' and 'z'
+    pts = torch.cat([a.view(1, 9, 1).expand(4, 9, 1), rest.unsqueeze(1).expand(4, 9, 2)], -1)  # (4, 9, 3)
+    f = PathwiseSamples(model, n_samples=3, n_features=256, seed=1)
+    curves = [f(pts.reshape(1, 36, 3)).reshape(3 * 4, 9, 2)[..., 0], model.posterior(pts)[0][..., 0]]
+    for curve in curves:
+        d = curve
+        for _ in range(3):
+            d = d[:, 1:] - d[:, :-1]
+        assert d.abs().max() < 1e-8 * curve.abs().max(), d.abs().max()
+    # and along 'c' they are not (the stationary part): the structure is not a global polynomial
+    c = torch.linspace(0, 1, 9, dtype=torch.float64)
+    pts_c = torch.stack([torch.full_like(c, 0.3), c, torch.full_like(c, 0.5)], -1).unsqueeze(0)
+    d = model.posterior(pts_c)[0][0, :, 0]
+    for _ in range(3):
+        d = d[1:] - d[:-1]
+    assert d.abs().max() > 1e-6
+
+
+def test_quadratic_controls_are_checked():
+    with pytest.raises(ValueError, match="needs quadratic_controls"):
+        ObservableModel(DOM, 2, ModelConfig(measurement_kernel="quadratic_controls"))
+    with pytest.raises(ValueError, match=r"\['z'\] are not controls"):
+        ObservableModel(DOM, 2, ModelConfig(measurement_kernel="quadratic_controls", quadratic_controls=["z"]))

@@ -9,7 +9,10 @@ controls. Registered (``ModelConfig.measurement_kernel``):
   degree ``p`` in ``z`` (sigma^2 of a thin-lens quad scan is quadratic); ``"quadratic"``,
   :class:`QuadraticStructure`: the same with ``p = 2``;
 - ``"features"``, :class:`FeatureStructure`: ``sum_i s_i k_c(c, c'; l_i) phi_i(z) phi_i(z')``, every function
-  ``sum_i phi_i(z) g_i(c)`` for features ``phi`` supplied by the problem.
+  ``sum_i phi_i(z) g_i(c)`` for features ``phi`` supplied by the problem;
+- ``"quadratic_controls"``, :class:`QuadraticControlsStructure`: ``k(x_r, x_r') (a . a' + o)^2``, every function
+  a quadratic polynomial in the controls ``ModelConfig.quadratic_controls`` (centred ``a``), smooth in the rest
+  (sigma^2 is quadratic in a thin quad's strength).
 
 A new structure is one :class:`MeasurementStructure` subclass decorated with :func:`register_structure`
 (see :mod:`multipoint.model.structures.base` for the contract); nothing else changes.
@@ -28,6 +31,7 @@ from multipoint.model.structures.base import (
 from multipoint.model.structures.stationary import StationaryStructure
 from multipoint.model.structures.polynomial import PolynomialStructure, QuadraticStructure
 from multipoint.model.structures.features import FeatureStructure
+from multipoint.model.structures.quadratic_controls import QuadraticControlsStructure
 # isort: on
 
 __all__ = [
@@ -36,6 +40,7 @@ __all__ = [
     "MeasurementStructure",
     "ObservablePaths",
     "PolynomialStructure",
+    "QuadraticControlsStructure",
     "QuadraticStructure",
     "StationaryStructure",
     "register_structure",
