@@ -25,6 +25,8 @@ on the same measurements, to see how they change the two views.
 at the run's first ``--at`` points, without noise (``clean``) and with ``N`` fresh noise draws
 (``renoise``), and the model refitted to each set gives its estimate (true objective / optimum, controls).
 A good ``clean`` estimate with scattered ``renoise`` ones says the points would do and the noise misleads.
+``--estimate JSON`` makes those estimates with other estimate settings (``BAXConfig`` fields, e.g.
+``'{"estimate_risk": 1}'``); the draws are seeded, so two settings meet the same noise.
 
 Reading it: ``model_at_estimate`` close to ``true_at_estimate`` with a small ``p_optimum_better`` means the
 model is right where it measured and confidently wrong about the optimum's region: too few measurements
@@ -103,11 +105,14 @@ def diagnose(run: dict, at: int | None = None, n_samples: int = 256, seed: int =
     return out
 
 
-def _fitted(problem, spec: RunSpec, X, Y, model: dict | None):
-    """A :class:`MultipointBAX` of the run's settings (``model``: other ``ModelConfig`` fields) fitted to ``X, Y``."""
+def _fitted(problem, spec: RunSpec, X, Y, model: dict | None, estimate: dict | None = None):
+    """A :class:`MultipointBAX` of the run's settings (``model``: other ``ModelConfig`` fields; ``estimate``: other
+    ``BAXConfig`` fields of the estimate, e.g. ``estimate_risk``) fitted to ``X, Y``."""
     from multipoint.optimiser.bax import MultipointBAX
 
     config = bax_config(spec)
+    if estimate:
+        config = config.model_validate({**config.model_dump(), **estimate})
     if model:
         fields = {**config.model.model_dump(), **model}
         config = config.model_copy(update={"model": config.model.model_validate(fields)})
@@ -117,7 +122,9 @@ def _fitted(problem, spec: RunSpec, X, Y, model: dict | None):
     return bax
 
 
-def noise_sensitivity(run: dict, at: int | None, draws: int, model: dict | None = None) -> dict:
+def noise_sensitivity(
+    run: dict, at: int | None, draws: int, model: dict | None = None, estimate: dict | None = None
+) -> dict:
     """The estimate from the run's first ``at`` points measured again: without noise, and with ``draws`` fresh
     noise draws (seeds 100000 + i); per set the true objective at the estimate / optimum and its controls."""
     X, _ = recorded_measurements(run)
@@ -135,7 +142,7 @@ def noise_sensitivity(run: dict, at: int | None, draws: int, model: dict | None 
                 Y = source.measure(X).values
             finally:
                 source.close()
-            controls = _fitted(problem, spec, X, Y, model).estimate().controls
+            controls = _fitted(problem, spec, X, Y, model, estimate).estimate().controls
             true = float(problem.true_objective(controls.reshape(1, -1))[0]) / optimum
             return dict(true=round(true, 4), controls=[round(float(c), 5) for c in controls])
 
@@ -187,6 +194,13 @@ def main(argv=None) -> int:
         help="ModelConfig fields to refit with, e.g. '{\"max_lengthscale\": 2}' (default: the run's)",
     )
     p.add_argument(
+        "--estimate",
+        type=json.loads,
+        default=None,
+        metavar="JSON",
+        help="BAXConfig fields of the estimate for the --renoise refits, e.g. '{\"estimate_risk\": 1}'",
+    )
+    p.add_argument(
         "--renoise",
         type=int,
         default=0,
@@ -213,7 +227,7 @@ def main(argv=None) -> int:
     for run in runs:
         out = diagnose(run, args.at, args.samples, model=args.model)
         if args.renoise:
-            out["noise_sensitivity"] = noise_sensitivity(run, args.at, args.renoise, args.model)
+            out["noise_sensitivity"] = noise_sensitivity(run, args.at, args.renoise, args.model, args.estimate)
         print(json.dumps(out), flush=True)
     return 0
 

@@ -145,3 +145,17 @@ def test_lengthscales_of_any_shape_are_rounded():
     # the "features" structure fits a row of control lengthscales per feature, (F, dc): nested lists
     assert rounded([[0.12345, 2.0], [1.23456, 0.5]]) == [[0.123, 2.0], [1.235, 0.5]]
     assert rounded([0.98765, 3.0]) == [0.988, 3.0] and rounded(0.55555, 2) == 0.56
+
+
+def test_noise_sensitivity_with_other_estimate_settings(dense_record):
+    from pydantic import ValidationError
+
+    record, _ = dense_record
+    plain = noise_sensitivity(record, at=None, draws=0)["clean"]
+    averse = noise_sensitivity(record, at=None, draws=0, estimate={"estimate_risk": 0.5})["clean"]
+    # the setting reaches the estimate (another minimiser), and both still find the closed-form optimum
+    assert averse["controls"] != plain["controls"]
+    for estimate in (plain, averse):
+        assert 1.0 - 1e-9 <= estimate["true"] <= 1.05
+    with pytest.raises(ValidationError, match="estimate_rsk"):
+        noise_sensitivity(record, at=None, draws=0, estimate={"estimate_rsk": 1.0})
