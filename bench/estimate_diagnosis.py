@@ -126,7 +126,7 @@ def noise_sensitivity(
     run: dict, at: int | None, draws: int, model: dict | None = None, estimate: dict | None = None
 ) -> dict:
     """The estimate from the run's first ``at`` points measured again: without noise, and with ``draws`` fresh
-    noise draws (seeds 100000 + i); per set the true objective at the estimate / optimum and its controls."""
+    noise draws (seeds 90000 + i); per set the true objective at the estimate / optimum and its controls."""
     X, _ = recorded_measurements(run)
     X = X[: X.shape[0] if at is None else int(at)]
     spec = RunSpec(**run["spec"])
