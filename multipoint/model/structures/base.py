@@ -249,6 +249,14 @@ def joint_grid(Uc: Tensor, Uz: Tensor, ci: list[int], mi: list[int], d: int) -> 
     return U.reshape(S1, C * M, d)
 
 
+def split_phase_features(a: Tensor, w: Tensor, cos_z: Tensor, sin_z: Tensor) -> Tensor:
+    """``sum_f w_f cos(a_f + b_f)`` for every control and setting, by ``cos(a + b) = cos a cos b - sin a sin b``:
+    ``(S, C, M)`` from the controls' phases ``a (S', C, F)``, the weights ``w`` (broadcast against ``a``:
+    ``(S, 1, F)`` or ``(S, C, F)``) and the settings' ``cos b``, ``sin b`` ``(M, F)``, all in one dtype. A grid of
+    ``C x M`` points costs two ``(C, F) x (F, M)`` products per sample instead of ``C M F`` cosines."""
+    return (torch.cos(a) * w) @ cos_z.T - (torch.sin(a) * w) @ sin_z.T
+
+
 def random_phases(n_features: int, gen: torch.Generator, *batch: int) -> Tensor:
     """Uniform phases ``(*batch, n_features)`` in ``[0, 2 pi)`` of random Fourier features."""
     return 2 * math.pi * torch.rand(*batch, n_features, generator=gen, dtype=torch.float64, device=gen.device)

@@ -36,6 +36,7 @@ from multipoint.model.structures.base import (
     random_phases,
     register_structure,
     require_fitted,
+    split_phase_features,
     update_weights,
 )
 
@@ -197,15 +198,21 @@ class QuadraticControlsStructure(MeasurementStructure):
     def pathwise(self, state, n_samples, n_features, generator, grid_dtype=torch.float64) -> "QuadraticControlsPaths":
         return QuadraticControlsPaths(state, n_samples, n_features, generator, grid_dtype)
 
+    def controls_embedded(self, Uc: Tensor, ci: list[int], d: int) -> tuple[Tensor, list[int], dict[int, int]]:
+        """Controls ``Uc (..., C, len(ci))`` placed in joint points ``(..., C, d)`` (other columns 0: the
+        quadratic factor reads the controls alone), the smooth controls among ``ci`` in its order, and each
+        smooth variable's position in ``smooth_dims`` (its lengthscale and frequency column)."""
+        pos = {c: k for k, c in enumerate(self.smooth_dims)}
+        full = torch.zeros(*Uc.shape[:-1], d, dtype=Uc.dtype, device=Uc.device)
+        full[..., ci] = Uc
+        return full, [i for i in ci if i in pos], pos
+
     def update_on_grid(self, state, Uc, Uz, ci, mi, v):
         if self.kernel != "rbf":
             return super().update_on_grid(state, Uc, Uz, ci, mi, v)
         # separable when the stationary kernel is a product over variables (RBF): controls' part times settings'
         lengthscale, outputscale = self._scales()
-        pos = {c: k for k, c in enumerate(self.smooth_dims)}
-        rc = [i for i in ci if i in pos]  # smooth controls, in the order of ci's columns
-        Uc_full = torch.zeros(*Uc.shape[:-1], state.U.shape[1], dtype=Uc.dtype, device=Uc.device)
-        Uc_full[..., ci] = Uc
+        Uc_full, rc, pos = self.controls_embedded(Uc, ci, state.U.shape[1])
         Kc = kernel_matrix(
             "rbf", Uc_full[..., rc], state.U[:, rc], lengthscale[[pos[i] for i in rc]], outputscale
         ) * self.factor(Uc_full, state.U)  # (S', C, n)
@@ -258,15 +265,10 @@ class QuadraticControlsPaths(ObservablePaths):
         if not set(ci).isdisjoint(mi) or not set(q.quadratic_dims) <= set(ci):
             return super().prior_on_grid(Uc, Uz, ci, mi)
         # the phases split as a(c) + b(z) over the smooth variables, and psi depends on the controls alone
-        pos = {c: k for k, c in enumerate(q.smooth_dims)}
-        rc = [i for i in ci if i in pos]
-        Uc_full = torch.zeros(*Uc.shape[:-1], self.state.U.shape[1], dtype=Uc.dtype, device=Uc.device)
-        Uc_full[..., ci] = Uc
+        Uc_full, rc, pos = q.controls_embedded(Uc, ci, self.state.U.shape[1])
         a = Uc_full[..., rc] @ self.W[:, [pos[i] for i in rc]].T + self.b  # (S', C, F)
         bz = Uz @ self.W[:, [pos[i] for i in mi]].T  # (M, F)
         lo = self.grid_dtype
         w = self._weights_at(Uc_full).to(lo)  # (S, C, F)
-        cos_a, sin_a = torch.cos(a.to(lo)), torch.sin(a.to(lo))
-        cos_z, sin_z = torch.cos(bz).to(lo), torch.sin(bz).to(lo)
-        prior = (cos_a * w) @ cos_z.T - (sin_a * w) @ sin_z.T  # (S, C, M)
+        prior = split_phase_features(a.to(lo), w, torch.cos(bz).to(lo), torch.sin(bz).to(lo))  # (S, C, M)
         return self.scale * prior.to(torch.float64)

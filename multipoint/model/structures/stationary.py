@@ -22,6 +22,7 @@ from multipoint.model.structures.base import (
     random_phases,
     register_structure,
     require_fitted,
+    split_phase_features,
     update_weights,
 )
 
@@ -163,14 +164,13 @@ class StationaryPaths(ObservablePaths):
         a = (Uc @ self.W[:, ci].T + self.b).to(self.grid_dtype)  # (S', C, F); .to() is a no-op in double
         lo = self.grid_dtype
         w = self.w.to(lo).unsqueeze(1)  # (S, 1, F)
-        cos_a, sin_a = torch.cos(a), torch.sin(a)
         cos_z, sin_z = self._setting_features(Uz, mi)
         S, C, M, F = self.w.shape[0], a.shape[1], cos_z.shape[0], cos_z.shape[1]
         if a.shape[0] == 1 and M < C:
             # controls shared by all samples, more of them than settings: weigh the settings' features instead
             # of the controls' ((S, M, F) products, not (S, C, F)) and do one (C, F) x (F, S M) product
             cos_w, sin_w = (w * cos_z).reshape(S * M, F), (w * sin_z).reshape(S * M, F)
-            prior = (cos_a[0] @ cos_w.T - sin_a[0] @ sin_w.T).reshape(C, S, M).transpose(0, 1)
+            prior = (torch.cos(a[0]) @ cos_w.T - torch.sin(a[0]) @ sin_w.T).reshape(C, S, M).transpose(0, 1)
         else:
-            prior = (cos_a * w) @ cos_z.T - (sin_a * w) @ sin_z.T  # (S, C, M)
+            prior = split_phase_features(a, w, cos_z, sin_z)  # (S, C, M)
         return self.scale * prior.to(torch.float64)
