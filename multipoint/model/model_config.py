@@ -39,6 +39,12 @@ class ModelConfig(StrictConfig):
         description="names of the controls every function is a quadratic polynomial in, for "
         "measurement_kernel='quadratic_controls' (sigma^2 at a screen is quadratic in a thin quad's strength)",
     )
+    quadratic_residual: bool = Field(
+        False,
+        description="with measurement_kernel='quadratic_controls': add a stationary residual in those controls, "
+        "k(x_r, x_r') ((a a' + offset)^2 + c k_q(a, a')) with c and k_q's lengthscales fitted, so that a "
+        "function the data show is not quadratic in them is not forced to be",
+    )
     noise: Literal["auto", "learned", "fixed", "relative"] = Field(
         "auto",
         description="'relative': a known noise std proportional to the value, relative_noise[j] * |y| "

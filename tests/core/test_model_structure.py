@@ -220,6 +220,35 @@ def test_quadratic_controls_posterior_equals_botorch_and_is_quadratic_in_the_con
     assert d.abs().max() > 1e-6
 
 
+def test_quadratic_residual_posterior_equals_botorch_and_fits_what_is_not_quadratic():
+    # sin(3a) along 'a': the quadratic alone cannot follow it, the residual can (noise-free data, truth as oracle)
+    X = DOM.sobol(60, seed=0)
+
+    def truth(X):
+        return torch.sin(3 * X[:, :1]) * (1 + X[:, 1:2]) + X[:, 2:] ** 2
+
+    Xt = DOM.sobol(200, seed=7)
+    errors = {}
+    for residual in (False, True):
+        config = ModelConfig(
+            measurement_kernel="quadratic_controls", quadratic_controls=["a"], quadratic_residual=residual
+        )
+        model = ObservableModel(DOM, 1, config).fit(X, truth(X))
+        errors[residual] = float((model.posterior(Xt)[0] - truth(Xt)).pow(2).mean().sqrt())
+        structure = model.states[0].structure
+        assert structure.residual is residual
+        if residual:
+            assert structure.residual_lengthscale.shape == (1,) and structure.residual_scale > 0
+            assert set(structure.hyperparameters()) >= {"residual_scale", "residual_lengthscale"}
+            # a rougher copy scales the residual's lengthscale over its control too
+            rough = structure.with_scaled_lengthscales(0.5, 1.0, [0, 1])
+            torch.testing.assert_close(rough.residual_lengthscale, 0.5 * structure.residual_lengthscale)
+    assert errors[True] < 0.2 * errors[False], errors
+    Y, _ = noisy(X, 0.02, 1)
+    config = ModelConfig(measurement_kernel="quadratic_controls", quadratic_controls=["a"], quadratic_residual=True)
+    assert_posterior_is_botorchs(ObservableModel(DOM, 2, config).fit(X[:40], Y[:40]))
+
+
 def test_quadratic_controls_are_checked():
     with pytest.raises(ValueError, match="needs quadratic_controls"):
         ObservableModel(DOM, 2, ModelConfig(measurement_kernel="quadratic_controls"))

@@ -12,7 +12,10 @@ def fitted(kernel="rbf", n=20, measurement_kernel="stationary"):
     dom = JointDomain([control("a", -1.0, 1.0), control("c", 0.0, 1.0), measurement("z", -2.0, 2.0)])
     X = dom.sobol(n, seed=0)
     Y = torch.stack([torch.sin(3 * X[:, 0]) * X[:, 2] + X[:, 1], X[:, 2] ** 2 - X[:, 0]], -1)
-    extra = dict(quadratic_controls=["a"]) if measurement_kernel == "quadratic_controls" else {}
+    # "quadratic_controls+residual": the quadratic structure with its stationary residual
+    measurement_kernel, _, residual = measurement_kernel.partition("+")
+    quadratic = measurement_kernel == "quadratic_controls"
+    extra = dict(quadratic_controls=["a"], quadratic_residual=bool(residual)) if quadratic else {}
     config = ModelConfig(kernel=kernel, measurement_kernel=measurement_kernel, **extra)
     return dom, ObservableModel(dom, 2, config, measurement_features=_poly_features).fit(X, Y)
 
@@ -31,6 +34,8 @@ KERNELS = [
     ("rbf", "polynomial"),
     ("matern52", "features"),
     ("rbf", "quadratic_controls"),
+    ("rbf", "quadratic_controls+residual"),
+    ("matern52", "quadratic_controls+residual"),
 ]
 
 

@@ -17,10 +17,17 @@ e.g. Wiedemann, *Particle Accelerator Physics*, ch. on beam matrices).
 The factor's exact feature map has ``1 + q + q (q + 1) / 2`` features for ``q`` chosen controls
 (:meth:`QuadraticControlsStructure.features`); a prior function is that many random-Fourier functions of the
 other variables, sharing their frequencies, combined by it.
+
+With ``residual`` (``ModelConfig.quadratic_residual``) the factor is ``(a . a' + o)^2 + c k_q(a, a')``, ``k_q``
+the same stationary kernel over the chosen controls with lengthscales of its own: every function is then the
+quadratic plus a smooth function of every variable, whose share ``c`` the fit decides. Where the observable is
+quadratic in those controls only in part (a thick lens, a surrogate that learned it approximately) the data
+can say so.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 from typing import Sequence
@@ -87,6 +94,8 @@ class QuadraticControlsStructure(MeasurementStructure):
         quadratic_dims / smooth_dims: joint columns of the quadratic controls and of every other variable.
         control_dims: every control's joint column (the roughness of :meth:`with_scaled_lengthscales`).
         offset: the fitted ``o``; lengthscale: ``(len(smooth_dims),)`` fitted lengthscales; outputscale: ``s``.
+        residual: whether the factor has the stationary residual ``c k_q``; residual_scale: the fitted ``c``;
+        residual_lengthscale: ``(len(quadratic_dims),)`` fitted lengthscales of ``k_q``.
     """
 
     name = "quadratic_controls"
@@ -98,6 +107,9 @@ class QuadraticControlsStructure(MeasurementStructure):
     offset: float | None = None
     lengthscale: Tensor | None = None
     outputscale: float | None = None
+    residual: bool = False
+    residual_scale: float | None = None
+    residual_lengthscale: Tensor | None = None
 
     @classmethod
     def for_observable(cls, domain, config, observable, measurement_features):
@@ -115,7 +127,7 @@ class QuadraticControlsStructure(MeasurementStructure):
             )
         quadratic = [domain.names.index(n) for n in names]
         smooth = [i for i in range(domain.d) if i not in quadratic]
-        return cls(config.kernel, quadratic, smooth, list(domain.control_index))
+        return cls(config.kernel, quadratic, smooth, list(domain.control_index), residual=config.quadratic_residual)
 
     @property
     def lengthscale_dims(self) -> list[int]:
@@ -127,41 +139,72 @@ class QuadraticControlsStructure(MeasurementStructure):
 
         from multipoint.model.kernels import gpytorch_kernel
 
-        quadratic = centred_quadratic_kernel_class()(active_dims=self.quadratic_dims)
-        base = gpytorch_kernel(self.kernel, **lengthscale_kwargs) * quadratic
+        factor = centred_quadratic_kernel_class()(active_dims=self.quadratic_dims)
+        if self.residual:
+            # the same lengthscale prior and bounds over the chosen controls (copies: a module has one parent);
+            # ScaleKernel calls its base kernel's forward, so the active dims are the ScaleKernel's
+            kwargs = {
+                k: copy.deepcopy(v) for k, v in lengthscale_kwargs.items() if k not in ("ard_num_dims", "active_dims")
+            }
+            stationary_q = gpytorch_kernel(self.kernel, ard_num_dims=len(self.quadratic_dims), **kwargs)
+            residual = ScaleKernel(
+                stationary_q, active_dims=self.quadratic_dims, outputscale_prior=LogNormalPrior(math.log(0.1), 1.0)
+            )
+            residual.outputscale = 0.1
+            factor = factor + residual
+        base = gpytorch_kernel(self.kernel, **lengthscale_kwargs) * factor
         covar = ScaleKernel(base, outputscale_prior=LogNormalPrior(0.0, 1.0))
         covar.outputscale = 1.0
         return covar
 
     def freeze(self, covar) -> "QuadraticControlsStructure":
-        stationary, quadratic = covar.base_kernel.kernels
+        stationary, factor = covar.base_kernel.kernels
+        fitted: dict = {}
+        if self.residual:
+            factor, residual = factor.kernels
+            fitted.update(
+                residual_scale=float(residual.outputscale.detach()),
+                residual_lengthscale=residual.base_kernel.lengthscale.detach().reshape(-1).to(torch.float64),
+            )
         return self.fitted(
-            offset=float(quadratic.offset.detach().reshape(-1)[0]),
+            offset=float(factor.offset.detach().reshape(-1)[0]),
             lengthscale=stationary.lengthscale.detach().reshape(-1).to(torch.float64),
             outputscale=float(covar.outputscale.detach()),
+            **fitted,
         )
 
     def with_scaled_lengthscales(
         self, control_factor: float, measurement_factor: float, control_dims: Sequence[int]
     ) -> "QuadraticControlsStructure":
         """A fitted copy with the smooth part's lengthscales over controls ``control_factor`` times this one's and
-        over the measurement variables ``measurement_factor`` times (the quadratic factor has none)."""
+        over the measurement variables ``measurement_factor`` times (the quadratic factor has none; the
+        residual's, over controls, ``control_factor`` times)."""
         lengthscale = require_fitted(self.lengthscale, "lengthscale")
         scale = torch.tensor(
             [control_factor if i in control_dims else measurement_factor for i in self.smooth_dims],
             dtype=lengthscale.dtype,
             device=lengthscale.device,
         )
-        return self.fitted(lengthscale=lengthscale * scale)
+        if not self.residual:
+            return self.fitted(lengthscale=lengthscale * scale)
+        residual_lengthscale = require_fitted(self.residual_lengthscale, "residual_lengthscale")
+        return self.fitted(lengthscale=lengthscale * scale, residual_lengthscale=residual_lengthscale * control_factor)
 
     def centred(self, U: Tensor) -> Tensor:
         """The quadratic controls centred on their box, ``a = 2 u - 1``: ``(..., q)`` for ``U (..., d)``."""
         return 2.0 * U[..., self.quadratic_dims] - 1.0
 
     def factor(self, A: Tensor, B: Tensor) -> Tensor:
-        """``(a . b + offset)^2`` for unit-cube points ``A (..., a, d)``, ``B (..., b, d)``: ``(..., a, b)``."""
+        """``(a . b + offset)^2`` (``+ c k_q(a, b)`` with the residual) for unit-cube points ``A (..., a, d)``,
+        ``B (..., b, d)``: ``(..., a, b)``."""
         a, b = self.centred(A), self.centred(B)
-        return (a @ b.transpose(-1, -2) + require_fitted(self.offset, "offset")) ** 2
+        out = (a @ b.transpose(-1, -2) + require_fitted(self.offset, "offset")) ** 2
+        if self.residual:
+            q = self.quadratic_dims
+            c = require_fitted(self.residual_scale, "residual_scale")
+            ls = require_fitted(self.residual_lengthscale, "residual_lengthscale")
+            out = out + kernel_matrix(self.kernel, A[..., q], B[..., q], ls, c)
+        return out
 
     def features(self, U: Tensor) -> Tensor:
         """Exact feature map ``(..., 1 + q + q (q + 1) / 2)`` of the factor at unit-cube points ``U (..., d)``.
@@ -186,14 +229,19 @@ class QuadraticControlsStructure(MeasurementStructure):
 
     def prior_variance(self, A: Tensor) -> Tensor:
         a = self.centred(A)
-        return self._scales()[1] * ((a * a).sum(-1) + require_fitted(self.offset, "offset")) ** 2
+        c = require_fitted(self.residual_scale, "residual_scale") if self.residual else 0.0
+        return self._scales()[1] * (((a * a).sum(-1) + require_fitted(self.offset, "offset")) ** 2 + c)
 
     def _scales(self) -> tuple[Tensor, float]:
         """The fitted smooth ``lengthscale (len(smooth_dims),)`` and ``outputscale``."""
         return require_fitted(self.lengthscale, "lengthscale"), require_fitted(self.outputscale, "outputscale")
 
     def hyperparameters(self) -> dict:
-        return dict(quadratic_offset=self.offset, quadratic_dims=list(self.quadratic_dims))
+        out = dict(quadratic_offset=self.offset, quadratic_dims=list(self.quadratic_dims))
+        if self.residual:
+            ls = require_fitted(self.residual_lengthscale, "residual_lengthscale")
+            out.update(residual_scale=self.residual_scale, residual_lengthscale=ls.tolist())
+        return out
 
     def pathwise(self, state, n_samples, n_features, generator, grid_dtype=torch.float64) -> "QuadraticControlsPaths":
         return QuadraticControlsPaths(state, n_samples, n_features, generator, grid_dtype)
@@ -223,7 +271,9 @@ class QuadraticControlsStructure(MeasurementStructure):
 class QuadraticControlsPaths(ObservablePaths):
     """Pathwise samples of :class:`QuadraticControlsStructure`: ``f = sum_k psi_k(a) g_k(x_r)``, each ``g_k`` ``F``
     random Fourier features of the stationary kernel (frequencies shared, weights independent), ``psi`` the exact
-    features of the quadratic factor; the data update is exact.
+    features of the quadratic factor; the data update is exact. With the residual, ``+ h(x)``: ``F`` random
+    Fourier features of the stationary kernel over every variable (lengthscales ``lengthscale`` over the smooth
+    ones, ``residual_lengthscale`` over the chosen controls; their own frequencies, phases and weights).
 
     ``grid_dtype``: precision of the feature sums in :meth:`prior_on_grid` (the phases stay double).
     """
@@ -240,6 +290,17 @@ class QuadraticControlsPaths(ObservablePaths):
         self.b = random_phases(F, gen)  # (F,)
         self.w = torch.randn(S, n_psi, F, generator=gen, dtype=torch.float64, device=gen.device)  # (S, P, F)
         self.scale = math.sqrt(2.0 * state.outputscale / F)
+        self.residual: tuple[Tensor, Tensor, Tensor, float] | None = None  # (W (F, d), b (F,), w (S, F), scale)
+        if q.residual:
+            # a product of stationary kernels over disjoint variables: its frequencies are independent draws
+            W = torch.zeros(F, state.U.shape[1], dtype=torch.float64, device=gen.device)
+            W[:, q.smooth_dims] = spectral_frequencies(state.kernel, F, len(q.smooth_dims), state.lengthscale, gen)
+            ls_q = require_fitted(q.residual_lengthscale, "residual_lengthscale")
+            W[:, q.quadratic_dims] = spectral_frequencies(state.kernel, F, len(q.quadratic_dims), ls_q, gen)
+            b = random_phases(F, gen)
+            w = torch.randn(S, F, generator=gen, dtype=torch.float64, device=gen.device)
+            c = require_fitted(q.residual_scale, "residual_scale")
+            self.residual = (W, b, w, math.sqrt(2.0 * state.outputscale * c / F))
         self.v = update_weights(state, self.prior(state.U.unsqueeze(0)), gen)
 
     def _weights_at(self, U: Tensor) -> Tensor:
@@ -257,7 +318,11 @@ class QuadraticControlsPaths(ObservablePaths):
         for i in range(0, U.shape[1], chunk):
             Ui = U[:, i : i + chunk]
             phi = self.scale * torch.cos(Ui[..., r] @ self.W.T + self.b)  # (S', c, F)
-            parts.append((phi * self._weights_at(Ui)).sum(-1))  # (S, c)
+            part = (phi * self._weights_at(Ui)).sum(-1)  # (S, c)
+            if self.residual is not None:
+                W, b, w, scale = self.residual
+                part = part + scale * (torch.cos(Ui @ W.T + b) * w.unsqueeze(1)).sum(-1)
+            parts.append(part)
         return torch.cat(parts, 1)
 
     def prior_on_grid(self, Uc: Tensor, Uz: Tensor, ci: list[int], mi: list[int]) -> Tensor:
@@ -271,4 +336,10 @@ class QuadraticControlsPaths(ObservablePaths):
         lo = self.grid_dtype
         w = self._weights_at(Uc_full).to(lo)  # (S, C, F)
         prior = split_phase_features(a.to(lo), w, torch.cos(bz).to(lo), torch.sin(bz).to(lo))  # (S, C, M)
-        return self.scale * prior.to(torch.float64)
+        prior = self.scale * prior.to(torch.float64)
+        if self.residual is not None:  # a stationary function of every variable: its phases split as well
+            W, b, wr, scale = self.residual
+            ar, bzr = (Uc @ W[:, ci].T + b).to(lo), Uz @ W[:, mi].T
+            residual = split_phase_features(ar, wr.to(lo).unsqueeze(1), torch.cos(bzr).to(lo), torch.sin(bzr).to(lo))
+            prior = prior + scale * residual.to(torch.float64)
+        return prior
