@@ -171,7 +171,7 @@ def table(rows: list[dict], n_seeds: int) -> str:
     head = (
         "| rule | to stay within 5%: median | "
         + " | ".join(f"within 5% at {n}" for n in at)
-        + " | late at {} |".format(at[0])
+        + " | stay within 5% only after {} (or never) |".format(at[0])
     )
     lines = [head, "|" + "---|" * (3 + len(at))]
     for r in rows:
