@@ -207,7 +207,8 @@ class QuadraticControlsStructure(MeasurementStructure):
         return out
 
     def features(self, U: Tensor) -> Tensor:
-        """Exact feature map ``(..., 1 + q + q (q + 1) / 2)`` of the factor at unit-cube points ``U (..., d)``.
+        """Exact feature map ``(..., 1 + q + q (q + 1) / 2)`` of the factor's quadratic part (the whole factor
+        without the residual) at unit-cube points ``U (..., d)``.
 
         ``(a . b + o)^2 = o^2 + 2 o sum_j a_j b_j + sum_j a_j^2 b_j^2 + 2 sum_{i<j} a_i a_j b_i b_j``, so the
         features are ``o``, ``sqrt(2 o) a_j``, ``a_j^2`` and ``sqrt(2) a_i a_j``.
