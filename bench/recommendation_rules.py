@@ -39,13 +39,10 @@ from torch import Tensor
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from multipoint.optimiser.bax import recency_weighted_mean  # noqa: E402
+from multipoint.optimiser.bax import recency_weights as _weights  # noqa: E402
 
 # (argmins (E, dc) in the unit box, made at steps (E,), n, params) -> recommended unit-box controls (dc,)
 Rule = Callable[[Tensor, Tensor, float], Tensor]
-
-
-def _weights(steps: Tensor, n: float, halflife: float) -> Tensor:
-    return torch.where(steps <= n, torch.exp2(-(n - steps).clamp_min(0) / halflife), torch.zeros_like(steps))
 
 
 def halflife_rule(h: float) -> Rule:

@@ -666,12 +666,18 @@ def recency_weighted_mean(history: Sequence[tuple[int, Tensor]], n: int, halflif
     steps = torch.tensor([k for k, _ in history], dtype=torch.float64)
     if not bool((steps == n).any()):
         raise ValueError(f"no estimate at {n} measurements in the history (made at {steps.long().tolist()})")
-    if halflife == 0:
-        w = (steps == n).double()
-    else:
-        w = torch.where(steps <= n, torch.exp2(-(n - steps).clamp_min(0) / halflife), torch.zeros_like(steps))
+    w = recency_weights(steps, n, halflife)
     controls = torch.stack([c for _, c in history]).to(torch.float64)
     return (w[:, None] * controls).sum(0) / w.sum(), float(w.sum() ** 2 / (w * w).sum())
+
+
+def recency_weights(steps: Tensor, n: float, halflife: float) -> Tensor:
+    """The weights ``(E,)`` of estimates made at measurement counts ``steps (E,)``, seen after ``n`` measurements:
+    ``0.5 ** ((n - k) / halflife)`` for those made by ``n``, 0 for later ones (``halflife = 0``: 1 for the one made
+    at ``n`` alone)."""
+    if halflife == 0:
+        return (steps == n).double()
+    return torch.where(steps <= n, torch.exp2(-(n - steps).clamp_min(0) / halflife), torch.zeros_like(steps))
 
 
 def _weighted_by_success(acq, feasibility: FeasibilityModel, threshold: float):
