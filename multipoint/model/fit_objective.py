@@ -8,10 +8,11 @@ in closed form. The function is the same, of the same parameters (the value agre
 against gpytorch in ``tests/core/test_fit_objective.py``); botorch still drives the fit: parameters,
 bounds, L-BFGS-B, the retries from prior draws.
 
-Covered: a ``ScaleKernel`` over an RBF or Matern kernel on every input, a constant or zero mean, fixed or
-learned Gaussian noise. A measurement structure says whether its kernel is of that kind
-(``MeasurementStructure.fast_map_loss``: the ``"stationary"`` one); any other model gets ``None`` and keeps
-gpytorch's own loss.
+Covered: a ``ScaleKernel`` over an RBF or Matern kernel on every input, or over such a kernel on some inputs
+times the centred quadratic factor ``(a . a' + o)^2`` on the others (the ``"quadratic_controls"`` structure
+without its residual); a constant or zero mean, fixed or learned Gaussian noise. A measurement structure says
+whether its kernel can be of that kind (``MeasurementStructure.fast_map_loss``); any other model gets ``None``
+and keeps gpytorch's own loss.
 """
 
 from __future__ import annotations
@@ -51,9 +52,12 @@ def map_loss(mll) -> Callable[[], Tensor] | None:
     covar = model.covar_module
     if not isinstance(covar, ScaleKernel) or covar.active_dims is not None:
         return None
-    base = covar.base_kernel
+    parts = _stationary_times_quadratic(covar.base_kernel)
+    if parts is None:
+        return None
+    base, quadratic = parts
     kind = _kernel_name(base)
-    if kind is None or base.active_dims is not None:
+    if kind is None:
         return None
     if type(model.likelihood) not in (GaussianLikelihood, FixedNoiseGaussianLikelihood):
         return None
@@ -68,25 +72,52 @@ def map_loss(mll) -> Callable[[], Tensor] | None:
         return None
     n = y.shape[0]
     log_2pi = n * math.log(2.0 * math.pi)
+    U_smooth = U if base.active_dims is None else U[:, base.active_dims]
+    # the quadratic factor's centred inputs (n, q); q = 0 without it (the factor is then 1)
+    A = U[:, :0] if quadratic is None else 2.0 * U[:, quadratic.active_dims] - 1.0
 
     def loss() -> Tensor:
         noise = model.likelihood.noise.reshape(-1).expand(n)  # (n,): fixed per point, or one learned level
         resid = y - model.mean_module(U)
         lengthscale = base.lengthscale.reshape(-1)
-        log_marginal = -_HalfQuadLogdet.apply(kind, U, lengthscale, covar.outputscale, noise, resid) - 0.5 * log_2pi
+        offset = U.new_zeros(()) if quadratic is None else quadratic.offset.reshape(())
+        half = _HalfQuadLogdet.apply(kind, U_smooth, lengthscale, covar.outputscale, noise, resid, A, offset)
+        log_marginal = -half - 0.5 * log_2pi
         log_prior = sum(prior.log_prob(closure(module)).sum() for _, module, prior, closure, _ in model.named_priors())
         return -(log_marginal + log_prior) / n
 
     return loss
 
 
-class _HalfQuadLogdet(torch.autograd.Function):
-    """``0.5 r^T K^-1 r + 0.5 log det K`` with ``K = s k(U, U) + diag(noise)``, its gradient in closed form.
+def _stationary_times_quadratic(base):
+    """``(stationary, quadratic)`` kernels of a covered ``ScaleKernel``'s base: ``(base, None)`` for a stationary
+    kernel on every input, ``(stationary, factor)`` for a product of a stationary kernel and the centred
+    quadratic factor (each on its own active dims); ``None`` for anything else."""
+    from gpytorch.kernels import ProductKernel
 
-    Inputs: the kernel's name, unit-cube points ``U (n, d)``, ``lengthscale (d,)``, ``outputscale ()``,
-    ``noise (n,)``, residuals ``r (n,)``. With ``a = K^-1 r`` and ``G = 0.5 (K^-1 - a a^T)``, the gradient is
-    ``G`` contracted with ``dK``: ``sum(G * k)`` for the output scale, ``diag(G)`` for the noise, and for
-    lengthscale ``l_j`` the sum of ``G * s k'(r^2) * (-2 (u_ij - u_kj)^2 / l_j^3)``, which the expansion of the
+    from multipoint.model.structures.quadratic_controls import centred_quadratic_kernel_class
+
+    if _kernel_name(base) is not None:
+        return (base, None) if base.active_dims is None else None
+    if type(base) is not ProductKernel or len(base.kernels) != 2:
+        return None
+    stationary, factor = base.kernels
+    if _kernel_name(stationary) is None or type(factor) is not centred_quadratic_kernel_class():
+        return None
+    if factor.active_dims is None or factor.batch_shape != torch.Size([]):
+        return None
+    return stationary, factor
+
+
+class _HalfQuadLogdet(torch.autograd.Function):
+    """``0.5 r^T K^-1 r + 0.5 log det K`` with ``K = s k(U, U) * F + diag(noise)``, its gradient in closed form.
+
+    Inputs: the kernel's name, unit-cube points ``U (n, d)`` of the stationary kernel, ``lengthscale (d,)``,
+    ``outputscale ()``, ``noise (n,)``, residuals ``r (n,)``, and the quadratic factor's centred inputs
+    ``A (n, q)`` and ``offset ()``: ``F = (A A^T + offset)^2`` elementwise, or 1 for ``q = 0``. With
+    ``a = K^-1 r`` and ``G = 0.5 (K^-1 - a a^T)``, the gradient is ``G`` contracted with ``dK``: ``sum(G * k F)``
+    for the output scale, ``sum(G * s k 2 (A A^T + offset))`` for the offset, ``diag(G)`` for the noise, and for
+    lengthscale ``l_j`` the sum of ``G * s F k'(r^2) * (-2 (u_ij - u_kj)^2 / l_j^3)``, which the expansion of the
     square turns into matrix products. Autograd through the kernel and torch's Cholesky would cost about 4x
     more. The factorisation is linear_operator's, as in gpytorch's own loss (jitter only if the plain one
     fails).
@@ -94,27 +125,40 @@ class _HalfQuadLogdet(torch.autograd.Function):
 
     @staticmethod
     def forward(
-        ctx, kind: str, U: Tensor, lengthscale: Tensor, outputscale: Tensor, noise: Tensor, r: Tensor
+        ctx,
+        kind: str,
+        U: Tensor,
+        lengthscale: Tensor,
+        outputscale: Tensor,
+        noise: Tensor,
+        r: Tensor,
+        A: Tensor,
+        offset: Tensor,
     ) -> Tensor:
         from linear_operator.utils.cholesky import psd_safe_cholesky
 
         r2 = scaled_distance(U, U, lengthscale)
         k, slope = kernel_profile(kind, r2), kernel_profile_slope(kind, r2)
-        L = psd_safe_cholesky(outputscale * k + torch.diag(noise))
+        inner = A @ A.T + offset  # (n, n); only read with the factor (q > 0)
+        F = inner**2 if A.shape[-1] else torch.ones_like(k)
+        L = psd_safe_cholesky(outputscale * k * F + torch.diag(noise))
         a = torch.cholesky_solve(r.unsqueeze(-1), L).squeeze(-1)
-        ctx.save_for_backward(U, lengthscale, outputscale, L, a, k, slope)
+        ctx.save_for_backward(U, lengthscale, outputscale, L, a, k, slope, inner, F)
+        ctx.has_factor = bool(A.shape[-1])
         return 0.5 * (r * a).sum() + L.diagonal().log().sum()
 
     @staticmethod
     def backward(ctx, g: Tensor):
-        U, lengthscale, outputscale, L, a, k, slope = ctx.saved_tensors
+        U, lengthscale, outputscale, L, a, k, slope, inner, F = ctx.saved_tensors
         G = 0.5 * g * (torch.cholesky_inverse(L) - torch.outer(a, a))  # dLoss / dK, symmetric
-        d_outputscale = (G * k).sum()
-        M = G * (outputscale * slope)  # dLoss / d(r^2)
+        GF = G * F
+        d_outputscale = (GF * k).sum()
+        d_offset = 2.0 * outputscale * (G * k * inner).sum() if ctx.has_factor else None
+        M = GF * (outputscale * slope)  # dLoss / d(r^2)
         # sum_ik M_ik (u_ij - u_kj)^2 = 2 sum_i u_ij^2 (M 1)_i - 2 (U^T M U)_jj
         sq = 2.0 * (U * U).T @ M.sum(1) - 2.0 * ((M @ U) * U).sum(0)  # (d,)
         d_lengthscale = -2.0 * sq / lengthscale**3
-        return None, None, d_lengthscale, d_outputscale, G.diagonal().clone(), g * a
+        return None, None, d_lengthscale, d_outputscale, G.diagonal().clone(), g * a, None, d_offset
 
 
 def map_loss_closure(mll):

@@ -28,6 +28,7 @@ can say so.
 from __future__ import annotations
 
 import copy
+import functools
 import math
 from dataclasses import dataclass
 from typing import Sequence
@@ -48,9 +49,10 @@ from multipoint.model.structures.base import (
 )
 
 
+@functools.cache
 def centred_quadratic_kernel_class():
     """The gpytorch kernel ``(a . a' + o)^2``, ``a = 2 x - 1`` over its active dims (built on first use: gpytorch
-    is imported lazily, as by every structure)."""
+    is imported lazily, as by every structure; one class, so that the fit's plain loss recognises it)."""
     from gpytorch.constraints import Positive
     from gpytorch.kernels import Kernel
 
@@ -99,6 +101,7 @@ class QuadraticControlsStructure(MeasurementStructure):
     """
 
     name = "quadratic_controls"
+    fast_map_loss = True  # without the residual; with it the kernel is not the covered kind and gpytorch's loss stays
 
     kernel: str
     quadratic_dims: list[int]
