@@ -125,6 +125,11 @@ class Capabilities:
         measurement_features: maps measurement settings ``(..., dm)`` (physical) to features ``(..., m, F)``
             such that each observable is ``sum_i phi_i(z) g_i(controls)`` for unknown ``g_i``; a model with
             ``measurement_kernel="features"`` uses it.
+        quadratic_controls: names of controls every observable is known to be a quadratic polynomial in, jointly
+            (total degree 2; e.g. a beam size squared at a screen in the strengths of thin quadrupoles upstream,
+            in linear optics); a model with ``measurement_kernel="auto"`` (the default) then uses the
+            ``"quadratic_controls"`` structure over them. Declare it only where it is exact: a function that is
+            not quadratic in them cannot be represented.
         noise_seed: the seed of a simulated problem's measurement noise (its ``seed`` option): each
             measurement's :class:`~multipoint.common.seeding.MeasurementContext` in a run is derived from it and the
             measurement's index (``None``: from the optimiser's seed).
@@ -143,6 +148,7 @@ class Capabilities:
     noise_std: Tensor | None = None
     relative_noise_std: Tensor | None = None
     measurement_features: "Callable[[Tensor], Tensor] | None" = None
+    quadratic_controls: tuple[str, ...] = ()
     noise_seed: int | None = None
     feasible: "Callable[[Tensor], Tensor] | None" = None
     extra_truths: tuple[NamedTruth, ...] = ()
@@ -167,6 +173,10 @@ class Capabilities:
                 f"Capabilities.feasible: {self.feasible!r}, expected a function of joint points (n, d) "
                 "returning (n,) booleans"
             )
+        names = self.quadratic_controls
+        if isinstance(names, str) or not all(isinstance(n, str) and n for n in names) or len(set(names)) != len(names):
+            raise ValueError(f"Capabilities.quadratic_controls: {names!r}, expected a tuple of distinct control names")
+        object.__setattr__(self, "quadratic_controls", tuple(names))
         if self.noise_seed is not None and not isinstance(self.noise_seed, int):
             raise TypeError(f"Capabilities.noise_seed: {self.noise_seed!r}, expected an integer or None")
         truths = tuple(self.extra_truths)
@@ -175,9 +185,9 @@ class Capabilities:
                 raise TypeError(
                     f"Capabilities.extra_truths: holds a {type(truth).__name__}, expected NamedTruth entries"
                 )
-        names = [t.name for t in truths]
-        if len(set(names)) != len(names):
-            raise ValueError(f"Capabilities.extra_truths: names {names}, expected each once")
+        truth_names = [t.name for t in truths]
+        if len(set(truth_names)) != len(truth_names):
+            raise ValueError(f"Capabilities.extra_truths: names {truth_names}, expected each once")
         object.__setattr__(self, "extra_truths", truths)
 
 
@@ -281,8 +291,8 @@ class MultipointProblem(ABC):
     Subclasses set ``name``, ``domain``, ``observable_names`` and ``virtual_objective`` and implement
     :meth:`measure`. What else they offer they declare in ``capabilities`` (:class:`Capabilities`: a known
     optimum, a true objective, the noise, measurement features, the noise seed); ``optimum``, ``noise_std``,
-    ``relative_noise_std`` and ``measurement_features`` read and set the fields of the same names.
-    ``objective_display`` says how people read the objective (name, unit, scale; display only). ``dry_run``
+    ``relative_noise_std``, ``measurement_features`` and ``quadratic_controls`` read and set the fields of the
+    same names. ``objective_display`` says how people read the objective (name, unit, scale; display only). ``dry_run``
     true: the problem measures nothing by design (every value NaN with its reason, e.g. a machine adapter that
     only checks each point), so NaN rows are not failures to warn about.
     """
@@ -296,6 +306,7 @@ class MultipointProblem(ABC):
     noise_std = _Declared()
     relative_noise_std = _Declared()
     measurement_features = _Declared()
+    quadratic_controls = _Declared()
     objective_display: ObjectiveDisplay = ObjectiveDisplay()
     dry_run: bool = False
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Literal, Sequence
 
 from pydantic import Field, field_validator
 
@@ -22,8 +22,10 @@ class ModelConfig(StrictConfig):
 
     kernel: Literal["rbf", "matern52", "matern32"] = "rbf"
     measurement_kernel: str = Field(
-        "stationary",
-        description="a registered measurement structure (multipoint.model.structures): "
+        "auto",
+        description="'auto' or a registered measurement structure (multipoint.model.structures). 'auto': "
+        "'quadratic_controls' over the controls the problem declares its observables quadratic in "
+        "(Capabilities.quadratic_controls) or those of quadratic_controls below, else 'stationary'. "
         "'stationary': the kernel above over every variable; 'polynomial': the kernel "
         "over the controls times (z z' + offset)^p over the one measurement variable z (unit cube), i.e. every "
         "function is a polynomial of degree p = measurement_degree in z whose coefficients vary smoothly with the "
@@ -37,7 +39,8 @@ class ModelConfig(StrictConfig):
     quadratic_controls: list[str] | None = Field(
         None,
         description="names of the controls every function is a quadratic polynomial in, for "
-        "measurement_kernel='quadratic_controls' (sigma^2 at a screen is quadratic in a thin quad's strength)",
+        "measurement_kernel='quadratic_controls' or 'auto' (sigma^2 at a screen is quadratic in a thin quad's "
+        "strength); None: the problem's Capabilities.quadratic_controls",
     )
     quadratic_residual: bool = Field(
         False,
@@ -103,5 +106,22 @@ class ModelConfig(StrictConfig):
     @field_validator("measurement_kernel")
     @classmethod
     def _registered(cls, v: str) -> str:
-        structure_class(v)  # a ValueError naming the registered structures
+        if v != "auto":
+            structure_class(v)  # a ValueError naming the registered structures
         return v
+
+    def for_problem(self, quadratic_controls: Sequence[str] = ()) -> "ModelConfig":
+        """This config with ``measurement_kernel="auto"`` resolved for a problem that declares its observables
+        quadratic in the controls ``quadratic_controls`` (``Capabilities.quadratic_controls``; empty: none).
+
+        ``"auto"`` becomes ``"quadratic_controls"`` over this config's ``quadratic_controls`` if set, else over
+        the problem's, and ``"stationary"`` when neither names any; the problem's names also fill
+        ``quadratic_controls`` for an explicit ``"quadratic_controls"``. Any other config is returned as is.
+        """
+        names = list(self.quadratic_controls or quadratic_controls)
+        if self.measurement_kernel == "auto":
+            kernel = "quadratic_controls" if names else "stationary"
+            return self.model_copy(update={"measurement_kernel": kernel, "quadratic_controls": names or None})
+        if self.measurement_kernel == "quadratic_controls" and not self.quadratic_controls and names:
+            return self.model_copy(update={"quadratic_controls": names})
+        return self

@@ -50,6 +50,11 @@ class ObservableModel:
             ``config.noise == "relative"`` and ``config.relative_noise`` is not given).
         measurement_features: physical settings ``(..., dm)`` -> ``(..., m, F)`` known features of each
             observable (needed by ``config.measurement_kernel == "features"``).
+        quadratic_controls: names of the controls every observable is known to be a quadratic polynomial in
+            (the problem's ``Capabilities.quadratic_controls``): ``config.measurement_kernel == "auto"`` then
+            models them so (:meth:`ModelConfig.for_problem`).
+
+    ``config`` is kept resolved for the problem: ``self.config.measurement_kernel`` names the structure in use.
 
     Attributes:
         structures: the unfitted measurement structure of each observable.
@@ -69,10 +74,11 @@ class ObservableModel:
         noise_std: Sequence[float] | Tensor | None = None,
         relative_noise: Sequence[float] | Tensor | None = None,
         measurement_features: Callable[[Tensor], Tensor] | None = None,
+        quadratic_controls: Sequence[str] = (),
     ):
         self.domain = domain
         self.m = m
-        self.config = config or ModelConfig()
+        self.config = (config or ModelConfig()).for_problem(quadratic_controls)
         structure = structure_class(self.config.measurement_kernel)
         self.structures: list[MeasurementStructure] = [
             structure.for_observable(domain, self.config, j, measurement_features) for j in range(m)

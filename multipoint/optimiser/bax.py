@@ -165,6 +165,9 @@ class MultipointBAX:
             ``(..., dm)`` -> ``(..., m, F)``), used by a ``"features"`` measurement kernel.
         feasible: the problem's known constraint, joint points ``(n, d)`` -> ``(n,)`` bool
             (:attr:`multipoint.contract.problem.Capabilities.feasible`), used by the feasibility model.
+        quadratic_controls: names of the controls the observables are known to be quadratic in
+            (:attr:`multipoint.contract.problem.Capabilities.quadratic_controls`), used by the model's
+            ``measurement_kernel="auto"``.
     """
 
     def __init__(
@@ -177,6 +180,7 @@ class MultipointBAX:
         relative_noise: Sequence[float] | Tensor | None = None,
         measurement_features=None,
         feasible=None,
+        quadratic_controls: Sequence[str] = (),
     ):
         self.domain = domain
         self.observable_names = tuple(observable_names)
@@ -184,7 +188,13 @@ class MultipointBAX:
         self.config = config or BAXConfig()
         self.device = torch.device(self.config.device)
         self.model = ObservableModel(
-            domain, len(self.observable_names), self.config.model, noise_std, relative_noise, measurement_features
+            domain,
+            len(self.observable_names),
+            self.config.model,
+            noise_std,
+            relative_noise,
+            measurement_features,
+            quadratic_controls,
         )
         self.feasibility = FeasibilityModel(domain, self.config.feasibility, feasible)
         self.X = torch.empty(0, domain.d, dtype=torch.float64)
@@ -200,7 +210,8 @@ class MultipointBAX:
     @classmethod
     def for_problem(cls, problem: MultipointProblem, config: BAXConfig | None = None) -> "MultipointBAX":
         """An optimiser for ``problem``: its domain, observables and virtual objective, and what its
-        :class:`~multipoint.contract.problem.Capabilities` declare of its noise and measurement features."""
+        :class:`~multipoint.contract.problem.Capabilities` declare of its noise, measurement features,
+        feasible region and quadratic controls."""
         caps = problem.capabilities
         return cls(
             problem.domain,
@@ -211,6 +222,7 @@ class MultipointBAX:
             caps.relative_noise_std,
             caps.measurement_features,
             caps.feasible,
+            caps.quadratic_controls,
         )
 
     # -- data ----------------------------------------------------------------------------------------

@@ -69,16 +69,61 @@ def test_the_optimiser_takes_the_declared_noise_and_features(monkeypatch):
     given = {}
 
     class Recorder:  # stands in for the model: what the optimiser hands it is what the problem declared
-        def __init__(self, domain, m, config, noise_std, relative_noise, measurement_features):
-            given.update(noise_std=noise_std, relative_noise=relative_noise, features=measurement_features)
+        def __init__(self, domain, m, config, noise_std, relative_noise, measurement_features, quadratic_controls):
+            given.update(
+                noise_std=noise_std,
+                relative_noise=relative_noise,
+                features=measurement_features,
+                quadratic=quadratic_controls,
+            )
 
     monkeypatch.setattr(bax_module, "ObservableModel", Recorder)
     features = lambda z: torch.stack([torch.ones_like(z[..., 0]), z[..., 0]], -1).unsqueeze(-2)  # noqa: E731
-    MultipointBAX.for_problem(Bowl(noise_std=[0.05], relative_noise_std=[0.1], measurement_features=features))
+    MultipointBAX.for_problem(
+        Bowl(noise_std=[0.05], relative_noise_std=[0.1], measurement_features=features, quadratic_controls=("x",))
+    )
     assert given["noise_std"].tolist() == [0.05] and given["relative_noise"].tolist() == [0.1]
-    assert given["features"] is features
+    assert given["features"] is features and given["quadratic"] == ("x",)
     MultipointBAX.for_problem(Bowl())
-    assert given == dict(noise_std=None, relative_noise=None, features=None)
+    assert given == dict(noise_std=None, relative_noise=None, features=None, quadratic=())
+
+
+def test_declared_quadratic_controls_choose_the_model_and_extrapolate_the_bowl():
+    """The bowl is (x - 0.2)^2 + z^2, exactly quadratic in x. Declared so, the default model (measurement_kernel
+    'auto') is quadratic in x and continues the bowl beyond the data; undeclared it is the stationary GP, whose
+    mean reverts to the data's mean there. Oracle: the closed form at x = 1, fitted on 30 points at x <= 0.3."""
+    from multipoint.model.model_config import ModelConfig
+
+    with pytest.raises(ValueError, match=r"quadratic_controls: 'x', expected a tuple of distinct control names"):
+        Capabilities(quadratic_controls="x")
+    with pytest.raises(ValueError, match=r"quadratic_controls: \('x', 'x'\)"):
+        Capabilities(quadratic_controls=("x", "x"))
+    assert ModelConfig().for_problem(()).measurement_kernel == "stationary"
+    assert ModelConfig().for_problem(["x"]).quadratic_controls == ["x"]
+    assert ModelConfig(measurement_kernel="stationary").for_problem(["x"]).measurement_kernel == "stationary"
+    assert ModelConfig(quadratic_controls=["w"]).for_problem(["x"]).quadratic_controls == ["w"]  # the config's win
+
+    g = torch.Generator().manual_seed(0)
+    X = torch.stack(
+        [
+            torch.rand(30, generator=g, dtype=torch.float64) * 1.3 - 1.0,
+            torch.rand(30, generator=g, dtype=torch.float64) * 2 - 1,
+        ],
+        -1,
+    )
+    far = torch.tensor([[1.0, 0.0], [1.0, 0.5]], dtype=torch.float64)
+    truth = ((far[:, 0] - 0.2) ** 2 + far[:, 1] ** 2).tolist()
+    errors = {}
+    for declared in ((), ("x",)):
+        problem = Bowl(quadratic_controls=declared)
+        bax = MultipointBAX.for_problem(problem)
+        expected = "quadratic_controls" if declared else "stationary"
+        assert bax.model.config.measurement_kernel == expected
+        bax.observe(X, problem.measure(X, problem.own_context).values)
+        bax.fit()
+        mean = bax.model.posterior(far)[0][:, 0]
+        errors[declared] = max(abs(float(m) - t) for m, t in zip(mean, truth))
+    assert errors[("x",)] < 0.02 < 0.1 < errors[()]
 
 
 def test_a_true_objective_is_used_only_where_it_is_declared():

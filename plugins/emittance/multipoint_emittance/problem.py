@@ -193,6 +193,10 @@ class EmittanceProblem(MultipointProblem):
             relative_noise_std=relative_std,
             # sigma^2 at the screen is linear in the beam matrix at the scan quad: a model can use that exactly
             measurement_features=self.beam_matrix_features if observable == "sigma2" else None,
+            # thin kicks upstream: sigma^2 is quadratic in their strengths (sigma and log(sigma) are not)
+            quadratic_controls=tuple(
+                c for c in getattr(source, "thin_quad_controls", ()) if c in names and observable == "sigma2"
+            ),
             noise_seed=source.seed if self.simulated else None,
         )
         # normalised emittances (m rad) read in µm (mm mrad), as at the console

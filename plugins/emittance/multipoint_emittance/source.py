@@ -36,6 +36,12 @@ class BeamSizeSource(Protocol):
 
     ``control_names`` are the names of the control columns, in order (e.g. ``("SOL1", "CQ1", "SQ1")``),
     in machine units (SOL1 in kG m, CQ1 and SQ1 in kG). ``quad_kg`` is the scan-quad setting in kG.
+
+    A source may also have ``thin_quad_controls``, a tuple of control names: controls that act on the beam as
+    thin quadrupole kicks in linear optics upstream of the scan quad. The beam matrix at the screen is then
+    ``M Sigma_0 M^T`` with ``M`` linear in their strengths, so sigma^2 is a quadratic polynomial in them, and the
+    problem declares them as its ``quadratic_controls`` (observable ``"sigma2"``). Only where that is exact: a
+    simulator in linear optics, not a network or a machine.
     """
 
     control_names: tuple[str, ...]

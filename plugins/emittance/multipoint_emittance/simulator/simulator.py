@@ -27,6 +27,9 @@ class InjectorSimulator:
     """
 
     control_names = CONTROL_NAMES
+    # CQ1 and SQ1 are one thin normal + skew kick at the solenoid entrance, in linear optics (see .injector):
+    # sigma^2 at the screen is exactly quadratic in them, jointly
+    thin_quad_controls = ("CQ1", "SQ1")
 
     def __init__(self, machine: str | InjectorConfig = "lcls", relative_noise: float | None = None, seed: int = 0):
         if isinstance(machine, str):
