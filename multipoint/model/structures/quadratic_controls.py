@@ -293,6 +293,7 @@ class QuadraticControlsPaths(ObservablePaths):
         self.W = spectral_frequencies(state.kernel, F, len(q.smooth_dims), state.lengthscale, gen)  # (F, r)
         self.b = random_phases(F, gen)  # (F,)
         self.w = torch.randn(S, n_psi, F, generator=gen, dtype=torch.float64, device=gen.device)  # (S, P, F)
+        self._w_lo: Tensor | None = None  # w in the grid's dtype (_w_in)
         self.scale = math.sqrt(2.0 * state.outputscale / F)
         self.residual: tuple[Tensor, Tensor, Tensor, float] | None = None  # (W (F, d), b (F,), w (S, F), scale)
         if q.residual:
@@ -307,12 +308,21 @@ class QuadraticControlsPaths(ObservablePaths):
             self.residual = (W, b, w, math.sqrt(2.0 * state.outputscale * c / F))
         self.v = update_weights(state, self.prior(state.U.unsqueeze(0)), gen)
 
-    def _weights_at(self, U: Tensor) -> Tensor:
-        """Each sample's feature weights at points ``U (S or 1, ..., d)``: ``sum_k psi_k w[s, k]``, ``(S, ..., F)``."""
-        psi = self.structure.features(U)  # (S', ..., P)
+    def _weights_at(self, U: Tensor, dtype: torch.dtype = torch.float64) -> Tensor:
+        """Each sample's feature weights at points ``U (S or 1, ..., d)``: ``sum_k psi_k w[s, k]``, ``(S, ..., F)``,
+        in ``dtype`` (the sum too: on a grid the weights are ``S C F`` numbers, and the grid's feature sums are
+        in ``grid_dtype`` anyway)."""
+        psi = self.structure.features(U).to(dtype)  # (S', ..., P)
+        w = self.w if dtype == self.w.dtype else self._w_in(dtype)
         if psi.shape[0] == 1:
-            return torch.einsum("...p,spf->s...f", psi[0], self.w)
-        return torch.einsum("s...p,spf->s...f", psi, self.w)
+            return torch.einsum("...p,spf->s...f", psi[0], w)
+        return torch.einsum("s...p,spf->s...f", psi, w)
+
+    def _w_in(self, dtype: torch.dtype) -> Tensor:
+        """The weights ``w (S, P, F)`` in ``dtype``, converted once."""
+        if self._w_lo is None or self._w_lo.dtype != dtype:
+            self._w_lo = self.w.to(dtype)
+        return self._w_lo
 
     def prior(self, U: Tensor) -> Tensor:
         S, _, F = self.w.shape
@@ -338,7 +348,7 @@ class QuadraticControlsPaths(ObservablePaths):
         a = Uc_full[..., rc] @ self.W[:, [pos[i] for i in rc]].T + self.b  # (S', C, F)
         bz = Uz @ self.W[:, [pos[i] for i in mi]].T  # (M, F)
         lo = self.grid_dtype
-        w = self._weights_at(Uc_full).to(lo)  # (S, C, F)
+        w = self._weights_at(Uc_full, lo)  # (S, C, F)
         prior = split_phase_features(a.to(lo), w, torch.cos(bz).to(lo), torch.sin(bz).to(lo))  # (S, C, M)
         prior = self.scale * prior.to(torch.float64)
         if self.residual is not None:  # a stationary function of every variable: its phases split as well
