@@ -139,21 +139,21 @@ class _HalfQuadLogdet(torch.autograd.Function):
 
         r2 = scaled_distance(U, U, lengthscale)
         k, slope = kernel_profile(kind, r2), kernel_profile_slope(kind, r2)
-        inner = A @ A.T + offset  # (n, n); only read with the factor (q > 0)
-        F = inner**2 if A.shape[-1] else torch.ones_like(k)
-        L = psd_safe_cholesky(outputscale * k * F + torch.diag(noise))
+        # the factor only where there is one (q > 0): the stationary fit stays as it was
+        inner = A @ A.T + offset if A.shape[-1] else None  # (n, n)
+        kF = k if inner is None else k * inner**2
+        L = psd_safe_cholesky(outputscale * kF + torch.diag(noise))
         a = torch.cholesky_solve(r.unsqueeze(-1), L).squeeze(-1)
-        ctx.save_for_backward(U, lengthscale, outputscale, L, a, k, slope, inner, F)
-        ctx.has_factor = bool(A.shape[-1])
+        ctx.save_for_backward(U, lengthscale, outputscale, L, a, k, slope, inner)
         return 0.5 * (r * a).sum() + L.diagonal().log().sum()
 
     @staticmethod
     def backward(ctx, g: Tensor):
-        U, lengthscale, outputscale, L, a, k, slope, inner, F = ctx.saved_tensors
+        U, lengthscale, outputscale, L, a, k, slope, inner = ctx.saved_tensors
         G = 0.5 * g * (torch.cholesky_inverse(L) - torch.outer(a, a))  # dLoss / dK, symmetric
-        GF = G * F
+        GF = G if inner is None else G * inner**2
         d_outputscale = (GF * k).sum()
-        d_offset = 2.0 * outputscale * (G * k * inner).sum() if ctx.has_factor else None
+        d_offset = None if inner is None else 2.0 * outputscale * (G * k * inner).sum()
         M = GF * (outputscale * slope)  # dLoss / d(r^2)
         # sum_ik M_ik (u_ij - u_kj)^2 = 2 sum_i u_ij^2 (M 1)_i - 2 (U^T M U)_jj
         sq = 2.0 * (U * U).T @ M.sum(1) - 2.0 * ((M @ U) * U).sum(0)  # (d,)
